@@ -1,0 +1,120 @@
+"""Beams to labelled points.
+
+Each returned beam (range below ``max_range``) gives its end point as an occupied point
+(label 1). Free points (label 0) are sampled along each beam: ``n = round(L * free_density)``
+(at least one for a beam of positive length) at fractions ``U[margin, 1 - margin]`` of the
+free length ``L``. For a returned beam ``L`` is its range; for a beam with no return it is
+``free_range`` (default: the scan's ``max_range``) and the beam gives free points only.
+Free points are never placed closer than ``margin * L`` to the hit, so they do not land on
+the obstacle surface.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+from .._validation import check_positive, check_random_state
+from ..errors import ValidationError
+from .points import LabelledPoints
+from .scan import Scan
+
+__all__ = ["scan_to_points", "scans_to_points", "DEFAULT_FREE_DENSITY", "DEFAULT_MARGIN"]
+
+#: free points per metre of beam (chosen by measurement, see docs/defaults.md)
+DEFAULT_FREE_DENSITY = 0.5
+#: fraction of a beam's length left out at each end when sampling free points
+DEFAULT_MARGIN = 0.05
+
+
+def scan_to_points(
+    scan: Scan,
+    *,
+    free_density: float = DEFAULT_FREE_DENSITY,
+    margin: float = DEFAULT_MARGIN,
+    free_range: float | None = None,
+    scan_index: int = 0,
+    beams: np.ndarray | None = None,
+    random_state=None,
+) -> LabelledPoints:
+    """Labelled points of one scan (hits and free samples), vectorised over beams.
+
+    Parameters
+    ----------
+    scan : Scan
+    free_density : float
+        Free points per metre of beam, > 0.
+    margin : float
+        Fraction in [0, 0.5) of each beam left out at both ends when sampling free points.
+    free_range : float, optional
+        Length of free space credited to a beam with no return (default ``scan.max_range``);
+        0 drops such beams.
+    scan_index : int
+        Value stored in ``LabelledPoints.scan``.
+    beams : ndarray of int, optional
+        Only these beam indices are used (the others are skipped).
+    random_state : None, int or Generator
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from potmap.data import Scan
+    >>> s = Scan([0, 0, 0], np.linspace(-1, 1, 90), np.full(90, 4.0), max_range=10)
+    >>> pts = scan_to_points(s, free_density=1.0, random_state=0)
+    >>> pts.n_occupied, pts.n_free
+    (90, 360)
+    """
+    free_density = check_positive("free_density", free_density)
+    margin = float(margin)
+    if not 0.0 <= margin < 0.5:
+        raise ValidationError(f"margin must be in [0, 0.5), got {margin!r}")
+    if free_range is None:
+        free_range = scan.max_range
+    free_range = check_positive("free_range", free_range, strict=False)
+    rng = check_random_state(random_state)
+
+    idx = np.arange(scan.n_beams) if beams is None else np.asarray(beams, dtype=np.int64)
+    r = scan.ranges[idx]
+    hit = (r < scan.max_range) & (r > 0)
+    length = np.where(hit, r, min(free_range, scan.max_range))
+    cos = np.cos(scan.angles[idx] + scan.pose[2])
+    sin = np.sin(scan.angles[idx] + scan.pose[2])
+    x0, y0 = scan.pose[0], scan.pose[1]
+
+    n_free = np.where(length > 0, np.maximum(1, np.rint(length * free_density)), 0).astype(np.int64)
+    total = int(n_free.sum())
+    rep = np.repeat(np.arange(idx.size), n_free)
+    frac = rng.uniform(margin, 1.0 - margin, size=total)
+    dist = frac * length[rep]
+    free_xy = np.column_stack([x0 + dist * cos[rep], y0 + dist * sin[rep]])
+
+    hr = r[hit]
+    hit_xy = np.column_stack([x0 + hr * cos[hit], y0 + hr * sin[hit]])
+
+    X = np.concatenate([hit_xy, free_xy])
+    y = np.concatenate([np.ones(hit_xy.shape[0], np.int8), np.zeros(total, np.int8)])
+    beam = np.concatenate([idx[hit], idx[rep]])
+    scan_col = np.full(X.shape[0], int(scan_index), dtype=np.int64)
+    return LabelledPoints(X, y, scan_col, beam)
+
+
+def scans_to_points(
+    scans: Iterable[Scan],
+    *,
+    free_density: float = DEFAULT_FREE_DENSITY,
+    margin: float = DEFAULT_MARGIN,
+    free_range: float | None = None,
+    scan_indices: Iterable[int] | None = None,
+    random_state=None,
+) -> LabelledPoints:
+    """Concatenated labelled points of many scans (see :func:`scan_to_points`)."""
+    rng = check_random_state(random_state)
+    scans = list(scans)
+    ids = list(range(len(scans))) if scan_indices is None else [int(i) for i in scan_indices]
+    parts = [
+        scan_to_points(s, free_density=free_density, margin=margin, free_range=free_range,
+                       scan_index=i, random_state=rng)
+        for s, i in zip(scans, ids, strict=True)
+    ]
+    return LabelledPoints.concatenate(parts)

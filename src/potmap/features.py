@@ -1,0 +1,220 @@
+"""Sparse squared-exponential (RBF) features.
+
+The feature of kernel ``m`` at a point ``x`` is
+
+    phi_m(x) = exp(-gamma_m * ||x - h_m||^2),
+
+with ``gamma_m`` the kernel *precision* in sklearn's parameterisation; the lengthscale is
+``lengthscale = 1 / sqrt(2 * gamma)``. Features are truncated to zero beyond
+``cutoff`` lengthscales from the hinge (default 3.5, where phi = exp(-3.5^2 / 2) = 2.2e-3), so
+every point touches only nearby kernels and the design matrix is sparse.
+
+Two builders share that definition:
+
+* :func:`rbf_features` for arbitrary hinges with per-kernel gamma (KD-tree neighbour search);
+* :class:`HingeGrid` for a regular lattice with one gamma (a fixed stencil, no tree), used by BHM.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from ._validation import check_points, check_positive
+from .errors import ValidationError
+
+__all__ = [
+    "DEFAULT_CUTOFF",
+    "gamma_to_lengthscale",
+    "lengthscale_to_gamma",
+    "rbf_features",
+    "dense_rbf_features",
+    "HingeGrid",
+]
+
+#: truncation radius in lengthscales
+DEFAULT_CUTOFF = 3.5
+
+
+def gamma_to_lengthscale(gamma):
+    """``lengthscale = 1 / sqrt(2 gamma)``."""
+    return 1.0 / np.sqrt(2.0 * np.asarray(gamma, dtype=np.float64))
+
+
+def lengthscale_to_gamma(lengthscale):
+    """``gamma = 1 / (2 lengthscale^2)``."""
+    return 1.0 / (2.0 * np.asarray(lengthscale, dtype=np.float64) ** 2)
+
+
+def _check_gammas(gammas, m: int) -> np.ndarray:
+    g = np.asarray(gammas, dtype=np.float64)
+    if g.ndim == 0:
+        g = np.full(m, float(g))
+    g = g.reshape(-1)
+    if g.shape[0] != m:
+        raise ValidationError(f"gammas must be a scalar or have shape ({m},), got {g.shape}")
+    if not (np.isfinite(g).all() and (g > 0).all()):
+        bad = g[~(np.isfinite(g) & (g > 0))][0]
+        raise ValidationError(f"gammas must be finite and > 0, got {bad!r}")
+    return g
+
+
+def dense_rbf_features(X, hinges, gammas) -> np.ndarray:
+    """Untruncated dense features ``(n, M)`` (a reference for tests and small problems)."""
+    X = check_points("X", X)
+    H = check_points("hinges", hinges)
+    g = _check_gammas(gammas, H.shape[0])
+    d2 = ((X[:, None, :] - H[None, :, :]) ** 2).sum(-1)
+    return np.exp(-g[None, :] * d2)
+
+
+def rbf_features(X, hinges, gammas, *, cutoff: float = DEFAULT_CUTOFF, tree: cKDTree | None = None
+                 ) -> sp.csr_matrix:
+    """Sparse truncated RBF features ``(n, M)`` with per-kernel gamma.
+
+    Parameters
+    ----------
+    X : array of shape (n, 2)
+    hinges : array of shape (M, 2)
+    gammas : float or array of shape (M,)
+        Kernel precisions (not lengthscales), > 0.
+    cutoff : float
+        Truncation radius in lengthscales; kernel ``m`` is zero beyond
+        ``cutoff * lengthscale_m``.
+    tree : cKDTree, optional
+        A tree over ``hinges`` to reuse.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> F = rbf_features([[0.0, 0.0]], [[0.0, 0.0], [1.0, 0.0], [50.0, 0.0]], 2.0)
+    >>> F.shape, F.nnz
+    ((1, 3), 2)
+    """
+    X = check_points("X", X)
+    H = check_points("hinges", hinges)
+    m = H.shape[0]
+    g = _check_gammas(gammas, m)
+    cutoff = check_positive("cutoff", cutoff)
+    n = X.shape[0]
+    if n == 0 or m == 0:
+        return sp.csr_matrix((n, m))
+    radius = cutoff * gamma_to_lengthscale(g)  # per kernel
+    tree = cKDTree(H) if tree is None else tree
+    # search with the widest radius, then apply each kernel's own radius
+    neigh = tree.query_ball_point(X, r=float(radius.max()), return_sorted=False)
+    counts = np.fromiter((len(a) for a in neigh), dtype=np.int64, count=n)
+    cols = np.fromiter((j for a in neigh for j in a), dtype=np.int64, count=int(counts.sum()))
+    rows = np.repeat(np.arange(n), counts)
+    d2 = ((X[rows] - H[cols]) ** 2).sum(1)
+    keep = d2 <= radius[cols] ** 2
+    rows, cols, d2 = rows[keep], cols[keep], d2[keep]
+    vals = np.exp(-g[cols] * d2)
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n, m))
+
+
+@dataclass(frozen=True)
+class HingeGrid:
+    """A regular lattice of hinges with one gamma, and its fixed neighbour stencil.
+
+    Hinge ``(i, j)`` sits at ``origin + (i, j) * spacing``, ``0 <= i < shape[0]``,
+    ``0 <= j < shape[1]``; its flat index is ``i * shape[1] + j``.
+
+    Examples
+    --------
+    >>> g = HingeGrid.from_area((0, 0, 10, 5), spacing=1.0, gamma=2.0)
+    >>> g.shape, g.n_hinges
+    ((11, 6), 66)
+    """
+
+    origin: tuple[float, float]
+    spacing: float
+    shape: tuple[int, int]
+    gamma: float
+    cutoff: float = DEFAULT_CUTOFF
+
+    @classmethod
+    def from_area(cls, area, spacing: float, gamma: float, cutoff: float = DEFAULT_CUTOFF
+                  ) -> HingeGrid:
+        """A lattice covering ``area = (xmin, ymin, xmax, ymax)`` (both edges included)."""
+        spacing = check_positive("hinge_spacing", spacing)
+        gamma = check_positive("gamma", gamma)
+        cutoff = check_positive("cutoff", cutoff)
+        a = np.asarray(area, dtype=np.float64).reshape(-1)
+        if a.shape != (4,) or not np.isfinite(a).all() or a[2] < a[0] or a[3] < a[1]:
+            raise ValidationError(
+                f"area must be (xmin, ymin, xmax, ymax) with xmin <= xmax and ymin <= ymax, got {area!r}")
+        nx = int(np.floor((a[2] - a[0]) / spacing + 1e-9)) + 1
+        ny = int(np.floor((a[3] - a[1]) / spacing + 1e-9)) + 1
+        if nx * ny > 50_000_000:
+            raise ValidationError(
+                f"area {tuple(a)} at hinge_spacing {spacing} needs {nx * ny} hinges; "
+                "allowed at most 50,000,000 (use a larger spacing or a smaller area)")
+        return cls((float(a[0]), float(a[1])), spacing, (nx, ny), gamma, cutoff)
+
+    @property
+    def n_hinges(self) -> int:
+        return self.shape[0] * self.shape[1]
+
+    @property
+    def lengthscale(self) -> float:
+        return float(gamma_to_lengthscale(self.gamma))
+
+    @property
+    def radius(self) -> float:
+        return self.cutoff * self.lengthscale
+
+    def hinges(self) -> np.ndarray:
+        """All hinge coordinates, ``(n_hinges, 2)``, in flat-index order."""
+        i, j = np.meshgrid(np.arange(self.shape[0]), np.arange(self.shape[1]), indexing="ij")
+        return np.column_stack([self.origin[0] + i.ravel() * self.spacing,
+                                self.origin[1] + j.ravel() * self.spacing])
+
+    def stencil(self) -> np.ndarray:
+        """Integer offsets ``(k, 2)`` of every lattice node that can lie within the radius."""
+        r = int(np.ceil(self.radius / self.spacing)) + 1
+        di, dj = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
+        off = np.column_stack([di.ravel(), dj.ravel()])
+        # keep offsets whose node can be within radius of some point in the base cell
+        lo = np.maximum(np.abs(off) - 1, 0) * self.spacing
+        return off[(lo ** 2).sum(1) <= self.radius ** 2]
+
+    def iter_offsets(self, X: np.ndarray):
+        """Yield ``(flat_index, phi, valid)`` per stencil offset for points ``X`` (n, 2).
+
+        ``flat_index`` is clipped to the grid where ``valid`` is False (then ``phi`` is 0), so
+        callers can gather without bounds checks.
+        """
+        u = (X - np.asarray(self.origin)) / self.spacing
+        base = np.floor(u).astype(np.int64)
+        r2max = (self.radius / self.spacing) ** 2
+        gs = self.gamma * self.spacing ** 2
+        nx, ny = self.shape
+        for di, dj in self.stencil():
+            i = base[:, 0] + di
+            j = base[:, 1] + dj
+            d2 = (u[:, 0] - i) ** 2 + (u[:, 1] - j) ** 2
+            valid = (d2 <= r2max) & (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+            phi = np.where(valid, np.exp(-gs * d2), 0.0)
+            flat = np.clip(i, 0, nx - 1) * ny + np.clip(j, 0, ny - 1)
+            yield flat, phi, valid
+
+    def features(self, X) -> sp.csr_matrix:
+        """Sparse features ``(n, n_hinges)`` of points ``X`` (equal to :func:`rbf_features`)."""
+        X = check_points("X", X)
+        n = X.shape[0]
+        rows_l, cols_l, vals_l = [], [], []
+        ar = np.arange(n)
+        for flat, phi, valid in self.iter_offsets(X):
+            rows_l.append(ar[valid])
+            cols_l.append(flat[valid])
+            vals_l.append(phi[valid])
+        if not rows_l:
+            return sp.csr_matrix((n, self.n_hinges))
+        rows = np.concatenate(rows_l)
+        cols = np.concatenate(cols_l)
+        vals = np.concatenate(vals_l)
+        return sp.csr_matrix((vals, (rows, cols)), shape=(n, self.n_hinges))

@@ -1,0 +1,146 @@
+"""Kernel maps: the common currency of BHM, ABHM and parameter transport.
+
+A kernel map is a set of RBF kernels ``(hinge h_m, precision gamma_m)`` with a Gaussian
+(diagonal) distribution over their weights ``w_m ~ N(mean_m, var_m)``, plus an optional bias
+weight. The occupancy logit at ``x`` is ``a(x) = bias + sum_m phi_m(x) w_m`` with mean and
+variance
+
+    E[a] = bias_mean + sum_m phi_m(x) mean_m,   Var[a] = bias_var + sum_m phi_m(x)^2 var_m,
+
+and ``P(occupied | x) = sigmoid(E[a] / sqrt(1 + pi Var[a] / 8))`` (probit approximation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .._validation import check_points
+from ..errors import ValidationError
+from ..features import DEFAULT_CUTOFF, rbf_features
+from ..io.atomic import load_npz, save_npz
+from .predictive import probit_probability, proba_columns
+
+__all__ = ["KernelMap"]
+
+_KIND = "kernel-map"
+_VERSION = 1
+
+
+@dataclass(eq=False)
+class KernelMap:
+    """RBF kernels with Gaussian weights; predicts occupancy anywhere.
+
+    Parameters
+    ----------
+    hinges : (M, 2) array
+    gammas : (M,) array, kernel precisions (``lengthscale = 1/sqrt(2 gamma)``)
+    weight_mean, weight_var : (M,) arrays
+    bias_mean, bias_var : float
+    cutoff : float, truncation radius in lengthscales
+    extra : dict of (M,) arrays, optional per-kernel metadata (e.g. ``"time"``, ``"source"``)
+
+    Examples
+    --------
+    >>> km = KernelMap([[0.0, 0.0]], [1.0], [5.0], [0.1])
+    >>> float(km.predict_proba([[0.0, 0.0]])[0, 1]) > 0.99
+    True
+    """
+
+    hinges: np.ndarray
+    gammas: np.ndarray
+    weight_mean: np.ndarray
+    weight_var: np.ndarray
+    bias_mean: float = 0.0
+    bias_var: float = 0.0
+    cutoff: float = DEFAULT_CUTOFF
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.hinges = check_points("hinges", self.hinges)
+        m = self.hinges.shape[0]
+        for name in ("gammas", "weight_mean", "weight_var"):
+            a = np.asarray(getattr(self, name), dtype=np.float64).reshape(-1)
+            if a.shape != (m,):
+                raise ValidationError(f"{name} must have shape ({m},), got {a.shape}")
+            if not np.isfinite(a).all():
+                raise ValidationError(f"{name} must be finite")
+            setattr(self, name, a)
+        if (self.gammas <= 0).any():
+            raise ValidationError("gammas must be > 0")
+        if (self.weight_var < 0).any():
+            raise ValidationError("weight_var must be >= 0")
+        self.bias_mean = float(self.bias_mean)
+        self.bias_var = float(self.bias_var)
+        if not (np.isfinite(self.bias_mean) and np.isfinite(self.bias_var) and self.bias_var >= 0):
+            raise ValidationError("bias_mean must be finite and bias_var finite and >= 0")
+        self.extra = {k: np.asarray(v).reshape(m, *np.asarray(v).shape[1:])
+                      for k, v in self.extra.items()}
+        self._tree: cKDTree | None = None
+
+    def __len__(self) -> int:
+        return int(self.hinges.shape[0])
+
+    @property
+    def n_kernels(self) -> int:
+        return len(self)
+
+    def _get_tree(self) -> cKDTree:
+        if self._tree is None:
+            self._tree = cKDTree(self.hinges)
+        return self._tree
+
+    def predict_logit(self, X, *, batch_size: int = 200_000) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance of the occupancy logit at ``X`` (n, 2)."""
+        X = check_points("X", X)
+        mean = np.full(X.shape[0], self.bias_mean)
+        var = np.full(X.shape[0], self.bias_var)
+        if len(self) == 0:
+            return mean, var
+        tree = self._get_tree()
+        for s in range(0, X.shape[0], batch_size):
+            F = rbf_features(X[s:s + batch_size], self.hinges, self.gammas, cutoff=self.cutoff,
+                             tree=tree)
+            mean[s:s + batch_size] += F @ self.weight_mean
+            F.data **= 2
+            var[s:s + batch_size] += F @ self.weight_var
+        return mean, var
+
+    def predict_proba(self, X) -> np.ndarray:
+        """``(n, 2)`` array of ``[P(free), P(occupied)]``."""
+        return proba_columns(probit_probability(*self.predict_logit(X)))
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        if len(self) == 0:
+            raise ValidationError("the kernel map is empty: it has no bounds")
+        lo, hi = self.hinges.min(0), self.hinges.max(0)
+        return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+    def select(self, mask) -> KernelMap:
+        return KernelMap(self.hinges[mask], self.gammas[mask], self.weight_mean[mask],
+                         self.weight_var[mask], self.bias_mean, self.bias_var, self.cutoff,
+                         {k: v[mask] for k, v in self.extra.items()})
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | Path) -> Path:
+        """Write a versioned npz file atomically (no pickle)."""
+        arrays = {"hinges": self.hinges, "gammas": self.gammas, "weight_mean": self.weight_mean,
+                  "weight_var": self.weight_var}
+        arrays.update({f"extra__{k}": v for k, v in self.extra.items()})
+        meta = {"bias_mean": self.bias_mean, "bias_var": self.bias_var, "cutoff": self.cutoff}
+        return save_npz(path, kind=_KIND, version=_VERSION, meta=meta, arrays=arrays)
+
+    @classmethod
+    def load(cls, path: str | Path) -> KernelMap:
+        meta, arr = load_npz(path, kind=_KIND, versions=(_VERSION,))
+        try:
+            return cls(arr["hinges"], arr["gammas"], arr["weight_mean"], arr["weight_var"],
+                       meta["bias_mean"], meta["bias_var"], meta["cutoff"],
+                       {k[7:]: v for k, v in arr.items() if k.startswith("extra__")})
+        except KeyError as exc:
+            from ..errors import FileFormatError
+
+            raise FileFormatError(f"{path}: kernel-map file lacks key {exc}") from None
