@@ -202,6 +202,25 @@ class HingeGrid:
             flat = np.clip(i, 0, nx - 1) * ny + np.clip(j, 0, ny - 1)
             yield flat, phi, valid
 
+    def neighbours(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All stencil neighbours of ``X`` at once: ``(flat (n, k), phi (n, k), valid (n, k))``.
+
+        ``flat`` is clipped to the grid where ``valid`` is False (there ``phi`` is 0).
+        """
+        X = np.asarray(X, dtype=np.float64)
+        st = self.stencil()
+        u = (X - np.asarray(self.origin)) / self.spacing
+        base = np.floor(u).astype(np.int64)
+        i = base[:, 0:1] + st[None, :, 0]
+        j = base[:, 1:2] + st[None, :, 1]
+        d2 = (u[:, 0:1] - i) ** 2 + (u[:, 1:2] - j) ** 2
+        nx, ny = self.shape
+        valid = (d2 <= (self.radius / self.spacing) ** 2) & (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        phi = np.exp(-(self.gamma * self.spacing ** 2) * d2)
+        phi[~valid] = 0.0
+        flat = np.clip(i, 0, nx - 1) * ny + np.clip(j, 0, ny - 1)
+        return flat, phi, valid
+
     def features(self, X) -> sp.csr_matrix:
         """Sparse features ``(n, n_hinges)`` of points ``X`` (equal to :func:`rbf_features`)."""
         X = check_points("X", X)

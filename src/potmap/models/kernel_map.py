@@ -22,7 +22,7 @@ from .._validation import check_points
 from ..errors import ValidationError
 from ..features import DEFAULT_CUTOFF, rbf_features
 from ..io.atomic import load_npz, save_npz
-from .predictive import probit_probability, proba_columns
+from .predictive import proba_columns, probit_probability
 
 __all__ = ["KernelMap"]
 

@@ -30,3 +30,28 @@ def proba_columns(p: np.ndarray) -> np.ndarray:
     """``(n, 2)`` array ``[P(free), P(occupied)]`` in scikit-learn's column order."""
     p = np.asarray(p, dtype=np.float64)
     return np.column_stack([1.0 - p, p])
+
+
+_GH_X, _GH_W = np.polynomial.hermite_e.hermegauss(24)
+_GH_W = _GH_W / _GH_W.sum()
+
+
+def probability_mean_std(mean: np.ndarray, var: np.ndarray, *, chunk: int = 65536
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of ``sigmoid(a)``, ``a ~ N(mean, var)``.
+
+    The mean is the probit approximation (what ``predict_proba`` returns); the standard
+    deviation is computed by 24-point Gauss-Hermite quadrature.
+    """
+    mean = np.asarray(mean, dtype=np.float64)
+    var = np.asarray(var, dtype=np.float64)
+    p = probit_probability(mean, var)
+    std = np.empty_like(mean)
+    sd = np.sqrt(var)
+    for s in range(0, mean.size, chunk):
+        a = mean[s:s + chunk, None] + sd[s:s + chunk, None] * _GH_X[None, :]
+        sg = sigmoid(a)
+        m1 = sg @ _GH_W
+        m2 = (sg * sg) @ _GH_W
+        std[s:s + chunk] = np.sqrt(np.maximum(m2 - m1 * m1, 0.0))
+    return p, std

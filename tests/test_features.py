@@ -1,0 +1,68 @@
+"""Sparse RBF features against a dense reference."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from potmap.errors import ValidationError
+from potmap.features import (
+    HingeGrid,
+    dense_rbf_features,
+    gamma_to_lengthscale,
+    lengthscale_to_gamma,
+    rbf_features,
+)
+
+
+def test_lengthscale_gamma_roundtrip():
+    assert gamma_to_lengthscale(lengthscale_to_gamma(0.3)) == pytest.approx(0.3)
+    assert lengthscale_to_gamma(1.0) == pytest.approx(0.5)
+
+
+def test_rbf_features_match_dense_within_cutoff():
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-2, 2, (300, 2))
+    H = rng.uniform(-2, 2, (80, 2))
+    g = rng.uniform(0.5, 20, 80)
+    F = rbf_features(X, H, g, cutoff=3.0).toarray()
+    D = dense_rbf_features(X, H, g)
+    d = np.sqrt(((X[:, None] - H[None]) ** 2).sum(-1))
+    inside = d <= 3.0 * gamma_to_lengthscale(g)[None]
+    np.testing.assert_allclose(F[inside], D[inside], rtol=1e-12)
+    assert (F[~inside] == 0).all()
+    # truncation error is bounded by exp(-cutoff^2 / 2)
+    assert np.abs(F - D).max() <= np.exp(-4.5) + 1e-12
+
+
+def test_grid_features_equal_kdtree_features():
+    g = HingeGrid.from_area((0, 0, 6, 4), 0.5, lengthscale_to_gamma(0.25))
+    X = np.random.default_rng(1).uniform(-1, 7, (500, 2))
+    A = g.features(X).toarray()
+    B = rbf_features(X, g.hinges(), g.gamma, cutoff=g.cutoff).toarray()
+    np.testing.assert_allclose(A, B, atol=1e-14)
+    flat, phi, valid = g.neighbours(X)
+    dense = np.zeros_like(A)
+    np.add.at(dense, (np.repeat(np.arange(500), flat.shape[1]), flat.ravel()), phi.ravel())
+    np.testing.assert_allclose(dense, A, atol=1e-14)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(1e-3, 1e3), st.floats(-1e6, 1e6), st.floats(-1e6, 1e6))
+def test_features_finite_for_extreme_inputs(gamma, x, y):
+    F = rbf_features([[x, y]], [[0.0, 0.0], [1.0, 1.0]], gamma)
+    assert np.isfinite(F.toarray()).all()
+    assert (F.toarray() >= 0).all() and (F.toarray() <= 1).all()
+
+
+def test_feature_errors():
+    with pytest.raises(ValidationError, match="gammas must be finite and > 0"):
+        rbf_features([[0, 0]], [[0, 0]], -1.0)
+    with pytest.raises(ValidationError, match="hinge_spacing must be > 0"):
+        HingeGrid.from_area((0, 0, 1, 1), -0.5, 1.0)
+    with pytest.raises(ValidationError, match="gamma must be > 0"):
+        HingeGrid.from_area((0, 0, 1, 1), 0.5, 0.0)
+    with pytest.raises(ValidationError, match="area must be"):
+        HingeGrid.from_area((0, 0, -1, 1), 0.5, 1.0)
+    with pytest.raises(ValidationError, match="non-finite"):
+        rbf_features([[np.nan, 0]], [[0, 0]], 1.0)

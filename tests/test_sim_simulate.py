@@ -1,0 +1,130 @@
+"""simulate(), scan files, world regeneration, plotting and the end-to-end BHM check."""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+
+import numpy as np
+import pytest
+from scipy.stats import rankdata
+
+from potmap.data import ScanSequence, scans_to_points
+from potmap.errors import ValidationError
+from potmap.io.scanfile import load_scans, save_scans
+from potmap.sim import Lidar, World, make_world, plot_world, simulate, world_from_metadata
+
+
+def test_simulate_returns_scans_with_metadata_to_regenerate_the_world():
+    seq = simulate("town1", n_scans=20, n_beams=90, seed=3)
+    assert isinstance(seq, ScanSequence) and len(seq) == 20
+    assert all(s.n_beams == 90 and s.max_range == 50.0 for s in seq)
+    np.testing.assert_allclose(np.diff(seq.times), 0.1)
+    meta = seq.metadata
+    json.dumps(meta)  # JSON-serialisable, no pickle needed
+    assert meta["world"] == "town1" and meta["seed"] == 3 and meta["lidar"]["n_beams"] == 90
+    w = world_from_metadata(meta)
+    assert w.n_segments == meta["n_segments"]
+    np.testing.assert_array_equal(w.static_segments(), make_world("town1", 3).static_segments())
+    hit = np.concatenate([s.ranges < s.max_range for s in seq])
+    assert 0.3 < hit.mean() < 1.0
+
+
+def test_simulate_is_deterministic_for_a_seed():
+    a = simulate("town2", n_scans=15, n_beams=60, seed=7, dynamic=5)
+    b = simulate("town2", n_scans=15, n_beams=60, seed=7, dynamic=5)
+    c = simulate("town2", n_scans=15, n_beams=60, seed=8, dynamic=5)
+    np.testing.assert_array_equal(np.stack([s.ranges for s in a]),
+                                  np.stack([s.ranges for s in b]))
+    np.testing.assert_array_equal(a.poses, b.poses)
+    assert not np.array_equal(a.poses, c.poses)
+
+
+def test_indoor_defaults_and_overrides():
+    seq = simulate("indoor", n_scans=10, seed=1, room_width=(5.0, 7.0))
+    s = seq[0]
+    assert s.n_beams == 360 and s.max_range == 30.0
+    assert np.ptp(s.angles) == pytest.approx(np.radians(270.0))
+    assert seq.metadata["params"]["room_width"] == [5.0, 7.0]
+    assert world_from_metadata(seq.metadata).params["room_width"] == [5.0, 7.0]
+    assert np.mean(s.returned) > 0.9  # walls all around
+
+
+def test_file_round_trip(tmp_path):
+    seq = simulate("town1", n_scans=8, n_beams=45, seed=2, dynamic=3)
+    path = save_scans(tmp_path / "sim.npz", seq)
+    back = load_scans(path)
+    assert len(back) == 8
+    np.testing.assert_array_equal(back.poses, seq.poses)
+    np.testing.assert_array_equal(np.stack([s.ranges for s in back]),
+                                  np.stack([s.ranges for s in seq]))
+    np.testing.assert_array_equal(back.times, seq.times)
+    assert back.metadata == json.loads(json.dumps(seq.metadata))
+    w = world_from_metadata(back.metadata)
+    assert len(w.agents) == 3
+    with np.load(path, allow_pickle=False) as z:  # plain arrays, loadable without pickle
+        assert {"poses", "angles", "ranges", "times", "max_range"} <= set(z.files)
+
+
+def test_plot_world(tmp_path):
+    seq = simulate("town2", n_scans=10, n_beams=60, seed=0, dynamic=4)
+    path = save_scans(tmp_path / "s.npz", seq)
+    out = plot_world(path, tmp_path / "world.png", n_scans=3)
+    assert out.exists() and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    out2 = plot_world(make_world("indoor", 0), tmp_path / "indoor.png")
+    assert out2.stat().st_size > 10_000
+    with pytest.raises(ValidationError, match="world_or_scans"):
+        plot_world(42, tmp_path / "x.png")
+
+
+def test_simulate_bad_parameters_raise():
+    with pytest.raises(ValidationError, match="n_beams"):
+        simulate("town1", n_scans=2, n_beams=0)
+    with pytest.raises(ValidationError, match="n_scans"):
+        simulate("town1", n_scans=0)
+    with pytest.raises(ValidationError, match="world must be one of"):
+        simulate("mars", n_scans=2)
+    with pytest.raises(ValidationError, match="max_range"):
+        simulate("town1", n_scans=2, lidar=Lidar(max_range=-1.0))
+    with pytest.raises(ValidationError, match="dynamic"):
+        simulate("town1", n_scans=2, dynamic=-1)
+    with pytest.raises(ValidationError, match="preset"):
+        world_from_metadata({"world": "town1"})
+    box = World([[[0, 0], [1, 0], [1, 1], [0, 1]]])
+    with pytest.raises(ValidationError, match="road network"):
+        simulate(box, n_scans=2)
+
+
+def test_default_simulate_is_fast():
+    simulate("town1", n_scans=5, seed=0)  # warm-up (JIT loaded from cache, world cached)
+    t = time.perf_counter()
+    seq = simulate("town1", n_scans=200, n_beams=360, seed=0)
+    elapsed = time.perf_counter() - t
+    assert len(seq) == 200
+    assert elapsed < 2.0  # well under a second on an idle core; slack for busy CI machines
+
+
+def _auc(y: np.ndarray, score: np.ndarray) -> float:
+    r = rankdata(score)
+    n1 = int(y.sum())
+    n0 = y.size - n1
+    return float((r[y == 1].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def test_end_to_end_town1_bhm_auc_on_held_out_beams():
+    bhm = pytest.importorskip("potmap.models.bhm")
+    n_beams = 180
+    seq = simulate("town1", n_scans=40, seed=0,
+                   lidar=Lidar(n_beams=n_beams, max_range=30.0, range_noise_std=0.02))
+    pts = scans_to_points(seq, random_state=0)
+    # hold out 20% of the beams of every scan (their hits and free samples)
+    test_beam = np.random.default_rng(0).random((len(seq), n_beams)) < 0.2
+    is_test = test_beam[pts.scan, pts.beam]
+    train, test = pts.select(~is_test), pts.select(is_test)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = bhm.BayesianHilbertMap(hinge_spacing=1.0).fit(train.X, train.y)
+    p = model.predict_proba(test.X)[:, 1]
+    assert test.n_occupied > 100 and test.n_free > 1000
+    assert _auc(test.y.astype(int), p) >= 0.95
