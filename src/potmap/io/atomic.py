@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import FileFormatError
 
-__all__ = ["atomic_write", "save_npz", "load_npz"]
+__all__ = ["atomic_write", "save_npz", "load_npz", "read_header"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
@@ -39,6 +39,14 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
     return path
 
 
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"cannot store {type(o).__name__} in a file header")
+
+
 def save_npz(path: str | os.PathLike, *, kind: str, version: int, meta: dict[str, Any],
              arrays: dict[str, np.ndarray]) -> Path:
     """Write a versioned npz file atomically.
@@ -46,7 +54,8 @@ def save_npz(path: str | os.PathLike, *, kind: str, version: int, meta: dict[str
     The file holds ``__format__`` (a JSON header with ``kind``, ``version`` and ``meta``) and the
     given arrays; no object arrays, so it loads with ``allow_pickle=False``.
     """
-    header = json.dumps({"kind": kind, "version": int(version), "meta": meta})
+    header = json.dumps({"kind": kind, "version": int(version), "meta": meta},
+                        default=_json_default)
     payload = {"__format__": np.array(header)}
     for k, v in arrays.items():
         a = np.asarray(v)
@@ -90,3 +99,14 @@ def load_npz(path: str | os.PathLike, *, kind: str, versions: tuple[int, ...]
             f"{path}: {kind} format version {header.get('version')!r} is not supported "
             f"(this potmap reads versions {list(versions)})")
     return header.get("meta", {}), arrays
+
+
+def read_header(path: str | os.PathLike) -> dict[str, Any] | None:
+    """The ``__format__`` header of a potmap npz file, or None for any other file."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "__format__" not in z.files:
+                return None
+            return json.loads(str(z["__format__"][()]))
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, json.JSONDecodeError):
+        return None

@@ -530,7 +530,8 @@ class BayesianHilbertMap:
         self._check_fitted()
         g = self.grid_
         meta = {"params": {k: v for k, v in self.get_params().items() if k != "random_state"},
-                "grid": {"origin": list(g.origin), "spacing": g.spacing, "shape": list(g.shape),
+                "grid": {"origin": [float(o) for o in g.origin], "spacing": float(g.spacing),
+                         "shape": [int(n) for n in g.shape],
                          "gamma": g.gamma, "cutoff": g.cutoff},
                 "n_scans": int(getattr(self, "n_scans_", 0))}
         if meta["params"]["area"] is not None:

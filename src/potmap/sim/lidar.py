@@ -46,9 +46,12 @@ class Lidar:
     --------
     >>> from potmap.sim import World
     >>> w = World([[[-5, -5], [5, -5], [5, 5], [-5, 5]]], bounds=(-6, -6, 6, 6))
-    >>> s = Lidar(n_beams=4, max_range=20.0).scan(w, (0.0, 0.0, 0.0))
-    >>> s.ranges.round(6).tolist()
+    >>> s = Lidar(n_beams=4, max_range=20.0, range_noise_std=0.0).scan(w, (0.0, 0.0, 0.0))
+    >>> s.ranges.tolist()
     [5.0, 5.0, 5.0, 5.0]
+    >>> noisy = Lidar(n_beams=4, max_range=20.0).scan(w, (0.0, 0.0, 0.0), rng=0)
+    >>> bool(abs(noisy.ranges - 5.0).max() < 0.1)
+    True
     """
 
     n_beams: int = 360

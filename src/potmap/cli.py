@@ -1,0 +1,224 @@
+"""The ``potmap`` command line: a thin layer over :mod:`potmap.api`.
+
+Progress bars live here, never in the library.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+import typer
+
+from .errors import PotmapError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="potmap: probabilistic occupancy maps from 2-D LIDAR.")
+
+FORMAT_HELP = "input format (default: from the extension): carmen, bhm-csv, kitti, carla, potmap"
+
+
+def _fail(exc: Exception) -> None:
+    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(2)
+
+
+def _load(path: Path, fmt: str | None):
+    from .io import load
+
+    return load(path, format=fmt)
+
+
+def _progress(total: int, desc: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="scan", leave=False, file=sys.stderr,
+                disable=total < 20)
+
+
+def _params(hinge_spacing, lengthscale, prior_var, resolution=None) -> dict:
+    p = {}
+    if hinge_spacing is not None:
+        p["hinge_spacing"] = hinge_spacing
+    if lengthscale is not None:
+        p["lengthscale"] = lengthscale
+    if prior_var is not None:
+        p["prior_var"] = prior_var
+    if resolution is not None:
+        p["resolution"] = resolution
+    return p
+
+
+@app.command()
+def demo(out: Path = typer.Option(Path("potmap-demo"), help="output folder"),
+         quick: bool = typer.Option(False, help="a smaller run for a first look"),
+         seed: int = typer.Option(0, help="random seed")) -> None:
+    """Map the built-in simulated office floor; write maps, metrics.json and the model."""
+    from rich.console import Console
+
+    from .api import run_demo
+
+    console = Console(stderr=True)
+    bar = None
+
+    def stage(name: str) -> None:
+        console.log(f"[bold]{name}[/bold]")
+
+    def progress(done: int, total: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = _progress(total, "BHM fit")
+        bar.update(1)
+        if done == total:
+            bar.close()
+            bar = None
+
+    try:
+        res = run_demo(out, quick=quick, seed=seed, stage=stage, progress=progress)
+    except PotmapError as exc:
+        _fail(exc)
+    for name, m in res.metrics.items():
+        typer.echo(f"{name:8s} AUC {m['auc']:.4f}  NLL {m['nll']:.4f}  ACC {m['acc']:.4f}")
+    typer.echo(f"probability map:  {res.probability_png}")
+    typer.echo(f"uncertainty map:  {res.uncertainty_png}")
+    typer.echo(f"world:            {res.world_png}")
+    typer.echo(f"metrics:          {res.metrics_json}")
+    typer.echo(f"model:            {res.model_file}")
+
+
+@app.command()
+def fit(data: Path = typer.Argument(..., help="dataset file"),
+        out: Path = typer.Option(..., "--out", help="model file to write (.npz)"),
+        model: str = typer.Option("bhm", help="model: bhm"),
+        fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
+        hinge_spacing: float = typer.Option(None, help="BHM hinge spacing [m]"),
+        lengthscale: float = typer.Option(None, help="BHM RBF lengthscale [m]"),
+        prior_var: float = typer.Option(None, help="BHM prior weight variance"),
+        free_density: float = typer.Option(None, help="free points per metre of beam"),
+        seed: int = typer.Option(0, help="random seed of the free-point sampler")) -> None:
+    """Fit a map on a whole dataset and save it."""
+    from .api import fit_dataset
+
+    try:
+        ds = _load(data, fmt)
+        bar = _progress(len(ds) if hasattr(ds, "scans") else 0, "fit")
+        est = fit_dataset(ds, model, params=_params(hinge_spacing, lengthscale, prior_var),
+                          free_density=free_density, random_state=seed,
+                          callback=lambda i, s: bar.update(1))
+        bar.close()
+        path = est.save(out)
+    except PotmapError as exc:
+        _fail(exc)
+    typer.echo(f"wrote {path}")
+
+
+@app.command()
+def evaluate(data: Path = typer.Argument(..., help="dataset file"),
+             model: str = typer.Option("bhm", help="model: bhm or octomap"),
+             protocol: str = typer.Option("beams", help="held-out protocol: beams or blocks"),
+             seed: int = typer.Option(0, help="seed of the split"),
+             fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
+             hinge_spacing: float = typer.Option(None, help="BHM hinge spacing [m]"),
+             lengthscale: float = typer.Option(None, help="BHM RBF lengthscale [m]"),
+             prior_var: float = typer.Option(None, help="BHM prior weight variance"),
+             resolution: float = typer.Option(None, help="OctoMap resolution [m]"),
+             as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
+    """Fit on the training beams and score ACC, AUC and NLL on the held-out beams."""
+    from .evaluation.runner import evaluate as run
+
+    try:
+        ds = _load(data, fmt)
+        params = _params(hinge_spacing, lengthscale, prior_var,
+                         resolution if model == "octomap" else None)
+        n = len(ds.scans) if hasattr(ds, "scans") else 0
+        bar = _progress(n, f"{model} fit")
+        res = run(ds, model, protocol=protocol, seed=seed, params=params,
+                  progress=lambda d, t: bar.update(1))
+        bar.close()
+    except PotmapError as exc:
+        _fail(exc)
+    if as_json:
+        typer.echo(json.dumps(res.as_dict()))
+    else:
+        typer.echo(f"{res.model} on {data} ({res.protocol}, seed {res.seed}): "
+                   f"ACC {res.acc:.4f}  AUC {res.auc:.4f}  NLL {res.nll:.4f}  "
+                   f"({res.n_train} train / {res.n_test} test points; "
+                   f"{res.fit_ms_per_scan_median:.2f} ms per scan median, "
+                   f"{res.query_us_per_point:.2f} us per query point)")
+
+
+@app.command()
+def plot(model_file: Path = typer.Argument(..., help="model file"),
+         out: Path = typer.Option(..., "--out", help="PNG to write"),
+         resolution: float = typer.Option(None, help="raster cell size [m]"),
+         area: tuple[float, float, float, float] = typer.Option(
+             (None, None, None, None), help="XMIN YMIN XMAX YMAX [m]"),
+         kernels: bool = typer.Option(False, help="draw kernel centres and widths")) -> None:
+    """Plot a model's probability and standard deviation maps."""
+    from .models import load_model
+    from .plotting import plot_map
+
+    try:
+        m = load_model(model_file)
+        bounds = None if area[0] is None else area
+        path = plot_map(m, out, bounds=bounds, resolution=resolution, kernels=kernels,
+                        title=str(model_file.name))
+    except PotmapError as exc:
+        _fail(exc)
+    typer.echo(f"wrote {path}")
+
+
+@app.command()
+def info(model_file: Path = typer.Argument(..., help="model file")) -> None:
+    """Print what a model file holds (JSON)."""
+    from .api import describe
+    from .models import load_model
+
+    try:
+        typer.echo(json.dumps(describe(load_model(model_file)), indent=2, default=str))
+    except PotmapError as exc:
+        _fail(exc)
+
+
+@app.command()
+def simulate(world: str = typer.Option("town1", help="preset: town1, town2 or indoor"),
+             scans: int = typer.Option(200, help="number of scans"),
+             beams: int = typer.Option(None, help="beams per scan (default: the preset's)"),
+             seed: int = typer.Option(0, help="random seed"),
+             dynamic: int = typer.Option(0, help="number of moving agents"),
+             out: Path = typer.Option(..., "--out", help="scan file to write (.npz)")) -> None:
+    """Simulate a LIDAR drive through a generated world and save the scans."""
+    from .io import save_scans
+    from .sim import simulate as sim
+
+    try:
+        seq = sim(world, n_scans=scans, n_beams=beams, seed=seed, dynamic=dynamic)
+        path = save_scans(out, seq)
+    except PotmapError as exc:
+        _fail(exc)
+    typer.echo(f"wrote {len(seq)} scans to {path}")
+
+
+@app.command("plot-world")
+def plot_world_cmd(scan_file: Path = typer.Argument(..., help="simulated scan file"),
+                   out: Path = typer.Option(..., "--out", help="PNG to write")) -> None:
+    """Draw a simulated world, its route and a few scans."""
+    from .io import load_scans
+    from .sim import plot_world
+
+    try:
+        path = plot_world(load_scans(scan_file), out)
+    except PotmapError as exc:
+        _fail(exc)
+    typer.echo(f"wrote {path}")
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,111 @@
+"""Map figures: occupancy probability and its standard deviation in world coordinates.
+
+matplotlib is imported lazily with the Agg backend, so ``import potmap`` never needs a display.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .io.atomic import atomic_write
+
+__all__ = ["map_raster", "plot_map", "default_resolution"]
+
+
+def default_resolution(bounds, max_cells: int = 1_500_000, finest: float = 0.05) -> float:
+    xmin, ymin, xmax, ymax = bounds
+    area = max((xmax - xmin) * (ymax - ymin), 1e-9)
+    return max(finest, float(np.sqrt(area / max_cells)))
+
+
+def map_raster(model, bounds, resolution: float):
+    """Probability and standard deviation rasters ``(ny, nx)`` over ``bounds``."""
+    from .evaluation.runner import raster
+
+    pts, shape = raster(bounds, resolution)
+    if hasattr(model, "predict_std"):
+        p, sd = model.predict_std(pts)
+    else:
+        p = model.predict_proba(pts)[:, 1]
+        sd = np.full_like(p, np.nan)
+    return p.reshape(shape), sd.reshape(shape)
+
+
+def _savefig(fig, out: str | Path) -> Path:
+    out = Path(out)
+    fmt = out.suffix.lstrip(".") or "png"
+    return atomic_write(out, lambda tmp: fig.savefig(tmp, format=fmt, dpi=110,
+                                                     bbox_inches="tight"))
+
+
+def plot_map(model, out: str | Path, *, bounds=None, resolution: float | None = None,
+             title: str = "", kernels: bool = False, points=None) -> Path:
+    """Write a PNG with the occupancy probability and its standard deviation side by side.
+
+    Parameters
+    ----------
+    model : a fitted model with ``predict_proba`` (and ``predict_std`` for the second panel)
+    out : path of the PNG
+    bounds : (xmin, ymin, xmax, ymax), default the model's own bounds
+    resolution : raster cell size in metres (default: fine enough, at most 1.5 M cells)
+    kernels : draw kernel centres and widths (for kernel maps)
+    points : optional (n, 2) array drawn as small dots (e.g. LIDAR hits)
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import EllipseCollection
+
+    if bounds is None:
+        bounds = model_bounds(model)
+    res = default_resolution(bounds) if resolution is None else float(resolution)
+    p, sd = map_raster(model, bounds, res)
+    xmin, ymin, xmax, ymax = bounds
+    extent = (xmin, xmax, ymin, ymax)
+    aspect = (ymax - ymin) / max(xmax - xmin, 1e-9)
+    fig, axes = plt.subplots(1, 2, figsize=(13, max(3.5, min(12, 6.2 * aspect)) + 0.6))
+    panels = [(p, "occupancy probability P(occupied)", "RdYlBu_r", (0, 1)),
+              (sd, "standard deviation of P(occupied)", "viridis", (0, None))]
+    for ax, (img, label, cmap, (lo, hi)) in zip(axes, panels, strict=True):
+        im = ax.imshow(img, origin="lower", extent=extent, cmap=cmap, vmin=lo,
+                       vmax=hi if hi is not None else np.nanmax(img) if np.isfinite(img).any()
+                       else 1, interpolation="nearest")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(label)
+        ax.set_aspect("equal")
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    if kernels and hasattr(model, "hinges"):
+        from .features import gamma_to_lengthscale
+
+        ls = gamma_to_lengthscale(model.gammas)
+        ec = EllipseCollection(2 * ls, 2 * ls, np.zeros_like(ls), units="xy",
+                               offsets=model.hinges, offset_transform=axes[0].transData,
+                               facecolors="none", edgecolors="k", linewidths=0.3, alpha=0.5)
+        axes[0].add_collection(ec)
+        axes[0].plot(model.hinges[:, 0], model.hinges[:, 1], "k.", ms=1)
+    if points is not None:
+        pts = np.asarray(points)
+        axes[0].plot(pts[:, 0], pts[:, 1], ",", color="k", alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    path = _savefig(fig, out)
+    plt.close(fig)
+    return path
+
+
+def model_bounds(model) -> tuple[float, float, float, float]:
+    """The area a fitted model covers."""
+    if hasattr(model, "grid_"):
+        g = model.grid_
+        lo = np.asarray(g.origin)
+        hi = lo + (np.asarray(g.shape) - 1) * g.spacing
+        return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+    if hasattr(model, "bounds"):
+        return model.bounds()
+    from .errors import ValidationError
+
+    raise ValidationError("cannot tell this model's area; pass bounds=(xmin, ymin, xmax, ymax)")
