@@ -67,6 +67,25 @@ def test_file_round_trip(tmp_path):
         assert {"poses", "angles", "ranges", "times", "max_range"} <= set(z.files)
 
 
+def test_simulating_a_world_object_records_how_to_rebuild_it():
+    w = make_world("town2", seed=4)
+    seq = simulate(w, n_scans=5, n_beams=30, seed=9, dynamic=3)
+    assert not w.agents  # the caller's world is not modified
+    meta = seq.metadata
+    assert meta["world"] == "town2" and meta["world_seed"] == 4 and meta["seed"] == 9
+    back = world_from_metadata(meta)
+    assert len(back.agents) == 3
+    t = seq[2].time
+    again = simulate(back, n_scans=5, n_beams=30, seed=9)
+    np.testing.assert_array_equal(again[2].ranges, seq[2].ranges)
+    np.testing.assert_allclose(back.agents[0].pose(t), world_from_metadata(meta).agents[0].pose(t))
+    custom = World([[[0, 0], [1, 0], [1, 1], [0, 1]]], roads=w.roads, bounds=w.bounds)
+    s2 = simulate(custom, n_scans=3, n_beams=10, seed=0)
+    assert s2.metadata["world"] is None
+    with pytest.raises(ValidationError, match="preset"):
+        world_from_metadata(s2.metadata)
+
+
 def test_plot_world(tmp_path):
     seq = simulate("town2", n_scans=10, n_beams=60, seed=0, dynamic=4)
     path = save_scans(tmp_path / "s.npz", seq)

@@ -43,7 +43,7 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
                 params: dict | None = None, free_density: float | None = None,
                 random_state: int | None = 0,
                 callback: Callable[[int, Any], None] | None = None):
-    """Fit a model on a whole dataset: scans sequentially, point data in one batch.
+    """Fit a model on a whole dataset, scan by scan (point data: grouped by scan id).
 
     Examples
     --------
@@ -68,7 +68,15 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
     elif isinstance(data, LabelledPoints):
         if len(data) == 0:
             raise ValidationError("the dataset has no points")
-        est.fit(data.X, data.y)
+        if est.area is None:
+            est.area = (*data.X.min(0), *data.X.max(0))
+        order = np.argsort(data.scan, kind="stable")
+        ids, starts = np.unique(data.scan[order], return_index=True)
+        for k, (a, b) in enumerate(zip(starts, np.r_[starts[1:], order.size], strict=True)):
+            sel = order[a:b]
+            est.partial_fit(data.X[sel], data.y[sel])
+            if callback is not None:
+                callback(k, int(ids[k]))
     else:
         raise ValidationError(
             f"data must be scans or labelled points, got {type(data).__name__}")

@@ -153,8 +153,8 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
 def plot(model_file: Path = typer.Argument(..., help="model file"),
          out: Path = typer.Option(..., "--out", help="PNG to write"),
          resolution: float = typer.Option(None, help="raster cell size [m]"),
-         area: tuple[float, float, float, float] = typer.Option(
-             (None, None, None, None), help="XMIN YMIN XMAX YMAX [m]"),
+         area: tuple[float, float, float, float] | None = typer.Option(
+             None, help="XMIN YMIN XMAX YMAX [m]"),
          kernels: bool = typer.Option(False, help="draw kernel centres and widths")) -> None:
     """Plot a model's probability and standard deviation maps."""
     from .models import load_model
@@ -162,7 +162,7 @@ def plot(model_file: Path = typer.Argument(..., help="model file"),
 
     try:
         m = load_model(model_file)
-        bounds = None if area[0] is None else area
+        bounds = None if not area or area[0] is None else area
         path = plot_map(m, out, bounds=bounds, resolution=resolution, kernels=kernels,
                         title=str(model_file.name))
     except PotmapError as exc:

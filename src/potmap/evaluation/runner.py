@@ -98,7 +98,7 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
 
     Scan data are mapped sequentially, scan by scan (``partial_fit``); ``fit_ms_per_scan`` is
     the mean and ``fit_ms_per_scan_median`` the median time per training scan, including the
-    beam sampling. Point data (no beams) are fitted in one batch.
+    beam sampling. Point data (no beams) are grouped by their scan id and mapped the same way.
 
     Parameters
     ----------
@@ -124,10 +124,23 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
         train, test = split_points(data, protocol, seed)
         if len(train) == 0 or len(test) == 0:
             raise ValidationError("the split left no training or no test points")
-        t0 = time.perf_counter()
-        est.fit(train.X, train.y)
-        fit_s = time.perf_counter() - t0
-        per_scan = np.array([fit_s * 1e3 / max(1, np.unique(train.scan).size)])
+        # point data are grouped by scan id and mapped sequentially, like scans
+        order = np.argsort(train.scan, kind="stable")
+        ids, starts = np.unique(train.scan[order], return_index=True)
+        bounds_pts = np.r_[data.X.min(0), data.X.max(0)]
+        if model == "bhm" and est.area is None:
+            est.area = tuple(bounds_pts)
+        times = []
+        t_all = time.perf_counter()
+        for k, (a, b) in enumerate(zip(starts, np.r_[starts[1:], order.size], strict=True)):
+            t0 = time.perf_counter()
+            sel = order[a:b]
+            est.partial_fit(train.X[sel], train.y[sel])
+            times.append(time.perf_counter() - t0)
+            if progress is not None:
+                progress(k + 1, ids.size)
+        fit_s = time.perf_counter() - t_all
+        per_scan = np.array(times) * 1e3
         n_train, n_train_scans = len(train), int(np.unique(train.scan).size)
         bounds = (*data.X.min(0), *data.X.max(0))
     elif isinstance(data, ScanSequence):

@@ -76,7 +76,7 @@ def plot_world(world_or_scans, out_png: str | Path, route=None, scans=None, *,
     if t is None:
         t = drawn[0].time if drawn else 0.0
 
-    fig = Figure(figsize=(9, 9))
+    fig = Figure(figsize=(10.5, 9))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     if world.roads is not None:
@@ -114,7 +114,8 @@ def plot_world(world_or_scans, out_png: str | Path, route=None, scans=None, *,
     name = world.name or "custom world"
     ax.set_title(title or f"{name} (seed {world.seed}): {world.n_polygons} polygons, "
                  f"{world.n_segments} segments, {len(world.agents)} agents")
-    ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    fig.tight_layout()
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=dpi)

@@ -265,9 +265,7 @@ def make_world(name: str = "town1", seed: int = 0, *, dynamic: int = 0,
     polys, kinds, heights, bounds, net = _generate(p, seed)
     params = _jsonable(dataclasses.asdict(p))
     world = World(polys, kinds, heights, bounds=bounds, roads=net, name=name, seed=seed,
-                  params=params)
-    world.dynamic = dynamic  # type: ignore[attr-defined]
-    world.horizon = horizon  # type: ignore[attr-defined]
+                  params=params, horizon=horizon)
     if dynamic:
         from .agents import make_agents
 

@@ -61,9 +61,9 @@ def simulate(world: str | World = "town1", n_scans: int = 200, n_beams: int | No
     Returns
     -------
     ScanSequence
-        ``metadata`` holds ``generator``, ``world``, ``seed``, ``dynamic``, ``horizon``,
-        ``params``, ``lidar``, ``route`` (all JSON-serialisable):
-        :func:`world_from_metadata` rebuilds the world from it.
+        ``metadata`` holds ``generator``, ``world`` (the preset name; None for a custom world),
+        ``seed``, ``world_seed``, ``dynamic``, ``horizon``, ``params``, ``lidar``, ``route``
+        (all JSON-serialisable): :func:`world_from_metadata` rebuilds the world from it.
 
     Examples
     --------
@@ -78,14 +78,19 @@ def simulate(world: str | World = "town1", n_scans: int = 200, n_beams: int | No
         if overrides:
             raise ValidationError(
                 f"world parameter overrides {sorted(overrides)} need a preset name, not a World")
-        name = world.name
         w = world
+        name = w.name if w.name in PRESETS and w.seed is not None else None
         if dynamic:
-            from .agents import make_agents
+            dt_ = check_positive("dt", w.params.get("dt", 0.1) if dt is None else dt)
+            horizon = max(600.0, n_scans * dt_ + 10.0)
+            if name is not None and not w.agents:
+                w = make_world(name, w.seed, dynamic=dynamic, horizon=horizon, **w.params)
+            else:
+                from .agents import make_agents
 
-            w = world.with_agents(list(world.agents) + make_agents(
-                world, dynamic, np.random.default_rng([seed, 2]),
-                horizon=max(600.0, n_scans * (dt or world.params.get("dt", 0.1)) + 10.0)))
+                w = w.with_agents(list(w.agents) + make_agents(
+                    w, dynamic, np.random.default_rng([seed, 2]), horizon=horizon))
+                name = None  # these agents can't be regenerated from the metadata
     elif isinstance(world, str):
         if world not in PRESETS:
             raise ValidationError(f"world must be one of {tuple(PRESETS)}, got {world!r}")
@@ -98,7 +103,7 @@ def simulate(world: str | World = "town1", n_scans: int = 200, n_beams: int | No
         raise ValidationError(
             f"world must be a preset name {tuple(PRESETS)} or a World, got {type(world).__name__}")
     if lidar is None:
-        lidar = default_lidar(name or "town1")
+        lidar = default_lidar(w.name or "town1")
     elif not isinstance(lidar, Lidar):
         raise ValidationError(f"lidar must be a potmap.sim.Lidar, got {type(lidar).__name__}")
     if n_beams is not None:
@@ -112,8 +117,9 @@ def simulate(world: str | World = "town1", n_scans: int = 200, n_beams: int | No
         "sim_version": 1,
         "world": name,
         "seed": seed,
+        "world_seed": w.seed,
         "dynamic": len(w.agents),
-        "horizon": float(getattr(w, "horizon", 600.0)),
+        "horizon": float(w.horizon if w.horizon is not None else 600.0),
         "params": dict(w.params),
         "lidar": lidar.to_dict(),
         "route": route.to_dict(),
@@ -144,5 +150,6 @@ def world_from_metadata(meta: Mapping[str, Any] | ScanSequence) -> World:
             f"{SIM_FORMAT!r} and world in {tuple(PRESETS)}, got generator="
             f"{meta.get('generator')!r}, world={name!r})")
     params = dict(meta.get("params", {}))
-    return make_world(name, int(meta.get("seed", 0)), dynamic=int(meta.get("dynamic", 0)),
+    seed = meta.get("world_seed", meta.get("seed", 0))
+    return make_world(name, int(seed), dynamic=int(meta.get("dynamic", 0)),
                       horizon=float(meta.get("horizon", 600.0)), **params)

@@ -173,8 +173,9 @@ class World:
         The map's extent; routes must stay inside. Default: the polygons' bounding box.
     roads : RoadNetwork, optional
     agents : sequence of Agent, optional
-    name, seed, params : optional
-        Set by :func:`potmap.sim.make_world` so the world can be regenerated.
+    name, seed, params, horizon : optional
+        Set by :func:`potmap.sim.make_world` so the world can be regenerated (``horizon`` is
+        the seconds of agent motion it planned).
 
     Examples
     --------
@@ -191,7 +192,7 @@ class World:
                  bounds: tuple[float, float, float, float] | None = None,
                  roads: RoadNetwork | None = None, agents: Sequence[Agent] = (),
                  name: str | None = None, seed: int | None = None,
-                 params: dict[str, Any] | None = None) -> None:
+                 params: dict[str, Any] | None = None, horizon: float | None = None) -> None:
         polys = []
         for i, p in enumerate(polygons):
             try:
@@ -238,6 +239,7 @@ class World:
         self.name = name
         self.seed = seed
         self.params = dict(params) if params else {}
+        self.horizon = None if horizon is None else float(horizon)
         self._seg_all = np.vstack([poly_segments(p) for p in polys])
         self._seg_owner = np.repeat(np.arange(n), [len(p) for p in polys])
         self._casters: dict[float, RayCaster] = {}
@@ -361,7 +363,7 @@ class World:
     def describe(self) -> dict[str, Any]:
         """JSON-serialisable description; with ``name`` and ``seed`` it regenerates the world."""
         return {"world": self.name, "seed": self.seed, "params": self.params,
-                "dynamic": len(self.agents), "bounds": list(self.bounds),
+                "dynamic": len(self.agents), "horizon": self.horizon, "bounds": list(self.bounds),
                 "n_polygons": self.n_polygons, "n_segments": self.n_segments,
                 "kinds": self.kind_counts()}
 

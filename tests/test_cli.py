@@ -1,0 +1,77 @@
+"""The command line, end to end, through typer's runner."""
+
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from potmap.cli import app
+from potmap.io import load_scans
+from potmap.models import BayesianHilbertMap, load_model
+
+runner = CliRunner()
+
+
+def test_simulate_fit_evaluate_plot_info(tmp_path):
+    scans = tmp_path / "indoor.npz"
+    r = runner.invoke(app, ["simulate", "--world", "indoor", "--scans", "25", "--seed", "3",
+                            "--out", str(scans)])
+    assert r.exit_code == 0, r.output
+    assert len(load_scans(scans)) == 25
+
+    model = tmp_path / "m.npz"
+    r = runner.invoke(app, ["fit", str(scans), "--model", "bhm", "--out", str(model),
+                            "--hinge-spacing", "0.3"])
+    assert r.exit_code == 0, r.output
+    m = load_model(model)
+    assert isinstance(m, BayesianHilbertMap) and m.n_scans_ == 25 and m.hinge_spacing == 0.3
+
+    r = runner.invoke(app, ["evaluate", str(scans), "--model", "bhm", "--protocol", "beams",
+                            "--seed", "1", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout.strip().splitlines()[-1])
+    for key in ("model", "protocol", "seed", "acc", "auc", "nll", "n_train", "n_test",
+                "fit_ms_per_scan", "query_us_per_point"):
+        assert key in d
+    assert d["model"] == "bhm" and d["seed"] == 1 and d["auc"] > 0.9
+
+    png = tmp_path / "m.png"
+    r = runner.invoke(app, ["plot", str(model), "--out", str(png)])
+    assert r.exit_code == 0, r.output
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    r = runner.invoke(app, ["info", str(model)])
+    assert r.exit_code == 0
+    info = json.loads(r.stdout)
+    assert info["kind"] == "bhm" and info["n_scans"] == 25
+
+    wpng = tmp_path / "w.png"
+    r = runner.invoke(app, ["plot-world", str(scans), "--out", str(wpng)])
+    assert r.exit_code == 0, r.output
+    assert wpng.stat().st_size > 1000
+
+
+def test_cli_errors_are_clear(tmp_path):
+    bad = tmp_path / "x.txt"
+    bad.write_text("hello")
+    r = runner.invoke(app, ["evaluate", str(bad)])
+    assert r.exit_code == 2 and "error:" in r.output and "x.txt" in r.output
+    r = runner.invoke(app, ["info", str(bad)])
+    assert r.exit_code == 2 and "not a potmap model file" in r.output
+    r = runner.invoke(app, ["simulate", "--world", "mars", "--out", str(tmp_path / "s.npz")])
+    assert r.exit_code == 2 and "mars" in r.output
+    assert not (tmp_path / "s.npz").exists()
+
+
+def test_demo_quick(tmp_path):
+    out = tmp_path / "demo"
+    r = runner.invoke(app, ["demo", "--quick", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    for name in ("probability.png", "uncertainty.png", "world.png", "metrics.json", "bhm.npz"):
+        assert (out / name).exists(), name
+    metrics = json.loads((out / "metrics.json").read_text())
+    bhm = metrics["models"]["bhm"]
+    assert 0.95 < bhm["auc"] <= 1.0 and 0 < bhm["nll"] < 0.3 and 0.9 < bhm["acc"] <= 1.0
+    assert str(out / "metrics.json") in r.output
+    p = load_model(out / "bhm.npz").predict_proba(np.array([[0.0, 0.0]]))
+    assert np.isfinite(p).all()
