@@ -114,8 +114,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     irsim_note = None
     try:
+        from importlib.metadata import version
+
         import cpp._core as irsim_core  # irsim-x's compiled core (import name "cpp")
-        import irsim
 
         vis = world.visible(lidar.height)
         sw = irsim_core.SimWorld()
@@ -135,7 +136,7 @@ def main(argv: list[str] | None = None) -> dict:
         d = np.abs(got - ranges)
         res["irsim-x"] = {
             "beams_per_second": n / dt, "beams": n, "seconds": dt, "mode": "one call per scan",
-            "version": getattr(irsim, "__version__", "?"), "build_seconds": ir_build,
+            "version": version("irsim-x"), "build_seconds": ir_build,
             "n_obstacles": int(sw.num_obstacles()),
             "median_abs_diff_vs_potmap": float(np.median(d)),
             "fraction_within_1mm_of_potmap": float((d <= 1e-3).mean()),
@@ -163,7 +164,10 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{'caster':<22}{'beams/s':>14}{'beams':>10}{'seconds':>10}  notes")
     for name, r in res.items():
         note = r.get("mode", "")
-        if "max_abs_diff_vs_potmap" in r:
+        if "fraction_within_1mm_of_potmap" in r:
+            note += (f"; float32: {100 * r['fraction_within_1mm_of_potmap']:.4f}% within 1 mm "
+                     f"of potmap, max |diff| {r['max_abs_diff_vs_potmap']:.2g} m")
+        elif "max_abs_diff_vs_potmap" in r:
             note = (note + f" max|diff| {r['max_abs_diff_vs_potmap']:.2e} m").strip()
         print(f"{name:<22}{r['beams_per_second']:>14,.0f}{r['beams']:>10}{r['seconds']:>10.4f}"
               f"  {note}")

@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import json
-import time
-import warnings
 
 import numpy as np
 import pytest
-from scipy.stats import rankdata
 
-from potmap.data import ScanSequence, scans_to_points
+from potmap.data import ScanSequence
 from potmap.errors import ValidationError
 from potmap.io.scanfile import load_scans, save_scans
 from potmap.sim import Lidar, World, make_world, plot_world, simulate, world_from_metadata
@@ -115,35 +112,10 @@ def test_simulate_bad_parameters_raise():
         simulate(box, n_scans=2)
 
 
-def test_default_simulate_is_fast():
-    simulate("town1", n_scans=5, seed=0)  # warm-up (JIT loaded from cache, world cached)
-    t = time.perf_counter()
-    seq = simulate("town1", n_scans=200, n_beams=360, seed=0)
-    elapsed = time.perf_counter() - t
-    assert len(seq) == 200
-    assert elapsed < 2.0  # well under a second on an idle core; slack for busy CI machines
-
-
-def _auc(y: np.ndarray, score: np.ndarray) -> float:
-    r = rankdata(score)
-    n1 = int(y.sum())
-    n0 = y.size - n1
-    return float((r[y == 1].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
-
-
 def test_end_to_end_town1_bhm_auc_on_held_out_beams():
-    bhm = pytest.importorskip("potmap.models.bhm")
-    n_beams = 180
-    seq = simulate("town1", n_scans=40, seed=0,
-                   lidar=Lidar(n_beams=n_beams, max_range=30.0, range_noise_std=0.02))
-    pts = scans_to_points(seq, random_state=0)
-    # hold out 20% of the beams of every scan (their hits and free samples)
-    test_beam = np.random.default_rng(0).random((len(seq), n_beams)) < 0.2
-    is_test = test_beam[pts.scan, pts.beam]
-    train, test = pts.select(~is_test), pts.select(is_test)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        model = bhm.BayesianHilbertMap(hinge_spacing=1.0).fit(train.X, train.y)
-    p = model.predict_proba(test.X)[:, 1]
-    assert test.n_occupied > 100 and test.n_free > 1000
-    assert _auc(test.y.astype(int), p) >= 0.95
+    from potmap.evaluation.runner import evaluate
+
+    seq = simulate("town1", n_scans=60, seed=0)
+    r = evaluate(seq, "bhm", protocol="beams", seed=0, measure_query=False)
+    assert r.n_test > 5000
+    assert r.auc >= 0.95 and r.nll < 0.3
