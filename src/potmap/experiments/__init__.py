@@ -1,0 +1,32 @@
+"""The paper's experiments, re-run honestly: ``potmap experiment NAME``.
+
+Each experiment writes a markdown table, figures and JSON into an output folder, with the
+command that regenerates it. ``tiny=True`` runs a small configuration (used by the tests).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import ValidationError
+from .common import ExperimentResult
+
+__all__ = ["EXPERIMENTS", "run_experiment", "ExperimentResult"]
+
+
+def _registry() -> dict:
+    from . import carla_parity
+
+    return {"carla-parity": carla_parity.run}
+
+
+EXPERIMENTS = ("carla-parity",)
+
+
+def run_experiment(name: str, out: str | Path = "results", *, tiny: bool = False,
+                   **kwargs) -> ExperimentResult:
+    """Run experiment ``name`` and write its outputs into ``out``."""
+    reg = _registry()
+    if name not in reg:
+        raise ValidationError(f"experiment must be one of {tuple(reg)}, got {name!r}")
+    return reg[name](Path(out), tiny=tiny, **kwargs)
