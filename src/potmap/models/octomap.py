@@ -287,8 +287,10 @@ class OctoMapBaseline:
                     "the map was started; call fit to rebuild it with the new values")
             n = self.n_scans_
         self._insert(tree, scan, p, name="scan")
-        tree.updateInnerOccupancy()
+        # inner nodes are brought up to date lazily, before the next query: doing it after every
+        # scan costs O(map size) per scan, i.e. quadratic time over a long log
         self._set_fitted(tree, p, n + 1)
+        self._inner_stale = True
         return self
 
     def _set_fitted(self, tree, p: dict[str, Any], n_scans: int) -> None:
@@ -298,6 +300,7 @@ class OctoMapBaseline:
         self.classes_ = np.array([0, 1])
         self._settings = self._tree_settings(p)
         self._table = None  # cell lookup table, rebuilt lazily by predict_proba
+        self._inner_stale = False
 
     def _insert(self, tree, scan: Scan, p: dict[str, Any], *, name: str) -> None:
         if not isinstance(scan, Scan):
@@ -401,6 +404,9 @@ class OctoMapBaseline:
         are then looked up vectorised. All routes give identical results.
         """
         tree = self._check_fitted()
+        if getattr(self, "_inner_stale", False):
+            tree.updateInnerOccupancy()
+            self._inner_stale = False
         X = check_points("X", X)
         unknown = _check_prob("unknown", self.unknown, 0.0, 1.0, closed=True)
         n = X.shape[0]
