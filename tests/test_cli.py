@@ -75,3 +75,20 @@ def test_demo_quick(tmp_path):
     assert str(out / "metrics.json") in r.output
     p = load_model(out / "bhm.npz").predict_proba(np.array([[0.0, 0.0]]))
     assert np.isfinite(p).all()
+
+
+def test_export_pgm(tmp_path):
+    scans = tmp_path / "s.npz"
+    assert runner.invoke(app, ["simulate", "--world", "indoor", "--scans", "10", "--out",
+                               str(scans)]).exit_code == 0
+    model = tmp_path / "m.npz"
+    assert runner.invoke(app, ["fit", str(scans), "--out", str(model)]).exit_code == 0
+    r = runner.invoke(app, ["export", str(model), "--format", "pgm", "--out",
+                            str(tmp_path / "ros"), "--resolution", "0.1"])
+    assert r.exit_code == 0, r.output
+    from potmap.export import read_ros_map
+
+    grid, res, origin = read_ros_map(tmp_path / "ros.yaml")
+    assert res == 0.1 and (grid == 100).any() and (grid == 0).any() and (grid == -1).any()
+    r = runner.invoke(app, ["export", str(model), "--format", "jpeg", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "jpeg" in r.output

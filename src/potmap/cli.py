@@ -215,6 +215,32 @@ def plot_world_cmd(scan_file: Path = typer.Argument(..., help="simulated scan fi
     typer.echo(f"wrote {path}")
 
 
+@app.command()
+def export(map_file: Path = typer.Argument(..., help="model file or tile-store folder"),
+           fmt: str = typer.Option("pgm", "--format", help="pgm (ROS map_server), png, npz, grid"),
+           out: Path = typer.Option(..., "--out", help="output path (pgm: PATH.pgm + PATH.yaml)"),
+           resolution: float = typer.Option(None, help="cell size [m]"),
+           area: tuple[float, float, float, float] | None = typer.Option(
+               None, help="XMIN YMIN XMAX YMAX [m]"),
+           mode: str = typer.Option("trinary", help="ROS map mode: trinary or scale"),
+           std_threshold: float = typer.Option(0.2, help="cells with a larger std are unknown")
+           ) -> None:
+    """Export a map for ROS map_server (PGM + YAML), as PNG, npz or an OccupancyGrid array."""
+    from .export import export_map
+    from .mapping import TileStore
+    from .models import load_model
+
+    try:
+        model = TileStore(map_file) if map_file.is_dir() else load_model(map_file)
+        files = export_map(model, out, fmt, resolution=resolution,
+                           area=None if not area or area[0] is None else area, mode=mode,
+                           std_threshold=std_threshold)
+    except PotmapError as exc:
+        _fail(exc)
+    for f in files:
+        typer.echo(f"wrote {f}")
+
+
 def main() -> None:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     app()
