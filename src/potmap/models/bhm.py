@@ -75,31 +75,37 @@ class FitInfo:
     n_active: int
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    # numpy's own loop, not BLAS: OpenBLAS threads long vector dots, and on a loaded machine
+    # waking its thread pool costs far more than the dot itself
+    return float(np.einsum("i,i->", a, b))
+
+
 def _pcg(matvec, b: np.ndarray, diag: np.ndarray, x0: np.ndarray, rtol: float, maxiter: int
          ) -> tuple[np.ndarray, int, float]:
     """Jacobi-preconditioned conjugate gradients for an SPD operator."""
     x = x0.copy()
     r = b - matvec(x)
-    bnorm = float(np.linalg.norm(b)) or 1.0
+    bnorm = np.sqrt(_dot(b, b)) or 1.0
     z = r / diag
     p = z.copy()
-    rz = float(r @ z)
-    res = float(np.linalg.norm(r)) / bnorm
+    rz = _dot(r, z)
+    res = np.sqrt(_dot(r, r)) / bnorm
     it = 0
     while res > rtol and it < maxiter:
         Ap = matvec(p)
-        alpha = rz / float(p @ Ap)
+        alpha = rz / _dot(p, Ap)
         x += alpha * p
         r -= alpha * Ap
-        res = float(np.linalg.norm(r)) / bnorm
+        res = np.sqrt(_dot(r, r)) / bnorm
         it += 1
         if res <= rtol:
             break
         z = r / diag
-        rz_new = float(r @ z)
+        rz_new = _dot(r, z)
         p = z + (rz_new / rz) * p
         rz = rz_new
-    return x, it, res
+    return x, it, float(res)
 
 
 class BayesianHilbertMap:
