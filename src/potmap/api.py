@@ -7,6 +7,10 @@
 ``potmap info``               :func:`describe`
 ``potmap simulate``           :func:`potmap.sim.simulate` + :func:`potmap.io.save_scans`
 ``potmap plot-world``         :func:`potmap.sim.plot_world`
+``potmap atoms build``        :func:`build_atom_dictionary`
+``potmap transfer``           :func:`potmap.transport.transfer`
+``potmap export``             :func:`potmap.export.export_map`
+``potmap experiment``         :func:`potmap.experiments.run_experiment`
 ``potmap demo``               :func:`run_demo`
 ============================  =========================================
 """
@@ -28,7 +32,8 @@ from .data.scan import ScanSequence
 from .errors import ValidationError
 from .io.atomic import atomic_write
 
-__all__ = ["fit_dataset", "describe", "run_demo", "DemoResult", "write_json"]
+__all__ = ["fit_dataset", "describe", "run_demo", "DemoResult", "write_json",
+           "build_atom_dictionary"]
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +59,17 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
     """
     from .evaluation.runner import make_model
 
+    if model == "abhm":
+        from .models.abhm import TiledABHM, fit_abhm_scans
+
+        if isinstance(data, ScanSequence):
+            return fit_abhm_scans(data, random_state=random_state, **(params or {}))
+        from .models.abhm import AutomorphingHilbertMap
+
+        return TiledABHM(AutomorphingHilbertMap(random_state=random_state, **(params or {})),
+                         random_state=random_state).fit(data.X, data.y)
     if model != "bhm":
-        raise ValidationError(f"model must be 'bhm' for fit (got {model!r}); "
+        raise ValidationError(f"model must be 'bhm' or 'abhm' for fit (got {model!r}); "
                               "OctoMap is available as a baseline in evaluate")
     est = make_model(model, **(params or {}))
     if isinstance(data, ScanSequence):
@@ -83,6 +97,22 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
     return est
 
 
+def build_atom_dictionary(sources, *, maps=None, source_model: str = "abhm", n_atoms: int = 6,
+                          random_state: int = 0, **kwargs):
+    """Build an atom dictionary (``potmap atoms build``): ``maps`` are saved source maps."""
+    from .models import load_model
+    from .transport import build_atoms
+
+    kernel_maps = None
+    if maps:
+        kernel_maps = []
+        for m in maps:
+            mm = load_model(m)
+            kernel_maps.append(mm.to_kernel_map() if hasattr(mm, "to_kernel_map") else mm)
+    return build_atoms(list(sources), kernel_maps, source_model=source_model, n_atoms=n_atoms,
+                       random_state=random_state, **kwargs)
+
+
 def describe(model) -> dict:
     """A JSON-serialisable summary of a fitted model (what ``potmap info`` prints)."""
     from .models import BayesianHilbertMap, KernelMap
@@ -99,6 +129,13 @@ def describe(model) -> dict:
                 "bounds": list(model.bounds()) if len(model) else None,
                 "gamma_median": float(np.median(model.gammas)) if len(model) else None,
                 "bias": [model.bias_mean, model.bias_var], "extra": sorted(model.extra)}
+    if hasattr(model, "to_kernel_map"):  # ABHM and tiled ABHM
+        km = model.to_kernel_map()
+        return {"kind": type(model).__name__, "n_kernels": len(km),
+                "bounds": list(km.bounds()) if len(km) else None,
+                "gamma_median": float(np.median(km.gammas)) if len(km) else None,
+                "lengthscale_median": float(np.median(1 / np.sqrt(2 * km.gammas)))
+                if len(km) else None}
     raise ValidationError(f"cannot describe a {type(model).__name__}")
 
 

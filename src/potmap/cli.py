@@ -91,7 +91,7 @@ def demo(out: Path = typer.Option(Path("potmap-demo"), help="output folder"),
 @app.command()
 def fit(data: Path = typer.Argument(..., help="dataset file"),
         out: Path = typer.Option(..., "--out", help="model file to write (.npz)"),
-        model: str = typer.Option("bhm", help="model: bhm"),
+        model: str = typer.Option("bhm", help="model: bhm or abhm"),
         fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
         hinge_spacing: float = typer.Option(None, help="BHM hinge spacing [m]"),
         lengthscale: float = typer.Option(None, help="BHM RBF lengthscale [m]"),
@@ -104,7 +104,8 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
     try:
         ds = _load(data, fmt)
         bar = _progress(len(ds) if hasattr(ds, "scans") else 0, "fit")
-        est = fit_dataset(ds, model, params=_params(hinge_spacing, lengthscale, prior_var),
+        params = _params(hinge_spacing, lengthscale, prior_var) if model == "bhm" else {}
+        est = fit_dataset(ds, model, params=params,
                           free_density=free_density, random_state=seed,
                           callback=lambda i, s: bar.update(1))
         bar.close()
@@ -116,7 +117,8 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
 
 @app.command()
 def evaluate(data: Path = typer.Argument(..., help="dataset file"),
-             model: str = typer.Option("bhm", help="model: bhm or octomap"),
+             model: str = typer.Option("bhm", help="model: bhm, octomap, abhm, pot or repot"),
+             atoms: Path = typer.Option(None, help="atom dictionary file (pot, repot)"),
              protocol: str = typer.Option("beams", help="held-out protocol: beams or blocks"),
              seed: int = typer.Option(0, help="seed of the split"),
              fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
@@ -130,12 +132,13 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
 
     try:
         ds = _load(data, fmt)
-        params = _params(hinge_spacing, lengthscale, prior_var,
-                         resolution if model == "octomap" else None)
+        params = (_params(hinge_spacing, lengthscale, prior_var,
+                          resolution if model == "octomap" else None)
+                  if model in ("bhm", "octomap") else {})
         n = len(ds.scans) if hasattr(ds, "scans") else 0
         bar = _progress(n, f"{model} fit")
         res = run(ds, model, protocol=protocol, seed=seed, params=params,
-                  progress=lambda d, t: bar.update(1))
+                  progress=lambda d, t: bar.update(1), atoms=atoms)
         bar.close()
     except PotmapError as exc:
         _fail(exc)
@@ -239,6 +242,71 @@ def export(map_file: Path = typer.Argument(..., help="model file or tile-store f
         _fail(exc)
     for f in files:
         typer.echo(f"wrote {f}")
+
+
+atoms_app = typer.Typer(help="Dictionaries of atoms for parameter transport.",
+                        no_args_is_help=True)
+app.add_typer(atoms_app, name="atoms")
+
+
+@atoms_app.command("build")
+def atoms_build(sources: list[Path] = typer.Argument(..., help="source scan datasets"),
+                out: Path = typer.Option(..., "--out", help="dictionary file to write (.npz)"),
+                source_model: str = typer.Option("abhm", help="source model: bhm or abhm"),
+                map_file: list[Path] = typer.Option(None, "--map",
+                                                    help="saved map of each source (skips fitting)"),
+                n_atoms: int = typer.Option(6, help="number of atoms"),
+                fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
+                seed: int = typer.Option(0, help="random seed")) -> None:
+    """Build an atom dictionary from source datasets (fits only the regions atoms need)."""
+    from .api import build_atom_dictionary
+
+    try:
+        seqs = [_load(p, fmt) for p in sources]
+        atoms = build_atom_dictionary(seqs, maps=map_file or None, source_model=source_model,
+                                      n_atoms=n_atoms, random_state=seed)
+        path = atoms.save(out)
+    except PotmapError as exc:
+        _fail(exc)
+    typer.echo(f"wrote {len(atoms)} atoms to {path}")
+
+
+@app.command()
+def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
+             atoms: Path = typer.Option(..., "--atoms", help="atom dictionary file"),
+             out: Path = typer.Option(..., "--out", help="kernel map file to write (.npz)"),
+             refine: bool = typer.Option(False, help="refine the weights on the target (RePOT)"),
+             fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
+             seed: int = typer.Option(0, help="random seed")) -> None:
+    """Map a target without training: move the atoms' kernels into every scan (POT/RePOT)."""
+    from .transport import AtomDictionary
+    from .transport import transfer as run_transfer
+
+    try:
+        ds = _load(target, fmt)
+        km = run_transfer(ds, AtomDictionary.load(atoms), refine=refine, random_state=seed)
+        path = km.save(out)
+    except PotmapError as exc:
+        _fail(exc)
+    typer.echo(f"wrote {len(km)} kernels to {path}")
+
+
+@app.command()
+def experiment(name: str = typer.Argument(..., help="experiment name"),
+               out: Path = typer.Option(Path("results"), "--out", help="output folder"),
+               tiny: bool = typer.Option(False, help="a tiny configuration (seconds)")) -> None:
+    """Re-run one of the paper's experiments: writes a markdown table, figures and JSON."""
+    from .experiments import run_experiment
+
+    try:
+        res = run_experiment(name, out, tiny=tiny)
+    except PotmapError as exc:
+        _fail(exc)
+    typer.echo(res.table_md)
+    for f in res.files:
+        typer.echo(f"wrote {f}")
+    for s in res.skipped:
+        typer.echo(f"skipped: {s}")
 
 
 def main() -> None:

@@ -26,7 +26,8 @@ __all__ = ["EvaluationResult", "evaluate", "make_model", "MODELS", "raster", "ti
 
 log = logging.getLogger(__name__)
 
-MODELS = ("bhm", "octomap")
+MODELS = ("bhm", "octomap", "abhm", "pot", "repot")
+TRANSFER = ("pot", "repot")
 
 
 @dataclass
@@ -48,6 +49,8 @@ class EvaluationResult:
     query_us_per_point: float
     dataset: str = ""
     params: dict[str, Any] = field(default_factory=dict)
+    adapt_ms_per_scan: float | None = None
+    n_kernels: int | None = None
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -60,6 +63,12 @@ class EvaluationResult:
 def make_model(name: str, **params):
     """A fresh, unfitted model by name (``bhm`` or ``octomap``) with keyword parameters."""
     check_in("model", name, MODELS)
+    if name in TRANSFER:
+        raise ValidationError(f"model {name!r} is built from atoms: use evaluate(..., atoms=...)")
+    if name == "abhm":
+        from ..models.abhm import AutomorphingHilbertMap
+
+        return AutomorphingHilbertMap(**params)
     if name == "bhm":
         from ..models.bhm import BayesianHilbertMap
 
@@ -93,7 +102,8 @@ def time_query(model, bounds, *, max_points: int = 1_000_000, resolution: float 
 def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protocol: str = "beams",
              seed: int = 0, params: dict | None = None, free_density: float = DEFAULT_FREE_DENSITY,
              margin: float = DEFAULT_MARGIN, measure_query: bool = True,
-             progress: Callable[[int, int], None] | None = None) -> EvaluationResult:
+             progress: Callable[[int, int], None] | None = None,
+             atoms=None) -> EvaluationResult:
     """Fit ``model`` on the training part of ``data`` and score it on the held-out part.
 
     Scan data are mapped sequentially, scan by scan (``partial_fit``); ``fit_ms_per_scan`` is
@@ -103,7 +113,9 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
     Parameters
     ----------
     data : ScanSequence or LabelledPoints
-    model : {"bhm", "octomap"}
+    model : {"bhm", "octomap", "abhm", "pot", "repot"}
+        ``pot`` and ``repot`` transfer ``atoms`` (an AtomDictionary or its file) into the
+        training scans; ``abhm`` fits the automorphing map by regions on the training points.
     protocol : {"beams", "blocks"}
     seed : int
     params : dict, optional
@@ -117,6 +129,12 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
     >>> r = evaluate(simulate("indoor", n_scans=20), "bhm")  # doctest: +SKIP
     """
     params = dict(params or {})
+    check_in("model", model, MODELS)
+    if model in TRANSFER:
+        return _evaluate_transfer(data, model, protocol, seed, params, atoms, free_density,
+                                  margin, measure_query, progress)
+    if model == "abhm":
+        return _evaluate_abhm(data, protocol, seed, params, free_density, margin, measure_query)
     est = make_model(model, **params)
     if isinstance(data, LabelledPoints):
         if model == "octomap":
@@ -189,3 +207,57 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
         query_us_per_point=float(q_us), dataset=getattr(data, "source", ""),
         params={k: v for k, v in params.items() if isinstance(v, (int, float, str, bool, type(None)))},
     )
+
+
+def _result_from_dict(d: dict) -> EvaluationResult:
+    names = {f for f in EvaluationResult.__dataclass_fields__}
+    return EvaluationResult(**{k: v for k, v in d.items() if k in names})
+
+
+def _evaluate_transfer(data, model, protocol, seed, params, atoms, free_density, margin,
+                       measure_query, progress) -> EvaluationResult:
+    from ..transport import AtomDictionary, evaluate_transfer
+
+    if atoms is None:
+        raise ValidationError(f"model {model!r} needs atoms: pass atoms= (or --atoms FILE)")
+    if not isinstance(atoms, AtomDictionary):
+        atoms = AtomDictionary.load(atoms)
+    if not isinstance(data, ScanSequence):
+        raise ValidationError(f"model {model!r} needs scans (poses and beams), got point data")
+    repot_params = params.pop("repot_params", None)
+    d = evaluate_transfer(data, atoms, model, protocol, seed, params=params,
+                          repot_params=repot_params, free_density=free_density, margin=margin,
+                          measure_query=measure_query, progress=progress)
+    return _result_from_dict(d)
+
+
+def _evaluate_abhm(data, protocol, seed, params, free_density, margin, measure_query
+                   ) -> EvaluationResult:
+    from ..models.abhm import AutomorphingHilbertMap, TiledABHM
+
+    if isinstance(data, LabelledPoints):
+        train, test = split_points(data, protocol, seed)
+        bounds = (*data.X.min(0), *data.X.max(0))
+        n_scans = int(np.unique(train.scan).size)
+    else:
+        hold = make_holdout(data, protocol, seed)
+        test = hold.test_points(data, free_density=free_density, margin=margin)
+        train = hold.train_points(data, free_density=free_density, margin=margin)
+        bounds = data.bounds()
+        n_scans = len(hold.train_scans(data)[0])
+    if len(train) == 0 or len(test) == 0:
+        raise ValidationError("the split left no training or no test points")
+    t0 = time.perf_counter()
+    tile_kw = {k: params.pop(k) for k in ("region_size", "border") if k in params}
+    km = TiledABHM(AutomorphingHilbertMap(random_state=seed, **params), random_state=seed,
+                   **tile_kw).fit(train.X, train.y)
+    fit_s = time.perf_counter() - t0
+    m = compute_metrics(test.y, km.predict_proba(test.X)[:, 1])
+    q_us = time_query(km, bounds) if measure_query else float("nan")
+    return EvaluationResult(
+        model="abhm", protocol=protocol, seed=int(seed), acc=m.acc, auc=m.auc, nll=m.nll,
+        n_train=len(train), n_test=m.n, n_train_scans=n_scans, fit_s=fit_s,
+        fit_ms_per_scan=fit_s * 1e3 / max(n_scans, 1),
+        fit_ms_per_scan_median=fit_s * 1e3 / max(n_scans, 1), query_us_per_point=q_us,
+        dataset=getattr(data, "source", ""), n_kernels=int(km.n_kernels_),
+        params={k: v for k, v in params.items() if isinstance(v, (int, float, str, bool))})

@@ -23,8 +23,12 @@ def load_model(path):
         return BayesianHilbertMap.load(path)
     if kind == "kernel-map":
         return KernelMap.load(path)
+    if kind in ("abhm", "abhm-tiled"):
+        from .abhm import load
+
+        return load(path)
     raise FileFormatError(
-        f"{path}: not a potmap model file (kind {kind!r}); expected a 'bhm' or 'kernel-map' file")
+        f"{path}: not a potmap model file (kind {kind!r}); expected a 'bhm', 'abhm', 'abhm-tiled' or 'kernel-map' file")
 
 
 __all__ += ["load_model"]
