@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
-import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +30,7 @@ from .data.scan import ScanSequence
 from .errors import ValidationError
 from .io.atomic import atomic_write
 
-__all__ = ["fit_dataset", "describe", "run_demo", "DemoResult", "write_json",
+__all__ = ["fit_dataset", "describe", "run_demo", "write_json",
            "build_atom_dictionary"]
 
 log = logging.getLogger(__name__)
@@ -139,96 +137,12 @@ def describe(model) -> dict:
     raise ValidationError(f"cannot describe a {type(model).__name__}")
 
 
-@dataclass
-class DemoResult:
-    """Files written by :func:`run_demo` and the headline metrics."""
-
-    out_dir: str
-    probability_png: str
-    uncertainty_png: str
-    world_png: str
-    metrics_json: str
-    model_file: str
-    metrics: dict
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
-
 def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int = 0,
              stage: Callable[[str], None] | None = None,
-             progress: Callable[[int, int], None] | None = None) -> DemoResult:
-    """Map a simulated office floor with BHM; write maps, metrics and the model.
+             progress: Callable[[str, int, int], None] | None = None):
+    """The main job (``potmap demo``); see :func:`potmap.demo.run_demo`."""
+    from .demo import run_demo as _run
 
-    Simulates the ``indoor`` preset, holds out 20% of the beams of every scan (protocol
-    ``beams``), maps the training beams scan by scan with BHM, scores it and OctoMap (when
-    installed) on the held-out beams, then writes ``probability.png``, ``uncertainty.png``,
-    ``world.png``, ``metrics.json`` and ``bhm.npz`` to ``out``.
-    """
-    from .evaluation.runner import evaluate
-    from .models import BayesianHilbertMap
-    from .plotting import map_raster, plot_map
-    from .sim import plot_world, simulate
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    say = stage or (lambda s: None)
-    n_scans = 40 if quick else 200
-    say("simulate")
-    t0 = time.perf_counter()
-    scans = simulate("indoor", n_scans=n_scans, seed=seed)
-    sim_s = time.perf_counter() - t0
-    say("evaluate BHM on held-out beams")
-    results = {"bhm": evaluate(scans, "bhm", protocol="beams", seed=seed, progress=progress)}
-    try:
-        import octomap  # noqa: F401
-
-        say("evaluate OctoMap on the same split")
-        results["octomap"] = evaluate(scans, "octomap", protocol="beams", seed=seed)
-    except ImportError:
-        log.info("octomap-python is not installed: skipping the OctoMap baseline")
-    say("map all scans")
-    model = fit_dataset(scans, "bhm", random_state=seed)
-    model_file = model.save(out / "bhm.npz")
-    say("plot")
-    bounds = scans.bounds(max_range=None)
-    world_png = plot_world(scans, out / "world.png")
-    prob_png = out / "probability.png"
-    unc_png = out / "uncertainty.png"
-    _plot_single(model, bounds, prob_png, unc_png)
-    plot_map(model, out / "map.png", bounds=bounds, title="BHM of the simulated office floor")
-    metrics = {
-        "dataset": {"world": "indoor", "n_scans": len(scans), "n_beams": scans[0].n_beams,
-                    "seed": seed, "simulate_s": sim_s},
-        "protocol": "beams",
-        "models": {k: v.as_dict() for k, v in results.items()},
-    }
-    mpath = write_json(out / "metrics.json", metrics)
-    del map_raster, BayesianHilbertMap
-    return DemoResult(str(out), str(prob_png), str(unc_png), str(world_png), str(mpath),
-                      str(model_file), {k: {"auc": v.auc, "nll": v.nll, "acc": v.acc}
-                                        for k, v in results.items()})
+    return _run(out, quick=quick, seed=seed, stage=stage, progress=progress)
 
 
-def _plot_single(model, bounds, prob_png: Path, unc_png: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .plotting import _savefig, default_resolution, map_raster
-
-    p, sd = map_raster(model, bounds, default_resolution(bounds))
-    xmin, ymin, xmax, ymax = bounds
-    for img, path, label, cmap, vmax in ((p, prob_png, "P(occupied)", "RdYlBu_r", 1.0),
-                                         (sd, unc_png, "std of P(occupied)", "viridis",
-                                          float(np.nanmax(sd)) or 1.0)):
-        fig, ax = plt.subplots(figsize=(7, 7 * (ymax - ymin) / max(xmax - xmin, 1e-9) + 0.8))
-        im = ax.imshow(img, origin="lower", extent=(xmin, xmax, ymin, ymax), cmap=cmap, vmin=0,
-                       vmax=vmax, interpolation="nearest")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.set_title(f"BHM {label}")
-        fig.colorbar(im, ax=ax, shrink=0.8, label=label)
-        _savefig(fig, path)
-        plt.close(fig)

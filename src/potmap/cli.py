@@ -53,39 +53,37 @@ def _params(hinge_spacing, lengthscale, prior_var, resolution=None) -> dict:
 
 @app.command()
 def demo(out: Path = typer.Option(Path("potmap-demo"), help="output folder"),
-         quick: bool = typer.Option(False, help="a smaller run for a first look"),
+         quick: bool = typer.Option(False, help="a smaller run (about a minute) for a first look"),
          seed: int = typer.Option(0, help="random seed")) -> None:
-    """Map the built-in simulated office floor; write maps, metrics.json and the model."""
+    """Map simulated town2 from atoms of town1 (POT, RePOT) against BHM and ABHM."""
     from rich.console import Console
 
     from .api import run_demo
 
     console = Console(stderr=True)
-    bar = None
+    bars: dict = {}
 
     def stage(name: str) -> None:
         console.log(f"[bold]{name}[/bold]")
 
-    def progress(done: int, total: int) -> None:
-        nonlocal bar
-        if bar is None:
-            bar = _progress(total, "BHM fit")
-        bar.update(1)
+    def progress(name: str, done: int, total: int) -> None:
+        if name not in bars:
+            bars[name] = _progress(total, name)
+        bars[name].update(1)
         if done == total:
-            bar.close()
-            bar = None
+            bars.pop(name).close()
 
     try:
         res = run_demo(out, quick=quick, seed=seed, stage=stage, progress=progress)
     except PotmapError as exc:
         _fail(exc)
     for name, m in res.metrics.items():
-        typer.echo(f"{name:8s} AUC {m['auc']:.4f}  NLL {m['nll']:.4f}  ACC {m['acc']:.4f}")
-    typer.echo(f"probability map:  {res.probability_png}")
-    typer.echo(f"uncertainty map:  {res.uncertainty_png}")
-    typer.echo(f"world:            {res.world_png}")
-    typer.echo(f"metrics:          {res.metrics_json}")
-    typer.echo(f"model:            {res.model_file}")
+        typer.echo(f"{name:6s} AUC {m['auc']:.4f}  NLL {m['nll']:.4f}  ACC {m['acc']:.4f}")
+    typer.echo(f"report:      {res.report}")
+    typer.echo(f"metrics:     {res.metrics_json}")
+    typer.echo(f"kernel map:  {res.kernel_map}")
+    typer.echo(f"atoms:       {res.atoms}")
+    typer.echo(f"figures in:  {res.out_dir}")
 
 
 @app.command()

@@ -84,9 +84,8 @@ def plot_map(model, out: str | Path, *, bounds=None, resolution: float | None = 
         ls = gamma_to_lengthscale(model.gammas)
         ec = EllipseCollection(2 * ls, 2 * ls, np.zeros_like(ls), units="xy",
                                offsets=model.hinges, offset_transform=axes[0].transData,
-                               facecolors="none", edgecolors="k", linewidths=0.3, alpha=0.5)
+                               facecolors="none", edgecolors="k", linewidths=0.25, alpha=0.35)
         axes[0].add_collection(ec)
-        axes[0].plot(model.hinges[:, 0], model.hinges[:, 1], "k.", ms=1)
     if points is not None:
         pts = np.asarray(points)
         axes[0].plot(pts[:, 0], pts[:, 1], ",", color="k", alpha=0.3)

@@ -113,6 +113,12 @@ class KernelMap:
         """``(n, 2)`` array of ``[P(free), P(occupied)]``."""
         return proba_columns(probit_probability(*self.predict_logit(X)))
 
+    def predict_std(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """Occupancy probability and its standard deviation under the weight distribution."""
+        from .predictive import probability_mean_std
+
+        return probability_mean_std(*self.predict_logit(X))
+
     def bounds(self) -> tuple[float, float, float, float]:
         if len(self) == 0:
             raise ValidationError("the kernel map is empty: it has no bounds")
