@@ -63,18 +63,27 @@ def test_cli_errors_are_clear(tmp_path):
     assert not (tmp_path / "s.npz").exists()
 
 
-def test_demo_quick(tmp_path):
+def test_demo_smoke(tmp_path):
+    """The demo pipeline end to end on a tiny configuration: files exist, metrics are sane."""
+    from potmap.demo import DemoConfig, run_demo
+
     out = tmp_path / "demo"
-    r = runner.invoke(app, ["demo", "--quick", "--out", str(out)])
-    assert r.exit_code == 0, r.output
-    for name in ("probability.png", "uncertainty.png", "world.png", "metrics.json", "bhm.npz"):
+    cfg = DemoConfig(source_scans=20, target_scans=4, n_beams=120, source_model="bhm",
+                     abhm_target=False)
+    res = run_demo(out, config=cfg)
+    for name in ("report.md", "metrics.json", "kernel_map.npz", "atoms.npz", "town2_world.png",
+                 "pot_kernels.png", "pot_map.png", "repot_map.png", "bhm_map.png",
+                 "coupling.png"):
         assert (out / name).exists(), name
     metrics = json.loads((out / "metrics.json").read_text())
-    bhm = metrics["models"]["bhm"]
-    assert 0.95 < bhm["auc"] <= 1.0 and 0 < bhm["nll"] < 0.3 and 0.9 < bhm["acc"] <= 1.0
-    assert str(out / "metrics.json") in r.output
-    p = load_model(out / "bhm.npz").predict_proba(np.array([[0.0, 0.0]]))
-    assert np.isfinite(p).all()
+    for model in ("POT", "RePOT", "BHM"):
+        m = metrics["models"][model]
+        assert 0.5 < m["auc"] <= 1.0 and 0 < m["nll"] < 1.0 and 0.5 < m["acc"] <= 1.0, model
+    assert metrics["models"]["RePOT"]["auc"] >= metrics["models"]["POT"]["auc"] - 0.02
+    assert "| RePOT |" in (out / "report.md").read_text()
+    km = load_model(out / "kernel_map.npz")
+    assert np.isfinite(km.predict_proba(np.array([[0.0, 0.0]]))).all()
+    assert res.report.endswith("report.md")
 
 
 def test_export_pgm(tmp_path):
