@@ -15,12 +15,13 @@ __all__ = ["EXPERIMENTS", "run_experiment", "ExperimentResult"]
 
 
 def _registry() -> dict:
-    from . import carla_parity
+    from . import carla_parity, transfer_exps
 
-    return {"carla-parity": carla_parity.run}
+    return {"carla-parity": carla_parity.run, "intra-inter": transfer_exps.run_intra_inter,
+            "real-transfer": transfer_exps.run_real_transfer}
 
 
-EXPERIMENTS = ("carla-parity",)
+EXPERIMENTS = ("carla-parity", "intra-inter", "real-transfer")
 
 
 def run_experiment(name: str, out: str | Path = "results", *, tiny: bool = False,
