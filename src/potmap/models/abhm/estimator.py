@@ -1,0 +1,735 @@
+"""``AutomorphingHilbertMap``: the ABHM estimator (scikit-learn conventions).
+
+Fitting wires the pieces of the subpackage together (the GPyTorch split):
+
+* :class:`~potmap.models.abhm.features.NeighbourList` -- sparse (point, kernel) pairs, rebuilt
+  when hinges drift or kernels widen;
+* :class:`~potmap.models.abhm.posterior.VariationalPosterior` and
+  :class:`~potmap.models.abhm.posterior.ABHMPrior` -- ``q(h) q(gamma) q(w)`` and ``p``;
+* :class:`~potmap.models.abhm.likelihood.BernoulliLogitLikelihood`;
+* :class:`~potmap.models.abhm.objective.VariationalELBO` -- the MC ELBO, maximised with Adam.
+
+Fitted parameters are kept as numpy arrays; prediction goes through the common
+:class:`~potmap.models.kernel_map.KernelMap` (plug-in) or a Monte Carlo average over
+``q(h, gamma)`` with ``w`` integrated out.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from ..._validation import (
+    check_in,
+    check_int,
+    check_labels,
+    check_points,
+    check_positive,
+    check_random_state,
+)
+from ...errors import ConvergenceWarning, FileFormatError, NotFittedError, ValidationError
+from ...features import DEFAULT_CUTOFF, gamma_to_lengthscale, lengthscale_to_gamma, rbf_features
+from ...io.atomic import load_npz, save_npz
+from ..kernel_map import KernelMap
+from ..predictive import proba_columns, probability_mean_std, probit_probability
+from .features import NeighbourList
+from .likelihood import BernoulliLogitLikelihood
+from .objective import VariationalELBO
+from .posterior import ABHMPrior, VariationalPosterior
+
+__all__ = ["AutomorphingHilbertMap", "initial_hinges", "hit_hinges", "mc_predict"]
+
+log = logging.getLogger(__name__)
+
+_KIND = "abhm"
+_VERSION = 1
+_SCALE_GAIN = 5.0
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+_PARAMS = ("hinge_spacing", "hit_spacing", "n_hinges", "hinges", "init", "area", "prune_empty", "lengthscale",
+           "prior_hinge_std", "prior_gamma_shape", "prior_gamma_rate", "prior_weight_std",
+           "prior_bias_std", "bias", "init_weights", "n_samples", "n_steps", "lr", "batch_size", "tol",
+           "refresh_margin", "cutoff", "device", "dtype", "n_threads", "random_state")
+
+
+def initial_hinges(area, *, spacing: float | None = None, n_hinges: int | None = None,
+                   method: str = "halton", random_state=None) -> np.ndarray:
+    """Initial hinges over ``area = (xmin, ymin, xmax, ymax)``.
+
+    ``method="halton"``: a scrambled Halton set (``scipy.stats.qmc.Halton``) of ``n_hinges``
+    points (default ``area / spacing^2``); ``"grid"``: a lattice of the given ``spacing`` (or the
+    spacing that gives about ``n_hinges`` points), centred in the area.
+
+    Examples
+    --------
+    >>> initial_hinges((0, 0, 10, 10), spacing=1.0, random_state=0).shape
+    (100, 2)
+    >>> initial_hinges((0, 0, 10, 10), spacing=1.0, method="grid").shape
+    (100, 2)
+    """
+    check_in("init", method, ("halton", "grid"))
+    a = np.asarray(area, dtype=np.float64).reshape(-1)
+    if a.shape != (4,) or not np.isfinite(a).all() or a[2] < a[0] or a[3] < a[1]:
+        raise ValidationError(
+            f"area must be (xmin, ymin, xmax, ymax) with xmin <= xmax, ymin <= ymax, got {area!r}")
+    w, h = max(a[2] - a[0], 1e-9), max(a[3] - a[1], 1e-9)
+    if n_hinges is None:
+        spacing = check_positive("hinge_spacing", spacing)
+        n_hinges = max(1, int(round(w * h / spacing ** 2)))
+    n_hinges = check_int("n_hinges", n_hinges, minimum=1)
+    if n_hinges > 5_000_000:
+        raise ValidationError(f"{n_hinges} hinges requested; allowed at most 5,000,000 "
+                              "(use a larger hinge_spacing or fit by regions with TiledABHM)")
+    if method == "halton":
+        from scipy.stats import qmc
+
+        rng = check_random_state(random_state)
+        u = qmc.Halton(d=2, scramble=True, seed=rng).random(n_hinges)
+        return a[:2] + u * np.array([w, h])
+    sp_ = spacing if spacing is not None else math.sqrt(w * h / n_hinges)
+    nx, ny = max(1, int(round(w / sp_))), max(1, int(round(h / sp_)))
+    xs = a[0] + (np.arange(nx) + 0.5) * (w / nx)
+    ys = a[1] + (np.arange(ny) + 0.5) * (h / ny)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    return np.column_stack([gx.ravel(), gy.ravel()])
+
+
+def _progress(history: list[float], window: int) -> tuple[float, float]:
+    """ELBO rise over the last ``window`` steps and since the first window (window means)."""
+    h = np.asarray(history, dtype=np.float64)
+    w = max(1, min(window, h.size // 2))
+    last, prev, first = h[-w:].mean(), h[-2 * w:-w].mean(), h[:w].mean()
+    return float(last - prev), float(max(last - first, 0.0))
+
+
+def hit_hinges(hits, spacing: float) -> np.ndarray:
+    """Hinges on the occupied points: the centroid of the hits in each ``spacing`` square cell.
+
+    Examples
+    --------
+    >>> hit_hinges([[0.1, 0.1], [0.3, 0.1], [5.0, 5.0]], 1.0).tolist()
+    [[0.2, 0.1], [5.0, 5.0]]
+    """
+    hits = check_points("hits", hits)
+    spacing = check_positive("hit_spacing", spacing)
+    if hits.shape[0] == 0:
+        return np.zeros((0, 2))
+    cell = np.floor(hits / spacing).astype(np.int64)
+    _, inv = np.unique(cell, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    cnt = np.bincount(inv)
+    return np.column_stack([np.bincount(inv, hits[:, 0]) / cnt, np.bincount(inv, hits[:, 1]) / cnt])
+
+
+def mc_predict(X: np.ndarray, hinges: np.ndarray, hinge_scale: np.ndarray,
+               log_gamma_loc: np.ndarray, log_gamma_scale: np.ndarray, w_mean: np.ndarray,
+               w_var: np.ndarray, bias_mean: float, bias_var: float, *, cutoff: float,
+               n_samples: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Probability and std under ``q(h, gamma, w)``: MC over ``(h, gamma)``, ``w`` integrated.
+
+    For each of ``n_samples`` draws of the geometry the logit is Gaussian under ``q(w)``; its
+    ``E[sigmoid]`` (probit) and ``Var[sigmoid]`` (Gauss-Hermite) are averaged by the law of
+    total variance: ``p = mean_s p_s``, ``std^2 = mean_s (std_s^2 + p_s^2) - p^2``.
+    """
+    m1 = np.zeros(X.shape[0])
+    m2 = np.zeros(X.shape[0])
+    for _ in range(n_samples):
+        H = hinges + hinge_scale * rng.standard_normal(hinges.shape)
+        G = np.exp(log_gamma_loc + log_gamma_scale * rng.standard_normal(log_gamma_loc.shape))
+        F = rbf_features(X, H, G, cutoff=cutoff)
+        mean = bias_mean + F @ w_mean
+        F.data **= 2
+        var = bias_var + F @ w_var
+        p, sd = probability_mean_std(mean, var)
+        m1 += p
+        m2 += sd * sd + p * p
+    m1 /= n_samples
+    m2 /= n_samples
+    return m1, np.sqrt(np.maximum(m2 - m1 * m1, 0.0))
+
+
+def _jj_weights(X, y, hinges, gammas, *, prior_var, bias_mode, bias_value, bias_var0, cutoff,
+                n_iter=8):
+    """Mean-field JJ solution of ``q(w)`` for the fixed initial geometry (a warm start)."""
+    from ..bhm import _pcg, jj_lambda
+
+    F = rbf_features(X, hinges, gammas, cutoff=cutoff)
+    c = np.zeros(X.shape[0])
+    p0 = np.full(F.shape[1], 1.0 / prior_var)
+    if bias_mode == "learn":
+        F = sp.hstack([F, np.ones((X.shape[0], 1))], format="csr")
+        p0 = np.append(p0, 1.0 / bias_var0)
+    elif bias_mode == "fixed":
+        c[:] = bias_value
+    F = F.tocsr()
+    F2 = F.multiply(F).tocsr()
+    FT, F2T = F.T.tocsr(), F2.T.tocsr()
+    m = np.zeros(F.shape[1])
+    diag = p0.copy()
+    xi = np.sqrt(c * c + F2 @ (1.0 / p0))
+    for _ in range(n_iter):
+        lam2 = 2.0 * jj_lambda(xi)
+        diag = p0 + F2T @ lam2
+        b = FT @ ((y - 0.5) - lam2 * c)
+
+        def matvec(v, lam2=lam2):
+            return p0 * v + FT @ (lam2 * (F @ v))
+
+        m, _, _ = _pcg(matvec, b, diag, m, rtol=1e-6, maxiter=300)
+        xi = np.sqrt((F @ m + c) ** 2 + F2 @ (1.0 / diag))
+    return m, 1.0 / diag
+
+
+class AutomorphingHilbertMap:
+    """Automorphing Bayesian Hilbert Map: kernels whose location, width and weight are learned.
+
+    Generative model: ``h_m ~ N(h_m0, s_h^2 I)``, ``gamma_m ~ Gamma(a, b)``,
+    ``w ~ N(0, s_w^2 I)`` (with a bias weight), ``y ~ Bernoulli(sigmoid(phi(x; h, gamma) . w))``.
+    Fitted by stochastic VI (Monte Carlo ELBO, Adam) with ``q(h)`` Gaussian, ``q(gamma)``
+    log-normal and ``q(w)`` diagonal Gaussian. See ``docs/abhm.md`` for how each default was
+    chosen.
+
+    Parameters
+    ----------
+    hinge_spacing : float, default 1.0
+        Mean distance between the space-filling initial hinges (m):
+        ``n_hinges = area / hinge_spacing^2`` before pruning.
+    hit_spacing : float, default 0.35
+        With ``init="hits"``: one extra initial hinge per ``hit_spacing`` square cell that holds
+        occupied points, at their centroid.
+    n_hinges : int, optional
+        Number of space-filling initial hinges (overrides ``hinge_spacing``).
+    hinges : (M, 2) array, optional
+        Given initial hinges (overrides all of the above).
+    init : {"hits", "halton", "grid"}, default "hits"
+        ``"halton"``: a scrambled Halton set over ``area``; ``"grid"``: a regular grid;
+        ``"hits"``: Halton hinges plus hinges on the occupied points (Halton hinges closer than
+        ``hinge_spacing / 2`` to one of those are dropped). ``"hits"`` reaches the BHM's accuracy
+        with fewer kernels (``docs/abhm.md``).
+    area : (xmin, ymin, xmax, ymax), optional
+        Where initial hinges go; default the bounding box of ``X``.
+    prune_empty : bool, default True
+        Drop initial hinges with no data point within their initial truncation radius.
+    lengthscale : float, optional
+        Initial lengthscale (median of ``q(gamma)``) of every kernel; default half the spacing
+        of its kind (``0.5 * hit_spacing`` on hits, ``0.5 * hinge_spacing`` elsewhere).
+    prior_hinge_std : float, optional
+        ``s_h`` in metres; default the smallest initial spacing (``hit_spacing`` with
+        ``init="hits"``, else ``hinge_spacing``). The authors' 10 m is looser than a map needs
+        and measurably worse (``docs/abhm.md``).
+    prior_gamma_shape, prior_gamma_rate : float, default 1.05 and 0.1
+        Gamma prior on the precisions: the authors' shape; their rate 12 (prior mean
+        lengthscale 2.4 m) forces wide kernels and costs 0.02 AUC indoors, so the rate is 0.1.
+    prior_weight_std : float, default 10.0
+        ``s_w`` of the kernel weights and the bias (the authors' 900 makes maps
+        over-confident: NLL 3x worse; 3 under-fits).
+    bias : bool or float, default True
+        True: a learned bias weight; a float: a fixed bias of that value (tiles share one);
+        False: no bias (unseen space predicts 0.5).
+    init_weights : {"jj", "zero"}, default "jj"
+        Start ``q(w)`` from the Jaakkola-Jordan mean-field solution for the initial geometry
+        (a few sparse CG solves), or from zero.
+    n_samples : int, default 4
+        Geometry samples ``S`` per ELBO step (the authors use 19; 4 beats 1 and 2 here).
+    n_steps : int, default 500
+        Maximum Adam steps.
+    lr : float, default 0.02
+        Adam learning rate (hinge means use ``lr * hinge_spacing`` metres).
+    batch_size : int, default 32768
+        Points per step; full batch when ``n <= batch_size``, else minibatches with the
+        ``N / B`` likelihood scaling.
+    tol : float or None, default 0.01
+        Stop when the ELBO (averaged over windows of 25 steps) rose over the last window by
+        less than ``tol`` times its total rise since the first window; None runs all
+        ``n_steps``. Otherwise a :class:`~potmap.errors.ConvergenceWarning` names the fix.
+    refresh_margin : float, optional
+        Drift (m) a hinge may make before the neighbour lists are rebuilt; default a quarter
+        of the smallest initial spacing (``hit_spacing`` with ``init="hits"``). Lists are also
+        rebuilt when a kernel widens by more than 10%; both are checked every 5 steps.
+    cutoff : float, default 3.5
+        Feature truncation radius in lengthscales.
+    device : str, default "cpu"
+        Torch device used during ``fit`` (nothing touches it before).
+    dtype : {"float32", "float64"}, default "float32"
+        Precision of features and parameters during ``fit``; sums of the log-likelihood and
+        the KL are accumulated in float64 either way.
+    n_threads : int or None, default 1
+        Torch intra-op threads during ``fit`` (restored afterwards); None keeps torch's
+        setting. The per-step tensors are small, and on a 2-core machine shared with another
+        process 2 threads made a fit 14x slower than 1 (``docs/abhm.md``).
+    random_state : None or int
+
+    Attributes
+    ----------
+    hinges_, hinge_scales_ : (M, 2) posterior means and scales of the hinges
+    gammas_ : (M,) median precisions ``exp(mu)``; log_gamma_loc_, log_gamma_scales_ : (M,)
+    weights_mean_, weights_var_ : (M,) kernel weights; bias_mean_, bias_var_ : float
+    initial_hinges_ : (M, 2) prior means of the hinges
+    elbo_history_ : (n_iter_,) ELBO estimate per step
+    n_iter_ : int; converged_ : bool; fit_time_ : float, seconds
+    n_neighbour_builds_ : int, times the neighbour lists were built
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(0, 4, (400, 2)); y = (X[:, 0] > 2).astype(int)
+    >>> m = AutomorphingHilbertMap(n_steps=50, tol=None, random_state=0).fit(X, y)
+    >>> bool(m.predict_proba([[3.5, 2.0]])[0, 1] > 0.8)
+    True
+    """
+
+    def __init__(self, *, hinge_spacing: float = 1.0, hit_spacing: float = 0.35,
+                 n_hinges: int | None = None, hinges=None, init: str = "hits", area=None, prune_empty: bool = True,
+                 lengthscale: float | None = None, prior_hinge_std: float | None = None,
+                 prior_gamma_shape: float = 1.05, prior_gamma_rate: float = 0.1,
+                 prior_weight_std: float = 10.0, prior_bias_std: float = 10.0,
+                 bias: bool | float = True,
+                 init_weights: str = "jj", n_samples: int = 4, n_steps: int = 500,
+                 lr: float = 0.02, batch_size: int = 32768, tol: float | None = 0.01,
+                 refresh_margin: float | None = None, cutoff: float = DEFAULT_CUTOFF,
+                 device: str = "cpu", dtype: str = "float32", n_threads: int | None = 1,
+                 random_state=None) -> None:
+        self.hinge_spacing = hinge_spacing
+        self.hit_spacing = hit_spacing
+        self.n_hinges = n_hinges
+        self.hinges = hinges
+        self.init = init
+        self.area = area
+        self.prune_empty = prune_empty
+        self.lengthscale = lengthscale
+        self.prior_hinge_std = prior_hinge_std
+        self.prior_gamma_shape = prior_gamma_shape
+        self.prior_gamma_rate = prior_gamma_rate
+        self.prior_weight_std = prior_weight_std
+        self.prior_bias_std = prior_bias_std
+        self.bias = bias
+        self.init_weights = init_weights
+        self.n_samples = n_samples
+        self.n_steps = n_steps
+        self.lr = lr
+        self.batch_size = batch_size
+        self.tol = tol
+        self.refresh_margin = refresh_margin
+        self.cutoff = cutoff
+        self.device = device
+        self.dtype = dtype
+        self.n_threads = n_threads
+        self.random_state = random_state
+
+    # ------------------------------------------------------------------ params
+    def get_params(self, deep: bool = True) -> dict:
+        return {k: getattr(self, k) for k in _PARAMS}
+
+    def set_params(self, **params) -> AutomorphingHilbertMap:
+        for k, v in params.items():
+            if k not in _PARAMS:
+                raise ValidationError(f"unknown parameter {k!r} for AutomorphingHilbertMap")
+            setattr(self, k, v)
+        return self
+
+    def _validated(self) -> dict:
+        spacing = check_positive("hinge_spacing", self.hinge_spacing)
+        if isinstance(self.bias, bool) or self.bias is None:
+            bias_mode, bias_value = ("learn" if self.bias else "none"), 0.0
+        else:
+            try:
+                bias_value = float(self.bias)
+            except (TypeError, ValueError):
+                raise ValidationError(
+                    f"bias must be True, False or a number (a fixed bias), got {self.bias!r}"
+                ) from None
+            if not math.isfinite(bias_value):
+                raise ValidationError(f"bias must be finite, got {self.bias!r}")
+            bias_mode = "fixed"
+        dtype = self.dtype
+        if isinstance(dtype, torch.dtype):
+            dtype = {v: k for k, v in _DTYPES.items()}.get(dtype, str(dtype))
+        check_in("dtype", dtype, tuple(_DTYPES))
+        ls = None if self.lengthscale is None else check_positive("lengthscale",
+                                                                   self.lengthscale)
+        return dict(
+            spacing=spacing,
+            n_hinges=None if self.n_hinges is None else check_int("n_hinges", self.n_hinges,
+                                                                    minimum=1),
+            init=check_in("init", self.init, ("hits", "halton", "grid")),
+            hit_spacing=check_positive("hit_spacing", self.hit_spacing),
+            lengthscale=ls,
+            hinge_std=None if self.prior_hinge_std is None else check_positive(
+                "prior_hinge_std", self.prior_hinge_std),
+            gamma_shape=check_positive("prior_gamma_shape", self.prior_gamma_shape),
+            gamma_rate=check_positive("prior_gamma_rate", self.prior_gamma_rate),
+            weight_std=check_positive("prior_weight_std", self.prior_weight_std),
+            bias_std=check_positive("prior_bias_std", self.prior_bias_std),
+            bias_mode=bias_mode, bias_value=bias_value,
+            init_weights=check_in("init_weights", self.init_weights, ("jj", "zero")),
+            min_spacing=min(spacing, check_positive("hit_spacing", self.hit_spacing))
+            if self.init == "hits" and self.hinges is None else spacing,
+            n_samples=check_int("n_samples", self.n_samples, minimum=1),
+            n_steps=check_int("n_steps", self.n_steps, minimum=1),
+            lr=check_positive("lr", self.lr),
+            batch_size=check_int("batch_size", self.batch_size, minimum=1),
+            tol=None if self.tol is None else check_positive("tol", self.tol),
+            margin=None if self.refresh_margin is None else check_positive(
+                "refresh_margin", self.refresh_margin),
+            cutoff=check_positive("cutoff", self.cutoff),
+            device=torch.device(self.device),
+            dtype=_DTYPES[dtype],
+            n_threads=None if self.n_threads is None else check_int("n_threads", self.n_threads,
+                                                                    minimum=1),
+        )
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, X, y) -> AutomorphingHilbertMap:
+        """Fit ``q(h, gamma, w)`` to points ``X`` (n, 2) with 0/1 labels ``y`` (n,).
+
+        Raises
+        ------
+        ValidationError
+            For no points, non-finite coordinates, labels other than 0/1, a single class, or a
+            bad parameter.
+        """
+        X = check_points("X", X, allow_empty=False)
+        y = check_labels("y", y, X.shape[0])
+        if y.min() == y.max():
+            cls = "occupied (1)" if y[0] == 1 else "free (0)"
+            raise ValidationError(
+                f"y has one class only (all {cls}); ABHM needs both occupied and free points. "
+                "Fit by regions (TiledABHM), which handles one-class regions, or add free samples")
+        return self._fit(X, y.astype(np.float64))
+
+    def _initial_geometry(self, X: np.ndarray, y: np.ndarray, p: dict, rng
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """Initial hinges and per-kernel initial lengthscales."""
+        if self.hinges is not None:
+            H0 = check_points("hinges", self.hinges, allow_empty=False)
+            ls0 = np.full(H0.shape[0], p["lengthscale"] or 0.5 * p["spacing"])
+        else:
+            area = self.area
+            if area is None:
+                lo, hi = X.min(0), X.max(0)
+                area = (lo[0], lo[1], hi[0], hi[1])
+            method = "halton" if p["init"] == "hits" else p["init"]
+            H0 = initial_hinges(area, spacing=p["spacing"], n_hinges=p["n_hinges"],
+                                method=method, random_state=rng)
+            ls0 = np.full(H0.shape[0], p["lengthscale"] or 0.5 * p["spacing"])
+            if p["init"] == "hits" and (y == 1).any():
+                Hh = hit_hinges(X[y == 1], p["hit_spacing"])
+                from scipy.spatial import cKDTree
+
+                far = cKDTree(Hh).query(H0)[0] > 0.5 * p["spacing"]
+                H0 = np.vstack([Hh, H0[far]])
+                ls0 = np.concatenate([np.full(Hh.shape[0], p["lengthscale"]
+                                              or 0.5 * p["hit_spacing"]), ls0[far]])
+        if self.prune_empty:
+            from scipy.spatial import cKDTree
+
+            counts = np.asarray(cKDTree(X).query_ball_point(H0, r=p["cutoff"] * ls0,
+                                                            return_length=True))
+            keep = counts > 0
+            if not keep.any():
+                raise ValidationError(
+                    "no initial hinge has a data point within its truncation radius; give "
+                    "hinges near the data, a larger lengthscale, or prune_empty=False")
+            H0, ls0 = H0[keep], ls0[keep]
+        return H0, lengthscale_to_gamma(ls0)
+
+    def _fit(self, X: np.ndarray, y: np.ndarray) -> AutomorphingHilbertMap:
+        p = self._validated()
+        old_threads = torch.get_num_threads()
+        if p["n_threads"] is not None:
+            torch.set_num_threads(p["n_threads"])
+        try:
+            return self._fit_inner(X, y, p)
+        finally:
+            if p["n_threads"] is not None:
+                torch.set_num_threads(old_threads)
+
+    def _fit_inner(self, X: np.ndarray, y: np.ndarray, p: dict) -> AutomorphingHilbertMap:
+        t_start = time.perf_counter()
+        rng = check_random_state(self.random_state)
+        seed = int(rng.integers(2 ** 62))
+        gen = torch.Generator(device=p["device"]).manual_seed(seed)
+        H0, g0 = self._initial_geometry(X, y, p, rng)
+        n, m = X.shape[0], H0.shape[0]
+        bias_mode = p["bias_mode"]
+        # a learned bias starts at the log-odds of the data
+        rate = float(np.clip(y.mean(), 1e-3, 1 - 1e-3))
+        bias_init = math.log(rate / (1 - rate)) if bias_mode == "learn" else p["bias_value"]
+        q = VariationalPosterior(H0, g0, hinge_scale=0.05 * p["spacing"],
+                                 log_gamma_scale=0.05, weight_scale=0.5, bias=bias_mode,
+                                 bias_value=bias_init, dtype=p["dtype"], device=p["device"])
+        hinge_std = p["min_spacing"] if p["hinge_std"] is None else p["hinge_std"]
+        prior = ABHMPrior(H0.copy(), hinge_std, p["gamma_shape"], p["gamma_rate"],
+                          p["weight_std"], p["bias_std"])
+        if p["init_weights"] == "jj":
+            wm, wv = _jj_weights(X, y, H0, g0, prior_var=p["weight_std"] ** 2,
+                                 bias_mode=bias_mode, bias_value=bias_init,
+                                 bias_var0=p["bias_std"] ** 2, cutoff=p["cutoff"])
+            with torch.no_grad():
+                q.weight_loc.copy_(torch.as_tensor(wm[:m]))
+                q.raw_weight_scale.copy_(q.constraint.inverse(torch.as_tensor(np.sqrt(wv[:m]))))
+                if bias_mode == "learn":
+                    q.bias_loc.copy_(torch.as_tensor(wm[m]))
+                    q.raw_bias_scale.copy_(q.constraint.inverse(torch.as_tensor(np.sqrt(wv[m]))))
+        objective = VariationalELBO(BernoulliLogitLikelihood(), q, prior, n, p["cutoff"])
+        # Adam sets the step size per parameter: hinge means move lr * spacing metres, the
+        # raw (softplus, ~log) scales _SCALE_GAIN times faster than the means (the authors use a
+        # 120x gain on the weight scales), everything else lr per step
+        named = dict(q.named_parameters())
+        scales = [t for k, t in named.items() if k.startswith("raw_")]
+        means = [t for k, t in named.items() if not k.startswith("raw_") and k != "hinge_loc"]
+        opt = torch.optim.Adam([{"params": [q.hinge_loc], "lr": p["lr"] * p["spacing"]},
+                                {"params": scales, "lr": p["lr"] * _SCALE_GAIN},
+                                {"params": means, "lr": p["lr"]}])
+        margin = 0.25 * p["min_spacing"] if p["margin"] is None else p["margin"]
+        nl = NeighbourList(X, cutoff=p["cutoff"], margin=margin, slack=0.1)
+        nl.build(H0, gamma_to_lengthscale(g0))
+        dev, dt = p["device"], p["dtype"]
+        Xt = torch.as_tensor(X, dtype=dt, device=dev)
+        yt = torch.as_tensor(y, dtype=dt, device=dev)
+        full = n <= p["batch_size"]
+        B = n if full else p["batch_size"]
+        perm, pos = rng.permutation(n), 0
+        cached = None
+        history: list[float] = []
+        window = 25
+        converged = False
+        step = 0
+        for step in range(1, p["n_steps"] + 1):
+            if step > 1 and step % 5 == 0:
+                with torch.no_grad():
+                    h_now = q.hinge_loc.detach().cpu().double().numpy()
+                    ls_now = gamma_to_lengthscale(q.gamma_median.detach().cpu().double().numpy())
+                if nl.needs_refresh(h_now, ls_now):
+                    nl.build(h_now, ls_now)
+                    cached = None
+            if full:
+                if cached is None:
+                    r, c = nl.batch(None)
+                    rows = torch.as_tensor(r, device=dev)
+                    cached = (rows, torch.as_tensor(c, device=dev), Xt.index_select(0, rows))
+                rows, cols, xr = cached
+                xb, yb = Xt, yt
+            else:
+                if pos + B > n:
+                    perm, pos = rng.permutation(n), 0
+                idx = perm[pos:pos + B]
+                pos += B
+                r, c = nl.batch(idx)
+                rows, cols = torch.as_tensor(r, device=dev), torch.as_tensor(c, device=dev)
+                it = torch.as_tensor(idx, device=dev)
+                xb, yb = Xt[it], yt[it]
+                xr = None
+            terms = objective(xb, yb, rows, cols, n_samples=p["n_samples"], generator=gen, Xr=xr)
+            loss = -terms.elbo / n
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            val = float(terms.elbo.detach())
+            if not math.isfinite(val):
+                raise ValidationError(
+                    f"the ELBO became non-finite at step {step}; lower lr (now {p['lr']})")
+            history.append(val)
+            if step % 50 == 0 and log.isEnabledFor(logging.DEBUG):
+                with torch.no_grad():
+                    log.debug("step %d: ELBO %.1f (E log-lik %.1f, KL %.1f), median weight "
+                              "scale %.3g, median lengthscale %.3g, %d pairs", step, val,
+                              float(terms.expected_log_lik), float(terms.kl),
+                              float(q.weight_scale.median()),
+                              float(gamma_to_lengthscale(float(q.gamma_median.median()))),
+                              nl.n_pairs)
+            if p["tol"] is not None and step >= 4 * window and step % window == 0:
+                gain, total = _progress(history, window)
+                if gain < p["tol"] * total:
+                    converged = True
+                    break
+        self._store(q, H0, history, step, converged, nl.n_builds, p)
+        self.fit_time_ = time.perf_counter() - t_start
+        self.n_points_ = int(n)
+        if not converged and p["tol"] is not None:
+            if len(history) < 4 * window:
+                why = f"convergence is judged from {4 * window} steps on"
+            else:
+                gain, total = _progress(history, window)
+                why = (f"the ELBO still rose by {gain / max(total, 1e-12):.2g} of its total rise "
+                       f"over the last {window} steps (tol={p['tol']})")
+            warnings.warn(f"ABHM did not converge in n_steps={p['n_steps']}: {why}; increase "
+                          "n_steps or lr", ConvergenceWarning, stacklevel=3)
+        log.debug("ABHM fit: %d points, %d kernels, %d steps, %.2f s", n, m, step,
+                  self.fit_time_)
+        return self
+
+    def _store(self, q: VariationalPosterior, H0, history, n_iter, converged, n_builds, p
+               ) -> None:
+        def np64(t):
+            return t.detach().cpu().double().numpy().copy()
+
+        with torch.no_grad():
+            self.hinges_ = np64(q.hinge_loc)
+            self.hinge_scales_ = np64(q.hinge_scale)
+            self.log_gamma_loc_ = np64(q.log_gamma_loc)
+            self.log_gamma_scales_ = np64(q.log_gamma_scale)
+            self.weights_mean_ = np64(q.weight_loc)
+            self.weights_var_ = np64(q.weight_var)
+            self.bias_mean_ = float(q.bias_loc) if q.bias_mode != "none" else 0.0
+            self.bias_var_ = float(q.bias_var)
+        self.initial_hinges_ = np.asarray(H0, dtype=np.float64).copy()
+        self.elbo_history_ = np.asarray(history, dtype=np.float64)
+        self.n_iter_ = int(n_iter)
+        self.converged_ = bool(converged)
+        self.n_neighbour_builds_ = int(n_builds)
+        self.cutoff_ = float(p["cutoff"])
+        self._kmap = None
+
+    # ------------------------------------------------------------------ state
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "hinges_"):
+            raise NotFittedError(
+                "this AutomorphingHilbertMap is not fitted yet; call fit first")
+
+    @property
+    def gammas_(self) -> np.ndarray:
+        """Median precisions ``exp(mu)`` of ``q(gamma)``."""
+        self._check_fitted()
+        return np.exp(self.log_gamma_loc_)
+
+    @property
+    def lengthscales_(self) -> np.ndarray:
+        return gamma_to_lengthscale(self.gammas_)
+
+    @property
+    def n_kernels_(self) -> int:
+        self._check_fitted()
+        return int(self.hinges_.shape[0])
+
+    def __len__(self) -> int:
+        return self.n_kernels_
+
+    # ------------------------------------------------------------------ prediction
+    def to_kernel_map(self) -> KernelMap:
+        """The plug-in map: posterior-mean hinges, median gammas, ``q(w)`` means and variances.
+
+        The variational scales travel along as per-kernel metadata (``extra``): ``hinge_scale``
+        (M, 2), ``log_gamma_loc`` and ``log_gamma_scale`` (M,).
+        """
+        self._check_fitted()
+        if getattr(self, "_kmap", None) is None:
+            self._kmap = KernelMap(self.hinges_, self.gammas_, self.weights_mean_,
+                                   self.weights_var_, self.bias_mean_, self.bias_var_,
+                                   self.cutoff_, {"hinge_scale": self.hinge_scales_,
+                                                  "log_gamma_loc": self.log_gamma_loc_,
+                                                  "log_gamma_scale": self.log_gamma_scales_})
+        return self._kmap
+
+    def predict_logit(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """Plug-in mean and variance of the logit at ``X``."""
+        return self.to_kernel_map().predict_logit(X)
+
+    def predict_proba(self, X, *, method: str = "plugin", n_samples: int = 32) -> np.ndarray:
+        """``(n, 2)`` array ``[P(free), P(occupied)]``.
+
+        ``method="plugin"``: probit with the posterior means and median gammas (the authors'
+        predictive); ``"mc"``: average over ``n_samples`` draws of ``q(h, gamma)``.
+        """
+        return proba_columns(self.predict_std(X, method=method, n_samples=n_samples)[0]
+                             if method == "mc" else probit_probability(*self.predict_logit(X)))
+
+    def predict(self, X) -> np.ndarray:
+        """Occupied (1) where ``P(occupied) > 0.5``, else 0."""
+        return (self.predict_proba(X)[:, 1] > 0.5).astype(np.int8)
+
+    def predict_std(self, X, *, method: str = "plugin", n_samples: int = 32
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Occupancy probability and its standard deviation at ``X``.
+
+        ``"plugin"``: under ``q(w)`` with the geometry at its posterior summary; ``"mc"``:
+        under ``q(h, gamma, w)`` (seeded by ``random_state``).
+        """
+        check_in("method", method, ("plugin", "mc"))
+        if method == "plugin":
+            return probability_mean_std(*self.predict_logit(X))
+        self._check_fitted()
+        X = check_points("X", X)
+        n_samples = check_int("n_samples", n_samples, minimum=1)
+        rng = check_random_state(self.random_state)
+        return mc_predict(X, self.hinges_, self.hinge_scales_, self.log_gamma_loc_,
+                          self.log_gamma_scales_, self.weights_mean_, self.weights_var_,
+                          self.bias_mean_, self.bias_var_, cutoff=self.cutoff_,
+                          n_samples=n_samples, rng=rng)
+
+    # ------------------------------------------------------------------ files
+    def _meta_params(self) -> dict:
+        out = {}
+        for k, v in self.get_params().items():
+            if k == "hinges":
+                continue
+            if k == "random_state":
+                v = int(v) if isinstance(v, (int, np.integer)) and not isinstance(v, bool) \
+                    else None
+            if k == "area" and v is not None:
+                v = [float(a) for a in v]
+            if k == "dtype" and isinstance(v, torch.dtype):
+                v = {t: s for s, t in _DTYPES.items()}[v]
+            if k == "device":
+                v = str(v)
+            if isinstance(v, np.generic):
+                v = v.item()
+            out[k] = v
+        return out
+
+    def save(self, path: str | Path) -> Path:
+        """Write a versioned npz file atomically (loads without pickle)."""
+        self._check_fitted()
+        meta = {"params": self._meta_params(), "bias_mean": self.bias_mean_,
+                "bias_var": self.bias_var_, "cutoff": self.cutoff_, "n_iter": self.n_iter_,
+                "converged": self.converged_, "fit_time": float(getattr(self, "fit_time_", 0.0)),
+                "n_points": int(getattr(self, "n_points_", 0)),
+                "n_neighbour_builds": self.n_neighbour_builds_}
+        arrays = {"hinges": self.hinges_, "hinge_scales": self.hinge_scales_,
+                  "log_gamma_loc": self.log_gamma_loc_,
+                  "log_gamma_scales": self.log_gamma_scales_,
+                  "weights_mean": self.weights_mean_, "weights_var": self.weights_var_,
+                  "initial_hinges": self.initial_hinges_, "elbo_history": self.elbo_history_}
+        return save_npz(path, kind=_KIND, version=_VERSION, meta=meta, arrays=arrays)
+
+    @classmethod
+    def load(cls, path: str | Path) -> AutomorphingHilbertMap:
+        """Read a file written by :meth:`save`."""
+        meta, arr = load_npz(path, kind=_KIND, versions=(_VERSION,))
+        try:
+            model = cls(**meta["params"])
+            model.hinges_ = np.asarray(arr["hinges"], dtype=np.float64)
+            m = model.hinges_.shape[0]
+            model.hinge_scales_ = np.asarray(arr["hinge_scales"], dtype=np.float64)
+            model.log_gamma_loc_ = np.asarray(arr["log_gamma_loc"], dtype=np.float64)
+            model.log_gamma_scales_ = np.asarray(arr["log_gamma_scales"], dtype=np.float64)
+            model.weights_mean_ = np.asarray(arr["weights_mean"], dtype=np.float64)
+            model.weights_var_ = np.asarray(arr["weights_var"], dtype=np.float64)
+            model.initial_hinges_ = np.asarray(arr["initial_hinges"], dtype=np.float64)
+            model.elbo_history_ = np.asarray(arr["elbo_history"], dtype=np.float64)
+            model.bias_mean_ = float(meta["bias_mean"])
+            model.bias_var_ = float(meta["bias_var"])
+            model.cutoff_ = float(meta["cutoff"])
+            model.n_iter_ = int(meta["n_iter"])
+            model.converged_ = bool(meta["converged"])
+            model.fit_time_ = float(meta.get("fit_time", 0.0))
+            model.n_points_ = int(meta.get("n_points", 0))
+            model.n_neighbour_builds_ = int(meta.get("n_neighbour_builds", 0))
+            model._kmap = None
+        except (KeyError, TypeError, ValidationError) as exc:
+            raise FileFormatError(f"{path}: abhm file is missing or has a bad entry ({exc})"
+                                  ) from None
+        shapes = {"hinges": (m, 2), "hinge_scales": (m, 2), "log_gamma_loc": (m,),
+                  "log_gamma_scales": (m,), "weights_mean": (m,), "weights_var": (m,)}
+        for k, s in shapes.items():
+            if arr[k].shape != s:
+                raise FileFormatError(f"{path}: abhm array {k!r} has shape {arr[k].shape}, "
+                                      f"expected {s}")
+        return model
