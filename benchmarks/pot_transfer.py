@@ -1,0 +1,340 @@
+"""Parameter optimal transport benchmark: speed, quality and memory (issue 5).
+
+Run with no arguments for the default table (about 10-20 minutes on 2 cores)::
+
+    python benchmarks/pot_transfer.py                       # speed + quality (+ real data)
+    python benchmarks/pot_transfer.py --json results/pot_transfer.json
+    python benchmarks/pot_transfer.py --memory              # also the 2,000-scan memory run
+
+Speed
+    Adaptation per target scan (sectors, ranking, high-quality transport, hinge maps and
+    aggregation: ``ParameterTransport.adapt_ms_per_scan_``) on simulated town2 scans of 360
+    beams, 5 sectors, a dictionary of 6 atoms x 9 rotations and the authors' sample sizes (200
+    hits / 50 free points for ranking, up to 1500 for the high-quality solve), with potmap's
+    defaults; ``torch.set_num_threads(1)`` and ``n_jobs`` 1 and 2 (2: the hit and free-point
+    solves of each stage in two threads on the two cores); the headline is the faster.
+    Side by side, the *same pipeline* with every Sinkhorn solve replaced by one
+    ``ot.da.SinkhornTransport`` call per problem, as the authors did (``method="sinkhorn"``,
+    ``out_of_sample_map="ferradans"``, the barycentric map read with ``transform``): only the
+    solver calls differ. Two comparisons, each at one eps and tolerance for both pipelines:
+    potmap's defaults, and the authors' settings (``AUTHORS`` below); the JSON's
+    ``speedup_vs_pot_library`` is the latter. The POT-library pipeline runs on fewer scans.
+Quality
+    Atoms from simulated town1, target simulated town2, protocol ``beams``: POT and RePOT AUC,
+    and BHM fitted on the target (the core model, with its default and with the source's
+    hinge spacing). Real data (skipped when absent): atoms from freiburg-079 transferred to
+    csail and freiburg-101, RePOT AUC against the core BHM trained on the target.
+Memory
+    Peak resident memory (``ru_maxrss``) and peak Python allocations (``tracemalloc``) of a
+    2,000-scan simulated target transfer, in a fresh subprocess.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # no spinning OpenMP threads on shared cores
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from potmap.errors import ConvergenceWarning  # noqa: E402
+from potmap.transport import AtomDictionary, ParameterTransport, build_atoms  # noqa: E402
+from potmap.transport.evaluate import evaluate_transfer  # noqa: E402
+
+DATA = Path(os.environ.get("POTMAP_SHARED_DATA",
+                           Path(__file__).resolve().parents[1].parent / "shared" / "data"))
+CARMEN = DATA / "radish-carmen-2d"
+
+
+class POTLibraryTransport(ParameterTransport):
+    """The same pipeline, every Sinkhorn solve done by one ``ot.da.SinkhornTransport`` call."""
+
+    def _solve_rank(self, X, Y, a, b, init=None):
+        import ot
+
+        X, Y, a, b = (t.double().numpy() for t in (X, Y, a, b))
+        costs = np.zeros(X.shape[0])
+        it_max, ok = 0, True
+        for k in range(X.shape[0]):
+            xs, xt = X[k][a[k] > 0], Y[k][b[k] > 0]
+            st = ot.da.SinkhornTransport(reg_e=self._p["rank_eps"], method="sinkhorn",
+                                         max_iter=self._p["rank_max_iter"], tol=self._p["tol"],
+                                         norm=None, out_of_sample_map="ferradans", log=True)
+            st.fit(Xs=xs, Xt=xt)
+            costs[k] = float(np.sum(st.cost_ * st.coupling_))
+            n_it = int(st.log_.get("niter", 0) or 0)
+            it_max = max(it_max, n_it)
+            ok &= n_it < self._p["rank_max_iter"]
+        return costs, ok, it_max, None
+
+    def _solve_hq(self, src, tgt, eps, tol, dtype=None):
+        import ot
+
+        T, conv, err = [], [], []
+        it_max = 0
+        for xs, xt in zip(src, tgt, strict=True):
+            st = ot.da.SinkhornTransport(reg_e=eps, method="sinkhorn",
+                                         max_iter=self._p["hq_max_iter"], tol=tol, norm="max",
+                                         out_of_sample_map="ferradans", log=True)
+            st.fit(Xs=xs, Xt=xt)
+            T.append(st.transform(Xs=xs))
+            P = st.coupling_
+            e = float(np.abs(P.sum(1) - 1 / len(xs)).sum() + np.abs(P.sum(0) - 1 / len(xt)).sum())
+            err.append(e)
+            conv.append(e <= tol)
+            it_max = max(it_max, int(st.log_.get("niter", 0) or 0))
+        return T, np.array(conv), np.array(err), it_max
+
+
+def _median(x):
+    return float(np.median(x)) if len(x) else float("nan")
+
+
+#: the authors' pipeline: their eps, tolerance and iteration limits, hinges moved by the hit
+#: plan only, no anchor filter and no debiasing (f64 ranking: f32 cannot reach 1e-7)
+AUTHORS = dict(rank_eps=5e-3, hq_eps=5e-4, tol=1e-7, hq_tol=1e-7, rank_max_iter=1000,
+               hq_max_iter=2000, oos_points="hits", anchor_radius=None, debias=False,
+               rank_dtype=torch.float64)
+
+
+def _run(cls, atoms, scans, **kw):
+    pt = cls(atoms, **kw).prepare()
+    for i, s in enumerate(scans):
+        pt.partial_fit(s, i)
+    n = len(scans)
+    return pt, {
+        "ms_per_scan": _median(pt.adapt_ms_per_scan_),
+        "ms_per_scan_mean": float(np.mean(pt.adapt_ms_per_scan_)),
+        "ms_per_scan_p90": float(np.quantile(pt.adapt_ms_per_scan_, 0.9)),
+        "n_scans": n,
+        "stage_ms_per_scan": {k: v / n for k, v in pt.stage_ms_.items()},
+        "sinkhorn_iterations_per_scan": {k: v / n for k, v in pt.stage_iters_.items()},
+        "hq_converged_fraction": float(np.mean([c.hq_converged for c in pt.choices_])),
+        "hq_max_marginal_error": float(max(c.hq_marginal_error for c in pt.choices_)),
+    }
+
+
+def _agree(a, b):
+    pairs = list(zip(a.choices_, b.choices_, strict=False))
+    return float(np.mean([(x.atom, x.rotation) == (y.atom, y.rotation) for x, y in pairs]))
+
+
+def speed(atoms, target, n_scans, n_pot_scans, log):
+    scans = list(target)[:n_scans]
+    out = {}
+    for n_jobs in (1, 2):
+        pt, out[f"potmap_n_jobs{n_jobs}"] = _run(ParameterTransport, atoms, scans, n_jobs=n_jobs)
+        log(f"  potmap defaults, n_jobs={n_jobs}: "
+            f"{out[f'potmap_n_jobs{n_jobs}']['ms_per_scan']:.1f} ms/scan")
+    best = min(("potmap_n_jobs1", "potmap_n_jobs2"), key=lambda k: out[k]["ms_per_scan"])
+    out["potmap"] = dict(out[best], config=best)
+    pot, out["pot_library"] = _run(POTLibraryTransport, atoms, scans[:n_pot_scans])
+    out["pot_library"]["same_choices_as_potmap"] = _agree(pot, pt)
+    out["speedup_vs_pot_library_at_potmap_settings"] = (
+        out["pot_library"]["ms_per_scan"] / out["potmap"]["ms_per_scan"])
+    log(f"  POT library, potmap settings: {out['pot_library']['ms_per_scan']:.1f} ms/scan")
+    # the comparison the issue asks for: both pipelines at the authors' eps and tolerance
+    pa, auth = _run(ParameterTransport, atoms, scans, **AUTHORS)
+    pb, auth_lib = _run(POTLibraryTransport, atoms, scans[:n_pot_scans], **AUTHORS)
+    auth_lib["same_choices_as_potmap"] = _agree(pb, pa)
+    out["authors_settings"] = {"settings": {k: (str(v) if isinstance(v, torch.dtype) else v)
+                                            for k, v in AUTHORS.items()},
+                               "potmap": auth, "pot_library": auth_lib,
+                               "speedup_vs_pot_library":
+                                   auth_lib["ms_per_scan"] / auth["ms_per_scan"]}
+    out["speedup_vs_pot_library"] = out["authors_settings"]["speedup_vs_pot_library"]
+    log(f"  authors' settings: potmap {auth['ms_per_scan']:.1f}, POT library "
+        f"{auth_lib['ms_per_scan']:.1f} ms/scan")
+    p = pt._p
+    out["settings"] = {k: p[k] for k in ("rank_eps", "hq_eps", "hq_free_eps", "tol", "hq_tol",
+                                         "hq_free_tol", "rank_max_iter", "hq_max_iter",
+                                         "rank_hits", "rank_free", "hq_samples",
+                                         "hq_free_samples", "n_sectors", "radius")}
+    out["settings"].update(n_atoms=len(atoms), n_rotations=pt.n_rotations,
+                           n_beams=int(scans[0].n_beams), torch_threads=torch.get_num_threads(),
+                           cpu_count=os.cpu_count(),
+                           omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"))
+    return out
+
+
+def quality(atoms, target, seed, log):
+    from potmap.evaluation.runner import evaluate
+
+    res = {}
+    for model in ("pot", "repot"):
+        r = evaluate_transfer(target, atoms, model, "beams", seed, measure_query=False)
+        res[model] = {k: r[k] for k in ("auc", "acc", "nll", "adapt_ms_per_scan", "refine_s",
+                                        "fit_ms_per_scan", "n_kernels", "n_test",
+                                        "hq_converged_fraction")}
+        log(f"  {model}: AUC {r['auc']:.4f}")
+    for name, params in (("bhm", {}), ("bhm_spacing1", {"hinge_spacing": 1.0})):
+        r = evaluate(target, "bhm", protocol="beams", seed=seed, params=params, measure_query=False)
+        res[name] = {"auc": r.auc, "acc": r.acc, "nll": r.nll,
+                     "fit_ms_per_scan": r.fit_ms_per_scan, "params": params}
+        log(f"  {name}: AUC {r.auc:.4f}")
+    return res
+
+
+def real(seed, log, max_scans):
+    from potmap.evaluation.runner import evaluate
+    from potmap.io import load_carmen
+
+    src_path = CARMEN / "freiburg-079-corrected.log.gz"
+    if not src_path.exists():
+        return {"skipped": f"{src_path} not found"}
+    src = load_carmen(src_path)
+    t0 = time.perf_counter()
+    atoms = build_atoms([src], n_atoms=6, source_model="bhm", hinge_spacing=0.5, random_state=0)
+    out = {"atoms_build_s": time.perf_counter() - t0, "source_hinge_spacing": 0.5}
+    for name in ("csail", "freiburg-101"):
+        path = CARMEN / f"{name}-corrected.log.gz"
+        if not path.exists():
+            out[name] = {"skipped": f"{path} not found"}
+            continue
+        tgt = load_carmen(path)
+        if max_scans and len(tgt) > max_scans:
+            tgt = tgt[:max_scans]
+        rp = evaluate_transfer(tgt, atoms, "repot", "beams", seed, measure_query=False)
+        po = evaluate_transfer(tgt, atoms, "pot", "beams", seed, measure_query=False)
+        bh = evaluate(tgt, "bhm", protocol="beams", seed=seed, measure_query=False)
+        out[name] = {"n_scans": len(tgt), "pot_auc": po["auc"], "repot_auc": rp["auc"],
+                     "bhm_auc": bh.auc, "repot_nll": rp["nll"], "bhm_nll": bh.nll,
+                     "adapt_ms_per_scan": rp["adapt_ms_per_scan"],
+                     "repot_fit_ms_per_scan": rp["fit_ms_per_scan"],
+                     "bhm_fit_ms_per_scan": bh.fit_ms_per_scan}
+        log(f"  {name}: POT {po['auc']:.4f} RePOT {rp['auc']:.4f} BHM {bh.auc:.4f}")
+    return out
+
+
+def memory_worker(n_scans: int, atoms_path: str) -> dict:
+    import resource
+    import tracemalloc
+
+    from potmap.sim import simulate
+
+    tracemalloc.start()
+    atoms = AtomDictionary.load(atoms_path)
+    target = simulate("town2", n_scans=n_scans, n_beams=360, seed=1)
+    after_sim = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t0 = time.perf_counter()
+    pt = ParameterTransport(atoms).prepare()
+    for i, s in enumerate(target):
+        pt.partial_fit(s, i)
+    km = pt.kernel_map_
+    _, peak_py = tracemalloc.get_traced_memory()
+    return {"n_scans": n_scans, "n_kernels": len(km), "transfer_s": time.perf_counter() - t0,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "rss_after_simulation_mb": after_sim, "peak_python_alloc_mb": peak_py / 2 ** 20,
+            "adapt_ms_per_scan": _median(pt.adapt_ms_per_scan_)}
+
+
+def memory(atoms, n_scans, log):
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        p = atoms.save(Path(d) / "atoms.npz")
+        cmd = [sys.executable, __file__, "--_memory-worker", str(n_scans), str(p)]
+        r = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    log(f"  {n_scans} scans: peak RSS {out['peak_rss_mb']:.0f} MB")
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, help="write the results here")
+    ap.add_argument("--source-scans", type=int, default=200)
+    ap.add_argument("--target-scans", type=int, default=100)
+    ap.add_argument("--speed-scans", type=int, default=60)
+    ap.add_argument("--pot-scans", type=int, default=4, help="scans for the POT-library pipeline")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-quality", action="store_true")
+    ap.add_argument("--no-real", action="store_true")
+    ap.add_argument("--real-max-scans", type=int, default=0, help="0: all target scans")
+    ap.add_argument("--memory", action="store_true", help="run the 2,000-scan memory test")
+    ap.add_argument("--memory-scans", type=int, default=2000)
+    ap.add_argument("--_memory-worker", nargs=2, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    warnings.simplefilter("ignore", ConvergenceWarning)
+    if args._memory_worker:
+        print(json.dumps(memory_worker(int(args._memory_worker[0]), args._memory_worker[1])))
+        return 0
+
+    def log(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    from potmap.sim import simulate
+
+    t0 = time.perf_counter()
+    src = simulate("town1", n_scans=args.source_scans, n_beams=360, seed=0)
+    tgt = simulate("town2", n_scans=args.target_scans, n_beams=360, seed=1)
+    atoms = build_atoms([src], n_atoms=6, source_model="bhm", hinge_spacing=1.0, random_state=0)
+    log(f"atoms: {atoms} ({time.perf_counter() - t0:.1f} s incl. simulation)")
+    results = {"benchmark": "pot_transfer", "source": "sim town1", "target": "sim town2",
+               "n_source_scans": args.source_scans, "n_target_scans": args.target_scans}
+    log("speed")
+    results["speed"] = speed(atoms, tgt, args.speed_scans, args.pot_scans, log)
+    if not args.no_quality:
+        log("quality (town1 -> town2, protocol beams)")
+        results["quality"] = quality(atoms, tgt, args.seed, log)
+    if not args.no_real:
+        log("real data (freiburg-079 -> csail, freiburg-101)")
+        results["real"] = real(args.seed, log, args.real_max_scans)
+    if args.memory:
+        log("memory")
+        results["memory"] = memory(atoms, args.memory_scans, log)
+    results["total_s"] = time.perf_counter() - t0
+
+    sp = results["speed"]
+    rows = [("adaptation ms/scan, potmap (median, " + sp["potmap"]["config"] + ")",
+             f"{sp['potmap']['ms_per_scan']:.1f}", "<= 100"),
+            ("  potmap n_jobs=1 / n_jobs=2", f"{sp['potmap_n_jobs1']['ms_per_scan']:.1f} / "
+             f"{sp['potmap_n_jobs2']['ms_per_scan']:.1f}", ""),
+            ("  POT-library pipeline, same settings", f"{sp['pot_library']['ms_per_scan']:.1f}",
+             f"{sp['speedup_vs_pot_library_at_potmap_settings']:.1f}x"),
+            ("authors' settings: potmap / POT-library ms/scan",
+             f"{sp['authors_settings']['potmap']['ms_per_scan']:.1f} / "
+             f"{sp['authors_settings']['pot_library']['ms_per_scan']:.1f}", ""),
+            ("speedup vs POT library (authors' eps and tol)",
+             f"{sp['speedup_vs_pot_library']:.1f}x", ">= 20x"),
+            ("HQ converged, authors' settings: potmap / POT lib",
+             f"{sp['authors_settings']['potmap']['hq_converged_fraction']:.2f} / "
+             f"{sp['authors_settings']['pot_library']['hq_converged_fraction']:.2f}", "")]
+    if "quality" in results:
+        q = results["quality"]
+        rows += [("town1->town2 POT AUC", f"{q['pot']['auc']:.4f}", ">= 0.92"),
+                 ("town1->town2 RePOT AUC", f"{q['repot']['auc']:.4f}", ">= 0.98"),
+                 ("town2 BHM AUC (default / spacing 1 m)",
+                  f"{q['bhm']['auc']:.4f} / {q['bhm_spacing1']['auc']:.4f}", "")]
+    for name in ("csail", "freiburg-101"):
+        r = results.get("real", {}).get(name)
+        if r and "skipped" not in r:
+            rows.append((f"079->{name} RePOT / BHM AUC",
+                         f"{r['repot_auc']:.4f} / {r['bhm_auc']:.4f}", "RePOT >= BHM"))
+    if "memory" in results:
+        m = results["memory"]
+        rows.append((f"peak RSS, {m['n_scans']}-scan transfer", f"{m['peak_rss_mb']:.0f} MB",
+                     "< 2048 MB"))
+    w = max(len(r[0]) for r in rows)
+    print(f"{'metric':{w}s}  {'value':>16s}  target")
+    for name, val, target in rows:
+        print(f"{name:{w}s}  {val:>16s}  {target}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,62 @@
+"""Parameter optimal transport (POT) and refined POT (RePOT).
+
+Map a new environment without training by moving learned kernels (hinge, gamma, weight mean
+and variance) from a dictionary of *atoms* -- normalised sectors of source scans -- into every
+target scan with entropic optimal transport, then optionally refine the weights on the
+target's training beams (RePOT).
+
+* :mod:`~potmap.transport.sinkhorn`: log-domain Sinkhorn in torch (eps scaling, batched,
+  online/chunked, convergence report).
+* :mod:`~potmap.transport.mapping`: barycentric and out-of-sample maps, ``SinkhornTransport``.
+* :mod:`~potmap.transport.atoms`: ``Atom``, ``AtomDictionary``, ``build_atoms``.
+* :mod:`~potmap.transport.transfer`: ``ParameterTransport``, ``transfer``.
+* :mod:`~potmap.transport.aggregate`: ``KernelAggregator`` (fuse / concat, sliding window).
+* :mod:`~potmap.transport.repot`: ``RePOT``.
+* :mod:`~potmap.transport.evaluate`: ``evaluate_transfer``.
+
+Examples
+--------
+>>> from potmap.sim import simulate                                          # doctest: +SKIP
+>>> from potmap.transport import build_atoms, transfer, evaluate_transfer   # doctest: +SKIP
+>>> atoms = build_atoms([simulate("town1", n_scans=60)], source_model="bhm")  # doctest: +SKIP
+>>> km = transfer(simulate("town2", n_scans=60), atoms, refine=True)         # doctest: +SKIP
+"""
+
+from .aggregate import AGGREGATIONS, KernelAggregator
+from .atoms import Atom, AtomDictionary, build_atoms, scan_sectors, select_sectors
+from .evaluate import TRANSFER_MODELS, evaluate_transfer
+from .mapping import (
+    SinkhornTransport,
+    barycentric_map,
+    knn_displacement,
+    nearest_displacement,
+    out_of_sample_map,
+)
+from .repot import RePOT
+from .sinkhorn import SinkhornResult, sinkhorn_log, sinkhorn_points, sqeuclidean_cost
+from .transfer import ParameterTransport, SectorChoice, transfer
+
+__all__ = [
+    "AGGREGATIONS",
+    "Atom",
+    "AtomDictionary",
+    "KernelAggregator",
+    "ParameterTransport",
+    "RePOT",
+    "SectorChoice",
+    "SinkhornResult",
+    "SinkhornTransport",
+    "TRANSFER_MODELS",
+    "barycentric_map",
+    "build_atoms",
+    "evaluate_transfer",
+    "knn_displacement",
+    "nearest_displacement",
+    "out_of_sample_map",
+    "scan_sectors",
+    "select_sectors",
+    "sinkhorn_log",
+    "sinkhorn_points",
+    "sqeuclidean_cost",
+    "transfer",
+]

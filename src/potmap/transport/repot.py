@@ -1,0 +1,230 @@
+"""RePOT: refine transported kernels on the target's own training data.
+
+A Bayesian Hilbert map whose basis is the transported kernels (hinges ``h_m`` and precisions
+``gamma_m`` fixed) and whose weight prior is the transported weight distribution
+``w_m ~ N(mu_m, s * v_m)`` (``s = var_scale``, variances floored at ``min_var``). Only the
+weights are updated, by the same variational EM as :mod:`potmap.models.bhm` (Jaakkola-Jordan
+bound, proper mean-field: the exact mean ``P^-1 b`` by preconditioned conjugate gradients on
+the sparse precision, variances ``1 / P_dd``), reusing :func:`potmap.features.rbf_features`,
+:func:`potmap.models.bhm.jj_lambda` and the BHM's conjugate-gradient solver. No bias (the
+transported maps have none).
+
+Data discipline: RePOT is fitted on the target's **training** beams only. It records the
+``(scan, beam)`` ids of every point it was fitted on (:attr:`RePOT.fitted_ids_`), and
+:meth:`RePOT.assert_not_fitted_on` raises if any of them belongs to a given (test) set, so the
+authors' leak (fitting RePOT on the evaluation points) cannot happen silently.
+
+Examples
+--------
+>>> import numpy as np
+>>> from potmap.models.kernel_map import KernelMap
+>>> prior = KernelMap([[0.0, 0.0], [2.0, 0.0]], [2.0, 2.0], [0.0, 0.0], [1.0, 1.0])
+>>> X = np.array([[0.0, 0.0]] * 20 + [[2.0, 0.0]] * 20); y = np.r_[np.ones(20), np.zeros(20)]
+>>> r = RePOT(prior).fit(X, y)
+>>> p = r.predict_proba([[0.0, 0.0], [2.0, 0.0]])[:, 1]
+>>> bool(p[0] > 0.9 and p[1] < 0.1)
+True
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from .._validation import check_int, check_labels, check_points, check_positive
+from ..data.points import LabelledPoints
+from ..errors import ConvergenceWarning, NotFittedError, ValidationError
+from ..features import rbf_features
+from ..models.bhm import _pcg, jj_lambda
+from ..models.kernel_map import KernelMap
+
+__all__ = ["RePOT", "point_ids"]
+
+_ID_SHIFT = np.int64(1) << np.int64(32)
+
+
+def point_ids(points: LabelledPoints) -> np.ndarray:
+    """Unique int64 ids ``scan * 2**32 + beam`` of the beams the points came from."""
+    return np.unique(points.scan.astype(np.int64) * _ID_SHIFT + points.beam.astype(np.int64))
+
+
+class RePOT:
+    """Refined parameter optimal transport (weights only, transported prior).
+
+    Parameters
+    ----------
+    prior : KernelMap
+        The transported map (hinges, gammas, weight mean and variance).
+    n_iter : int, default 10
+        Maximum EM iterations of a batch fit (the authors run 5; on town1 -> town2 the batch
+        fit needs 6-8 to reach ``tol``).
+    tol : float, default 1e-2
+        EM stops when no ``xi`` changes by more than ``tol * (1 + xi)``.
+    var_scale : float, default 1.0
+        Multiplies the transported variances (> 1 trusts the source less).
+    min_var : float, default 1e-4
+        Floor of the prior variances (a transported kernel is never certain).
+    pcg_rtol : float, default 1e-8
+        Relative residual of the conjugate-gradient solve for the mean.
+
+    Attributes
+    ----------
+    mean_, var_ : (M,) posterior weight means and variances
+    kernel_map_ : KernelMap of the refined map (same hinges and gammas as the prior)
+    fitted_ids_ : int64 array of the ``(scan, beam)`` ids it was fitted on (see :func:`point_ids`)
+    n_points_ : int, number of points fitted
+    fit_info_ : dict with ``n_iter``, ``converged``, ``max_change``, ``n_active``
+    """
+
+    def __init__(self, prior: KernelMap, *, n_iter: int = 10, tol: float = 1e-2,
+                 var_scale: float = 1.0, min_var: float = 1e-4, pcg_rtol: float = 1e-8) -> None:
+        self.prior = prior
+        self.n_iter = n_iter
+        self.tol = tol
+        self.var_scale = var_scale
+        self.min_var = min_var
+        self.pcg_rtol = pcg_rtol
+
+    def _check_prior(self) -> KernelMap:
+        if not isinstance(self.prior, KernelMap):
+            raise ValidationError(
+                f"prior must be a KernelMap (the transported map), got {type(self.prior).__name__}")
+        if len(self.prior) == 0:
+            raise ValidationError("the transported prior has no kernels; nothing to refine")
+        return self.prior
+
+    def _init(self) -> None:
+        km = self._check_prior()
+        vs = check_positive("var_scale", self.var_scale)
+        mv = check_positive("min_var", self.min_var)
+        self.mean_ = km.weight_mean.copy()
+        self._prec = 1.0 / np.maximum(km.weight_var * vs, mv)
+        self._tree = cKDTree(km.hinges)
+        self._ids: list[np.ndarray] = []
+        self._km: KernelMap | None = None
+        self.n_points_ = 0
+
+    @property
+    def var_(self) -> np.ndarray:
+        self._check_fitted()
+        return 1.0 / self._prec
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "mean_"):
+            raise NotFittedError("this RePOT is not fitted yet; call fit(points) first")
+
+    @staticmethod
+    def _xy(X, y, ids):
+        if isinstance(X, LabelledPoints):
+            if y is not None:
+                raise ValidationError("give LabelledPoints alone, or X and y, not both")
+            return X.X, X.y.astype(np.float64), point_ids(X)
+        if y is None:
+            raise ValidationError("fit needs LabelledPoints or X and y")
+        X = check_points("X", X, allow_empty=False)
+        y = check_labels("y", y, X.shape[0]).astype(np.float64)
+        if ids is None:
+            ids = np.zeros(0, dtype=np.int64)
+        return X, y, np.unique(np.asarray(ids, dtype=np.int64))
+
+    def fit(self, X, y=None, *, ids=None) -> RePOT:
+        """Refine the weights on training points (resets the posterior to the prior first).
+
+        Parameters
+        ----------
+        X : LabelledPoints (ids recorded from its scan and beam columns), or an (n, 2) array
+        y : (n,) labels when ``X`` is an array
+        ids : optional int64 ids of the beams of ``X`` (an array ``X`` has none otherwise)
+        """
+        self._init()
+        return self._fit(*self._xy(X, y, ids))
+
+    def partial_fit(self, X, y=None, *, ids=None) -> RePOT:
+        """Sequential update: the current posterior is the prior of this batch (e.g. a scan)."""
+        if not hasattr(self, "mean_"):
+            self._init()
+        return self._fit(*self._xy(X, y, ids))
+
+    def _fit(self, X: np.ndarray, y: np.ndarray, ids: np.ndarray) -> RePOT:
+        n_iter = check_int("n_iter", self.n_iter, minimum=1)
+        tol = check_positive("tol", self.tol)
+        km = self.prior
+        F = rbf_features(X, km.hinges, km.gammas, cutoff=km.cutoff, tree=self._tree).tocsc()
+        active = np.flatnonzero(np.diff(F.indptr) > 0)
+        self._ids.append(ids)
+        self._km = None
+        self.n_points_ += int(X.shape[0])
+        if active.size == 0:
+            self.fit_info_ = {"n_iter": 0, "converged": True, "max_change": 0.0, "n_active": 0}
+            return self
+        Fa = sp.csr_matrix(F[:, active])
+        Fa2 = Fa.multiply(Fa).tocsr()
+        FaT, Fa2T = Fa.T.tocsr(), Fa2.T.tocsr()
+        m0 = self.mean_[active]
+        p0 = self._prec[active]
+        b = p0 * m0 + FaT @ (y - 0.5)
+        xi = np.sqrt((Fa @ m0) ** 2 + Fa2 @ (1.0 / p0))
+        m = m0.copy()
+        converged, change, it = False, np.inf, 0
+        diag = p0
+        for it in range(1, n_iter + 1):
+            lam2 = 2.0 * jj_lambda(xi)
+            diag = p0 + Fa2T @ lam2
+
+            def matvec(v, lam2=lam2):
+                return p0 * v + FaT @ (lam2 * (Fa @ v))
+
+            m, _, _ = _pcg(matvec, b, diag, m, rtol=self.pcg_rtol, maxiter=2000)
+            xi_new = np.sqrt((Fa @ m) ** 2 + Fa2 @ (1.0 / diag))
+            change = float(np.max(np.abs(xi_new - xi) / (1.0 + xi_new)))
+            xi = xi_new
+            if change <= tol:
+                converged = True
+                break
+        self.mean_[active] = m
+        self._prec[active] = diag
+        self.fit_info_ = {"n_iter": it, "converged": converged, "max_change": change,
+                          "n_active": int(active.size)}
+        if not converged and n_iter > 1:
+            warnings.warn(
+                f"RePOT EM did not converge in n_iter={n_iter} iterations (largest relative xi "
+                f"change {change:.2g} > tol={tol}); increase n_iter or tol",
+                ConvergenceWarning, stacklevel=3)
+        return self
+
+    # ------------------------------------------------------------------ results
+    @property
+    def fitted_ids_(self) -> np.ndarray:
+        self._check_fitted()
+        if not self._ids:
+            return np.zeros(0, dtype=np.int64)
+        return np.unique(np.concatenate(self._ids))
+
+    def assert_not_fitted_on(self, points: LabelledPoints) -> None:
+        """Raise AssertionError if any beam of ``points`` was used for fitting."""
+        self._check_fitted()
+        bad = np.intersect1d(self.fitted_ids_, point_ids(points))
+        if bad.size:
+            s, b = divmod(int(bad[0]), int(_ID_SHIFT))
+            raise AssertionError(
+                f"RePOT was fitted on {bad.size} beams of this point set (first: scan {s}, "
+                f"beam {b}); test beams must never be used for fitting")
+
+    @property
+    def kernel_map_(self) -> KernelMap:
+        self._check_fitted()
+        if self._km is None:
+            km = self.prior
+            self._km = KernelMap(km.hinges, km.gammas, self.mean_.copy(), self.var_,
+                                 km.bias_mean, km.bias_var, km.cutoff, dict(km.extra))
+        return self._km
+
+    def predict_logit(self, X):
+        return self.kernel_map_.predict_logit(X)
+
+    def predict_proba(self, X) -> np.ndarray:
+        """``[P(free), P(occupied)]`` of the refined map."""
+        return self.kernel_map_.predict_proba(X)

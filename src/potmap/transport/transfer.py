@@ -1,0 +1,713 @@
+"""Parameter optimal transport: move a dictionary's kernels into every target scan.
+
+Per target scan (:meth:`ParameterTransport.partial_fit`):
+
+1. **Sectors.** The scan is cut into sectors (default 5 x 72 deg, radius 20 m) and each is
+   normalised like the atoms (:mod:`potmap.transport.atoms`). Empty sectors are skipped.
+2. **Ranking.** Every atom x rotation (9 rotations, 40 deg apart, about the atom's hit
+   centroid) is scored by the Sinkhorn transport cost ``<C, P>`` of its hits to the sector's
+   hits (``rank_hits`` = 200 points, the authors' sample size) plus that of its free points to
+   the sector's free points (``rank_free`` = 50), each divided by its maximum over the
+   candidates (as the authors do). The target subsample is drawn once per sector and is the
+   same for every candidate (the authors redraw it per candidate), and so is each atom's
+   subsample. All candidates of all sectors of the scan are solved in **one batched Sinkhorn**
+   (``rank_eps`` = 0.005, no cost normalisation, in the 1/50-scaled units).
+   Missing classes: an atom without hits cannot serve a sector with hits (hit cost +inf); a
+   sector without hits is ranked on free points alone (the documented fallback for a target
+   with no hits); likewise for free points.
+3. **High-quality transport.** The best atom's hits (``hq_samples`` = 1500 at most) are
+   transported onto the sector's hits with eps scaling down to ``hq_eps`` = 5e-4 on the
+   max-normalised cost, until the marginal error is below ``tol`` (converged; the authors'
+   2000-iteration plain solve does not converge at this eps). Free points are used instead
+   when either side has no hits. All sectors of a scan are again one batched solve.
+4. **Moving the hinges.** The atom's hinges (rotated like its points) move by an out-of-sample
+   map of the barycentric displacements (``"ferradans"``: nearest source sample's
+   displacement, the authors' choice; or ``"knn"``), are mapped back to world coordinates,
+   and those within ``radius`` of the sensor are kept. Gamma and the weight distribution are
+   carried along unchanged.
+5. **Aggregation** into one map (:class:`~potmap.transport.aggregate.KernelAggregator`:
+   ``"fuse"`` by default, ``"concat"`` for parity), with time stamps and an optional window.
+
+Examples
+--------
+>>> from potmap.sim import simulate                                    # doctest: +SKIP
+>>> atoms = build_atoms([simulate("town1", n_scans=40)], source_model="bhm")  # doctest: +SKIP
+>>> pt = ParameterTransport(atoms).fit(simulate("town2", n_scans=50))  # doctest: +SKIP
+>>> pt.kernel_map_.predict_proba([[10.0, 100.0]])                       # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from .._validation import check_in, check_int, check_positive, check_random_state
+from ..data.sampling import DEFAULT_FREE_DENSITY
+from ..data.scan import Scan, ScanSequence
+from ..errors import ConvergenceWarning, NotFittedError, ValidationError
+from ..models.kernel_map import KernelMap
+from .aggregate import AGGREGATIONS, DEFAULT_DELTA, KernelAggregator
+from .atoms import AtomDictionary, _denormalise, _normalise, rotation_matrix, scan_sectors
+from .mapping import OOS_MAPS, knn_displacement, nearest_displacement
+from .sinkhorn import sinkhorn_points
+
+__all__ = ["ParameterTransport", "SectorChoice", "transfer", "default_rotations"]
+
+
+def default_rotations(n: int = 9) -> np.ndarray:
+    """``n`` rotation angles evenly spaced over the circle, centred on 0 (9: 0, +-40, ..., +-160 deg).
+
+    (The authors use 0, +-45, +-90, +-135 and both +-180 deg, i.e. 8 distinct rotations.)
+    """
+    n = check_int("n_rotations", n, minimum=1)
+    k = np.arange(n) - (n - 1) // 2
+    return 2 * math.pi * k / n
+
+
+@dataclass(frozen=True)
+class SectorChoice:
+    """What the ranking chose for one target sector."""
+
+    scan: int
+    sector: int
+    atom: int
+    rotation: float
+    score: float
+    hit_cost: float
+    free_cost: float
+    n_kernels: int
+    hq_converged: bool
+    hq_marginal_error: float
+    used: str  # "hits" or "free": which points the HQ solve transported
+
+
+def _subsample(P: np.ndarray, n: int, rng=None) -> np.ndarray:
+    """At most ``n`` points, evenly strided in beam order (deterministic: identical inputs give
+    identical subsamples; the authors draw at random)."""
+    if P.shape[0] <= n:
+        return P
+    return P[np.linspace(0, P.shape[0] - 1, n).round().astype(np.int64)]
+
+
+def _pad(arrs: list[np.ndarray], n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    n = max((a.shape[0] for a in arrs), default=0) if n is None else n
+    n = max(n, 1)
+    X = np.zeros((len(arrs), n, 2))
+    w = np.zeros((len(arrs), n))
+    for i, a in enumerate(arrs):
+        X[i, : a.shape[0]] = a
+        w[i, : a.shape[0]] = 1.0
+    return X, w
+
+
+class _Bank:
+    """Fixed subsamples of every atom, rotated by every candidate rotation (as tensors)."""
+
+    def __init__(self, atoms: AtomDictionary, rotations: np.ndarray, rank_hits: int,
+                 rank_free: int, hq_samples: int, hq_free_samples: int, rng, dtype):
+        self.R = np.stack([rotation_matrix(t) for t in rotations])  # (R, 2, 2)
+        self.n_rot = len(rotations)
+        self.A = len(atoms)
+        self.has_hits = np.array([a.hits.shape[0] > 0 for a in atoms])
+        self.has_free = np.array([a.free.shape[0] > 0 for a in atoms])
+        rh = [_subsample(a.hits, rank_hits, rng) for a in atoms]
+        rf = [_subsample(a.free, rank_free, rng) for a in atoms]
+        self.hq_hits = [_subsample(a.hits, hq_samples, rng) for a in atoms]
+        self.hq_free = [_subsample(a.free, hq_samples, rng) for a in atoms]
+        self.hq_free_small = [_subsample(a.free, hq_free_samples, rng) for a in atoms]
+        self.rank_hits, self.rank_hits_w = self._rotated(rh, dtype)
+        self.rank_free, self.rank_free_w = self._rotated(rf, dtype)
+        self._self: dict[tuple[str, int], np.ndarray] = {}
+
+    def _rotated(self, arrs, dtype):
+        X, w = _pad(arrs)
+        Xr = np.einsum("anc,rdc->arnd", X, self.R)  # (A, R, n, 2)
+        wr = np.repeat(w[:, None, :], self.n_rot, axis=1)
+        return (torch.as_tensor(Xr.reshape(-1, X.shape[1], 2), dtype=dtype),
+                torch.as_tensor(wr.reshape(-1, X.shape[1]), dtype=dtype))
+
+    def rotate(self, P: np.ndarray, r: int) -> np.ndarray:
+        return P @ self.R[r].T
+
+    def self_map(self, kind: str, a: int, solve_hq, eps: float, tol: float, dtype=None
+                 ) -> np.ndarray:
+        """Atom ``a``'s barycentric map onto itself (the entropic bias, for debiasing),
+        computed on first use and cached."""
+        key = (kind, a)
+        if key not in self._self:
+            P = {"hits": self.hq_hits, "free": self.hq_free, "free_small": self.hq_free_small}[kind][a]
+            if P.shape[0] == 0:
+                self._self[key] = P
+            else:
+                self._self[key] = solve_hq([P], [P], eps, tol, dtype)[0][0]
+        return self._self[key]
+
+
+class ParameterTransport:
+    """Transfer a dictionary of source kernels into target scans (POT), ``ot.da`` style.
+
+    Parameters
+    ----------
+    atoms : AtomDictionary
+    n_sectors : int, default 5
+    radius : float, optional
+        Sector radius and hinge-keeping radius (default: the atoms' radius, 20 m).
+    n_rotations : int, default 9
+    rank_hits, rank_free : int, default 200 and 50
+        Subsample sizes of the ranking solves (the authors').
+    hq_samples : int, default 1500
+        Subsample size of the high-quality solve (the authors').
+    rank_eps : float, default 0.005
+        Ranking regularisation (normalised units, no cost normalisation).
+    hq_eps : float, default 2e-3
+        High-quality regularisation, on the max-normalised cost (the authors use 5e-4; 2e-3
+        gives the same AUC and converges, see ``docs/transport.md``).
+    tol : float, default 1e-3
+        L1 marginal error of the ranking solves (their decisions are identical to those at
+        1e-9 on town1 -> town2, costs within 3e-4 relative; see ``docs/transport.md``).
+    hq_tol : float, default 1e-7
+        L1 marginal error of the high-quality solves (the authors' tolerance; reached by
+        Sinkhorn followed by Sinkhorn-Newton polishing, see :mod:`~potmap.transport.sinkhorn`).
+    rank_max_iter, hq_max_iter : int, default 1000 and 2000
+        Iterations at the final eps (eps-scaling levels come on top).
+    oos_map : {"ferradans", "knn"}, default "ferradans"
+    oos_points : {"all", "hits"}, default "all"
+        Which transported samples move the hinges: ``"hits"`` (the authors: every hinge takes
+        the displacement of its nearest source hit) or ``"all"`` (free points are transported
+        too, by a second batched solve, and each hinge follows its nearest source sample of
+        either class; POT AUC 0.80 -> 0.94 on town1 -> town2).
+    hq_free_samples : int, default 200
+        Free points per side of that second solve.
+    hq_free_eps : float, optional
+        Its regularisation (default ``hq_eps``).
+    anchor_radius : float or None, default 1.0
+        Keep only hinges within this many metres of a transported source sample: a hinge that
+        no sample of the atom's own scan constrains (e.g. behind a wall, seen only from other
+        source scans) moves arbitrarily. None keeps all (the authors). POT AUC 0.935 -> 0.959
+        on town1 -> town2.
+    warm_start : bool, default False
+        Start each ranking solve from the previous scan's atom-side potentials of the same
+        (sector, atom, rotation): consecutive scans see similar sectors and the atom samples
+        are fixed, so about 20 % fewer iterations reach the same fixed point (but the extra
+        half-step costs about as much on 360-beam scans, hence off by default).
+    debias : bool, default True
+        Move hinges by ``T_st(x) - T_ss(x)`` instead of ``T_st(x) - x``: the entropic
+        barycentric map of a cloud onto itself is not the identity (it pulls points towards
+        their local mean by about the blur ``sqrt(eps)``); subtracting each atom's self-map
+        (computed once per dictionary) removes that bias, so an identical target leaves the
+        hinges exactly in place.
+    hq_free_tol : float, default 1e-2
+        Its L1 marginal error (these problems are too large for Newton polishing; 1e-2 and
+        1e-3 give the same AUC, 1e-2 in half the iterations).
+    aggregation : {"fuse", "concat"}, default "fuse"
+    delta : float, default 0.5
+        Fusion cell size (m); half the source hinge spacing is a good choice.
+    window : int, optional
+        Sliding window (scans) of the instantaneous map.
+    free_density : float
+        Free points per metre sampled along target beams.
+    dtype : torch dtype, default float64
+        Precision of the high-quality solves.
+    n_jobs : int, default 1
+        2 runs the independent hit and free-point solves of each stage in two threads (two
+        cores; best with ``torch.set_num_threads(1)``: at these sizes torch's own intra-op
+        threads cost more than they give).
+    rank_dtype : torch dtype, default float32
+        Precision of the ranking solves and of the free-point solves of ``oos_points="all"``
+        (half the memory traffic; same decisions).
+    random_state : int, default 0
+
+    Attributes
+    ----------
+    kernel_map_ : KernelMap, the aggregated map of everything fitted so far
+    choices_ : list of SectorChoice
+    adapt_ms_per_scan_ : list of float, adaptation time per scan (ranking + transport +
+        aggregation, including sector extraction)
+    n_scans_ : int
+
+    Examples
+    --------
+    >>> pt = ParameterTransport(atoms).fit(target_scans)   # doctest: +SKIP
+    >>> pt.kernel_map_, np.median(pt.adapt_ms_per_scan_)    # doctest: +SKIP
+    """
+
+    def __init__(self, atoms: AtomDictionary, *, n_sectors: int = 5, radius: float | None = None,
+                 n_rotations: int = 9, rank_hits: int = 200, rank_free: int = 50,
+                 hq_samples: int = 1500, rank_eps: float = 5e-3, hq_eps: float = 2e-3,
+                 tol: float = 1e-3, hq_tol: float = 1e-7, rank_max_iter: int = 1000,
+                 hq_max_iter: int = 2000,
+                 oos_map: str = "ferradans", oos_points: str = "all",
+                 hq_free_samples: int = 200, hq_free_eps: float | None = None,
+                 hq_free_tol: float = 1e-2, debias: bool = True, warm_start: bool = False,
+                 anchor_radius: float | None = 1.0,
+                 aggregation: str = "fuse",
+                 delta: float = DEFAULT_DELTA, precision: str = "average",
+                 window: int | None = None, free_density: float = DEFAULT_FREE_DENSITY,
+                 dtype=torch.float64, rank_dtype=torch.float32, n_jobs: int = 1,
+                 random_state=0) -> None:
+        self.atoms = atoms
+        self.n_sectors = n_sectors
+        self.radius = radius
+        self.n_rotations = n_rotations
+        self.rank_hits = rank_hits
+        self.rank_free = rank_free
+        self.hq_samples = hq_samples
+        self.rank_eps = rank_eps
+        self.hq_eps = hq_eps
+        self.tol = tol
+        self.hq_tol = hq_tol
+        self.rank_max_iter = rank_max_iter
+        self.hq_max_iter = hq_max_iter
+        self.oos_map = oos_map
+        self.oos_points = oos_points
+        self.hq_free_samples = hq_free_samples
+        self.hq_free_eps = hq_free_eps
+        self.hq_free_tol = hq_free_tol
+        self.debias = debias
+        self.warm_start = warm_start
+        self.anchor_radius = anchor_radius
+        self.aggregation = aggregation
+        self.delta = delta
+        self.precision = precision
+        self.window = window
+        self.free_density = free_density
+        self.dtype = dtype
+        self.rank_dtype = rank_dtype
+        self.n_jobs = n_jobs
+        self.random_state = random_state
+
+    # ------------------------------------------------------------------ setup
+    def _setup(self) -> None:
+        if not isinstance(self.atoms, AtomDictionary):
+            raise ValidationError(
+                f"atoms must be an AtomDictionary, got {type(self.atoms).__name__}")
+        self.atoms.check_nonempty()
+        check_in("oos_map", self.oos_map, OOS_MAPS)
+        check_in("oos_points", self.oos_points, ("hits", "all"))
+        check_in("aggregation", self.aggregation, AGGREGATIONS)
+        self._p = dict(
+            n_sectors=check_int("n_sectors", self.n_sectors, minimum=1),
+            radius=check_positive("radius", self.atoms.radius if self.radius is None
+                                  else self.radius),
+            rank_hits=check_int("rank_hits", self.rank_hits, minimum=1),
+            rank_free=check_int("rank_free", self.rank_free, minimum=1),
+            hq_samples=check_int("hq_samples", self.hq_samples, minimum=1),
+            hq_free_samples=check_int("hq_free_samples", self.hq_free_samples, minimum=1),
+            rank_eps=self.rank_eps, hq_eps=self.hq_eps,
+            hq_free_eps=self.hq_eps if self.hq_free_eps is None else self.hq_free_eps,
+            tol=check_positive("tol", self.tol),
+            hq_tol=check_positive("hq_tol", self.hq_tol),
+            hq_free_tol=check_positive("hq_free_tol", self.hq_free_tol),
+            rank_max_iter=check_int("rank_max_iter", self.rank_max_iter, minimum=1),
+            hq_max_iter=check_int("hq_max_iter", self.hq_max_iter, minimum=1),
+            free_density=check_positive("free_density", self.free_density),
+        )
+        for name in ("rank_eps", "hq_eps", "hq_free_eps"):
+            v = self._p[name]
+            try:
+                ok = float(v) > 0 and math.isfinite(float(v))
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise ValidationError(f"{name} (a Sinkhorn regularisation) must be > 0, got {v!r}")
+        self._rng = check_random_state(self.random_state)
+        self._warm: dict = {}
+        n_jobs = check_int("n_jobs", self.n_jobs, minimum=1)
+        self._pool = ThreadPoolExecutor(max_workers=1) if n_jobs >= 2 else None
+        self._rot = default_rotations(self.n_rotations)
+        self._bank = _Bank(self.atoms, self._rot, self._p["rank_hits"], self._p["rank_free"],
+                           self._p["hq_samples"], self._p["hq_free_samples"], self._rng,
+                           self.rank_dtype)
+        self._agg = KernelAggregator(self.aggregation, delta=self.delta,
+                                     precision=self.precision, window=self.window)
+        self.choices_: list[SectorChoice] = []
+        self.adapt_ms_per_scan_: list[float] = []
+        self.n_scans_ = 0
+        self._n_hq_unconverged = 0
+        self._n_rank_unconverged = 0
+        self.stage_ms_: dict[str, float] = {"sectors": 0.0, "rank": 0.0, "hq": 0.0,
+                                            "map": 0.0, "aggregate": 0.0}
+        self.stage_iters_: dict[str, int] = {"rank_hits": 0, "rank_free": 0, "hq": 0,
+                                             "hq_free": 0}
+
+    def prepare(self) -> ParameterTransport:
+        """Reset, build the atom bank and every atom's self-map now (otherwise the self-maps
+        are computed on first use, inside the first scans' timings)."""
+        self._setup()
+        if self.debias:
+            p = self._p
+            for a in range(len(self.atoms)):
+                self._bank.self_map("hits", a, self._solve_hq, p["hq_eps"], p["hq_tol"])
+                if self.oos_points == "all":
+                    self._bank.self_map("free_small", a, self._solve_hq, p["hq_free_eps"],
+                                        p["hq_free_tol"], self.rank_dtype)
+        return self
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, target: ScanSequence | list[Scan]) -> ParameterTransport:
+        """Transfer into every scan of ``target`` (resetting any previous state)."""
+        self._setup()
+        scans = list(target)
+        for i, s in enumerate(scans):
+            self._partial(s, i)
+        self._warn()
+        return self
+
+    def partial_fit(self, scan: Scan, scan_index: int | None = None) -> ParameterTransport:
+        """Transfer into one more scan and fuse its kernels into the map."""
+        if not hasattr(self, "_agg"):
+            self._setup()
+        self._partial(scan, self.n_scans_ if scan_index is None else int(scan_index))
+        return self
+
+    def _warn(self) -> None:
+        if self._n_hq_unconverged:
+            warnings.warn(
+                f"{self._n_hq_unconverged} high-quality Sinkhorn solves did not converge to "
+                f"hq_tol={self._p['hq_tol']:g} in hq_max_iter={self._p['hq_max_iter']}; increase "
+                "hq_max_iter or hq_eps, or raise tol", ConvergenceWarning, stacklevel=3)
+        if self._n_rank_unconverged:
+            warnings.warn(
+                f"{self._n_rank_unconverged} ranking Sinkhorn batches did not converge to "
+                f"tol={self._p['tol']:g} in rank_max_iter={self._p['rank_max_iter']}; increase "
+                "rank_max_iter or rank_eps, or raise tol", ConvergenceWarning, stacklevel=3)
+
+    def _partial(self, scan: Scan, scan_index: int) -> None:
+        if not isinstance(scan, Scan):
+            raise ValidationError(f"target scans must be Scan objects, got {type(scan).__name__}")
+        t0 = _time.perf_counter()
+        km, choices = self._transfer_scan(scan, scan_index)
+        t1 = _time.perf_counter()
+        self._agg.add(km, scan=scan_index, time=scan.time)
+        t2 = _time.perf_counter()
+        self.stage_ms_["aggregate"] += (t2 - t1) * 1e3
+        self.adapt_ms_per_scan_.append((t2 - t0) * 1e3)
+        self.choices_.extend(choices)
+        self.n_scans_ += 1
+
+    def transfer_scan(self, scan: Scan, scan_index: int = 0) -> KernelMap:
+        """The kernels transported into one scan (world coordinates), without aggregating them.
+
+        ``extra`` holds ``time``, ``scan``, ``sector``, ``atom`` and ``rotation`` per kernel.
+        """
+        if not hasattr(self, "_agg"):
+            self._setup()
+        return self._transfer_scan(scan, scan_index)[0]
+
+    def transform(self, scans) -> KernelMap:
+        """The kernels transported into ``scans`` (a Scan or a sequence), concatenated."""
+        if isinstance(scans, Scan):
+            scans = [scans]
+        parts = [self.transfer_scan(s, i) for i, s in enumerate(scans)]
+        if not parts:
+            raise ValidationError("transform needs at least one scan")
+        extra = {k: np.concatenate([p.extra[k] for p in parts]) for k in parts[0].extra}
+        return KernelMap(np.concatenate([p.hinges for p in parts]),
+                         np.concatenate([p.gammas for p in parts]),
+                         np.concatenate([p.weight_mean for p in parts]),
+                         np.concatenate([p.weight_var for p in parts]), extra=extra)
+
+    @property
+    def kernel_map_(self) -> KernelMap:
+        if not hasattr(self, "_agg"):
+            raise NotFittedError("this ParameterTransport is not fitted yet; call fit(target)")
+        return self._agg.kernel_map()
+
+    def predict_proba(self, X) -> np.ndarray:
+        """``[P(free), P(occupied)]`` of the aggregated map at ``X``."""
+        return self.kernel_map_.predict_proba(X)
+
+    @property
+    def adapt_ms_per_scan_median_(self) -> float:
+        if not getattr(self, "adapt_ms_per_scan_", None):
+            raise NotFittedError("no scan has been transferred yet")
+        return float(np.median(self.adapt_ms_per_scan_))
+
+    # ------------------------------------------------------------------ one scan
+    def _target_sectors(self, scan: Scan):
+        p = self._p
+        secs = scan_sectors(scan, n_sectors=p["n_sectors"], radius=p["radius"],
+                            free_density=p["free_density"], random_state=self._rng)
+        ls = self.atoms.length_scale
+        out = []
+        for k in range(secs.n_sectors):
+            H, F = secs.sector(k)
+            if H.shape[0] + F.shape[0] == 0:
+                continue  # empty sector: skipped
+            c = H.mean(0) if H.shape[0] else F.mean(0)
+            psi = secs.heading(k)
+            Hn, Fn = _normalise(H, c, psi, ls), _normalise(F, c, psi, ls)
+            out.append(dict(k=k, c=c, psi=psi, hits=Hn, free=Fn,
+                            rank_hits=_subsample(Hn, p["rank_hits"], self._rng),
+                            rank_free=_subsample(Fn, p["rank_free"], self._rng)))
+        return secs, out
+
+    def _rank_costs(self, sectors, kind: str) -> tuple[np.ndarray, bool, int]:
+        """``(S, A, R)`` transport costs of one class; +inf where the atom lacks the class,
+        0 where the sector lacks it."""
+        bank = self._bank
+        S, A, R = len(sectors), bank.A, bank.n_rot
+        out = np.zeros((S, A, R))
+        has_atom = bank.has_hits if kind == "hits" else bank.has_free
+        Xa = bank.rank_hits if kind == "hits" else bank.rank_free
+        wa = bank.rank_hits_w if kind == "hits" else bank.rank_free_w
+        key = "rank_hits" if kind == "hits" else "rank_free"
+        with_pts = [i for i, s in enumerate(sectors) if s[key].shape[0] > 0]
+        atom_ok = np.flatnonzero(has_atom)
+        out[:, ~has_atom, :] = np.inf
+        for i, s in enumerate(sectors):
+            if s[key].shape[0] == 0:
+                out[i] = 0.0
+        if not with_pts or atom_ok.size == 0:
+            return out, True, 0
+        sel = torch.as_tensor((atom_ok[:, None] * R + np.arange(R)[None, :]).reshape(-1))
+        Xs = Xa[sel]
+        ws = wa[sel]
+        Yt, wt = _pad([sectors[i][key] for i in with_pts])
+        nb = Xs.shape[0]
+        Y = torch.as_tensor(Yt, dtype=self.rank_dtype).repeat_interleave(nb, dim=0)
+        b = torch.as_tensor(wt, dtype=self.rank_dtype).repeat_interleave(nb, dim=0)
+        X = Xs.repeat(len(with_pts), 1, 1)
+        a = ws.repeat(len(with_pts), 1)
+        init = None
+        if self.warm_start:
+            per = Xs.shape[0]
+            rows = [self._warm.get((kind, sectors[i]["k"])) for i in with_pts]
+            if any(r is not None for r in rows):
+                zero = torch.zeros(per, Xs.shape[1], dtype=self.rank_dtype)
+                init = torch.cat([zero if r is None else r for r in rows])
+        cost, conv, n_iter, f = self._solve_rank(X, Y, a, b, init)
+        if self.warm_start and f is not None:
+            per = Xs.shape[0]
+            for j, i in enumerate(with_pts):
+                self._warm[(kind, sectors[i]["k"])] = f[j * per:(j + 1) * per]
+        cost = cost.reshape(len(with_pts), atom_ok.size, R)
+        for j, i in enumerate(with_pts):
+            out[i, atom_ok, :] = cost[j]
+        return out, conv, n_iter
+
+    # ------------------------------------------------------------------ solver hooks
+    def _solve_rank(self, X: torch.Tensor, Y: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
+                    init: torch.Tensor | None = None
+                    ) -> tuple[np.ndarray, bool, int, torch.Tensor | None]:
+        """Ranking costs ``<C, P>`` of a padded batch:
+        ``(costs (B,), all converged, n_iter, source potentials or None)``."""
+        res = sinkhorn_points(X, Y, a, b, eps=self._p["rank_eps"], cost_norm=None,
+                              max_iter=self._p["rank_max_iter"], tol=self._p["tol"],
+                              eps_scaling=False, dtype=self.rank_dtype, init=init, warn=False)
+        return res.cost.double().numpy(), res.all_converged, res.n_iter, res.f
+
+    def _solve_hq(self, src: list[np.ndarray], tgt: list[np.ndarray], eps: float, tol: float,
+                  dtype=None) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, int]:
+        """High-quality solves (one batch): barycentric images of every source sample,
+        converged flags, marginal errors and iterations."""
+        Xp, wx = _pad(src)
+        Yp, wy = _pad(tgt)
+        res = sinkhorn_points(Xp, Yp, wx, wy, eps=eps, cost_norm="max",
+                              max_iter=self._p["hq_max_iter"], tol=tol,
+                              eps_scaling=True, eps_decay=0.25, iters_per_level=30,
+                              level_tol=1e-2, dtype=self.dtype if dtype is None else dtype,
+                              warn=False)
+        T = res.barycentric_map().double().numpy()
+        return ([T[j, : src[j].shape[0]] for j in range(len(src))], res.converged.numpy(),
+                res.marginal_error.double().numpy(), res.n_iter)
+
+    def _transfer_scan(self, scan: Scan, scan_index: int) -> tuple[KernelMap, list[SectorChoice]]:
+        p = self._p
+        bank = self._bank
+        tick = _time.perf_counter()
+        secs, sectors = self._target_sectors(scan)
+        tick = self._tick("sectors", tick)
+        if not sectors:
+            return _empty_scan_map(), []
+        (d_hit, c_h, it_h), (d_free, c_f, it_f) = self._both(
+            lambda: self._rank_costs(sectors, "hits"), lambda: self._rank_costs(sectors, "free"))
+        self._n_rank_unconverged += int(not c_h) + int(not c_f)
+        self.stage_iters_["rank_hits"] += it_h
+        self.stage_iters_["rank_free"] += it_f
+        tick = self._tick("rank", tick)
+        # normalise each class by its largest finite cost over the candidates of the sector
+        scores = np.zeros_like(d_hit)
+        for D in (d_hit, d_free):
+            fin = np.where(np.isfinite(D), D, -np.inf)
+            mx = fin.reshape(len(sectors), -1).max(1)
+            mx = np.where(mx > 0, mx, 1.0)
+            scores += D / mx[:, None, None]
+        # HQ problems
+        src, tgt, plan_info = [], [], []
+        for i, s in enumerate(sectors):
+            sc = scores[i]
+            if not np.isfinite(sc).any():
+                # no atom has the class the sector has: rank on whatever is finite
+                sc = np.where(np.isfinite(d_free[i]), d_free[i], np.inf)
+                if not np.isfinite(sc).any():
+                    sc = np.where(np.isfinite(d_hit[i]), d_hit[i], np.inf)
+                if not np.isfinite(sc).any():
+                    continue
+            a, r = np.unravel_index(int(np.argmin(sc)), sc.shape)
+            use_hits = s["hits"].shape[0] > 0 and bank.has_hits[a]
+            if not use_hits and (s["free"].shape[0] == 0 or not bank.has_free[a]):
+                continue
+            Xs = bank.rotate(bank.hq_hits[a] if use_hits else bank.hq_free[a], r)
+            Yt = _subsample(s["hits"] if use_hits else s["free"], p["hq_samples"], self._rng)
+            src.append(Xs)
+            tgt.append(Yt)
+            plan_info.append((i, int(a), int(r), float(sc[a, r]), float(d_hit[i, a, r]),
+                              float(d_free[i, a, r]), "hits" if use_hits else "free"))
+        if not src:
+            return _empty_scan_map(), []
+        # free points transported too (oos_points="all"): hinges then follow their nearest
+        # source sample of either class
+        jobs: list[int] = []
+        if self.oos_points == "all":
+            jobs = [j for j, info in enumerate(plan_info) if info[6] == "hits"
+                    and sectors[info[0]]["free"].shape[0] and bank.has_free[info[1]]]
+        fs = [bank.rotate(bank.hq_free_small[plan_info[j][1]], plan_info[j][2]) for j in jobs]
+        ft = [_subsample(sectors[plan_info[j][0]]["free"], p["hq_free_samples"]) for j in jobs]
+        (T, conv, merr, n_it), free_out = self._both(
+            lambda: self._solve_hq(src, tgt, p["hq_eps"], p["hq_tol"]),
+            (lambda: self._solve_hq(fs, ft, p["hq_free_eps"], p["hq_free_tol"],
+                                    self.rank_dtype)) if jobs else (lambda: None))
+        self._n_hq_unconverged += int((~conv).sum())
+        self.stage_iters_["hq"] += n_it
+        if self.debias:
+            # displacement T_st(x) - T_ss(x): an identical target moves nothing
+            for j, (_, a, r, *_rest) in enumerate(plan_info):
+                own = bank.self_map(plan_info[j][6], a, self._solve_hq, p["hq_eps"], p["hq_tol"])
+                T[j] = src[j] + T[j] - bank.rotate(own, r)
+        anchors = [(src[j], T[j]) for j in range(len(src))]
+        if free_out is not None:
+            Tf, conv_f, _, n_it = free_out
+            self._n_hq_unconverged += int((~conv_f).sum())
+            self.stage_iters_["hq_free"] += n_it
+            for q, j in enumerate(jobs):
+                Xs0, T0 = anchors[j]
+                if self.debias:
+                    own = bank.self_map("free_small", plan_info[j][1], self._solve_hq,
+                                        p["hq_free_eps"], p["hq_free_tol"], self.rank_dtype)
+                    Tf[q] = fs[q] + Tf[q] - bank.rotate(own, plan_info[j][2])
+                anchors[j] = (np.vstack([Xs0, fs[q]]), np.vstack([T0, Tf[q]]))
+        tick = self._tick("hq", tick)
+        ls = self.atoms.length_scale
+        r2 = p["radius"] ** 2
+        parts: dict[str, list] = {k: [] for k in ("h", "g", "m", "v", "sec", "atom", "rot")}
+        choices = []
+        for j, (i, a, r, score, dh, dfr, used) in enumerate(plan_info):
+            s = sectors[i]
+            atom = self.atoms[a]
+            H = bank.rotate(atom.hinges, r)
+            if H.shape[0]:
+                Xs, Ts = anchors[j]
+                tree = cKDTree(Xs)
+                if self.oos_map == "ferradans":
+                    Hm = nearest_displacement(H, Xs, Ts, tree=tree)
+                else:
+                    Hm = knn_displacement(H, Xs, Ts, tree=tree)
+                Hw = _denormalise(Hm, s["c"], s["psi"], ls)
+                d = Hw - scan.pose[:2]
+                keep = (d * d).sum(1) <= r2
+                if self.anchor_radius is not None:
+                    dist, _ = tree.query(H, k=1)
+                    keep &= dist * ls <= self.anchor_radius
+            else:
+                Hw, keep = np.zeros((0, 2)), np.zeros(0, dtype=bool)
+            nk = int(keep.sum())
+            parts["h"].append(Hw[keep])
+            parts["g"].append(atom.gammas[keep])
+            parts["m"].append(atom.weight_mean[keep])
+            parts["v"].append(atom.weight_var[keep])
+            parts["sec"].append(np.full(nk, s["k"]))
+            parts["atom"].append(np.full(nk, a))
+            parts["rot"].append(np.full(nk, self._rot[r]))
+            choices.append(SectorChoice(scan_index, s["k"], a, float(self._rot[r]), score, dh, dfr,
+                                        nk, bool(conv[j]), float(merr[j]), used))
+        cat = {k: np.concatenate(v) for k, v in parts.items()}
+        m = cat["h"].shape[0]
+        km = KernelMap(cat["h"].reshape(-1, 2), cat["g"], cat["m"], cat["v"],
+                       extra={"time": np.full(m, scan.time), "scan": np.full(m, scan_index),
+                              "sector": cat["sec"], "atom": cat["atom"],
+                              "rotation": cat["rot"]})
+        self._tick("map", tick)
+        return km, choices
+
+    def _both(self, first, second):
+        """Run two independent solves, concurrently when ``n_jobs >= 2`` (torch releases the
+        GIL inside its kernels)."""
+        if self._pool is None:
+            return first(), second()
+        fut = self._pool.submit(second)
+        return first(), fut.result()
+
+    def _tick(self, stage: str, since: float) -> float:
+        now = _time.perf_counter()
+        self.stage_ms_[stage] += (now - since) * 1e3
+        return now
+
+
+def _empty_scan_map() -> KernelMap:
+    z = np.zeros(0)
+    return KernelMap(np.zeros((0, 2)), z, z, z, extra={
+        "time": z, "scan": z, "sector": z, "atom": z, "rotation": z})
+
+
+def _check_target(target) -> ScanSequence:
+    if isinstance(target, Scan):
+        return ScanSequence([target])
+    if not isinstance(target, ScanSequence):
+        try:
+            target = ScanSequence(list(target))
+        except TypeError:
+            raise ValidationError(
+                f"target must be a ScanSequence or a list of Scan, got {type(target).__name__}"
+            ) from None
+    if len(target) == 0:
+        raise ValidationError("the target has no scans")
+    return target
+
+
+def transfer(target, atoms: AtomDictionary, refine: bool = False, *, points=None,
+             repot_params: dict | None = None, random_state=0, **params) -> KernelMap:
+    """Map a target without training: POT (``refine=False``) or RePOT (``refine=True``).
+
+    Parameters
+    ----------
+    target : ScanSequence (or a list of Scan)
+    atoms : AtomDictionary
+    refine : bool
+        Refine the transported weights on the target's scans (RePOT).
+    points : LabelledPoints, optional
+        Training points for the refinement (default: sampled from all target beams).
+    repot_params : dict, optional
+        Keyword parameters of :class:`~potmap.transport.repot.RePOT`.
+    **params
+        Keyword parameters of :class:`ParameterTransport`.
+
+    Returns
+    -------
+    KernelMap
+        ``extra["time"]`` and ``extra["scan"]`` per kernel.
+
+    Examples
+    --------
+    >>> km = transfer(simulate("town2", n_scans=50), atoms)   # doctest: +SKIP
+    """
+    target = _check_target(target)
+    pt = ParameterTransport(atoms, random_state=random_state, **params).fit(target)
+    km = pt.kernel_map_
+    if not refine:
+        return km
+    from ..data.sampling import scans_to_points
+    from .repot import RePOT
+
+    if points is None:
+        points = scans_to_points(target, free_density=pt._p["free_density"],
+                                 random_state=np.random.default_rng([int(random_state), 31]))
+    return RePOT(km, **(repot_params or {})).fit(points).kernel_map_
+

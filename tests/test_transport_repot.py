@@ -1,0 +1,107 @@
+"""RePOT (refined transport) and evaluate_transfer: training beams only, same splits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from potmap.data.splits import make_holdout
+from potmap.errors import NotFittedError, ValidationError
+from potmap.evaluation.runner import EvaluationResult
+from potmap.models.kernel_map import KernelMap
+from potmap.sim import simulate
+from potmap.transport import RePOT, build_atoms, evaluate_transfer
+from potmap.transport.repot import point_ids
+
+
+@pytest.fixture(scope="module")
+def setup():
+    src = simulate("town1", n_scans=40, n_beams=180, seed=0)
+    tgt = simulate("town2", n_scans=12, n_beams=180, seed=1)
+    atoms = build_atoms([src], n_atoms=6, source_model="bhm", hinge_spacing=1.0)
+    return atoms, tgt
+
+
+def test_repot_never_reads_a_test_beam(setup, monkeypatch):
+    atoms, tgt = setup
+    import potmap.transport.repot as rp
+
+    seen = []
+    real = rp.rbf_features
+
+    def spy(X, *a, **k):
+        seen.append(np.array(X, copy=True))
+        return real(X, *a, **k)
+
+    monkeypatch.setattr(rp, "rbf_features", spy)
+    r = evaluate_transfer(tgt, atoms, "repot", "beams", seed=3, measure_query=False)
+    hold = make_holdout(tgt, "beams", 3)
+    test = hold.test_points(tgt)
+    fitted = np.concatenate(seen)
+    # not one fitted point is a test point ...
+    a = np.round(fitted, 9).view([("x", float), ("y", float)]).ravel()
+    b = np.round(test.X, 9).view([("x", float), ("y", float)]).ravel()
+    assert not np.isin(b, a).any()
+    # ... and RePOT's own record agrees (evaluate_transfer also asserts it)
+    assert r["n_train"] == fitted.shape[0]
+
+
+def test_fitted_id_record_and_assertion(setup):
+    atoms, tgt = setup
+    from potmap.transport import ParameterTransport
+
+    hold = make_holdout(tgt, "beams", 0)
+    train, test = hold.train_points(tgt), hold.test_points(tgt)
+    km = ParameterTransport(atoms).fit(hold.train_scans(tgt)[0]).kernel_map_
+    rep = RePOT(km).fit(train)
+    np.testing.assert_array_equal(rep.fitted_ids_, point_ids(train))
+    rep.assert_not_fitted_on(test)
+    with pytest.raises(AssertionError, match="test beams"):
+        rep.assert_not_fitted_on(train)
+    # only the weights change
+    out = rep.kernel_map_
+    np.testing.assert_array_equal(out.hinges, km.hinges)
+    np.testing.assert_array_equal(out.gammas, km.gammas)
+    assert not np.array_equal(out.weight_mean, km.weight_mean)
+    # refining helps on the held-out beams
+    from potmap.evaluation.metrics import compute_metrics
+
+    before = compute_metrics(test.y, km.predict_proba(test.X)[:, 1])
+    after = compute_metrics(test.y, rep.predict_proba(test.X)[:, 1])
+    assert after.auc > before.auc and after.nll < before.nll
+
+
+def test_evaluate_transfer_fields_and_protocols(setup):
+    atoms, tgt = setup
+    fields = set(EvaluationResult.__dataclass_fields__)
+    pot = evaluate_transfer(tgt, atoms, "pot", "beams", seed=0)
+    assert fields <= set(pot) and pot["model"] == "pot" and pot["adapt_ms_per_scan"] > 0
+    assert 0.5 < pot["auc"] <= 1.0 and pot["n_kernels"] > 0 and pot["refine_s"] == 0.0
+    rep = evaluate_transfer(tgt, atoms, "repot", "beams", seed=0, measure_query=False)
+    assert rep["auc"] > pot["auc"] and rep["n_test"] == pot["n_test"]
+    blocks = evaluate_transfer(tgt, atoms, "pot", "blocks", seed=1, measure_query=False)
+    assert blocks["protocol"] == "blocks" and blocks["n_train_scans"] < len(tgt)
+    with pytest.raises(ValidationError, match="model"):
+        evaluate_transfer(tgt, atoms, "bhm")
+
+
+def test_repot_sequential_and_bad_input():
+    prior = KernelMap([[0.0, 0.0], [2.0, 0.0]], [2.0, 2.0], [0.0, 0.0], [1.0, 1.0])
+    X = np.array([[0.0, 0.0]] * 10 + [[2.0, 0.0]] * 10)
+    y = np.r_[np.ones(10), np.zeros(10)]
+    seq = RePOT(prior)
+    for k in range(0, 20, 5):
+        seq.partial_fit(X[k:k + 5], y[k:k + 5], ids=np.arange(k, k + 5))
+    p = seq.predict_proba([[0.0, 0.0], [2.0, 0.0]])[:, 1]
+    assert p[0] > 0.8 and p[1] < 0.2 and seq.n_points_ == 20
+    assert seq.fitted_ids_.tolist() == list(range(20))
+    with pytest.raises(NotFittedError):
+        RePOT(prior).predict_proba([[0.0, 0.0]])
+    with pytest.raises(ValidationError, match="no kernels"):
+        RePOT(KernelMap(np.zeros((0, 2)), [], [], [])).fit(X, y)
+    with pytest.raises(ValidationError, match="KernelMap"):
+        RePOT("map").fit(X, y)
+    with pytest.raises(ValidationError):
+        RePOT(prior).fit(np.full((2, 2), np.nan), [0, 1])
+    with pytest.raises(ValidationError, match="X and y"):
+        RePOT(prior).fit(X)
