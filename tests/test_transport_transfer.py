@@ -187,7 +187,7 @@ def test_bad_input_errors_and_fallbacks(source):
         with pytest.raises(ValidationError, match=name):
             ParameterTransport(atoms, **{name: 0.0}).fit([scan])
     with pytest.raises(NotFittedError):
-        ParameterTransport(atoms).kernel_map_
+        _ = ParameterTransport(atoms).kernel_map_
     with pytest.raises(ValidationError, match="no scans"):
         transfer(ScanSequence([]), atoms)
 
