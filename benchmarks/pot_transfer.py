@@ -18,7 +18,9 @@ Speed
     ``out_of_sample_map="ferradans"``, the barycentric map read with ``transform``): only the
     solver calls differ. Two comparisons, each at one eps and tolerance for both pipelines:
     potmap's defaults, and the authors' settings (``AUTHORS`` below); the JSON's
-    ``speedup_vs_pot_library`` is the latter. The POT-library pipeline runs on fewer scans.
+    ``speedup_vs_pot_library`` is the latter against plain Sinkhorn (the authors' 2020 POT),
+    ``speedup_vs_pot_library_sinkhorn_log`` against the same calls with today's POT default
+    solver. The POT-library pipelines run on fewer scans.
 Quality
     Atoms from simulated town1, target simulated town2, protocol ``beams``: POT and RePOT AUC,
     and BHM fitted on the target (the core model, with its default and with the source's
@@ -56,7 +58,15 @@ CARMEN = DATA / "radish-carmen-2d"
 
 
 class POTLibraryTransport(ParameterTransport):
-    """The same pipeline, every Sinkhorn solve done by one ``ot.da.SinkhornTransport`` call."""
+    """The same pipeline, every Sinkhorn solve done by one ``ot.da.SinkhornTransport`` call.
+
+    ``METHOD = "sinkhorn"`` is the authors' 2020 behaviour (plain Sinkhorn-Knopp, POT's default
+    then); :class:`POTLibraryLogTransport` runs the authors' calls with today's POT default
+    (``sinkhorn_log``). ``out_of_sample_map="ferradans"`` in both (the 0.9.7 default,
+    ``"continuous"``, gives NaN at these eps).
+    """
+
+    METHOD = "sinkhorn"
 
     def _solve_rank(self, X, Y, a, b, init=None):
         import ot
@@ -66,7 +76,7 @@ class POTLibraryTransport(ParameterTransport):
         it_max, ok = 0, True
         for k in range(X.shape[0]):
             xs, xt = X[k][a[k] > 0], Y[k][b[k] > 0]
-            st = ot.da.SinkhornTransport(reg_e=self._p["rank_eps"], method="sinkhorn",
+            st = ot.da.SinkhornTransport(reg_e=self._p["rank_eps"], method=self.METHOD,
                                          max_iter=self._p["rank_max_iter"], tol=self._p["tol"],
                                          norm=None, out_of_sample_map="ferradans", log=True)
             st.fit(Xs=xs, Xt=xt)
@@ -82,7 +92,7 @@ class POTLibraryTransport(ParameterTransport):
         T, conv, err = [], [], []
         it_max = 0
         for xs, xt in zip(src, tgt, strict=True):
-            st = ot.da.SinkhornTransport(reg_e=eps, method="sinkhorn",
+            st = ot.da.SinkhornTransport(reg_e=eps, method=self.METHOD,
                                          max_iter=self._p["hq_max_iter"], tol=tol, norm="max",
                                          out_of_sample_map="ferradans", log=True)
             st.fit(Xs=xs, Xt=xt)
@@ -93,6 +103,12 @@ class POTLibraryTransport(ParameterTransport):
             conv.append(e <= tol)
             it_max = max(it_max, int(st.log_.get("niter", 0) or 0))
         return T, np.array(conv), np.array(err), it_max
+
+
+class POTLibraryLogTransport(POTLibraryTransport):
+    """The authors' calls as they run with the installed POT (default ``method="sinkhorn_log"``)."""
+
+    METHOD = "sinkhorn_log"
 
 
 def _median(x):
@@ -146,14 +162,23 @@ def speed(atoms, target, n_scans, n_pot_scans, log):
     pa, auth = _run(ParameterTransport, atoms, scans, **AUTHORS)
     pb, auth_lib = _run(POTLibraryTransport, atoms, scans[:n_pot_scans], **AUTHORS)
     auth_lib["same_choices_as_potmap"] = _agree(pb, pa)
+    pc, auth_log = _run(POTLibraryLogTransport, atoms, scans[:max(1, n_pot_scans // 2)],
+                        **AUTHORS)
+    auth_log["same_choices_as_potmap"] = _agree(pc, pa)
     out["authors_settings"] = {"settings": {k: (str(v) if isinstance(v, torch.dtype) else v)
                                             for k, v in AUTHORS.items()},
                                "potmap": auth, "pot_library": auth_lib,
+                               "pot_library_sinkhorn_log": auth_log,
                                "speedup_vs_pot_library":
-                                   auth_lib["ms_per_scan"] / auth["ms_per_scan"]}
+                                   auth_lib["ms_per_scan"] / auth["ms_per_scan"],
+                               "speedup_vs_pot_library_sinkhorn_log":
+                                   auth_log["ms_per_scan"] / auth["ms_per_scan"]}
     out["speedup_vs_pot_library"] = out["authors_settings"]["speedup_vs_pot_library"]
+    out["speedup_vs_pot_library_sinkhorn_log"] = (
+        out["authors_settings"]["speedup_vs_pot_library_sinkhorn_log"])
     log(f"  authors' settings: potmap {auth['ms_per_scan']:.1f}, POT library "
-        f"{auth_lib['ms_per_scan']:.1f} ms/scan")
+        f"{auth_lib['ms_per_scan']:.1f} (sinkhorn) / {auth_log['ms_per_scan']:.1f} "
+        "(sinkhorn_log) ms/scan")
     p = pt._p
     out["settings"] = {k: p[k] for k in ("rank_eps", "hq_eps", "hq_free_eps", "tol", "hq_tol",
                                          "hq_free_tol", "rank_max_iter", "hq_max_iter",
@@ -306,8 +331,11 @@ def main(argv=None) -> int:
             ("authors' settings: potmap / POT-library ms/scan",
              f"{sp['authors_settings']['potmap']['ms_per_scan']:.1f} / "
              f"{sp['authors_settings']['pot_library']['ms_per_scan']:.1f}", ""),
+            ("  POT library with method=sinkhorn_log (0.9.7 default)",
+             f"{sp['authors_settings']['pot_library_sinkhorn_log']['ms_per_scan']:.1f}", ""),
             ("speedup vs POT library (authors' eps and tol)",
-             f"{sp['speedup_vs_pot_library']:.1f}x", ">= 20x"),
+             f"{sp['speedup_vs_pot_library']:.1f}x / "
+             f"{sp['speedup_vs_pot_library_sinkhorn_log']:.1f}x", ">= 20x"),
             ("HQ converged, authors' settings: potmap / POT lib",
              f"{sp['authors_settings']['potmap']['hq_converged_fraction']:.2f} / "
              f"{sp['authors_settings']['pot_library']['hq_converged_fraction']:.2f}", "")]

@@ -7,8 +7,10 @@ A scan is cut into circular sectors around the sensor: sector ``k`` holds the po
 ``[a0 + k w, a0 + (k + 1) w)``, with ``w = 2 pi / n_sectors`` (default 5 sectors of 72 deg) and
 ``a0`` the scan's first beam angle. Sectors tile the scan's field of view, so a 360 deg scanner
 gets ``n_sectors`` sectors and a 180 deg one ``ceil(n_sectors / 2)`` (the last one may be
-narrower). Hits are the returned beams' end points; free points are sampled along the beams
-(:func:`potmap.data.scan_to_points`, ``free_density`` points per metre).
+narrower). Hits are the returned beams' end points within ``radius``; free points are placed
+along the beams at ``free_density`` points per metre, *stratified* (evenly spaced fractions of
+each beam, the density of :func:`potmap.data.scan_to_points` without its randomness), so that
+identical scans give identical point clouds and an identity transfer is exact.
 
 Normalisation (for both atoms and target sectors)
 -------------------------------------------------
