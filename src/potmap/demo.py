@@ -39,7 +39,7 @@ class DemoConfig:
 
     @classmethod
     def quick(cls) -> DemoConfig:
-        return cls(source_scans=30, target_scans=12, n_beams=180, source_model="bhm",
+        return cls(source_scans=30, target_scans=20, n_beams=360, source_model="bhm",
                    abhm_target=False)
 
 
