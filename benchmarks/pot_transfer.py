@@ -27,8 +27,8 @@ Quality
     hinge spacing). Real data (skipped when absent): atoms from freiburg-079 transferred to
     csail and freiburg-101, RePOT AUC against the core BHM trained on the target.
 Memory
-    Peak resident memory (``ru_maxrss``) and peak Python allocations (``tracemalloc``) of a
-    2,000-scan simulated target transfer, in a fresh subprocess.
+    Peak resident memory (``ru_maxrss``) of a 2,000-scan simulated target transfer, in a fresh
+    subprocess (``POTMAP_TRACEMALLOC=1`` adds peak Python allocations, 4x slower).
 """
 
 from __future__ import annotations
@@ -218,8 +218,9 @@ def real(seed, log, max_scans):
         return {"skipped": f"{src_path} not found"}
     src = load_carmen(src_path)
     t0 = time.perf_counter()
-    atoms = build_atoms([src], n_atoms=6, source_model="bhm", hinge_spacing=0.5, random_state=0)
-    out = {"atoms_build_s": time.perf_counter() - t0, "source_hinge_spacing": 0.5}
+    # indoor: source kernels at the core BHM's default spacing (0.25 m); fusion cells 0.125 m
+    atoms = build_atoms([src], n_atoms=6, source_model="bhm", hinge_spacing=0.25, random_state=0)
+    out = {"atoms_build_s": time.perf_counter() - t0, "source_hinge_spacing": 0.25}
     for name in ("csail", "freiburg-101"):
         path = CARMEN / f"{name}-corrected.log.gz"
         if not path.exists():
@@ -246,7 +247,9 @@ def memory_worker(n_scans: int, atoms_path: str) -> dict:
 
     from potmap.sim import simulate
 
-    tracemalloc.start()
+    trace = os.environ.get("POTMAP_TRACEMALLOC") == "1"  # Python allocations too (4x slower)
+    if trace:
+        tracemalloc.start()
     atoms = AtomDictionary.load(atoms_path)
     target = simulate("town2", n_scans=n_scans, n_beams=360, seed=1)
     after_sim = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -255,10 +258,10 @@ def memory_worker(n_scans: int, atoms_path: str) -> dict:
     for i, s in enumerate(target):
         pt.partial_fit(s, i)
     km = pt.kernel_map_
-    _, peak_py = tracemalloc.get_traced_memory()
+    peak_py = tracemalloc.get_traced_memory()[1] / 2 ** 20 if trace else None
     return {"n_scans": n_scans, "n_kernels": len(km), "transfer_s": time.perf_counter() - t0,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "rss_after_simulation_mb": after_sim, "peak_python_alloc_mb": peak_py / 2 ** 20,
+            "rss_after_simulation_mb": after_sim, "peak_python_alloc_mb": peak_py,
             "adapt_ms_per_scan": _median(pt.adapt_ms_per_scan_)}
 
 

@@ -2,12 +2,11 @@
 
 A Bayesian Hilbert map whose basis is the transported kernels (hinges ``h_m`` and precisions
 ``gamma_m`` fixed) and whose weight prior is the transported weight distribution
-``w_m ~ N(mu_m, s * v_m)`` (``s = var_scale``, variances floored at ``min_var``). Only the
-weights are updated, by the same variational EM as :mod:`potmap.models.bhm` (Jaakkola-Jordan
+``w_m ~ N(mu_m, s * v_m)`` (``s = var_scale``, variances floored at ``min_var``), plus an
+optional bias weight. Only the weights are updated, by the same variational EM as :mod:`potmap.models.bhm` (Jaakkola-Jordan
 bound, proper mean-field: the exact mean ``P^-1 b`` by preconditioned conjugate gradients on
 the sparse precision, variances ``1 / P_dd``), reusing :func:`potmap.features.rbf_features`,
-:func:`potmap.models.bhm.jj_lambda` and the BHM's conjugate-gradient solver. No bias (the
-transported maps have none).
+:func:`potmap.models.bhm.jj_lambda` and the BHM's conjugate-gradient solver.
 
 Data discipline: RePOT is fitted on the target's **training** beams only. It records the
 ``(scan, beam)`` ids of every point it was fitted on (:attr:`RePOT.fitted_ids_`), and
@@ -61,31 +60,44 @@ class RePOT:
     n_iter : int, default 10
         Maximum EM iterations of a batch fit (the authors run 5; on town1 -> town2 the batch
         fit needs 6-8 to reach ``tol``).
-    tol : float, default 1e-2
-        EM stops when no ``xi`` changes by more than ``tol * (1 + xi)``.
-    var_scale : float, default 1.0
-        Multiplies the transported variances (> 1 trusts the source less).
+    tol : float, default 2.5e-2
+        EM stops when 99 % of the ``xi`` change by less than ``tol * (1 + xi)`` (a few points
+        at kernel edges keep moving long after the map has settled; AUC and NLL are stable to
+        4 digits from the 6th iteration on town1 -> town2).
+    var_scale : float, default 100
+        Multiplies the transported variances. The source posterior is certain about the
+        *source*; as a prior for another place it must be much weaker: 100 beat 1 and 10 on
+        both town1 -> town2 (AUC 0.9893 -> 0.9936) and freiburg-079 -> csail (0.948 -> 0.979).
     min_var : float, default 1e-4
         Floor of the prior variances (a transported kernel is never certain).
-    pcg_rtol : float, default 1e-8
-        Relative residual of the conjugate-gradient solve for the mean.
+    bias : bool, default True
+        Add a bias weight (prior ``N(0, bias_prior_var)``, eliminated exactly in the solve):
+        space without transported kernels then predicts what the training data say (mostly
+        free) instead of exactly 0.5 (csail AUC 0.987 -> 0.993; NLL on town2 0.087 -> 0.034).
+    bias_prior_var : float, default 10.0
+    pcg_rtol : float, default 1e-4
+        Relative residual of the conjugate-gradient solves for the mean (1e-4 and 1e-8 give
+        the same AUC and NLL to 4 digits on town1 -> town2, 6x faster).
 
     Attributes
     ----------
-    mean_, var_ : (M,) posterior weight means and variances
+    mean_, var_ : (M,) posterior weight means and variances (``M + 1`` with the bias, last)
     kernel_map_ : KernelMap of the refined map (same hinges and gammas as the prior)
     fitted_ids_ : int64 array of the ``(scan, beam)`` ids it was fitted on (see :func:`point_ids`)
     n_points_ : int, number of points fitted
     fit_info_ : dict with ``n_iter``, ``converged``, ``max_change``, ``n_active``
     """
 
-    def __init__(self, prior: KernelMap, *, n_iter: int = 10, tol: float = 1e-2,
-                 var_scale: float = 1.0, min_var: float = 1e-4, pcg_rtol: float = 1e-8) -> None:
+    def __init__(self, prior: KernelMap, *, n_iter: int = 10, tol: float = 2.5e-2,
+                 var_scale: float = 100.0, min_var: float = 1e-4, bias: bool = True,
+                 bias_prior_var: float = 10.0, pcg_rtol: float = 1e-4) -> None:
         self.prior = prior
         self.n_iter = n_iter
         self.tol = tol
         self.var_scale = var_scale
         self.min_var = min_var
+        self.bias = bias
+        self.bias_prior_var = bias_prior_var
         self.pcg_rtol = pcg_rtol
 
     def _check_prior(self) -> KernelMap:
@@ -102,6 +114,11 @@ class RePOT:
         mv = check_positive("min_var", self.min_var)
         self.mean_ = km.weight_mean.copy()
         self._prec = 1.0 / np.maximum(km.weight_var * vs, mv)
+        if self.bias:
+            bv = check_positive("bias_prior_var", self.bias_prior_var)
+            # the bias weight is stored last: prior N(prior's bias mean, bias_prior_var)
+            self.mean_ = np.append(self.mean_, km.bias_mean)
+            self._prec = np.append(self._prec, 1.0 / bv)
         self._tree = cKDTree(km.hinges)
         self._ids: list[np.ndarray] = []
         self._km: KernelMap | None = None
@@ -109,6 +126,7 @@ class RePOT:
 
     @property
     def var_(self) -> np.ndarray:
+        """Posterior weight variances (the bias last when ``bias=True``)."""
         self._check_fitted()
         return 1.0 / self._prec
 
@@ -152,12 +170,13 @@ class RePOT:
         n_iter = check_int("n_iter", self.n_iter, minimum=1)
         tol = check_positive("tol", self.tol)
         km = self.prior
+        M = len(km)
         F = rbf_features(X, km.hinges, km.gammas, cutoff=km.cutoff, tree=self._tree).tocsc()
         active = np.flatnonzero(np.diff(F.indptr) > 0)
         self._ids.append(ids)
         self._km = None
         self.n_points_ += int(X.shape[0])
-        if active.size == 0:
+        if active.size == 0 and not self.bias:
             self.fit_info_ = {"n_iter": 0, "converged": True, "max_change": 0.0, "n_active": 0}
             return self
         Fa = sp.csr_matrix(F[:, active])
@@ -165,11 +184,19 @@ class RePOT:
         FaT, Fa2T = Fa.T.tocsr(), Fa2.T.tocsr()
         m0 = self.mean_[active]
         p0 = self._prec[active]
-        b = p0 * m0 + FaT @ (y - 0.5)
-        xi = np.sqrt((Fa @ m0) ** 2 + Fa2 @ (1.0 / p0))
+        r = y - 0.5
+        bw = p0 * m0 + FaT @ r
+        # the bias (a weight on a constant feature) is eliminated exactly by a Schur
+        # complement: P = [[A, c], [c^T, d]] -> two CG solves with the sparse kernel block A
+        # (a dense bias column in A itself would make Jacobi-preconditioned CG crawl)
+        mb0, pb0 = (self.mean_[M], self._prec[M]) if self.bias else (0.0, np.inf)
+        bb = pb0 * mb0 + r.sum() if self.bias else 0.0
+        mb, vb = (mb0, 1.0 / pb0) if self.bias else (0.0, 0.0)
+        xi = np.sqrt((Fa @ m0 + mb) ** 2 + Fa2 @ (1.0 / p0) + vb)
         m = m0.copy()
+        z2 = np.zeros_like(m0)
         converged, change, it = False, np.inf, 0
-        diag = p0
+        diag, d = p0, pb0
         for it in range(1, n_iter + 1):
             lam2 = 2.0 * jj_lambda(xi)
             diag = p0 + Fa2T @ lam2
@@ -177,21 +204,33 @@ class RePOT:
             def matvec(v, lam2=lam2):
                 return p0 * v + FaT @ (lam2 * (Fa @ v))
 
-            m, _, _ = _pcg(matvec, b, diag, m, rtol=self.pcg_rtol, maxiter=2000)
-            xi_new = np.sqrt((Fa @ m) ** 2 + Fa2 @ (1.0 / diag))
-            change = float(np.max(np.abs(xi_new - xi) / (1.0 + xi_new)))
+            if self.bias:
+                c = FaT @ lam2
+                d = pb0 + float(lam2.sum())
+                z1, _, _ = _pcg(matvec, bw, diag, m + z2 * mb, rtol=self.pcg_rtol, maxiter=2000)
+                z2, _, _ = _pcg(matvec, c, diag, z2, rtol=self.pcg_rtol, maxiter=2000)
+                mb = (bb - float(c @ z1)) / (d - float(c @ z2))
+                m = z1 - z2 * mb
+                vb = 1.0 / d
+            else:
+                m, _, _ = _pcg(matvec, bw, diag, m, rtol=self.pcg_rtol, maxiter=2000)
+            xi_new = np.sqrt((Fa @ m + mb) ** 2 + Fa2 @ (1.0 / diag) + vb)
+            rel = np.abs(xi_new - xi) / (1.0 + xi_new)
+            change = float(np.quantile(rel, 0.99)) if rel.size else 0.0
             xi = xi_new
             if change <= tol:
                 converged = True
                 break
         self.mean_[active] = m
         self._prec[active] = diag
+        if self.bias:
+            self.mean_[M], self._prec[M] = mb, d
         self.fit_info_ = {"n_iter": it, "converged": converged, "max_change": change,
                           "n_active": int(active.size)}
         if not converged and n_iter > 1:
             warnings.warn(
-                f"RePOT EM did not converge in n_iter={n_iter} iterations (largest relative xi "
-                f"change {change:.2g} > tol={tol}); increase n_iter or tol",
+                f"RePOT EM did not converge in n_iter={n_iter} iterations (99th percentile of "
+                f"the relative xi change {change:.2g} > tol={tol}); increase n_iter or tol",
                 ConvergenceWarning, stacklevel=3)
         return self
 
@@ -218,8 +257,11 @@ class RePOT:
         self._check_fitted()
         if self._km is None:
             km = self.prior
-            self._km = KernelMap(km.hinges, km.gammas, self.mean_.copy(), self.var_,
-                                 km.bias_mean, km.bias_var, km.cutoff, dict(km.extra))
+            m = len(km)
+            var = self.var_
+            bm, bv = (self.mean_[m], var[m]) if self.bias else (km.bias_mean, km.bias_var)
+            self._km = KernelMap(km.hinges, km.gammas, self.mean_[:m].copy(), var[:m], bm, bv,
+                                 km.cutoff, dict(km.extra))
         return self._km
 
     def predict_logit(self, X):

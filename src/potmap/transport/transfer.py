@@ -207,8 +207,9 @@ class ParameterTransport:
         Its L1 marginal error (these problems are too large for Newton polishing; 1e-2 and
         1e-3 give the same AUC, 1e-2 in half the iterations).
     aggregation : {"fuse", "concat"}, default "fuse"
-    delta : float, default 0.5
-        Fusion cell size (m); half the source hinge spacing is a good choice.
+    delta : float, optional
+        Fusion cell size (m). Default: half the source hinge spacing recorded in the
+        dictionary (``atoms.params["hinge_spacing"]``), else 0.5 m.
     window : int, optional
         Sliding window (scans) of the instantaneous map.
     free_density : float
@@ -248,7 +249,7 @@ class ParameterTransport:
                  hq_free_tol: float = 1e-2, debias: bool = True, warm_start: bool = False,
                  anchor_radius: float | None = 1.0,
                  aggregation: str = "fuse",
-                 delta: float = DEFAULT_DELTA, precision: str = "average",
+                 delta: float | None = None, precision: str = "average",
                  window: int | None = None, free_density: float = DEFAULT_FREE_DENSITY,
                  dtype=torch.float64, rank_dtype=torch.float32, n_jobs: int = 1,
                  random_state=0) -> None:
@@ -325,7 +326,11 @@ class ParameterTransport:
         self._bank = _Bank(self.atoms, self._rot, self._p["rank_hits"], self._p["rank_free"],
                            self._p["hq_samples"], self._p["hq_free_samples"], self._rng,
                            self.rank_dtype)
-        self._agg = KernelAggregator(self.aggregation, delta=self.delta,
+        delta = self.delta
+        if delta is None:
+            hs = self.atoms.params.get("hinge_spacing")
+            delta = 0.5 * float(hs) if isinstance(hs, (int, float)) and hs > 0 else DEFAULT_DELTA
+        self._agg = KernelAggregator(self.aggregation, delta=delta,
                                      precision=self.precision, window=self.window)
         self.choices_: list[SectorChoice] = []
         self.adapt_ms_per_scan_: list[float] = []
@@ -673,7 +678,8 @@ def _check_target(target) -> ScanSequence:
 
 
 def transfer(target, atoms: AtomDictionary, refine: bool = False, *, points=None,
-             repot_params: dict | None = None, random_state=0, **params) -> KernelMap:
+             repot_params: dict | None = None, random_state=0, progress=None,
+             **params) -> KernelMap:
     """Map a target without training: POT (``refine=False``) or RePOT (``refine=True``).
 
     Parameters
@@ -686,6 +692,8 @@ def transfer(target, atoms: AtomDictionary, refine: bool = False, *, points=None
         Training points for the refinement (default: sampled from all target beams).
     repot_params : dict, optional
         Keyword parameters of :class:`~potmap.transport.repot.RePOT`.
+    progress : callable, optional
+        ``progress(done, total)`` after each transferred scan.
     **params
         Keyword parameters of :class:`ParameterTransport`.
 
@@ -699,7 +707,12 @@ def transfer(target, atoms: AtomDictionary, refine: bool = False, *, points=None
     >>> km = transfer(simulate("town2", n_scans=50), atoms)   # doctest: +SKIP
     """
     target = _check_target(target)
-    pt = ParameterTransport(atoms, random_state=random_state, **params).fit(target)
+    pt = ParameterTransport(atoms, random_state=random_state, **params).prepare()
+    for i, s in enumerate(target):
+        pt.partial_fit(s, i)
+        if progress is not None:
+            progress(i + 1, len(target))
+    pt._warn()
     km = pt.kernel_map_
     if not refine:
         return km
