@@ -223,7 +223,12 @@ class ParameterTransport:
     rank_dtype : torch dtype, default float32
         Precision of the ranking solves and of the free-point solves of ``oos_points="all"``
         (half the memory traffic; same decisions).
-    random_state : int, default 0
+    random_state : int, Generator or None, default 0
+        Seeds the atom bank (drawn once, at setup) and, together with the scan index, each
+        scan's own draws: scan ``i`` uses ``default_rng([seed, i])``, so its kernels depend
+        only on ``(random_state, i)``, never on which scans ran before it in this object
+        (what lets a distributed run, :mod:`potmap.mapping.distributed`, equal a serial one).
+        A Generator or None contributes one seed drawn from it (None: fresh entropy) at setup.
 
     Attributes
     ----------
@@ -319,6 +324,9 @@ class ParameterTransport:
             if not ok:
                 raise ValidationError(f"{name} (a Sinkhorn regularisation) must be > 0, got {v!r}")
         self._rng = check_random_state(self.random_state)
+        # per-scan draws: default_rng([seed, scan_index]), independent of the scan order
+        self._seed = (int(self.random_state) if isinstance(self.random_state, (int, np.integer))
+                      else int(self._rng.integers(2**63)))
         self._warm: dict = {}
         n_jobs = check_int("n_jobs", self.n_jobs, minimum=1)
         self._pool = ThreadPoolExecutor(max_workers=1) if n_jobs >= 2 else None
@@ -436,10 +444,10 @@ class ParameterTransport:
         return float(np.median(self.adapt_ms_per_scan_))
 
     # ------------------------------------------------------------------ one scan
-    def _target_sectors(self, scan: Scan):
+    def _target_sectors(self, scan: Scan, rng: np.random.Generator):
         p = self._p
         secs = scan_sectors(scan, n_sectors=p["n_sectors"], radius=p["radius"],
-                            free_density=p["free_density"], random_state=self._rng)
+                            free_density=p["free_density"], random_state=rng)
         ls = self.atoms.length_scale
         out = []
         for k in range(secs.n_sectors):
@@ -450,8 +458,8 @@ class ParameterTransport:
             psi = secs.heading(k)
             Hn, Fn = _normalise(H, c, psi, ls), _normalise(F, c, psi, ls)
             out.append(dict(k=k, c=c, psi=psi, hits=Hn, free=Fn,
-                            rank_hits=_subsample(Hn, p["rank_hits"], self._rng),
-                            rank_free=_subsample(Fn, p["rank_free"], self._rng)))
+                            rank_hits=_subsample(Hn, p["rank_hits"], rng),
+                            rank_free=_subsample(Fn, p["rank_free"], rng)))
         return secs, out
 
     def _rank_costs(self, sectors, kind: str) -> tuple[np.ndarray, bool, int]:
@@ -528,7 +536,8 @@ class ParameterTransport:
         p = self._p
         bank = self._bank
         tick = _time.perf_counter()
-        secs, sectors = self._target_sectors(scan)
+        rng = np.random.default_rng([self._seed, int(scan_index) % 2**64])
+        secs, sectors = self._target_sectors(scan, rng)
         tick = self._tick("sectors", tick)
         if not sectors:
             return _empty_scan_map(), []
@@ -561,7 +570,7 @@ class ParameterTransport:
             if not use_hits and (s["free"].shape[0] == 0 or not bank.has_free[a]):
                 continue
             Xs = bank.rotate(bank.hq_hits[a] if use_hits else bank.hq_free[a], r)
-            Yt = _subsample(s["hits"] if use_hits else s["free"], p["hq_samples"], self._rng)
+            Yt = _subsample(s["hits"] if use_hits else s["free"], p["hq_samples"], rng)
             src.append(Xs)
             tgt.append(Yt)
             plan_info.append((i, int(a), int(r), float(sc[a, r]), float(d_hit[i, a, r]),
