@@ -15,13 +15,14 @@ __all__ = ["EXPERIMENTS", "run_experiment", "ExperimentResult"]
 
 
 def _registry() -> dict:
-    from . import carla_parity, transfer_exps
+    from . import carla_parity, instantaneous, per_time_unit, transfer_exps
 
     return {"carla-parity": carla_parity.run, "intra-inter": transfer_exps.run_intra_inter,
-            "real-transfer": transfer_exps.run_real_transfer}
+            "real-transfer": transfer_exps.run_real_transfer,
+            "instantaneous": instantaneous.run, "per-time-unit": per_time_unit.run}
 
 
-EXPERIMENTS = ("carla-parity", "intra-inter", "real-transfer")
+EXPERIMENTS = ("carla-parity", "intra-inter", "real-transfer", "instantaneous", "per-time-unit")
 
 
 def run_experiment(name: str, out: str | Path = "results", *, tiny: bool = False,

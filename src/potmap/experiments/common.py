@@ -2,20 +2,24 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
 import time
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..errors import ValidationError
 from ..io.atomic import atomic_write
 
 __all__ = ["ExperimentResult", "mean_sd", "markdown_table", "machine_info", "shared_data_dir",
-           "write_outputs"]
+           "write_outputs", "summarise", "torch_threads", "polygon_distance", "points_in_polygon",
+           "save_figure", "finite_or_none"]
 
 
 @dataclass
@@ -34,14 +38,14 @@ class ExperimentResult:
         return asdict(self)
 
 
-def mean_sd(values) -> str:
-    """``mean ± SD`` of finite values (``n/a`` when there are none)."""
+def mean_sd(values, digits: int = 4) -> str:
+    """``mean ± SD`` of finite values with ``digits`` decimals (``n/a`` when there are none)."""
     v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
     if v.size == 0:
         return "n/a"
     if v.size == 1:
-        return f"{v[0]:.4f}"
-    return f"{v.mean():.4f} ± {v.std(ddof=1):.4f}"
+        return f"{v[0]:.{digits}f}"
+    return f"{v.mean():.{digits}f} ± {v.std(ddof=1):.{digits}f}"
 
 
 def markdown_table(rows: list[dict[str, Any]], columns: list[tuple[str, str]]) -> str:
@@ -101,3 +105,135 @@ def write_outputs(out: Path, name: str, title: str, rows: list[dict], columns, *
                       lambda t: t.write_text(json.dumps(payload, indent=2, default=float)))
     return ExperimentResult(name, str(out), rows, table, [str(mdp), str(jp), *(files or [])],
                             skipped or [], seconds)
+
+
+def finite_or_none(x) -> float | None:
+    """``float(x)`` when finite, else None (JSON-friendly)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def summarise(raw: Sequence[dict[str, Any]], group: Sequence[str], values: Sequence[str],
+              digits: dict[str, int] | None = None) -> list[dict[str, Any]]:
+    """One row per distinct ``group`` key tuple: ``mean ± SD`` of each ``values`` key.
+
+    Rows keep the order in which their group first appears in ``raw``; ``n_seeds`` counts the
+    runs in the group. Missing or non-finite values are ignored (``n/a`` when none is left).
+
+    Parameters
+    ----------
+    raw : sequence of dict
+        One dict per run (e.g. per seed and model).
+    group : sequence of str
+        Keys that identify a table row (e.g. ``("setting", "model")``).
+    values : sequence of str
+        Keys to summarise.
+    digits : dict, optional
+        Decimals per key (default 4).
+
+    Examples
+    --------
+    >>> rows = summarise([{"m": "a", "auc": 0.9}, {"m": "a", "auc": 0.8}], ["m"], ["auc"])
+    >>> rows[0]["auc"], rows[0]["n_seeds"]
+    ('0.8500 ± 0.0707', 2)
+    """
+    order: dict[tuple, list[dict]] = {}
+    for r in raw:
+        order.setdefault(tuple(r.get(k) for k in group), []).append(r)
+    out = []
+    for key, rs in order.items():
+        row: dict[str, Any] = dict(zip(group, key, strict=True))
+        for v in values:
+            row[v] = mean_sd([r.get(v) for r in rs], (digits or {}).get(v, 4))
+        row["n_seeds"] = len(rs)
+        out.append(row)
+    return out
+
+
+@contextlib.contextmanager
+def torch_threads(n: int = 1) -> Iterator[None]:
+    """Run the block with ``torch.set_num_threads(n)``, restoring the previous value after.
+
+    The transport's small batched solves are faster on one intra-op thread, and timings on a
+    shared machine are steadier (see :class:`potmap.transport.ParameterTransport`).
+    """
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is a dependency
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def polygon_distance(points, polygon) -> np.ndarray:
+    """Distance (m) from each point to the boundary of a closed polygon.
+
+    Parameters
+    ----------
+    points : array-like of shape (n, 2)
+    polygon : array-like of shape (k, 2), k >= 2
+        Vertices in order; the last vertex connects to the first.
+
+    Returns
+    -------
+    ndarray of shape (n,)
+
+    Examples
+    --------
+    >>> sq = [[0, 0], [1, 0], [1, 1], [0, 1]]
+    >>> polygon_distance([[0.5, 0.5], [2.0, 0.0], [0.5, 0.0]], sq).round(3).tolist()
+    [0.5, 1.0, 0.0]
+    """
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    V = np.asarray(polygon, dtype=np.float64)
+    if V.ndim != 2 or V.shape[1] != 2 or V.shape[0] < 2:
+        raise ValidationError(f"polygon must be a (k, 2) array with k >= 2, got shape {V.shape}")
+    A, B = V, np.roll(V, -1, axis=0)
+    AB = B - A                                                   # (k, 2)
+    L2 = np.maximum((AB * AB).sum(1), 1e-18)
+    AP = P[:, None, :] - A[None]                                 # (n, k, 2)
+    u = np.clip((AP * AB[None]).sum(-1) / L2[None], 0.0, 1.0)    # (n, k)
+    D = AP - u[..., None] * AB[None]
+    return np.sqrt((D * D).sum(-1).min(1)) if P.shape[0] else np.zeros(0)
+
+
+def points_in_polygon(points, polygon) -> np.ndarray:
+    """Whether each point lies inside a simple polygon (even-odd rule; boundary undefined).
+
+    Examples
+    --------
+    >>> sq = [[0, 0], [1, 0], [1, 1], [0, 1]]
+    >>> points_in_polygon([[0.5, 0.5], [1.5, 0.5]], sq).tolist()
+    [True, False]
+    """
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    V = np.asarray(polygon, dtype=np.float64)
+    if V.ndim != 2 or V.shape[1] != 2 or V.shape[0] < 3:
+        raise ValidationError(f"polygon must be a (k, 2) array with k >= 3, got shape {V.shape}")
+    x, y = P[:, :1], P[:, 1:]
+    x0, y0 = V[None, :, 0], V[None, :, 1]
+    x1, y1 = np.roll(V[:, 0], -1)[None], np.roll(V[:, 1], -1)[None]
+    crosses = (y0 > y) != (y1 > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xc = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+    return (crosses & (x < xc)).sum(1) % 2 == 1
+
+
+def save_figure(fig, path: str | Path, *, dpi: int = 80) -> Path:
+    """Write ``fig`` as a PNG (atomically, tight bounding box) and close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        return atomic_write(path, lambda t: fig.savefig(t, format="png", dpi=dpi,
+                                                        bbox_inches="tight"))
+    finally:
+        plt.close(fig)
