@@ -8,7 +8,8 @@
 ``potmap simulate``           :func:`potmap.sim.simulate` + :func:`potmap.io.save_scans`
 ``potmap plot-world``         :func:`potmap.sim.plot_world`
 ``potmap atoms build``        :func:`build_atom_dictionary`
-``potmap transfer``           :func:`potmap.transport.transfer`
+``potmap transfer``           :func:`potmap.transport.transfer`; with ``--scheduler``,
+                              ``--tiles`` or ``--rerun``: :func:`transfer_dataset`
 ``potmap export``             :func:`potmap.export.export_map`
 ``potmap experiment``         :func:`potmap.experiments.run_experiment`
 ``potmap demo``               :func:`run_demo`
@@ -31,7 +32,7 @@ from .errors import ValidationError
 from .io.atomic import atomic_write
 
 __all__ = ["fit_dataset", "describe", "run_demo", "write_json",
-           "build_atom_dictionary"]
+           "build_atom_dictionary", "transfer_dataset"]
 
 log = logging.getLogger(__name__)
 
@@ -146,3 +147,95 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     return _run(out, quick=quick, seed=seed, stage=stage, progress=progress)
 
 
+
+
+def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
+                     n_workers: int = 2, tiles=None, resume: bool = False,
+                     rerun: str | Path | None = None, batch_size: int = 8,
+                     random_state: int = 0, connect_timeout: float = 10.0,
+                     progress: Callable[[int, int], None] | None = None, **params):
+    """POT / RePOT of a target on a Dask scheduler, into a tile store, logged to rerun
+    (``potmap transfer --scheduler ... --tiles ... --rerun ...``).
+
+    Parameters
+    ----------
+    target : ScanSequence or path of a scan dataset (any format :func:`potmap.io.load` reads)
+    atoms : AtomDictionary or path of a saved one
+    refine : bool
+        RePOT (weights refined on the target) after the transport.
+    scheduler : {"sync", "local", "processes"}, "tcp://HOST:PORT" or distributed.Client
+        See :mod:`potmap.mapping.distributed`; ``"sync"`` (default) needs no Dask and equals
+        :func:`potmap.transport.transfer`.
+    n_workers : int
+        Workers of a ``"local"`` or ``"processes"`` cluster.
+    tiles : folder or TileStore, optional
+        Journal tile store of the transported kernels (city scale, resumable).
+    resume : bool
+        Continue a store that already holds scans (without it such a store is refused, so
+        that a typo does not silently mix two runs).
+    rerun : path, optional
+        Write a rerun ``.rrd`` recording of the scans, their transported kernels and the final
+        map (needs ``potmap[rerun]``); written atomically at the end.
+    batch_size, random_state, connect_timeout, progress, **params
+        As for :func:`potmap.mapping.distributed.distributed_transfer`.
+
+    Returns
+    -------
+    potmap.mapping.distributed.DistributedResult
+
+    Examples
+    --------
+    >>> res = transfer_dataset("town2.npz", "atoms.npz", scheduler="local",
+    ...                        tiles="town2-tiles")                         # doctest: +SKIP
+    >>> res.kernel_map.save("town2-pot.npz")                                # doctest: +SKIP
+    """
+    from .mapping.distributed import distributed_transfer
+    from .mapping.tiles import MANIFEST, TileStore
+    from .transport import AtomDictionary
+
+    if isinstance(target, (str, Path)):
+        from .io import load
+
+        target = load(target)
+        if not isinstance(target, ScanSequence):
+            raise ValidationError(f"target must be a scan dataset, got a {type(target).__name__}")
+    if isinstance(atoms, (str, Path)):
+        atoms = AtomDictionary.load(atoms)
+    if resume and tiles is None:
+        raise ValidationError("resume=True needs tiles (the store to resume); got tiles=None")
+    if tiles is not None and not resume:
+        done = 0
+        if isinstance(tiles, TileStore):
+            done = len(tiles.done_scans())
+        elif (Path(tiles) / MANIFEST).is_file():
+            done = len(TileStore(tiles).done_scans())
+        if done:
+            raise ValidationError(
+                f"tiles={str(tiles)!r} already holds {done} transferred scans; allowed: "
+                "resume=True (--resume) to continue that run, or a new folder")
+    rec = None
+    on_scan = None
+    if rerun is not None:
+        from .rerun_log import RerunLog
+
+        rec = RerunLog(rerun, seed=int(random_state) if isinstance(random_state, int) else 0)
+
+        def on_scan(i, scan, km):
+            rec.log_scan(i, scan)
+            rec.log_kernels(i, km)
+
+    try:
+        res = distributed_transfer(target, atoms, scheduler=scheduler, n_workers=n_workers,
+                                   tiles=tiles, batch_size=batch_size, refine=refine,
+                                   random_state=random_state, connect_timeout=connect_timeout,
+                                   progress=progress, on_scan=on_scan, **params)
+        if rec is not None:
+            model = res.kernel_map if res.kernel_map is not None else res.tiles
+            if model is not None and len(model):
+                rec.log_map(model)
+            rec.close()
+    except BaseException:
+        if rec is not None:
+            rec.abort()
+        raise
+    return res

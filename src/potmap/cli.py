@@ -275,18 +275,65 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
              out: Path = typer.Option(..., "--out", help="kernel map file to write (.npz)"),
              refine: bool = typer.Option(False, help="refine the weights on the target (RePOT)"),
              fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
-             seed: int = typer.Option(0, help="random seed")) -> None:
+             seed: int = typer.Option(0, help="random seed"),
+             scheduler: str = typer.Option(
+                 None, help="run the scans on Dask: sync, local (threads), processes, or "
+                 "tcp://HOST:PORT of a running scheduler (needs potmap[distributed] except sync)"),
+             workers: int = typer.Option(2, help="workers of a local / processes cluster"),
+             batch_size: int = typer.Option(8, help="scans per Dask task"),
+             tiles: Path = typer.Option(None, help="tile-store folder journalling the "
+                                        "transported kernels (resumable; city scale)"),
+             resume: bool = typer.Option(False, help="continue the run already in --tiles"),
+             rerun: Path = typer.Option(None, help="also write a rerun recording (.rrd) of "
+                                        "scans, kernels and map (needs potmap[rerun])"),
+             connect_timeout: float = typer.Option(
+                 10.0, help="seconds to wait for a tcp:// scheduler and its first worker")
+             ) -> None:
     """Map a target without training: move the atoms' kernels into every scan (POT/RePOT)."""
     from .transport import AtomDictionary
     from .transport import transfer as run_transfer
 
+    if scheduler is None and tiles is None and rerun is None and not resume:
+        try:
+            ds = _load(target, fmt)
+            km = run_transfer(ds, AtomDictionary.load(atoms), refine=refine, random_state=seed)
+            path = km.save(out)
+        except PotmapError as exc:
+            _fail(exc)
+        typer.echo(f"wrote {len(km)} kernels to {path}")
+        return
+    from .api import transfer_dataset
+
+    bar = None
+
+    def progress(done: int, total: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = _progress(total, "transfer")
+        bar.update(done - bar.n)
+
     try:
         ds = _load(target, fmt)
-        km = run_transfer(ds, AtomDictionary.load(atoms), refine=refine, random_state=seed)
-        path = km.save(out)
+        res = transfer_dataset(ds, AtomDictionary.load(atoms), refine=refine,
+                               scheduler="sync" if scheduler is None else scheduler,
+                               n_workers=workers, batch_size=batch_size, tiles=tiles,
+                               resume=resume, rerun=rerun, random_state=seed,
+                               connect_timeout=connect_timeout, progress=progress)
+        path = res.kernel_map.save(out)
     except PotmapError as exc:
         _fail(exc)
-    typer.echo(f"wrote {len(km)} kernels to {path}")
+    finally:
+        if bar is not None:
+            bar.close()
+    typer.echo(f"transferred {res.n_done} scans ({res.n_skipped} already in the tile store) "
+               f"in {res.wall_s:.1f} s on {res.n_workers} worker(s), scheduler "
+               f"{res.scheduler}, {res.retries} retries")
+    if tiles is not None:
+        typer.echo(f"tile store {tiles}: {len(res.tiles)} transported kernels, "
+                   f"{len(res.tiles.done_scans())} scans")
+    if rerun is not None:
+        typer.echo(f"wrote the rerun recording {rerun}")
+    typer.echo(f"wrote {len(res.kernel_map)} kernels to {path}")
 
 
 @app.command()
