@@ -40,8 +40,11 @@ def kernels() -> KernelMap:
 
 
 def _summary(path) -> dict[str, str]:
-    """Entity path -> its summary line, read back with rerun's own reader."""
-    from rerun.chunk import RrdReader
+    """Entity path -> its summary line, read back with rerun's own reader (rerun-sdk >= 0.41
+    has one; older ones skip the read-back)."""
+    RrdReader = getattr(pytest.importorskip("rerun.chunk"), "RrdReader", None)
+    if RrdReader is None:
+        pytest.skip("this rerun-sdk has no rerun.chunk.RrdReader to read a recording back")
 
     lines = str(RrdReader(str(path)).store().summary()).splitlines()
     return {ln.split()[0]: ln for ln in lines if ln.strip()}
