@@ -241,8 +241,25 @@ def real(seed, log, max_scans):
     return out
 
 
-def memory_worker(n_scans: int, atoms_path: str) -> dict:
+def peak_rss_mb() -> float:
+    """This process's peak resident set (MB): ``VmHWM`` on Linux, else ``ru_maxrss``.
+
+    ``ru_maxrss`` is not reset by ``exec``: a worker started from a large parent reports the
+    parent's size. ``VmHWM`` belongs to the new address space.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
     import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def memory_worker(n_scans: int, atoms_path: str) -> dict:
     import tracemalloc
 
     from potmap.sim import simulate
@@ -252,7 +269,7 @@ def memory_worker(n_scans: int, atoms_path: str) -> dict:
         tracemalloc.start()
     atoms = AtomDictionary.load(atoms_path)
     target = simulate("town2", n_scans=n_scans, n_beams=360, seed=1)
-    after_sim = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    after_sim = peak_rss_mb()
     t0 = time.perf_counter()
     pt = ParameterTransport(atoms).prepare()
     for i, s in enumerate(target):
@@ -260,7 +277,7 @@ def memory_worker(n_scans: int, atoms_path: str) -> dict:
     km = pt.kernel_map_
     peak_py = tracemalloc.get_traced_memory()[1] / 2 ** 20 if trace else None
     return {"n_scans": n_scans, "n_kernels": len(km), "transfer_s": time.perf_counter() - t0,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "peak_rss_mb": peak_rss_mb(),
             "rss_after_simulation_mb": after_sim, "peak_python_alloc_mb": peak_py,
             "adapt_ms_per_scan": _median(pt.adapt_ms_per_scan_)}
 
@@ -286,6 +303,7 @@ def main(argv=None) -> int:
     ap.add_argument("--pot-scans", type=int, default=4, help="scans for the POT-library pipeline")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-speed", action="store_true")
     ap.add_argument("--no-quality", action="store_true")
     ap.add_argument("--no-real", action="store_true")
     ap.add_argument("--real-max-scans", type=int, default=0, help="0: all target scans")
@@ -311,8 +329,9 @@ def main(argv=None) -> int:
     log(f"atoms: {atoms} ({time.perf_counter() - t0:.1f} s incl. simulation)")
     results = {"benchmark": "pot_transfer", "source": "sim town1", "target": "sim town2",
                "n_source_scans": args.source_scans, "n_target_scans": args.target_scans}
-    log("speed")
-    results["speed"] = speed(atoms, tgt, args.speed_scans, args.pot_scans, log)
+    if not args.no_speed:
+        log("speed")
+        results["speed"] = speed(atoms, tgt, args.speed_scans, args.pot_scans, log)
     if not args.no_quality:
         log("quality (town1 -> town2, protocol beams)")
         results["quality"] = quality(atoms, tgt, args.seed, log)
@@ -324,24 +343,26 @@ def main(argv=None) -> int:
         results["memory"] = memory(atoms, args.memory_scans, log)
     results["total_s"] = time.perf_counter() - t0
 
-    sp = results["speed"]
-    rows = [("adaptation ms/scan, potmap (median, " + sp["potmap"]["config"] + ")",
-             f"{sp['potmap']['ms_per_scan']:.1f}", "<= 100"),
-            ("  potmap n_jobs=1 / n_jobs=2", f"{sp['potmap_n_jobs1']['ms_per_scan']:.1f} / "
-             f"{sp['potmap_n_jobs2']['ms_per_scan']:.1f}", ""),
-            ("  POT-library pipeline, same settings", f"{sp['pot_library']['ms_per_scan']:.1f}",
-             f"{sp['speedup_vs_pot_library_at_potmap_settings']:.1f}x"),
-            ("authors' settings: potmap / POT-library ms/scan",
-             f"{sp['authors_settings']['potmap']['ms_per_scan']:.1f} / "
-             f"{sp['authors_settings']['pot_library']['ms_per_scan']:.1f}", ""),
-            ("  POT library with method=sinkhorn_log (0.9.7 default)",
-             f"{sp['authors_settings']['pot_library_sinkhorn_log']['ms_per_scan']:.1f}", ""),
-            ("speedup vs POT library (authors' eps and tol)",
-             f"{sp['speedup_vs_pot_library']:.1f}x / "
-             f"{sp['speedup_vs_pot_library_sinkhorn_log']:.1f}x", ">= 20x"),
-            ("HQ converged, authors' settings: potmap / POT lib",
-             f"{sp['authors_settings']['potmap']['hq_converged_fraction']:.2f} / "
-             f"{sp['authors_settings']['pot_library']['hq_converged_fraction']:.2f}", "")]
+    rows = []
+    if "speed" in results:
+        sp = results["speed"]
+        rows += [("adaptation ms/scan, potmap (median, " + sp["potmap"]["config"] + ")",
+                 f"{sp['potmap']['ms_per_scan']:.1f}", "<= 100"),
+                ("  potmap n_jobs=1 / n_jobs=2", f"{sp['potmap_n_jobs1']['ms_per_scan']:.1f} / "
+                 f"{sp['potmap_n_jobs2']['ms_per_scan']:.1f}", ""),
+                ("  POT-library pipeline, same settings", f"{sp['pot_library']['ms_per_scan']:.1f}",
+                 f"{sp['speedup_vs_pot_library_at_potmap_settings']:.1f}x"),
+                ("authors' settings: potmap / POT-library ms/scan",
+                 f"{sp['authors_settings']['potmap']['ms_per_scan']:.1f} / "
+                 f"{sp['authors_settings']['pot_library']['ms_per_scan']:.1f}", ""),
+                ("  POT library with method=sinkhorn_log (0.9.7 default)",
+                 f"{sp['authors_settings']['pot_library_sinkhorn_log']['ms_per_scan']:.1f}", ""),
+                ("speedup vs POT library (authors' eps and tol)",
+                 f"{sp['speedup_vs_pot_library']:.1f}x / "
+                 f"{sp['speedup_vs_pot_library_sinkhorn_log']:.1f}x", ">= 20x"),
+                ("HQ converged, authors' settings: potmap / POT lib",
+                 f"{sp['authors_settings']['potmap']['hq_converged_fraction']:.2f} / "
+                 f"{sp['authors_settings']['pot_library']['hq_converged_fraction']:.2f}", "")]
     if "quality" in results:
         q = results["quality"]
         rows += [("town1->town2 POT AUC", f"{q['pot']['auc']:.4f}", ">= 0.92"),
