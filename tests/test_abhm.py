@@ -174,7 +174,8 @@ def test_hinges_move_onto_a_wall():
 
 def test_fit_predicts_the_scene_and_exports_a_kernel_map():
     X, y = wall_scene(1500)
-    m = AutomorphingHilbertMap(n_steps=100, **FAST).fit(X, y)
+    # 300 steps: with the tight bias prior, free space is carried by kernels and takes longer
+    m = AutomorphingHilbertMap(n_steps=300, **FAST).fit(X, y)
     assert m.n_kernels_ == len(m.hinges_) == len(m.gammas_) == len(m.weights_var_)
     Xq = np.array([[2.0, 2.0], [0.5, 2.0], [3.5, 1.0]])
     p = m.predict_proba(Xq)

@@ -200,9 +200,10 @@ class AutomorphingHilbertMap:
     hinge_spacing : float, default 1.0
         Mean distance between the space-filling initial hinges (m):
         ``n_hinges = area / hinge_spacing^2`` before pruning.
-    hit_spacing : float, default 0.35
+    hit_spacing : float, default 0.2
         With ``init="hits"``: one extra initial hinge per ``hit_spacing`` square cell that holds
-        occupied points, at their centroid.
+        occupied points, at their centroid (0.35 m lost 0.002 AUC on csail: thin structures
+        need their own kernels; ``docs/abhm.md``).
     n_hinges : int, optional
         Number of space-filling initial hinges (overrides ``hinge_spacing``).
     hinges : (M, 2) array, optional
@@ -223,12 +224,19 @@ class AutomorphingHilbertMap:
         ``s_h`` in metres; default the smallest initial spacing (``hit_spacing`` with
         ``init="hits"``, else ``hinge_spacing``). The authors' 10 m is looser than a map needs
         and measurably worse (``docs/abhm.md``).
-    prior_gamma_shape, prior_gamma_rate : float, default 1.05 and 0.1
+    prior_gamma_shape, prior_gamma_rate : float, default 1.05 and 0.03
         Gamma prior on the precisions: the authors' shape; their rate 12 (prior mean
-        lengthscale 2.4 m) forces wide kernels and costs 0.02 AUC indoors, so the rate is 0.1.
+        lengthscale 2.4 m) forces wide kernels and costs 0.02 AUC indoors. Rate 0.03 (prior
+        mean lengthscale 0.12 m, as narrow as the finest hit kernels) with ``hit_spacing``
+        0.2 m beat 0.1 and 0.01 on all three benchmark regions.
     prior_weight_std : float, default 10.0
-        ``s_w`` of the kernel weights and the bias (the authors' 900 makes maps
-        over-confident: NLL 3x worse; 3 under-fits).
+        ``s_w`` of the kernel weights (the authors' 900 makes maps over-confident: NLL 3x
+        worse; 3 under-fits).
+    prior_bias_std : float, default 0.3
+        ``s_b`` of the bias weight. A loose prior (10) lets the bias run to -10: the map then
+        calls every gap between hits "free" with confidence. 0.3 keeps it near -4.5, so
+        free space is carried by kernels and unseen space stays uncertain (csail AUC
+        0.9880 -> 0.9883, freiburg 0.9856 -> 0.9869, town1 0.9986 -> 0.9993; ``docs/abhm.md``).
     bias : bool or float, default True
         True: a learned bias weight; a float: a fixed bias of that value (tiles share one);
         False: no bias (unseen space predicts 0.5).
@@ -285,11 +293,11 @@ class AutomorphingHilbertMap:
     True
     """
 
-    def __init__(self, *, hinge_spacing: float = 1.0, hit_spacing: float = 0.35,
+    def __init__(self, *, hinge_spacing: float = 1.0, hit_spacing: float = 0.2,
                  n_hinges: int | None = None, hinges=None, init: str = "hits", area=None, prune_empty: bool = True,
                  lengthscale: float | None = None, prior_hinge_std: float | None = None,
-                 prior_gamma_shape: float = 1.05, prior_gamma_rate: float = 0.1,
-                 prior_weight_std: float = 10.0, prior_bias_std: float = 10.0,
+                 prior_gamma_shape: float = 1.05, prior_gamma_rate: float = 0.03,
+                 prior_weight_std: float = 10.0, prior_bias_std: float = 0.3,
                  bias: bool | float = True,
                  init_weights: str = "jj", n_samples: int = 4, n_steps: int = 500,
                  lr: float = 0.02, batch_size: int = 32768, tol: float | None = 0.01,
