@@ -21,6 +21,13 @@ the time of one ELBO step (forward and backward, full batch) with sparse feature
 step with a dense ``(S, N, M)`` design (the authors' way), side by side.
 
     python benchmarks/abhm.py [--datasets town1 freiburg-079 csail] [--seed 0] [--json out.json]
+
+Seed means (the targets are judged on them; single seeds differ by up to 0.0013 AUC)::
+
+    python benchmarks/abhm.py --seed 0 --json abhm_seed0.json
+    python benchmarks/abhm.py --seed 1 --no-tiled --no-timing --json abhm_seed1.json
+    python benchmarks/abhm.py --seed 2 --no-tiled --no-timing --json abhm_seed2.json
+    python benchmarks/abhm.py --summarize abhm_seed0.json abhm_seed1.json abhm_seed2.json
 """
 
 from __future__ import annotations
@@ -218,6 +225,32 @@ def run_timing(name, scans, args):
             "warnings": [str(w.message) for w in caught]}
 
 
+def summarize(paths: list[Path]) -> int:
+    """Seed means of several ``--json`` files (one per seed) and the targets on the means."""
+    runs = [json.loads(Path(p).read_text()) for p in paths]
+    table: dict = {}
+    for r in runs:
+        for d in r["rows"]:
+            table.setdefault((d["dataset"], d["model"]), []).append(d)
+    print(f"seeds {sorted(r['seed'] for r in runs)}: mean +- SD over seeds")
+    print(f"{'region':13s} {'model':10s} {'n':>2s} {'kernels':>7s} {'AUC':>17s} {'NLL':>8s}")
+    means = {}
+    for (name, kind), ds in table.items():
+        auc = np.array([d["auc"] for d in ds])
+        means[name, kind] = (auc.mean(), np.mean([d["nll"] for d in ds]),
+                             np.mean([d["kernels"] for d in ds]))
+        sd = auc.std(ddof=1) if len(auc) > 1 else 0.0
+        print(f"{name:13s} {kind:10s} {len(ds):2d} {means[name, kind][2]:7.0f} "
+              f"{auc.mean():8.5f} +- {sd:.5f} {means[name, kind][1]:8.4f}")
+    for (name, kind), (auc, nll, k) in means.items():
+        if kind == "bhm" or (name, "bhm") not in means:
+            continue
+        b = means[name, "bhm"]
+        print(f"{name:13s} {kind:10s}: mean AUC >= BHM {auc >= b[0]}, mean NLL < BHM "
+              f"{nll < b[1]}, kernels {k / b[2]:.3f} x BHM")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--datasets", nargs="+", default=DEFAULT_DATASETS)
@@ -231,7 +264,11 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads for ABHM fits (default 1, the estimator's default)")
     ap.add_argument("--json", type=Path, default=None, help="write all figures to this file")
+    ap.add_argument("--summarize", type=Path, nargs="+", metavar="JSON",
+                    help="print seed means of earlier --json files instead of running")
     args = ap.parse_args(argv)
+    if args.summarize:
+        return summarize(args.summarize)
 
     rows, timing, loaded = [], None, {}
     for name in args.datasets:
