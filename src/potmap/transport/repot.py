@@ -194,7 +194,6 @@ class RePOT:
         mb, vb = (mb0, 1.0 / pb0) if self.bias else (0.0, 0.0)
         xi = np.sqrt((Fa @ m0 + mb) ** 2 + Fa2 @ (1.0 / p0) + vb)
         m = m0.copy()
-        z2 = np.zeros_like(m0)
         converged, change, it = False, np.inf, 0
         diag, d = p0, pb0
         for it in range(1, n_iter + 1):
@@ -205,12 +204,13 @@ class RePOT:
                 return p0 * v + FaT @ (lam2 * (Fa @ v))
 
             if self.bias:
+                # block Gauss-Seidel on [[A, c], [c^T, d]]: the bias from the current kernel
+                # weights, then one CG solve for the weights given the bias. Same fixed point
+                # as the exact joint solve; EM iterates anyway, and it halves the CG work.
                 c = FaT @ lam2
                 d = pb0 + float(lam2.sum())
-                z1, _, _ = _pcg(matvec, bw, diag, m + z2 * mb, rtol=self.pcg_rtol, maxiter=2000)
-                z2, _, _ = _pcg(matvec, c, diag, z2, rtol=self.pcg_rtol, maxiter=2000)
-                mb = (bb - float(c @ z1)) / (d - float(c @ z2))
-                m = z1 - z2 * mb
+                mb = (bb - float(c @ m)) / d
+                m, _, _ = _pcg(matvec, bw - c * mb, diag, m, rtol=self.pcg_rtol, maxiter=2000)
                 vb = 1.0 / d
             else:
                 m, _, _ = _pcg(matvec, bw, diag, m, rtol=self.pcg_rtol, maxiter=2000)
