@@ -140,6 +140,9 @@ class DistributedResult:
         Every scan of the target is done (False after ``max_batches``).
     refined : bool
         ``kernel_map`` was refined by RePOT.
+    stats : dict
+        ``hq_unconverged`` and ``rank_unconverged``: Sinkhorn solves of this call that did not
+        reach their tolerance (a :class:`~potmap.errors.ConvergenceWarning` names the fix).
     """
 
     kernel_map: KernelMap | None
