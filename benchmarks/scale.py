@@ -3,9 +3,10 @@
 Maps simulated town2 drives of 100, 1,000 and 3,000 scans (360 beams) from a town1
 dictionary with :func:`potmap.mapping.distributed.distributed_transfer`, on 1 and 2 Dask
 workers, each configuration in its own subprocess so that its peak memory (client + workers,
-``ru_maxrss``) is its own. Prints a table (and ``--json PATH``) with scans per second, the time
-per scan, the peak memory and a linearity check: the time per scan at the largest size over
-that at the smallest (the cost grows linearly when it stays within 1.5x).
+``VmHWM``: the peak resident memory of each process) is its own. Prints a table (and
+``--json PATH``) with scans per second, the time per scan, the peak memory and a linearity
+check: the time per scan at the largest size over that at the smallest (the cost grows
+linearly when it stays within 1.5x).
 
 The defaults took 57 minutes on 2 cores shared with other jobs (estimated 10 to 15 minutes on
 2 idle cores); ``--max-scans 10000`` adds the 10,000-scan drive (estimated 16 more minutes on 2
@@ -36,6 +37,16 @@ LINEAR_RATIO = 1.5
 
 
 def _peak_mb() -> float:
+    """This process's peak resident memory (MB): ``VmHWM`` of ``/proc/self/status``, which
+    starts afresh at ``exec`` (``ru_maxrss`` carries over the forking parent's peak, so a
+    subprocess of a large parent would report the parent's size); ``ru_maxrss`` elsewhere."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 

@@ -131,7 +131,10 @@ def test_killed_worker_loses_no_scan(atoms, target, serial, per_scan_counts, tmp
             os.kill(pids[victim], 9)
             killed.append(victim)
 
-        res = distributed_transfer(target, atoms, scheduler=client, batch_size=2,
+        # through the scheduler's tcp:// address, as for a cluster started elsewhere
+        address = cluster.scheduler_address
+        assert address.startswith("tcp://127.0.0.1:")
+        res = distributed_transfer(target, atoms, scheduler=address, batch_size=2,
                                    tiles=tmp_path / "t", progress=kill_one, **CHEAP)
     assert killed and res.complete and res.retries >= 1
     assert res.scan_ids.tolist() == list(range(N_SCANS))
@@ -257,6 +260,18 @@ def test_unreachable_scheduler_fails_fast(atoms, target):
         distributed_transfer(target[:2], atoms, scheduler=f"tcp://127.0.0.1:{port}",
                              connect_timeout=2, **CHEAP)
     assert time.perf_counter() - t0 < 15
+
+
+def test_scheduler_without_workers_fails_fast(atoms, target):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=0, processes=True, host="127.0.0.1",
+                                  dashboard_address=None,
+                                  scheduler_kwargs={"dashboard_address": ":0"}) as cluster:
+        t0 = time.perf_counter()
+        with pytest.raises(PotmapError, match="has no workers after connect_timeout=1 s"):
+            distributed_transfer(target[:2], atoms, scheduler=cluster.scheduler_address,
+                                 connect_timeout=1, **CHEAP)
+        assert time.perf_counter() - t0 < 10
 
 
 def test_bad_arguments_are_validation_errors(atoms, target, tmp_path):

@@ -444,6 +444,15 @@ class _Dask:
         self.own_client = True
         self._torch_restore: int | None = None
         distributed = _import_distributed()
+        try:
+            self._connect(distributed, scheduler, n_workers, threads_per_worker,
+                          connect_timeout, torch_threads)
+        except BaseException:
+            self.close()
+            raise
+
+    def _connect(self, distributed, scheduler, n_workers, threads_per_worker, connect_timeout,
+                 torch_threads) -> None:
         if not isinstance(scheduler, str):
             self.client = scheduler
             self.own_client = False
@@ -468,7 +477,6 @@ class _Dask:
         try:
             self.client.wait_for_workers(1, timeout=connect_timeout)
         except (OSError, TimeoutError) as exc:
-            self.close()
             raise PotmapError(
                 f"the Dask scheduler {self.address} has no workers after connect_timeout="
                 f"{connect_timeout:g} s ({exc}); start workers with 'dask worker "
