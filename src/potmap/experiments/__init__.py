@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import ValidationError
-from .common import ExperimentResult
+from .common import ExperimentResult, torch_threads
 
 __all__ = ["EXPERIMENTS", "run_experiment", "ExperimentResult"]
 
@@ -27,8 +27,15 @@ EXPERIMENTS = ("carla-parity", "intra-inter", "real-transfer", "instantaneous", 
 
 def run_experiment(name: str, out: str | Path = "results", *, tiny: bool = False,
                    **kwargs) -> ExperimentResult:
-    """Run experiment ``name`` and write its outputs into ``out``."""
+    """Run experiment ``name`` and write its outputs into ``out``.
+
+    Experiments run with one torch intra-op thread (restored afterwards): the transport's
+    small batched solves are faster on one thread, timings are steadier on a shared machine, and a
+    batched ``torch.linalg.solve`` inside torch's own parallel region (the Sinkhorn-Newton
+    polish) was seen to spin forever in MKL's nested thread team on 2 oversubscribed cores.
+    """
     reg = _registry()
     if name not in reg:
         raise ValidationError(f"experiment must be one of {tuple(reg)}, got {name!r}")
-    return reg[name](Path(out), tiny=tiny, **kwargs)
+    with torch_threads(1):
+        return reg[name](Path(out), tiny=tiny, **kwargs)

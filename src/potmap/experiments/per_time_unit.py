@@ -197,7 +197,9 @@ def _plot(path: Path, cal_rows: list[dict], ref: dict[str, tuple[float, float]],
                 ax.plot(r["ms_per_scan"], r["auc"], marker, ms=12, mfc="none", mec="k",
                         mew=1.5)
     for name, (ms, auc) in ref.items():
-        ax.plot(ms, auc, "*" if name == "RePOT" else "D", ms=10, ls="none", label=name)
+        ax.plot(ms, auc, "*" if name == "RePOT" else "D", ms=10, ls="none",
+                color="tab:red" if name == "RePOT" else "tab:orange",
+                label=f"{name} (adaptation{' + refinement' if name == 'RePOT' else ''})")
     ax.axvline(budget, color="grey", ls="--", lw=1, label=f"budget: POT {budget:.0f} ms/scan")
     ax.set_xscale("log")
     ax.set_xlabel("time per scan [ms] (log scale)")
@@ -270,12 +272,13 @@ def run(out: Path, *, tiny: bool = False, seeds=None, config: PerTimeUnitConfig 
         cal_bhm, kb, ok_b = _sweep(cal, "bhm", bhm_c, budget, counts)
         cal_abhm, ka, ok_a = _sweep(cal, "abhm", abhm_c, budget, counts)
         if n_cal == len(target) and cfg.seeds[0] == 0:
-            ref_cal = {name: (_ms(res[name][0]), res[name][0].auc) for name in ("POT", "RePOT")}
+            ref_cal = {name: (res[name][0].fit_ms_per_scan_median, res[name][0].auc)
+                       for name in ("POT", "RePOT")}
         else:
             ref_cal = {}
             for name, m in (("POT", "pot"), ("RePOT", "repot")):
                 r = _evaluate(cal, m, 0, counts, atoms=atoms)
-                ref_cal[name] = (_ms(r), r.auc)
+                ref_cal[name] = (r.fit_ms_per_scan_median, r.auc)
         # 3. the matched models on the full target, every seed
         matched = {"ABHM": ("abhm", cal_abhm[ka]["params"], ok_a),
                    "BHM": ("bhm", cal_bhm[kb]["params"], ok_b),
