@@ -8,10 +8,10 @@ workers, each configuration in its own subprocess so that its peak memory (clien
 check: the time per scan at the largest size over that at the smallest (the cost grows
 linearly when it stays within 1.5x).
 
-The defaults took 57 minutes on 2 cores shared with other jobs (estimated 10 to 15 minutes on
-2 idle cores); ``--max-scans 10000`` adds the 10,000-scan drive (estimated 16 more minutes on 2
-idle workers, 2 hours at the throughput measured in ``docs/scale.md``). ``--sizes`` and
-``--workers`` choose the grid.
+The defaults took 47 minutes on 2 cores shared with other jobs (about 20 minutes on 2 idle
+cores, from the idle throughput in ``docs/scale.md``); ``--max-scans 10000`` adds the
+10,000-scan drive (about 37 more minutes on 2 idle workers, 1.5 to 2 hours on the loaded
+machine). ``--sizes`` and ``--workers`` choose the grid.
 
 Examples
 --------

@@ -321,10 +321,12 @@ def test_cli_transfer_scheduler_tiles_resume(atoms, target, tmp_path):
     out = tmp_path / "map.npz"
     tiles = tmp_path / "tiles"
     args = ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
-            "--scheduler", "sync", "--tiles", str(tiles), "--batch-size", "2"]
+            "--scheduler", "sync", "--tiles", str(tiles), "--batch-size", "2",
+            "--tile-size", "25"]
     r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     assert "transferred 3 scans (0 already" in r.output
+    assert TileStore(tiles).tile_size == 25.0
     assert_same_map(KernelMap.load(out), KernelMap.load(plain))   # same as without --scheduler
     r = runner.invoke(app, args)
     assert r.exit_code == 2 and "--resume" in r.output and "3 transferred scans" in r.output

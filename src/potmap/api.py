@@ -152,6 +152,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
 def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
                      n_workers: int = 2, tiles=None, resume: bool = False,
                      rerun: str | Path | None = None, batch_size: int = 8,
+                     tile_size: float | None = None,
                      random_state: int = 0, connect_timeout: float = 10.0,
                      progress: Callable[[int, int], None] | None = None, **params):
     """POT / RePOT of a target on a Dask scheduler, into a tile store, logged to rerun
@@ -176,6 +177,8 @@ def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
     rerun : path, optional
         Write a rerun ``.rrd`` recording of the scans, their transported kernels and the final
         map (needs ``potmap[rerun]``); written atomically at the end.
+    tile_size : float, optional
+        Tile edge (m) of a new tile store (default 50).
     batch_size, random_state, connect_timeout, progress, **params
         As for :func:`potmap.mapping.distributed.distributed_transfer`.
 
@@ -226,7 +229,8 @@ def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
 
     try:
         res = distributed_transfer(target, atoms, scheduler=scheduler, n_workers=n_workers,
-                                   tiles=tiles, batch_size=batch_size, refine=refine,
+                                   tiles=tiles, tile_size=tile_size,
+                                   batch_size=batch_size, refine=refine,
                                    random_state=random_state, connect_timeout=connect_timeout,
                                    progress=progress, on_scan=on_scan, **params)
         if rec is not None:

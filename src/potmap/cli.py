@@ -283,6 +283,8 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
              batch_size: int = typer.Option(8, help="scans per Dask task"),
              tiles: Path = typer.Option(None, help="tile-store folder journalling the "
                                         "transported kernels (resumable; city scale)"),
+             tile_size: float = typer.Option(None, help="tile edge in metres of a new "
+                                             "--tiles store (default 50)"),
              resume: bool = typer.Option(False, help="continue the run already in --tiles"),
              rerun: Path = typer.Option(None, help="also write a rerun recording (.rrd) of "
                                         "scans, kernels and map (needs potmap[rerun])"),
@@ -317,6 +319,7 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
         res = transfer_dataset(ds, AtomDictionary.load(atoms), refine=refine,
                                scheduler="sync" if scheduler is None else scheduler,
                                n_workers=workers, batch_size=batch_size, tiles=tiles,
+                               tile_size=tile_size,
                                resume=resume, rerun=rerun, random_state=seed,
                                connect_timeout=connect_timeout, progress=progress)
         path = res.kernel_map.save(out)
