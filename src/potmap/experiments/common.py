@@ -62,6 +62,24 @@ def markdown_table(rows: list[dict[str, Any]], columns: list[tuple[str, str]]) -
     return "\n".join(lines) + "\n"
 
 
+def resolve_config(config, cls: type, *, tiny: bool, tiny_config, default_config, seeds=None):
+    """The experiment configuration to run: ``config``, else the tiny or default one.
+
+    ``config`` must be an instance of ``cls`` (a frozen dataclass with a ``seeds`` field);
+    ``seeds``, when given, replaces its split seeds.
+    """
+    from dataclasses import replace
+
+    from .._validation import check_int
+
+    cfg = config or (tiny_config if tiny else default_config)
+    if not isinstance(cfg, cls):
+        raise ValidationError(f"config must be a {cls.__name__}, got {type(cfg).__name__}")
+    if seeds is not None:
+        cfg = replace(cfg, seeds=tuple(check_int("seeds", s) for s in seeds))
+    return cfg
+
+
 def machine_info() -> dict[str, Any]:
     return {"platform": platform.platform(), "python": platform.python_version(),
             "cpus": os.cpu_count(), "date": time.strftime("%Y-%m-%d")}

@@ -6,7 +6,12 @@ on leaves no trail.
 
 Sources
     Two static simulated runs, ``town1`` and ``town2`` (seed 0, no moving agents); one atom
-    dictionary from each (:func:`potmap.transport.build_atoms`, ABHM source kernels by default).
+    dictionary from each (:func:`potmap.transport.build_atoms`). Source kernels: BHM (1 m
+    hinges, lengthscale 0.5 m) by default, deterministic and memory-safe; ``source_model=
+    "abhm"`` gives learned kernels, but ABHM atoms differ from run to run, and their widest
+    kernels (lengthscales of several metres) make RePOT's feature search
+    (:func:`potmap.features.rbf_features` queries every point with the widest radius) run
+    out of memory.
 Targets
     (a) a *dynamic* simulated ``town2`` (another layout: seed 100) with moving cars and
     pedestrians (``simulate(..., dynamic=n_agents)``); (b) the real KITTI drive
@@ -62,6 +67,7 @@ from .common import (
     finite_or_none,
     points_in_polygon,
     polygon_distance,
+    resolve_config,
     save_figure,
     shared_data_dir,
     summarise,
@@ -90,7 +96,7 @@ class InstantaneousConfig:
     eval_stride: int = 5
     kitti_frames: int | None = None
     kitti_stride: int = 8
-    source_model: str = "abhm"
+    source_model: str = "bhm"
     abhm: bool = True
     abhm_params: tuple = (("hinge_spacing", 2.0), ("hit_spacing", 1.0), ("n_steps", 50),
                           ("region_size", 100.0))
@@ -467,12 +473,8 @@ def run(out: Path, *, tiny: bool = False, seeds=None, data_dir: Path | None = No
     from .._validation import check_in, check_int
 
     t_start = time.perf_counter()
-    cfg = config or (TINY if tiny else DEFAULT)
-    if not isinstance(cfg, InstantaneousConfig):
-        raise ValidationError(
-            f"config must be an InstantaneousConfig, got {type(cfg).__name__}")
-    if seeds is not None:
-        cfg = replace(cfg, seeds=tuple(check_int("seeds", s) for s in seeds))
+    cfg = resolve_config(config, InstantaneousConfig, tiny=tiny, tiny_config=TINY,
+                         default_config=DEFAULT, seeds=seeds)
     for name in ("window", "eval_stride", "kitti_stride", "n_target_scans", "n_source_scans"):
         check_int(name, getattr(cfg, name), minimum=1)
     if not cfg.seeds:

@@ -1,7 +1,8 @@
 """``per-time-unit``: every model gets the time POT needs per scan (the paper's Table 3 setting).
 
 Setting
-    Atoms from a static simulated ``town1`` run (seed 0; ABHM source kernels by default),
+    Atoms from a static simulated ``town1`` run (seed 0; BHM source kernels by default, for
+    the reasons given in :mod:`potmap.experiments.instantaneous`),
     target a static simulated ``town2`` run (seed 100), protocol ``beams`` (20 % of every scan's
     beams held out), seeds 0, 1, 2; every model sees exactly the same split per seed.
 Budget
@@ -25,8 +26,10 @@ Matching rule
       0.5 m (the source kernels' width), so the spacing sets the number of kernels and the
       time (with the lengthscale tied to half the spacing, BHM's default, the time per scan
       hardly changes with the spacing).
-    * ABHM candidates: (hinge spacing, hit spacing, optimisation steps, tile size), from 4 m /
-      1 step to potmap's defaults (1 m / 0.35 m / 500 steps / 40 m tiles).
+    * ABHM candidates: (hinge spacing, hit spacing, optimisation steps, weight start, tile
+      size), from 4 m / 1 step from zero weights to potmap's defaults (1 m / 0.2 m / 500 steps
+      from the Jaakkola-Jordan warm start / 40 m tiles). The warm start alone costs about
+      100 ms per scan on 360-beam town scans, so the cheaper settings start from zero weights.
 Models compared
     RePOT, POT, ABHM (matched), BHM (matched), and BHM with its defaults as an unmatched
     reference. Each row reports its own measured ms per scan in the final runs, and its ratio
@@ -39,7 +42,7 @@ import logging
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +53,7 @@ from ..evaluation.runner import evaluate
 from .common import (
     ExperimentResult,
     mean_sd,
+    resolve_config,
     save_figure,
     summarise,
     torch_threads,
@@ -60,8 +64,16 @@ __all__ = ["PerTimeUnitConfig", "DEFAULT", "TINY", "match_budget", "run"]
 
 log = logging.getLogger(__name__)
 
-_ABHM_DEFAULTS = (("hinge_spacing", 1.0), ("hit_spacing", 0.35), ("n_steps", 500),
+#: potmap's ABHM defaults (``ABHM()``'s hinge and hit spacing, steps and tile size); the
+#: most expensive point of the calibration grid.
+_ABHM_DEFAULTS = (("hinge_spacing", 1.0), ("hit_spacing", 0.2), ("n_steps", 500),
                   ("region_size", 40.0))
+
+
+def _abhm(spacing: float, hit: float, steps: int, init: str, tile: float = 100.0) -> tuple:
+    """One ABHM calibration setting as a hashable tuple of parameters."""
+    return (("hinge_spacing", spacing), ("hit_spacing", hit), ("n_steps", steps),
+            ("init_weights", init), ("region_size", tile))
 
 
 @dataclass(frozen=True)
@@ -72,21 +84,15 @@ class PerTimeUnitConfig:
     n_target_scans: int = 60
     n_beams: int = 360
     max_range: float = 50.0
-    source_model: str = "abhm"
+    source_model: str = "bhm"
     calib_scans: int | None = None
     bhm_lengthscale: float = 0.5
     bhm_spacings: tuple = (2.0, 1.5, 1.0, 0.75, 0.6, 0.5, 0.4, 0.35, 0.3, 0.25)
     abhm_grid: tuple = (
-        (("hinge_spacing", 4.0), ("hit_spacing", 2.0), ("n_steps", 1), ("init_weights", "zero"),
-         ("region_size", 100.0)),
-        (("hinge_spacing", 2.0), ("hit_spacing", 1.0), ("n_steps", 1), ("init_weights", "zero"),
-         ("region_size", 100.0)),
-        (("hinge_spacing", 2.0), ("hit_spacing", 1.0), ("n_steps", 3), ("region_size", 100.0)),
-        (("hinge_spacing", 2.0), ("hit_spacing", 1.0), ("n_steps", 10), ("region_size", 100.0)),
-        (("hinge_spacing", 1.0), ("hit_spacing", 0.7), ("n_steps", 10), ("region_size", 100.0)),
-        (("hinge_spacing", 1.0), ("hit_spacing", 0.5), ("n_steps", 25), ("region_size", 100.0)),
-        (("hinge_spacing", 1.0), ("hit_spacing", 0.35), ("n_steps", 100), ("region_size", 40.0)),
-        _ABHM_DEFAULTS,
+        _abhm(4.0, 2.0, 1, "zero"), _abhm(2.0, 1.0, 1, "zero"), _abhm(2.0, 1.0, 10, "zero"),
+        _abhm(2.0, 1.0, 25, "zero"), _abhm(1.0, 0.7, 25, "zero"), _abhm(2.0, 1.0, 1, "jj"),
+        _abhm(2.0, 1.0, 3, "jj"), _abhm(2.0, 1.0, 10, "jj"), _abhm(1.0, 0.7, 10, "jj"),
+        _abhm(1.0, 0.5, 25, "jj"), _abhm(1.0, 0.35, 100, "jj", 40.0), _ABHM_DEFAULTS,
     )
     seeds: tuple = (0, 1, 2)
     target_seed: int = 100
@@ -235,11 +241,8 @@ def run(out: Path, *, tiny: bool = False, seeds=None, config: PerTimeUnitConfig 
     from ..transport import build_atoms
 
     t_start = time.perf_counter()
-    cfg = config or (TINY if tiny else DEFAULT)
-    if not isinstance(cfg, PerTimeUnitConfig):
-        raise ValidationError(f"config must be a PerTimeUnitConfig, got {type(cfg).__name__}")
-    if seeds is not None:
-        cfg = replace(cfg, seeds=tuple(check_int("seeds", s) for s in seeds))
+    cfg = resolve_config(config, PerTimeUnitConfig, tiny=tiny, tiny_config=TINY,
+                         default_config=DEFAULT, seeds=seeds)
     if not cfg.seeds:
         raise ValidationError("seeds must hold at least one seed, got ()")
     if cfg.calib_scans is not None:
