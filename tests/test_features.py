@@ -35,6 +35,23 @@ def test_rbf_features_match_dense_within_cutoff():
     assert np.abs(F - D).max() <= np.exp(-4.5) + 1e-12
 
 
+def test_rbf_features_mixed_widths_and_chunks_match_dense(monkeypatch):
+    """Width groups and point chunks give exactly the truncated dense matrix."""
+    import potmap.features as features
+
+    monkeypatch.setattr(features, "_CHUNK_POINTS", 37)  # many chunks, a ragged last one
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-10, 10, (400, 2))
+    H = rng.uniform(-10, 10, (90, 2))
+    ls = np.r_[rng.uniform(0.1, 0.3, 60), rng.uniform(1.0, 2.0, 25), rng.uniform(4.0, 6.0, 5)]
+    g = lengthscale_to_gamma(ls)
+    F = rbf_features(X, H, g, cutoff=3.0)
+    d = np.sqrt(((X[:, None] - H[None]) ** 2).sum(-1))
+    expected = np.where(d <= 3.0 * ls[None], dense_rbf_features(X, H, g), 0.0)
+    np.testing.assert_allclose(F.toarray(), expected, rtol=1e-12, atol=0)
+    assert F.nnz == int((expected > 0).sum())
+
+
 def test_grid_features_equal_kdtree_features():
     g = HingeGrid.from_area((0, 0, 6, 4), 0.5, lengthscale_to_gamma(0.25))
     X = np.random.default_rng(1).uniform(-1, 7, (500, 2))

@@ -71,6 +71,10 @@ def dense_rbf_features(X, hinges, gammas) -> np.ndarray:
     return np.exp(-g[None, :] * d2)
 
 
+#: Points per neighbour query in :func:`rbf_features` (bounds its candidate lists).
+_CHUNK_POINTS = 20000
+
+
 def rbf_features(X, hinges, gammas, *, cutoff: float = DEFAULT_CUTOFF, tree: cKDTree | None = None
                  ) -> sp.csr_matrix:
     """Sparse truncated RBF features ``(n, M)`` with per-kernel gamma.
@@ -85,7 +89,13 @@ def rbf_features(X, hinges, gammas, *, cutoff: float = DEFAULT_CUTOFF, tree: cKD
         Truncation radius in lengthscales; kernel ``m`` is zero beyond
         ``cutoff * lengthscale_m``.
     tree : cKDTree, optional
-        A tree over ``hinges`` to reuse.
+        A tree over ``hinges`` to reuse (used when all kernels fall in one width group).
+
+    Notes
+    -----
+    Kernels are searched in groups of similar radius (within a factor of 2), points in
+    chunks of 20,000, so memory stays bounded when a few kernels are much wider than the
+    rest (learned ABHM kernels reach lengthscales of several metres).
 
     Examples
     --------
@@ -103,17 +113,37 @@ def rbf_features(X, hinges, gammas, *, cutoff: float = DEFAULT_CUTOFF, tree: cKD
     if n == 0 or m == 0:
         return sp.csr_matrix((n, m))
     radius = cutoff * gamma_to_lengthscale(g)  # per kernel
-    tree = cKDTree(H) if tree is None else tree
-    # search with the widest radius, then apply each kernel's own radius
-    neigh = tree.query_ball_point(X, r=float(radius.max()), return_sorted=False)
-    counts = np.fromiter((len(a) for a in neigh), dtype=np.int64, count=n)
-    cols = np.fromiter((j for a in neigh for j in a), dtype=np.int64, count=int(counts.sum()))
-    rows = np.repeat(np.arange(n), counts)
-    d2 = ((X[rows] - H[cols]) ** 2).sum(1)
-    keep = d2 <= radius[cols] ** 2
-    rows, cols, d2 = rows[keep], cols[keep], d2[keep]
-    vals = np.exp(-g[cols] * d2)
-    return sp.csr_matrix((vals, (rows, cols)), shape=(n, m))
+    # Kernels are grouped by radius (a factor of 2 per group) and each group is searched with
+    # its own widest radius, points in chunks: a few very wide (learned) kernels no longer make
+    # every point a candidate of every kernel, and memory stays bounded by the chunk.
+    bucket = np.floor(np.log2(radius / radius.min())).astype(np.int64)
+    groups = np.unique(bucket)
+    R, C, V = [], [], []
+    for k in groups:
+        idx = np.flatnonzero(bucket == k) if groups.size > 1 else None
+        if idx is None:
+            t = cKDTree(H) if tree is None else tree
+            r_search = float(radius.max())
+        else:
+            t = cKDTree(H[idx])
+            r_search = float(radius[idx].max())
+        for start in range(0, n, _CHUNK_POINTS):
+            Xc = X[start:start + _CHUNK_POINTS]
+            neigh = t.query_ball_point(Xc, r=r_search, return_sorted=False)
+            counts = np.fromiter((len(a) for a in neigh), dtype=np.int64, count=len(neigh))
+            cols = np.fromiter((j for a in neigh for j in a), dtype=np.int64,
+                               count=int(counts.sum()))
+            if idx is not None:
+                cols = idx[cols]
+            rows = np.repeat(np.arange(start, start + len(neigh)), counts)
+            d2 = ((X[rows] - H[cols]) ** 2).sum(1)
+            keep = d2 <= radius[cols] ** 2
+            rows, cols, d2 = rows[keep], cols[keep], d2[keep]
+            R.append(rows)
+            C.append(cols)
+            V.append(np.exp(-g[cols] * d2))
+    return sp.csr_matrix((np.concatenate(V), (np.concatenate(R), np.concatenate(C))),
+                         shape=(n, m))
 
 
 @dataclass(frozen=True)
