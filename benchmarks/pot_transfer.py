@@ -68,16 +68,17 @@ class POTLibraryTransport(ParameterTransport):
 
     METHOD = "sinkhorn"
 
-    def _solve_rank(self, X, Y, a, b, init=None):
+    def _solve_rank(self, X, Y, a, b, init=None, tol=None):
         import ot
 
+        tol = self._p["tol"] if tol is None else tol
         X, Y, a, b = (t.double().numpy() for t in (X, Y, a, b))
         costs = np.zeros(X.shape[0])
         it_max, ok = 0, True
         for k in range(X.shape[0]):
             xs, xt = X[k][a[k] > 0], Y[k][b[k] > 0]
             st = ot.da.SinkhornTransport(reg_e=self._p["rank_eps"], method=self.METHOD,
-                                         max_iter=self._p["rank_max_iter"], tol=self._p["tol"],
+                                         max_iter=self._p["rank_max_iter"], tol=tol,
                                          norm=None, out_of_sample_map="ferradans", log=True)
             st.fit(Xs=xs, Xt=xt)
             costs[k] = float(np.sum(st.cost_ * st.coupling_))

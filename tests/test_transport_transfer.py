@@ -95,6 +95,21 @@ def test_ranking_picks_the_right_atom_among_decoys(source):
     pt = ParameterTransport(atoms, random_state=1).fit([jitter])
     picked = {c.sector: c.atom for c in pt.choices_}
     assert picked == {k: len(decoys) + k for k in range(5)}
+    # successive halving (the default) and the full ranking make the same choices here, and
+    # only the kept candidates get a full-size hit cost
+    full = ParameterTransport(atoms, random_state=1, rank_keep=None).fit([jitter])
+    assert [(c.atom, c.rotation) for c in full.choices_] == \
+        [(c.atom, c.rotation) for c in pt.choices_]
+    assert pt.stage_iters_["rank_hits_coarse"] > 0 and full.stage_iters_["rank_hits_coarse"] == 0
+    sectors = pt._target_sectors(jitter, np.random.default_rng(0))[1]
+    scores, d_hit, _ = pt._rank(sectors)
+    kept = np.isfinite(d_hit).reshape(len(sectors), -1).sum(1)
+    assert (kept <= pt.rank_keep).all() and (kept > 0).all()
+    _, d_full, _ = full._rank(sectors)
+    ok = np.isfinite(d_hit)
+    np.testing.assert_allclose(d_hit[ok], d_full[ok], rtol=1e-2)  # both solved to tol 1e-3
+    with pytest.raises(ValidationError, match="rank_keep"):
+        ParameterTransport(atoms, rank_keep=0).fit([jitter])
 
 
 def test_fusion_keeps_probabilities_bounded_where_scans_overlap(source):

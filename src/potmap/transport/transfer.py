@@ -61,6 +61,10 @@ from .sinkhorn import sinkhorn_points
 __all__ = ["ParameterTransport", "SectorChoice", "transfer", "default_rotations"]
 
 
+#: L1 marginal error of the first (screening) round of successive halving
+_COARSE_TOL = 1e-2
+
+
 def default_rotations(n: int = 9) -> np.ndarray:
     """``n`` rotation angles evenly spaced over the circle, centred on 0 (9: 0, +-40, ..., +-160 deg).
 
@@ -111,7 +115,8 @@ class _Bank:
     """Fixed subsamples of every atom, rotated by every candidate rotation (as tensors)."""
 
     def __init__(self, atoms: AtomDictionary, rotations: np.ndarray, rank_hits: int,
-                 rank_free: int, hq_samples: int, hq_free_samples: int, rng, dtype):
+                 rank_free: int, hq_samples: int, hq_free_samples: int, rng, dtype,
+                 coarse_hits: int | None = None):
         self.R = np.stack([rotation_matrix(t) for t in rotations])  # (R, 2, 2)
         self.n_rot = len(rotations)
         self.A = len(atoms)
@@ -124,6 +129,9 @@ class _Bank:
         self.hq_free_small = [_subsample(a.free, hq_free_samples, rng) for a in atoms]
         self.rank_hits, self.rank_hits_w = self._rotated(rh, dtype)
         self.rank_free, self.rank_free_w = self._rotated(rf, dtype)
+        if coarse_hits is not None:
+            ch = [_subsample(h, coarse_hits) for h in rh]  # nested in the ranking subsample
+            self.coarse_hits, self.coarse_hits_w = self._rotated(ch, dtype)
         self._self: dict[tuple[str, int], np.ndarray] = {}
 
     def _rotated(self, arrs, dtype):
@@ -164,6 +172,15 @@ class ParameterTransport:
         Subsample sizes of the ranking solves (the authors').
     hq_samples : int, default 1500
         Subsample size of the high-quality solve (the authors').
+    rank_keep : int or None, default 8
+        Successive halving of the ranking: every atom x rotation is first scored with the hit
+        subsamples cut to ``rank_coarse_hits`` points (free points at full size), and only the
+        ``rank_keep`` best candidates per sector are solved again with the full hit
+        subsamples. None (or at least the number of candidates) solves every candidate at full
+        size (the authors' ranking). See ``docs/transport.md`` for its agreement with the full
+        ranking and the time it saves.
+    rank_coarse_hits : int, default 24
+        Hit points per side in the first round (a nested, fixed subsample of the full one).
     rank_eps : float, default 0.005
         Ranking regularisation (normalised units, no cost normalisation).
     hq_eps : float, default 2e-3
@@ -246,6 +263,7 @@ class ParameterTransport:
 
     def __init__(self, atoms: AtomDictionary, *, n_sectors: int = 5, radius: float | None = None,
                  n_rotations: int = 9, rank_hits: int = 200, rank_free: int = 50,
+                 rank_keep: int | None = 8, rank_coarse_hits: int = 24,
                  hq_samples: int = 1500, rank_eps: float = 5e-3, hq_eps: float = 2e-3,
                  tol: float = 1e-3, hq_tol: float = 1e-7, rank_max_iter: int = 1000,
                  hq_max_iter: int = 2000,
@@ -264,6 +282,8 @@ class ParameterTransport:
         self.n_rotations = n_rotations
         self.rank_hits = rank_hits
         self.rank_free = rank_free
+        self.rank_keep = rank_keep
+        self.rank_coarse_hits = rank_coarse_hits
         self.hq_samples = hq_samples
         self.rank_eps = rank_eps
         self.hq_eps = hq_eps
@@ -304,6 +324,9 @@ class ParameterTransport:
                                   else self.radius),
             rank_hits=check_int("rank_hits", self.rank_hits, minimum=1),
             rank_free=check_int("rank_free", self.rank_free, minimum=1),
+            rank_keep=(None if self.rank_keep is None
+                       else check_int("rank_keep", self.rank_keep, minimum=1)),
+            rank_coarse_hits=check_int("rank_coarse_hits", self.rank_coarse_hits, minimum=1),
             hq_samples=check_int("hq_samples", self.hq_samples, minimum=1),
             hq_free_samples=check_int("hq_free_samples", self.hq_free_samples, minimum=1),
             rank_eps=self.rank_eps, hq_eps=self.hq_eps,
@@ -331,9 +354,13 @@ class ParameterTransport:
         n_jobs = check_int("n_jobs", self.n_jobs, minimum=1)
         self._pool = ThreadPoolExecutor(max_workers=1) if n_jobs >= 2 else None
         self._rot = default_rotations(self.n_rotations)
+        keep = self._p["rank_keep"]
+        self._halving = (keep is not None and keep < len(self.atoms) * len(self._rot)
+                         and self._p["rank_coarse_hits"] < self._p["rank_hits"])
         self._bank = _Bank(self.atoms, self._rot, self._p["rank_hits"], self._p["rank_free"],
                            self._p["hq_samples"], self._p["hq_free_samples"], self._rng,
-                           self.rank_dtype)
+                           self.rank_dtype,
+                           self._p["rank_coarse_hits"] if self._halving else None)
         delta = self.delta
         if delta is None:
             hs = self.atoms.params.get("hinge_spacing")
@@ -347,8 +374,8 @@ class ParameterTransport:
         self._n_rank_unconverged = 0
         self.stage_ms_: dict[str, float] = {"sectors": 0.0, "rank": 0.0, "hq": 0.0,
                                             "map": 0.0, "aggregate": 0.0}
-        self.stage_iters_: dict[str, int] = {"rank_hits": 0, "rank_free": 0, "hq": 0,
-                                             "hq_free": 0}
+        self.stage_iters_: dict[str, int] = {"rank_hits": 0, "rank_free": 0,
+                                             "rank_hits_coarse": 0, "hq": 0, "hq_free": 0}
 
     def prepare(self) -> ParameterTransport:
         """Reset, build the atom bank and every atom's self-map now (otherwise the self-maps
@@ -459,61 +486,128 @@ class ParameterTransport:
             Hn, Fn = _normalise(H, c, psi, ls), _normalise(F, c, psi, ls)
             out.append(dict(k=k, c=c, psi=psi, hits=Hn, free=Fn,
                             rank_hits=_subsample(Hn, p["rank_hits"], rng),
+                            coarse_hits=_subsample(_subsample(Hn, p["rank_hits"]),
+                                                   p["rank_coarse_hits"]),
                             rank_free=_subsample(Fn, p["rank_free"], rng)))
         return secs, out
 
-    def _rank_costs(self, sectors, kind: str) -> tuple[np.ndarray, bool, int]:
-        """``(S, A, R)`` transport costs of one class; +inf where the atom lacks the class,
-        0 where the sector lacks it."""
+    def _rank_costs(self, sectors, kind: str, cand: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, bool, int]:
+        """``(S, A, R)`` transport costs of one class (``"hits"``, ``"coarse_hits"`` or
+        ``"free"``); +inf where the atom lacks the class, 0 where the sector lacks it.
+
+        ``cand`` (``(S, K)`` flat candidate indices ``atom * R + rotation``) restricts the
+        solves to those candidates per sector; the others get +inf.
+        """
         bank = self._bank
         S, A, R = len(sectors), bank.A, bank.n_rot
-        out = np.zeros((S, A, R))
-        has_atom = bank.has_hits if kind == "hits" else bank.has_free
-        Xa = bank.rank_hits if kind == "hits" else bank.rank_free
-        wa = bank.rank_hits_w if kind == "hits" else bank.rank_free_w
-        key = "rank_hits" if kind == "hits" else "rank_free"
+        has_atom = bank.has_free if kind == "free" else bank.has_hits
+        Xa, wa = {"hits": (bank.rank_hits, bank.rank_hits_w),
+                  "free": (bank.rank_free, bank.rank_free_w),
+                  "coarse_hits": (getattr(bank, "coarse_hits", None),
+                                  getattr(bank, "coarse_hits_w", None))}[kind]
+        key = {"hits": "rank_hits", "free": "rank_free", "coarse_hits": "coarse_hits"}[kind]
+        out = np.zeros((S, A * R))
+        ok = np.repeat(has_atom, R)
+        out[:, ~ok] = np.inf
+        if cand is not None:
+            mask = np.zeros((S, A * R), dtype=bool)
+            np.put_along_axis(mask, cand, True, axis=1)
+            out[~mask] = np.inf
         with_pts = [i for i, s in enumerate(sectors) if s[key].shape[0] > 0]
-        atom_ok = np.flatnonzero(has_atom)
-        out[:, ~has_atom, :] = np.inf
         for i, s in enumerate(sectors):
             if s[key].shape[0] == 0:
                 out[i] = 0.0
-        if not with_pts or atom_ok.size == 0:
-            return out, True, 0
-        sel = torch.as_tensor((atom_ok[:, None] * R + np.arange(R)[None, :]).reshape(-1))
-        Xs = Xa[sel]
-        ws = wa[sel]
+        sel = [np.flatnonzero(ok & (True if cand is None else mask[i])) for i in with_pts]
+        if not with_pts or sum(x.size for x in sel) == 0:
+            return out.reshape(S, A, R), True, 0
+        counts = np.array([x.size for x in sel])
+        flat = torch.as_tensor(np.concatenate(sel))
+        X, a = Xa[flat], wa[flat]
         Yt, wt = _pad([sectors[i][key] for i in with_pts])
-        nb = Xs.shape[0]
-        Y = torch.as_tensor(Yt, dtype=self.rank_dtype).repeat_interleave(nb, dim=0)
-        b = torch.as_tensor(wt, dtype=self.rank_dtype).repeat_interleave(nb, dim=0)
-        X = Xs.repeat(len(with_pts), 1, 1)
-        a = ws.repeat(len(with_pts), 1)
+        rep = torch.as_tensor(counts)
+        Y = torch.as_tensor(Yt, dtype=self.rank_dtype).repeat_interleave(rep, dim=0)
+        b = torch.as_tensor(wt, dtype=self.rank_dtype).repeat_interleave(rep, dim=0)
         init = None
-        if self.warm_start:
-            per = Xs.shape[0]
+        warm = self.warm_start and cand is None
+        if warm:
             rows = [self._warm.get((kind, sectors[i]["k"])) for i in with_pts]
             if any(r is not None for r in rows):
-                zero = torch.zeros(per, Xs.shape[1], dtype=self.rank_dtype)
-                init = torch.cat([zero if r is None else r for r in rows])
-        cost, conv, n_iter, f = self._solve_rank(X, Y, a, b, init)
-        if self.warm_start and f is not None:
-            per = Xs.shape[0]
-            for j, i in enumerate(with_pts):
-                self._warm[(kind, sectors[i]["k"])] = f[j * per:(j + 1) * per]
-        cost = cost.reshape(len(with_pts), atom_ok.size, R)
+                init = torch.cat([torch.zeros(c, X.shape[1], dtype=self.rank_dtype)
+                                  if r is None else r for r, c in zip(rows, counts, strict=True)])
+        if kind == "coarse_hits":
+            # a screen: its costs only decide which candidates the full solve sees
+            cost, conv, n_iter, f = self._solve_rank(X, Y, a, b, init,
+                                                     tol=max(self._p["tol"], _COARSE_TOL))
+        else:
+            cost, conv, n_iter, f = self._solve_rank(X, Y, a, b, init)
+        starts = np.r_[0, np.cumsum(counts)]
         for j, i in enumerate(with_pts):
-            out[i, atom_ok, :] = cost[j]
-        return out, conv, n_iter
+            out[i, sel[j]] = cost[starts[j]:starts[j + 1]]
+            if warm and f is not None:
+                self._warm[(kind, sectors[i]["k"])] = f[starts[j]:starts[j + 1]]
+        return out.reshape(S, A, R), conv, n_iter
+
+    @staticmethod
+    def _scores(d_hit: np.ndarray, d_free: np.ndarray, hit_scale: np.ndarray | None = None
+                ) -> np.ndarray:
+        """Each class's cost divided by its largest finite value over the sector's candidates
+        (``hit_scale`` overrides that divisor for the hits), summed."""
+        S = d_hit.shape[0]
+        scores = np.zeros_like(d_hit)
+        for D, given in ((d_hit, hit_scale), (d_free, None)):
+            if given is None:
+                fin = np.where(np.isfinite(D), D, -np.inf)
+                mx = fin.reshape(S, -1).max(1)
+            else:
+                mx = given
+            mx = np.where(mx > 0, mx, 1.0)
+            scores += D / mx[:, None, None]
+        return scores
+
+    def _rank(self, sectors) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Scores, hit costs and free costs ``(S, A, R)`` of every candidate (+inf for
+        candidates that successive halving dropped)."""
+        if not self._halving:
+            (d_hit, c_h, it_h), (d_free, c_f, it_f) = self._both(
+                lambda: self._rank_costs(sectors, "hits"),
+                lambda: self._rank_costs(sectors, "free"))
+            self._n_rank_unconverged += int(not c_h) + int(not c_f)
+            self.stage_iters_["rank_hits"] += it_h
+            self.stage_iters_["rank_free"] += it_f
+            return self._scores(d_hit, d_free), d_hit, d_free
+        (d_c, c_c, it_c), (d_free, c_f, it_f) = self._both(
+            lambda: self._rank_costs(sectors, "coarse_hits"),
+            lambda: self._rank_costs(sectors, "free"))
+        S = len(sectors)
+        coarse = self._scores(d_c, d_free).reshape(S, -1)
+        keep = min(self._p["rank_keep"], coarse.shape[1])
+        # +inf (impossible) candidates sort last; they stay +inf in the second round
+        cand = np.argsort(np.where(np.isfinite(coarse), coarse, np.inf), axis=1,
+                          kind="stable")[:, :keep]
+        d_hit, c_h, it_h = self._rank_costs(sectors, "hits", cand)
+        self._n_rank_unconverged += int(not c_c) + int(not c_h) + int(not c_f)
+        self.stage_iters_["rank_hits_coarse"] += it_c
+        self.stage_iters_["rank_hits"] += it_h
+        self.stage_iters_["rank_free"] += it_f
+        # the hits' divisor: the largest coarse cost over all candidates, times how much the
+        # full subsample's cost differs from the coarse one on the survivors (so the hit and
+        # free terms keep the weights they have in the full ranking)
+        fin_c = np.where(np.isfinite(d_c), d_c, -np.inf).reshape(S, -1).max(1)
+        both = np.isfinite(d_hit) & np.isfinite(d_c) & (d_c > 0)
+        ratio = np.array([np.median(d_hit[i][both[i]] / d_c[i][both[i]]) if both[i].any()
+                          else 1.0 for i in range(S)])
+        return self._scores(d_hit, d_free, hit_scale=fin_c * ratio), d_hit, d_free
 
     # ------------------------------------------------------------------ solver hooks
     def _solve_rank(self, X: torch.Tensor, Y: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
-                    init: torch.Tensor | None = None
+                    init: torch.Tensor | None = None, tol: float | None = None
                     ) -> tuple[np.ndarray, bool, int, torch.Tensor | None]:
         """Ranking costs ``<C, P>`` of a padded batch:
         ``(costs (B,), all converged, n_iter, source potentials or None)``."""
         res = sinkhorn_points(X, Y, a, b, eps=self._p["rank_eps"], cost_norm=None,
-                              max_iter=self._p["rank_max_iter"], tol=self._p["tol"],
+                              max_iter=self._p["rank_max_iter"],
+                              tol=self._p["tol"] if tol is None else tol,
                               eps_scaling=False, dtype=self.rank_dtype, init=init, warn=False)
         return res.cost.double().numpy(), res.all_converged, res.n_iter, res.f
 
@@ -533,6 +627,13 @@ class ParameterTransport:
                 res.marginal_error.double().numpy(), res.n_iter)
 
     def _transfer_scan(self, scan: Scan, scan_index: int) -> tuple[KernelMap, list[SectorChoice]]:
+        # no autograd bookkeeping: every tensor here is internal and leaves as numpy (the
+        # solves are thousands of tiny operations, where that bookkeeping is a visible cost)
+        with torch.inference_mode():
+            return self._transfer_scan_impl(scan, scan_index)
+
+    def _transfer_scan_impl(self, scan: Scan, scan_index: int
+                            ) -> tuple[KernelMap, list[SectorChoice]]:
         p = self._p
         bank = self._bank
         tick = _time.perf_counter()
@@ -541,19 +642,8 @@ class ParameterTransport:
         tick = self._tick("sectors", tick)
         if not sectors:
             return _empty_scan_map(), []
-        (d_hit, c_h, it_h), (d_free, c_f, it_f) = self._both(
-            lambda: self._rank_costs(sectors, "hits"), lambda: self._rank_costs(sectors, "free"))
-        self._n_rank_unconverged += int(not c_h) + int(not c_f)
-        self.stage_iters_["rank_hits"] += it_h
-        self.stage_iters_["rank_free"] += it_f
+        scores, d_hit, d_free = self._rank(sectors)
         tick = self._tick("rank", tick)
-        # normalise each class by its largest finite cost over the candidates of the sector
-        scores = np.zeros_like(d_hit)
-        for D in (d_hit, d_free):
-            fin = np.where(np.isfinite(D), D, -np.inf)
-            mx = fin.reshape(len(sectors), -1).max(1)
-            mx = np.where(mx > 0, mx, 1.0)
-            scores += D / mx[:, None, None]
         # HQ problems
         src, tgt, plan_info = [], [], []
         for i, s in enumerate(sectors):
