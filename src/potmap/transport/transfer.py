@@ -11,7 +11,10 @@ Per target scan (:meth:`ParameterTransport.partial_fit`):
    candidates (as the authors do). The target subsample is drawn once per sector and is the
    same for every candidate (the authors redraw it per candidate), and so is each atom's
    subsample. All candidates of all sectors of the scan are solved in **one batched Sinkhorn**
-   (``rank_eps`` = 0.005, no cost normalisation, in the 1/50-scaled units).
+   (``rank_eps`` = 0.005, no cost normalisation, in the 1/50-scaled units), by **successive
+   halving**: every candidate first with 24 hit points per side, then only the best
+   ``rank_keep`` = 8 per sector with the full hit subsamples (``rank_keep=None``: the
+   authors' full ranking).
    Missing classes: an atom without hits cannot serve a sector with hits (hit cost +inf); a
    sector without hits is ranked on free points alone (the documented fallback for a target
    with no hits); likewise for free points.
