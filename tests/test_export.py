@@ -291,7 +291,7 @@ def test_failure_midway_keeps_old_files_and_leaves_no_strays(quadrant_map, tmp_p
                                                               monkeypatch):
     old = export_map(quadrant_map, tmp_path / "map", "pgm", resolution=0.2, area=AREA)
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
-    import potmap.export as ex
+    import potmap.export.ros as ex  # write_ros_map looks _write_pgm up there
 
     def full(tmp, img):
         Path(tmp).write_bytes(b"P5\n")
