@@ -1,5 +1,6 @@
 """Automorphing BHM: gradients, ELBO, recovery of a known kernel, tiles, files, bad input."""
 
+import os
 import subprocess
 import sys
 import warnings
@@ -208,6 +209,35 @@ def test_same_seed_same_fit():
     b = AutomorphingHilbertMap(n_steps=30, tol=None, **FAST).fit(X, y)
     np.testing.assert_array_equal(a.hinges_, b.hinges_)
     np.testing.assert_array_equal(a.elbo_history_, b.elbo_history_)
+    c = AutomorphingHilbertMap(n_steps=30, tol=None, random_state=1).fit(X, y)
+    assert not np.array_equal(a.weights_mean_, c.weights_mean_)
+
+
+_FIT_DIGEST = """
+import hashlib, numpy as np, torch
+torch.set_num_threads(1)
+from potmap.models.abhm import AutomorphingHilbertMap, TiledABHM
+rng = np.random.default_rng(0)
+X = rng.uniform(0, 4, (400, 2)); y = (np.abs(X[:, 0] - 2) < 0.2).astype(int)
+m = AutomorphingHilbertMap(n_steps=15, tol=None, random_state=3).fit(X, y)
+t = TiledABHM(AutomorphingHilbertMap(n_steps=8, tol=None), region_size=2.0, border=0.5,
+              random_state=3).fit(X, y).kernel_map_
+arrays = (m.hinges_, m.hinge_scales_, m.log_gamma_loc_, m.weights_mean_, m.weights_var_,
+          m.elbo_history_, t.hinges, t.gammas, t.weight_mean, t.weight_var)
+print(hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)).hexdigest())
+"""
+
+
+def test_same_seed_same_fit_in_separate_processes():
+    """Bit-identical fits in two interpreters with different hash seeds (one torch thread)."""
+    digests = []
+    for hash_seed in ("1", "2"):
+        env = {**os.environ, "PYTHONHASHSEED": hash_seed}
+        out = subprocess.run([sys.executable, "-c", _FIT_DIGEST], capture_output=True,
+                             text=True, timeout=120, env=env)
+        assert out.returncode == 0, out.stderr
+        digests.append(out.stdout.strip())
+    assert len(digests[0]) == 64 and digests[0] == digests[1]
 
 
 def test_warns_with_the_fix_when_not_converged():

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import subprocess
+import sys
 import zipfile
 
 import numpy as np
 import pytest
+import torch
 
 from potmap.data import Scan, ScanSequence
 from potmap.errors import FileFormatError, ValidationError
@@ -151,3 +156,54 @@ def test_build_atoms_variants_and_errors(town):
         build_atoms([town], source_model="gp")
     with pytest.raises(ValidationError, match="no atoms"):
         AtomDictionary([]).check_nonempty()
+
+
+# ---------------------------------------------------------------------------- reproducibility
+_ABHM_ATOMS = dict(n_atoms=1, source_model="abhm", fit_window=2,
+                   source_params=dict(n_steps=10, tol=None, hinge_spacing=2.0))
+
+
+def _digest(atoms: AtomDictionary) -> str:
+    arrays = [x for a in atoms for x in (a.hits, a.free, a.hinges, a.gammas, a.weight_mean,
+                                         a.weight_var)]
+    return hashlib.sha256(b"".join(np.ascontiguousarray(x).tobytes() for x in arrays)).hexdigest()
+
+
+@pytest.mark.filterwarnings("ignore::potmap.errors.ConvergenceWarning")
+def test_abhm_atoms_follow_random_state():
+    """build_atoms seeds the ABHM source fits from its random_state (they were unseeded)."""
+    seq = simulate("town1", n_scans=10, n_beams=90, seed=0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        a, b, c = (_digest(build_atoms([seq], random_state=r, **_ABHM_ATOMS)) for r in (0, 0, 1))
+    finally:
+        torch.set_num_threads(threads)
+    assert a == b
+    assert a != c
+
+
+_ATOMS_DIGEST = f"""
+import hashlib, warnings, numpy as np, torch
+torch.set_num_threads(1)
+warnings.simplefilter("ignore")
+from potmap.sim import simulate
+from potmap.transport.atoms import build_atoms
+seq = simulate("town1", n_scans=10, n_beams=90, seed=0)
+d = build_atoms([seq], random_state=0, **{_ABHM_ATOMS!r})
+arrays = [x for a in d for x in (a.hits, a.free, a.hinges, a.gammas, a.weight_mean,
+                                 a.weight_var)]
+print(hashlib.sha256(b"".join(np.ascontiguousarray(x).tobytes() for x in arrays)).hexdigest())
+"""
+
+
+def test_abhm_atoms_identical_in_separate_processes():
+    """Same inputs and random_state: bit-identical ABHM atoms under different hash seeds."""
+    digests = []
+    for hash_seed in ("1", "2"):
+        env = {**os.environ, "PYTHONHASHSEED": hash_seed}
+        out = subprocess.run([sys.executable, "-c", _ATOMS_DIGEST], capture_output=True,
+                             text=True, timeout=120, env=env)
+        assert out.returncode == 0, out.stderr
+        digests.append(out.stdout.strip())
+    assert len(digests[0]) == 64 and digests[0] == digests[1]

@@ -534,13 +534,18 @@ def _source_model_factory(source_model: str, hinge_spacing: float, params: dict)
                     cls = c
                     break
             if cls is not None:
-                return "abhm", lambda area: cls(**params)
+                def make_abhm(area, seed):
+                    # ABHM draws its initial hinges and its ELBO samples: seed it from
+                    # build_atoms' random_state unless source_params names its own
+                    return cls(**{"random_state": seed, **params})
+
+                return "abhm", make_abhm
             if source_model == "abhm":
                 raise ValidationError("potmap.models.abhm has no model class with fit and "
                                       "to_kernel_map; use source_model='bhm'")
     from ..models.bhm import BayesianHilbertMap
 
-    def make_bhm(area):
+    def make_bhm(area, seed):
         return BayesianHilbertMap(hinge_spacing=hinge_spacing, area=area, **params)
 
     return "bhm", make_bhm
@@ -554,7 +559,10 @@ def _fit_region(seq: ScanSequence, t: int, factory, kind: str, radius: float, wi
     area = (pose[0] - radius - pad, pose[1] - radius - pad, pose[0] + radius + pad,
             pose[1] + radius + pad)
     lo, hi = np.array(area[:2]), np.array(area[2:])
-    model = factory(area)
+    # only the stochastic (ABHM) fit takes a seed; BHM is deterministic, and drawing none for
+    # it keeps its point samples (and so its atoms) as they were
+    seed = int(rng.integers(2 ** 31)) if kind == "abhm" else None
+    model = factory(area, seed)
     idx = [i for i in range(max(0, t - window), min(len(seq), t + window + 1))
            if np.linalg.norm(seq[i].pose[:2] - pose[:2]) <= 2 * radius]
     Xs, ys = [], []
@@ -602,6 +610,10 @@ def build_atoms(sources: Sequence[ScanSequence], kernel_maps: Sequence[KernelMap
         Source BHM hinge spacing (lengthscale half of it).
     source_params : dict, optional
         Extra keyword parameters of the source model.
+    random_state : None, int or numpy Generator, default 0
+        Seeds every random choice: the source points and, for ABHM, each region's fit (unless
+        ``source_params`` gives its own ``random_state``). The same inputs and seed give the
+        same dictionary.
 
     Returns
     -------
