@@ -105,3 +105,33 @@ def test_repot_sequential_and_bad_input():
         RePOT(prior).fit(np.full((2, 2), np.nan), [0, 1])
     with pytest.raises(ValidationError, match="X and y"):
         RePOT(prior).fit(X)
+
+
+def test_fill_adds_kernels_only_in_the_transport_gaps():
+    """``fill_spacing`` covers data the transported kernels do not reach, nowhere else."""
+    rng = np.random.default_rng(0)
+    # transported kernels cover x < 10 only; the data reach x = 30 (free beyond 10 m)
+    hinges = np.stack(np.meshgrid(np.arange(0.0, 10.0), np.arange(0.0, 10.0)), -1).reshape(-1, 2)
+    prior = KernelMap(hinges, np.full(len(hinges), 2.0), np.zeros(len(hinges)),
+                      np.ones(len(hinges)), extra={"scan": np.zeros(len(hinges), dtype=int)})
+    X = rng.uniform([0.0, 0.0], [30.0, 9.0], (3000, 2))
+    y = ((X[:, 0] < 10) & (X[:, 1] > 6)).astype(float)  # occupied only inside the covered part
+    plain = RePOT(prior).fit(X, y)
+    filled = RePOT(prior, fill_spacing=1.0).fit(X, y)
+    km = filled.kernel_map_
+    added = km.hinges[km.extra["fill"]]
+    assert filled.n_fill_ == len(added) > 0 and len(km) == len(prior) + filled.n_fill_
+    # no fill kernel within one spacing of a transported hinge, none far from the data
+    from scipy.spatial import cKDTree
+    assert cKDTree(hinges).query(added)[0].min() > 1.0
+    assert cKDTree(X).query(added)[0].max() <= 1.0
+    assert (km.extra["scan"][km.extra["fill"]] == -1).all()
+    # the transported kernels keep their hinges and gammas
+    np.testing.assert_array_equal(km.hinges[: len(prior)], hinges)
+    # beyond the transported kernels the filled map learns "free"; the plain one has only
+    # its bias there
+    far = np.array([[20.0, 2.0], [25.0, 7.0]])
+    assert (filled.predict_proba(far)[:, 1] < plain.predict_proba(far)[:, 1]).all()
+    assert (filled.predict_proba(far)[:, 1] < 0.05).all()
+    with pytest.raises(ValidationError, match="fill_spacing"):
+        RePOT(prior, fill_spacing=0.0).fit(X, y)

@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 from .._validation import check_int, check_labels, check_points, check_positive
 from ..data.points import LabelledPoints
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
-from ..features import rbf_features
+from ..features import lengthscale_to_gamma, rbf_features
 from ..models.bhm import _pcg, jj_lambda
 from ..models.kernel_map import KernelMap
 
@@ -78,11 +78,25 @@ class RePOT:
     pcg_rtol : float, default 1e-4
         Relative residual of the conjugate-gradient solves for the mean (1e-4 and 1e-8 give
         the same AUC and NLL to 4 digits on town1 -> town2, 6x faster).
+    fill_spacing : float or None, default None
+        Off by default (the basis is exactly the transported kernels). A spacing in metres
+        adds plain BHM kernels where the transport left gaps: the nodes of a lattice of that
+        spacing that lie next to a point of the first batch of training data (within one
+        spacing) and farther than one spacing from every transported hinge, with prior
+        ``N(0, fill_prior_var)``. POT only places kernels within the sector radius of each
+        pose (20 m), while a LIDAR sees further. Without fill, everything outside that radius
+        gets the bias alone. The fill kernels are fixed when the first batch is fitted.
+    fill_lengthscale : float, optional
+        Their lengthscale in metres (default: half of ``fill_spacing``, BHM's rule).
+    fill_prior_var : float, default 10.0
+        Their prior weight variance (BHM's default).
 
     Attributes
     ----------
     mean_, var_ : (M,) posterior weight means and variances (``M + 1`` with the bias, last)
-    kernel_map_ : KernelMap of the refined map (same hinges and gammas as the prior)
+    kernel_map_ : KernelMap of the refined map (same hinges and gammas as the prior, plus
+        the fill kernels, marked ``extra["fill"]``, when ``fill_spacing`` is set)
+    n_fill_ : int, number of fill kernels added
     fitted_ids_ : int64 array of the ``(scan, beam)`` ids it was fitted on (see :func:`point_ids`)
     n_points_ : int, number of points fitted
     fit_info_ : dict with ``n_iter``, ``converged``, ``max_change``, ``n_active``
@@ -90,7 +104,9 @@ class RePOT:
 
     def __init__(self, prior: KernelMap, *, n_iter: int = 10, tol: float = 2.5e-2,
                  var_scale: float = 100.0, min_var: float = 1e-4, bias: bool = True,
-                 bias_prior_var: float = 10.0, pcg_rtol: float = 1e-4) -> None:
+                 bias_prior_var: float = 10.0, pcg_rtol: float = 1e-4,
+                 fill_spacing: float | None = None, fill_lengthscale: float | None = None,
+                 fill_prior_var: float = 10.0) -> None:
         self.prior = prior
         self.n_iter = n_iter
         self.tol = tol
@@ -99,6 +115,9 @@ class RePOT:
         self.bias = bias
         self.bias_prior_var = bias_prior_var
         self.pcg_rtol = pcg_rtol
+        self.fill_spacing = fill_spacing
+        self.fill_lengthscale = fill_lengthscale
+        self.fill_prior_var = fill_prior_var
 
     def _check_prior(self) -> KernelMap:
         if not isinstance(self.prior, KernelMap):
@@ -108,10 +127,48 @@ class RePOT:
             raise ValidationError("the transported prior has no kernels; nothing to refine")
         return self.prior
 
-    def _init(self) -> None:
+    def _fill(self, km: KernelMap, X: np.ndarray) -> KernelMap:
+        """The prior plus lattice kernels in the transport's gaps (see ``fill_spacing``)."""
+        s = check_positive("fill_spacing", self.fill_spacing)
+        ls = s / 2.0 if self.fill_lengthscale is None else check_positive(
+            "fill_lengthscale", self.fill_lengthscale)
+        pv = check_positive("fill_prior_var", self.fill_prior_var)
+        origin = X.min(0)
+        cells = np.unique(np.round((X - origin) / s).astype(np.int64), axis=0)
+        # the lattice nodes next to the data: each data cell and its 8 neighbours
+        off = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], dtype=np.int64)
+        nodes = np.unique((cells[:, None, :] + off[None]).reshape(-1, 2), axis=0)
+        H = origin + nodes * s
+        d_data, _ = cKDTree(X).query(H, distance_upper_bound=s)
+        H = H[np.isfinite(d_data)]
+        d_prior, _ = cKDTree(km.hinges).query(H, distance_upper_bound=s)
+        H = H[~np.isfinite(d_prior)]
+        n = H.shape[0]
+        self.n_fill_ = int(n)
+        if n == 0:
+            return km
+        extra = {}
+        for k, v in km.extra.items():
+            v = np.asarray(v)
+            pad = np.full(n, np.nan if v.dtype.kind == "f" else -1, dtype=v.dtype
+                          if v.dtype.kind in "fiu" else np.float64)
+            extra[k] = np.concatenate([v.astype(pad.dtype, copy=False), pad])
+        extra["fill"] = np.r_[np.zeros(len(km), dtype=bool), np.ones(n, dtype=bool)]
+        return KernelMap(np.vstack([km.hinges, H]),
+                         np.r_[km.gammas, np.full(n, lengthscale_to_gamma(ls))],
+                         np.r_[km.weight_mean, np.zeros(n)],
+                         np.r_[km.weight_var, np.full(n, pv / check_positive(
+                             "var_scale", self.var_scale))],
+                         km.bias_mean, km.bias_var, km.cutoff, extra)
+
+    def _init(self, X: np.ndarray | None = None) -> None:
         km = self._check_prior()
         vs = check_positive("var_scale", self.var_scale)
         mv = check_positive("min_var", self.min_var)
+        self.n_fill_ = 0
+        if self.fill_spacing is not None and X is not None:
+            km = self._fill(km, X)
+        self._basis = km
         self.mean_ = km.weight_mean.copy()
         self._prec = 1.0 / np.maximum(km.weight_var * vs, mv)
         if self.bias:
@@ -157,19 +214,21 @@ class RePOT:
         y : (n,) labels when ``X`` is an array
         ids : optional int64 ids of the beams of ``X`` (an array ``X`` has none otherwise)
         """
-        self._init()
-        return self._fit(*self._xy(X, y, ids))
+        X, y, ids = self._xy(X, y, ids)
+        self._init(X)
+        return self._fit(X, y, ids)
 
     def partial_fit(self, X, y=None, *, ids=None) -> RePOT:
         """Sequential update: the current posterior is the prior of this batch (e.g. a scan)."""
+        X, y, ids = self._xy(X, y, ids)
         if not hasattr(self, "mean_"):
-            self._init()
-        return self._fit(*self._xy(X, y, ids))
+            self._init(X)
+        return self._fit(X, y, ids)
 
     def _fit(self, X: np.ndarray, y: np.ndarray, ids: np.ndarray) -> RePOT:
         n_iter = check_int("n_iter", self.n_iter, minimum=1)
         tol = check_positive("tol", self.tol)
-        km = self.prior
+        km = self._basis
         M = len(km)
         F = rbf_features(X, km.hinges, km.gammas, cutoff=km.cutoff, tree=self._tree).tocsc()
         active = np.flatnonzero(np.diff(F.indptr) > 0)
@@ -256,7 +315,7 @@ class RePOT:
     def kernel_map_(self) -> KernelMap:
         self._check_fitted()
         if self._km is None:
-            km = self.prior
+            km = self._basis
             m = len(km)
             var = self.var_
             bm, bv = (self.mean_[m], var[m]) if self.bias else (km.bias_mean, km.bias_var)
