@@ -196,12 +196,14 @@ def quality(atoms, target, seed, log):
     from potmap.evaluation.runner import evaluate
 
     res = {}
-    for model in ("pot", "repot"):
-        r = evaluate_transfer(target, atoms, model, "beams", seed, measure_query=False)
-        res[model] = {k: r[k] for k in ("auc", "acc", "nll", "adapt_ms_per_scan", "refine_s",
+    for name, model, rp in (("pot", "pot", None), ("repot", "repot", None),
+                            ("repot_fill", "repot", {"fill_spacing": 1.0})):
+        r = evaluate_transfer(target, atoms, model, "beams", seed, measure_query=False,
+                              repot_params=rp)
+        res[name] = {k: r[k] for k in ("auc", "acc", "nll", "adapt_ms_per_scan", "refine_s",
                                         "fit_ms_per_scan", "n_kernels", "n_test",
                                         "hq_converged_fraction")}
-        log(f"  {model}: AUC {r['auc']:.4f}")
+        log(f"  {name}: AUC {r['auc']:.4f}")
     for name, params in (("bhm", {}), ("bhm_spacing1", {"hinge_spacing": 1.0})):
         r = evaluate(target, "bhm", protocol="beams", seed=seed, params=params, measure_query=False)
         res[name] = {"auc": r.auc, "acc": r.acc, "nll": r.nll,
@@ -368,6 +370,8 @@ def main(argv=None) -> int:
         q = results["quality"]
         rows += [("town1->town2 POT AUC", f"{q['pot']['auc']:.4f}", ">= 0.92"),
                  ("town1->town2 RePOT AUC", f"{q['repot']['auc']:.4f}", ">= 0.98"),
+                 ("town1->town2 RePOT + fill 1 m AUC", f"{q['repot_fill']['auc']:.4f}",
+                  ">= BHM"),
                  ("town2 BHM AUC (default / spacing 1 m)",
                   f"{q['bhm']['auc']:.4f} / {q['bhm_spacing1']['auc']:.4f}", "")]
     for name in ("csail", "freiburg-101"):

@@ -158,9 +158,12 @@ def test_per_time_unit_tiny(tmp_path):
     res = run_experiment("per-time-unit", tmp_path, tiny=True)
     md, js = _check_files(res, "per-time-unit")
     rows = {r["model"]: r for r in res.rows}
-    assert set(rows) == {"POT", "RePOT", "ABHM", "BHM", "BHM (defaults, unmatched)"}
-    for m in ("POT", "RePOT"):
+    assert set(rows) == {"POT", "RePOT", "RePOT + fill", "ABHM", "BHM",
+                         "BHM (defaults, unmatched)"}
+    for m in ("POT", "RePOT", "RePOT + fill"):
         assert _mean(rows[m]["auc"]) > 0.75 and math.isfinite(_mean(rows[m]["nll"]))
+    # filling the transport's gaps never makes the refined map worse
+    assert _mean(rows["RePOT + fill"]["auc"]) >= _mean(rows["RePOT"]["auc"]) - 0.005
     for m in ("ABHM", "BHM"):
         assert _mean(rows[m]["auc"]) > 0.8 and math.isfinite(_mean(rows[m]["nll"]))
     # the matching rule, applied to what the calibration measured

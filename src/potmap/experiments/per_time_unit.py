@@ -31,8 +31,9 @@ Matching rule
       from the Jaakkola-Jordan warm start / 40 m tiles). The warm start alone costs about
       100 ms per scan on 360-beam town scans, so the cheaper settings start from zero weights.
 Models compared
-    RePOT, POT, ABHM (matched), BHM (matched), and BHM with its defaults as an unmatched
-    reference. Each row reports its own measured ms per scan in the final runs, and its ratio
+    RePOT, RePOT + fill (``RePOT(fill_spacing=1.0)``: plain BHM kernels where the transport
+    left gaps, beyond the 20 m sector radius), POT, ABHM (matched), BHM (matched), and BHM
+    with its defaults as an unmatched reference. Each row reports its own measured ms per scan in the final runs, and its ratio
     to ``B``, so the matching is visible.
 """
 
@@ -96,6 +97,8 @@ class PerTimeUnitConfig:
     )
     seeds: tuple = (0, 1, 2)
     target_seed: int = 100
+    #: RePOT's ``fill_spacing`` in the "RePOT + fill" row (m)
+    fill_spacing: float = 1.0
 
 
 DEFAULT = PerTimeUnitConfig()
@@ -258,10 +261,12 @@ def run(out: Path, *, tiny: bool = False, seeds=None, config: PerTimeUnitConfig 
         atoms = build_atoms([src], source_model=cfg.source_model, random_state=0)
         target = simulate("town2", n_scans=cfg.n_target_scans, seed=cfg.target_seed, lidar=lidar)
         # 1. POT and RePOT: the budget
-        res: dict[str, list] = {"POT": [], "RePOT": []}
+        res: dict[str, list] = {"POT": [], "RePOT": [], "RePOT + fill": []}
+        fill = {"repot_params": {"fill_spacing": cfg.fill_spacing}}
         for seed in cfg.seeds:
-            for name, m in (("POT", "pot"), ("RePOT", "repot")):
-                res[name].append(_evaluate(target, m, seed, counts, atoms=atoms))
+            for name, m, kw in (("POT", "pot", {}), ("RePOT", "repot", {}),
+                                ("RePOT + fill", "repot", {"params": fill})):
+                res[name].append(_evaluate(target, m, seed, counts, atoms=atoms, **kw))
         budget = float(np.median([r.adapt_ms_per_scan for r in res["POT"]]))
         # 2. calibration sweeps (seed 0 split; the whole target unless calib_scans is set)
         n_cal = len(target) if cfg.calib_scans is None else min(cfg.calib_scans, len(target))
@@ -292,6 +297,8 @@ def run(out: Path, *, tiny: bool = False, seeds=None, config: PerTimeUnitConfig 
     for name, rs in res.items():
         if name in ("POT", "RePOT"):
             setting = f"{len(atoms)} town1 atoms"
+        elif name == "RePOT + fill":
+            setting = f"{len(atoms)} town1 atoms, fill {cfg.fill_spacing:g} m"
         else:
             _m, params, ok = matched[name]
             setting = (_setting_str(params) or "defaults") + (
