@@ -339,3 +339,29 @@ def test_cli_transfer_scheduler_tiles_resume(atoms, target, tmp_path):
     r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
                             "--resume"])
     assert r.exit_code == 2 and "resume=True needs tiles" in r.output
+
+
+def test_cli_transfer_refine_with_fill(atoms, target, tmp_path):
+    data = tmp_path / "town2.npz"
+    save_scans(data, target[:3])
+    apath = atoms.save(tmp_path / "atoms.npz")
+    runner = CliRunner()
+    maps = {}
+    for name, extra in (("plain", []), ("fill", ["--fill-spacing", "2.0"])):
+        out = tmp_path / f"{name}.npz"
+        r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
+                                "--refine", *extra])
+        assert r.exit_code == 0, r.output
+        maps[name] = KernelMap.load(out)
+    fill = maps["fill"]
+    assert len(fill) > len(maps["plain"]) and fill.extra["fill"].sum() == len(fill) - len(
+        maps["plain"])
+    # the same through the Dask path
+    out = tmp_path / "sync.npz"
+    r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
+                            "--refine", "--fill-spacing", "2.0", "--scheduler", "sync"])
+    assert r.exit_code == 0, r.output
+    assert len(KernelMap.load(out)) == len(fill)
+    r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
+                            "--fill-spacing", "2.0"])
+    assert r.exit_code == 2 and "--refine" in r.output

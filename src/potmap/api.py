@@ -152,7 +152,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
 def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
                      n_workers: int = 2, tiles=None, resume: bool = False,
                      rerun: str | Path | None = None, batch_size: int = 8,
-                     tile_size: float | None = None,
+                     tile_size: float | None = None, repot_params: dict | None = None,
                      random_state: int = 0, connect_timeout: float = 10.0,
                      progress: Callable[[int, int], None] | None = None, **params):
     """POT / RePOT of a target on a Dask scheduler, into a tile store, logged to rerun
@@ -179,6 +179,8 @@ def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
         map (needs ``potmap[rerun]``); written atomically at the end.
     tile_size : float, optional
         Tile edge (m) of a new tile store (default 50).
+    repot_params : dict, optional
+        Keyword parameters of :class:`~potmap.transport.RePOT` (e.g. ``fill_spacing``).
     batch_size, random_state, connect_timeout, progress, **params
         As for :func:`potmap.mapping.distributed.distributed_transfer`.
 
@@ -231,7 +233,7 @@ def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
         res = distributed_transfer(target, atoms, scheduler=scheduler, n_workers=n_workers,
                                    tiles=tiles, tile_size=tile_size,
                                    batch_size=batch_size, refine=refine,
-                                   random_state=random_state, connect_timeout=connect_timeout,
+                                   repot_params=repot_params, random_state=random_state, connect_timeout=connect_timeout,
                                    progress=progress, on_scan=on_scan, **params)
         if rec is not None:
             model = res.kernel_map if res.kernel_map is not None else res.tiles

@@ -274,6 +274,9 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
              atoms: Path = typer.Option(..., "--atoms", help="atom dictionary file"),
              out: Path = typer.Option(..., "--out", help="kernel map file to write (.npz)"),
              refine: bool = typer.Option(False, help="refine the weights on the target (RePOT)"),
+             fill_spacing: float = typer.Option(
+                 None, help="with --refine: add plain BHM kernels on a lattice of this spacing "
+                 "(m) where the transport left gaps, e.g. beyond the 20 m sector radius"),
              fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
              seed: int = typer.Option(0, help="random seed"),
              scheduler: str = typer.Option(
@@ -295,10 +298,14 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
     from .transport import AtomDictionary
     from .transport import transfer as run_transfer
 
+    if fill_spacing is not None and not refine:
+        _fail(PotmapError("--fill-spacing applies to the refinement: add --refine"))
+    repot_params = None if fill_spacing is None else {"fill_spacing": fill_spacing}
     if scheduler is None and tiles is None and rerun is None and not resume:
         try:
             ds = _load(target, fmt)
-            km = run_transfer(ds, AtomDictionary.load(atoms), refine=refine, random_state=seed)
+            km = run_transfer(ds, AtomDictionary.load(atoms), refine=refine, random_state=seed,
+                              repot_params=repot_params)
             path = km.save(out)
         except PotmapError as exc:
             _fail(exc)
@@ -321,7 +328,8 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
                                n_workers=workers, batch_size=batch_size, tiles=tiles,
                                tile_size=tile_size,
                                resume=resume, rerun=rerun, random_state=seed,
-                               connect_timeout=connect_timeout, progress=progress)
+                               connect_timeout=connect_timeout, progress=progress,
+                               repot_params=repot_params)
         path = res.kernel_map.save(out)
     except PotmapError as exc:
         _fail(exc)
