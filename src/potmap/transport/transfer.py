@@ -22,7 +22,11 @@ Per target scan (:meth:`ParameterTransport.partial_fit`):
    transported onto the sector's hits with eps scaling down to ``hq_eps`` = 5e-4 on the
    max-normalised cost, until the marginal error is below ``tol`` (converged; the authors'
    2000-iteration plain solve does not converge at this eps). Free points are used instead
-   when either side has no hits. All sectors of a scan are again one batched solve.
+   when either side has no hits, with the free-point settings (``hq_free_samples`` = 200,
+   ``hq_free_tol``) in the free-point batch: padded into the hit batch, one free-only sector
+   of 600 x 500 points made every hit problem of its scan that size and cost 10x the
+   adaptation time (intra-domain town1: 1,620 -> 156 ms/scan). All hit problems of a scan are
+   one batched solve, all free-point problems another.
 4. **Moving the hinges.** The atom's hinges (rotated like its points) move by an out-of-sample
    map of the barycentric displacements (``"ferradans"``: nearest source sample's
    displacement, the authors' choice; or ``"knn"``), are mapped back to world coordinates,
@@ -128,7 +132,6 @@ class _Bank:
         rh = [_subsample(a.hits, rank_hits, rng) for a in atoms]
         rf = [_subsample(a.free, rank_free, rng) for a in atoms]
         self.hq_hits = [_subsample(a.hits, hq_samples, rng) for a in atoms]
-        self.hq_free = [_subsample(a.free, hq_samples, rng) for a in atoms]
         self.hq_free_small = [_subsample(a.free, hq_free_samples, rng) for a in atoms]
         self.rank_hits, self.rank_hits_w = self._rotated(rh, dtype)
         self.rank_free, self.rank_free_w = self._rotated(rf, dtype)
@@ -153,7 +156,7 @@ class _Bank:
         computed on first use and cached."""
         key = (kind, a)
         if key not in self._self:
-            P = {"hits": self.hq_hits, "free": self.hq_free, "free_small": self.hq_free_small}[kind][a]
+            P = {"hits": self.hq_hits, "free_small": self.hq_free_small}[kind][a]
             if P.shape[0] == 0:
                 self._self[key] = P
             else:
@@ -647,8 +650,11 @@ class ParameterTransport:
             return _empty_scan_map(), []
         scores, d_hit, d_free = self._rank(sectors)
         tick = self._tick("rank", tick)
-        # HQ problems
-        src, tgt, plan_info = [], [], []
+        # HQ problems: one per sector, hits onto hits; a sector (or atom) without hits is
+        # transported on free points instead, with the free-point settings (hq_free_samples,
+        # hq_free_eps, hq_free_tol) in the free-point batch, so that its large free clouds
+        # neither pad the small hit problems of the batch nor need Newton-free f64 solves
+        plan_info = []
         for i, s in enumerate(sectors):
             sc = scores[i]
             if not np.isfinite(sc).any():
@@ -662,45 +668,62 @@ class ParameterTransport:
             use_hits = s["hits"].shape[0] > 0 and bank.has_hits[a]
             if not use_hits and (s["free"].shape[0] == 0 or not bank.has_free[a]):
                 continue
-            Xs = bank.rotate(bank.hq_hits[a] if use_hits else bank.hq_free[a], r)
-            Yt = _subsample(s["hits"] if use_hits else s["free"], p["hq_samples"], rng)
-            src.append(Xs)
-            tgt.append(Yt)
             plan_info.append((i, int(a), int(r), float(sc[a, r]), float(d_hit[i, a, r]),
                               float(d_free[i, a, r]), "hits" if use_hits else "free"))
-        if not src:
+        if not plan_info:
             return _empty_scan_map(), []
-        # free points transported too (oos_points="all"): hinges then follow their nearest
-        # source sample of either class
-        jobs: list[int] = []
+        hit_jobs = [j for j, info in enumerate(plan_info) if info[6] == "hits"]
+        src = [bank.rotate(bank.hq_hits[plan_info[j][1]], plan_info[j][2]) for j in hit_jobs]
+        tgt = [_subsample(sectors[plan_info[j][0]]["hits"], p["hq_samples"], rng)
+               for j in hit_jobs]
+        # free-point problems: the free-only sectors, and (oos_points="all") the free points
+        # of the hit sectors, whose hinges then follow their nearest sample of either class
+        free_jobs = [j for j, info in enumerate(plan_info) if info[6] == "free"]
         if self.oos_points == "all":
-            jobs = [j for j, info in enumerate(plan_info) if info[6] == "hits"
-                    and sectors[info[0]]["free"].shape[0] and bank.has_free[info[1]]]
-        fs = [bank.rotate(bank.hq_free_small[plan_info[j][1]], plan_info[j][2]) for j in jobs]
-        ft = [_subsample(sectors[plan_info[j][0]]["free"], p["hq_free_samples"]) for j in jobs]
-        (T, conv, merr, n_it), free_out = self._both(
-            lambda: self._solve_hq(src, tgt, p["hq_eps"], p["hq_tol"]),
+            free_jobs += [j for j in hit_jobs if sectors[plan_info[j][0]]["free"].shape[0]
+                          and bank.has_free[plan_info[j][1]]]
+        fs = [bank.rotate(bank.hq_free_small[plan_info[j][1]], plan_info[j][2])
+              for j in free_jobs]
+        ft = [_subsample(sectors[plan_info[j][0]]["free"], p["hq_free_samples"])
+              for j in free_jobs]
+        hq_out, free_out = self._both(
+            (lambda: self._solve_hq(src, tgt, p["hq_eps"], p["hq_tol"])) if hit_jobs
+            else (lambda: None),
             (lambda: self._solve_hq(fs, ft, p["hq_free_eps"], p["hq_free_tol"],
-                                    self.rank_dtype)) if jobs else (lambda: None))
-        self._n_hq_unconverged += int((~conv).sum())
-        self.stage_iters_["hq"] += n_it
-        if self.debias:
-            # displacement T_st(x) - T_ss(x): an identical target moves nothing
-            for j, (_, a, r, *_rest) in enumerate(plan_info):
-                own = bank.self_map(plan_info[j][6], a, self._solve_hq, p["hq_eps"], p["hq_tol"])
-                T[j] = src[j] + T[j] - bank.rotate(own, r)
-        anchors = [(src[j], T[j]) for j in range(len(src))]
+                                    self.rank_dtype)) if free_jobs else (lambda: None))
+        conv = np.ones(len(plan_info), dtype=bool)
+        merr = np.zeros(len(plan_info))
+        anchors: list = [None] * len(plan_info)
+        if hq_out is not None:
+            T, c_h, e_h, n_it = hq_out
+            self._n_hq_unconverged += int((~c_h).sum())
+            self.stage_iters_["hq"] += n_it
+            for q, j in enumerate(hit_jobs):
+                a, r = plan_info[j][1], plan_info[j][2]
+                Tq = T[q]
+                if self.debias:
+                    # displacement T_st(x) - T_ss(x): an identical target moves nothing
+                    own = bank.self_map("hits", a, self._solve_hq, p["hq_eps"], p["hq_tol"])
+                    Tq = src[q] + Tq - bank.rotate(own, r)
+                anchors[j] = (src[q], Tq)
+                conv[j], merr[j] = c_h[q], e_h[q]
         if free_out is not None:
-            Tf, conv_f, _, n_it = free_out
+            Tf, conv_f, e_f, n_it = free_out
             self._n_hq_unconverged += int((~conv_f).sum())
             self.stage_iters_["hq_free"] += n_it
-            for q, j in enumerate(jobs):
-                Xs0, T0 = anchors[j]
+            for q, j in enumerate(free_jobs):
+                a, r = plan_info[j][1], plan_info[j][2]
+                Tq = Tf[q]
                 if self.debias:
-                    own = bank.self_map("free_small", plan_info[j][1], self._solve_hq,
-                                        p["hq_free_eps"], p["hq_free_tol"], self.rank_dtype)
-                    Tf[q] = fs[q] + Tf[q] - bank.rotate(own, plan_info[j][2])
-                anchors[j] = (np.vstack([Xs0, fs[q]]), np.vstack([T0, Tf[q]]))
+                    own = bank.self_map("free_small", a, self._solve_hq, p["hq_free_eps"],
+                                        p["hq_free_tol"], self.rank_dtype)
+                    Tq = fs[q] + Tq - bank.rotate(own, r)
+                if anchors[j] is None:  # a free-only sector
+                    anchors[j] = (fs[q], Tq)
+                    conv[j], merr[j] = conv_f[q], e_f[q]
+                else:
+                    Xs0, T0 = anchors[j]
+                    anchors[j] = (np.vstack([Xs0, fs[q]]), np.vstack([T0, Tq]))
         tick = self._tick("hq", tick)
         ls = self.atoms.length_scale
         r2 = p["radius"] ** 2
