@@ -31,7 +31,7 @@ def _summarise(setting: str, runs: dict[str, list]) -> list[dict]:
                      "nll": mean_sd([r.nll for r in rs]),
                      "ms_per_scan": mean_sd([r.adapt_ms_per_scan if r.adapt_ms_per_scan
                                              is not None else r.fit_ms_per_scan_median
-                                             for r in rs]),
+                                             for r in rs], digits=1),
                      "n_seeds": len(rs)})
     return rows
 
