@@ -201,6 +201,20 @@ def test_bad_input_errors_and_fallbacks(source):
     for name in ("rank_eps", "hq_eps", "hq_free_eps"):
         with pytest.raises(ValidationError, match=name):
             ParameterTransport(atoms, **{name: 0.0}).fit([scan])
+    with pytest.raises(ValidationError, match="n_threads"):
+        ParameterTransport(atoms, n_threads=0).fit([scan])
+    # the scans run with one torch thread, and torch's setting is restored afterwards
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    seen = []
+    pt = ParameterTransport(atoms)
+    orig = pt._transfer_scan_impl
+    pt._transfer_scan_impl = lambda *a: (seen.append(torch.get_num_threads()), orig(*a))[1]
+    pt.fit([scan])
+    assert seen == [1] and torch.get_num_threads() == 2
+    torch.set_num_threads(before)
     with pytest.raises(NotFittedError):
         _ = ParameterTransport(atoms).kernel_map_
     with pytest.raises(ValidationError, match="no scans"):

@@ -243,6 +243,11 @@ class ParameterTransport:
         2 runs the independent hit and free-point solves of each stage in two threads (two
         cores; best with ``torch.set_num_threads(1)``: at these sizes torch's own intra-op
         threads cost more than they give).
+    n_threads : int or None, default 1
+        Torch intra-op threads while a scan is transferred (restored afterwards); None keeps
+        torch's setting. The solves are thousands of tiny operations: on 2 cores shared with
+        another process, torch's default of 2 threads made ``potmap demo``'s adaptation
+        876 ms per scan against 78 ms with 1.
     rank_dtype : torch dtype, default float32
         Precision of the ranking solves and of the free-point solves of ``oos_points="all"``
         (half the memory traffic; same decisions).
@@ -281,7 +286,7 @@ class ParameterTransport:
                  delta: float | None = None, precision: str = "average",
                  window: int | None = None, free_density: float = DEFAULT_FREE_DENSITY,
                  dtype=torch.float64, rank_dtype=torch.float32, n_jobs: int = 1,
-                 random_state=0) -> None:
+                 n_threads: int | None = 1, random_state=0) -> None:
         self.atoms = atoms
         self.n_sectors = n_sectors
         self.radius = radius
@@ -313,6 +318,7 @@ class ParameterTransport:
         self.dtype = dtype
         self.rank_dtype = rank_dtype
         self.n_jobs = n_jobs
+        self.n_threads = n_threads
         self.random_state = random_state
 
     # ------------------------------------------------------------------ setup
@@ -358,6 +364,8 @@ class ParameterTransport:
                       else int(self._rng.integers(2**63)))
         self._warm: dict = {}
         n_jobs = check_int("n_jobs", self.n_jobs, minimum=1)
+        self._threads = (None if self.n_threads is None
+                         else check_int("n_threads", self.n_threads, minimum=1))
         self._pool = ThreadPoolExecutor(max_workers=1) if n_jobs >= 2 else None
         self._rot = default_rotations(self.n_rotations)
         keep = self._p["rank_keep"]
@@ -635,8 +643,15 @@ class ParameterTransport:
     def _transfer_scan(self, scan: Scan, scan_index: int) -> tuple[KernelMap, list[SectorChoice]]:
         # no autograd bookkeeping: every tensor here is internal and leaves as numpy (the
         # solves are thousands of tiny operations, where that bookkeeping is a visible cost)
-        with torch.inference_mode():
-            return self._transfer_scan_impl(scan, scan_index)
+        old = torch.get_num_threads()
+        if self._threads is not None and self._threads != old:
+            torch.set_num_threads(self._threads)
+        try:
+            with torch.inference_mode():
+                return self._transfer_scan_impl(scan, scan_index)
+        finally:
+            if self._threads is not None and self._threads != old:
+                torch.set_num_threads(old)
 
     def _transfer_scan_impl(self, scan: Scan, scan_index: int
                             ) -> tuple[KernelMap, list[SectorChoice]]:
