@@ -3,9 +3,25 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+
+
+def digests_under_hash_seeds(code: str, hash_seeds=("1", "2")) -> list[str]:
+    """Run ``code`` (which prints one sha256 hex digest) in fresh interpreters, one per
+    ``PYTHONHASHSEED``, and return what each printed."""
+    digests = []
+    for hash_seed in hash_seeds:
+        env = {**os.environ, "PYTHONHASHSEED": hash_seed}
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             timeout=120, env=env)
+        assert out.returncode == 0, out.stderr
+        digests.append(out.stdout.strip())
+    assert all(len(d) == 64 for d in digests), digests
+    return digests
 
 
 @pytest.fixture(scope="session")

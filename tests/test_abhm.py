@@ -1,6 +1,5 @@
 """Automorphing BHM: gradients, ELBO, recovery of a known kernel, tiles, files, bad input."""
 
-import os
 import subprocess
 import sys
 import warnings
@@ -9,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import digests_under_hash_seeds
 from potmap.data import Scan, ScanSequence
 from potmap.errors import ConvergenceWarning, FileFormatError, NotFittedError, ValidationError
 from potmap.features import rbf_features
@@ -230,14 +230,8 @@ print(hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)
 
 def test_same_seed_same_fit_in_separate_processes():
     """Bit-identical fits in two interpreters with different hash seeds (one torch thread)."""
-    digests = []
-    for hash_seed in ("1", "2"):
-        env = {**os.environ, "PYTHONHASHSEED": hash_seed}
-        out = subprocess.run([sys.executable, "-c", _FIT_DIGEST], capture_output=True,
-                             text=True, timeout=120, env=env)
-        assert out.returncode == 0, out.stderr
-        digests.append(out.stdout.strip())
-    assert len(digests[0]) == 64 and digests[0] == digests[1]
+    digests = digests_under_hash_seeds(_FIT_DIGEST)
+    assert digests[0] == digests[1]
 
 
 def test_warns_with_the_fix_when_not_converged():

@@ -4,15 +4,13 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
-import subprocess
-import sys
 import zipfile
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import digests_under_hash_seeds
 from potmap.data import Scan, ScanSequence
 from potmap.errors import FileFormatError, ValidationError
 from potmap.io.atomic import save_npz
@@ -199,11 +197,5 @@ print(hashlib.sha256(b"".join(np.ascontiguousarray(x).tobytes() for x in arrays)
 
 def test_abhm_atoms_identical_in_separate_processes():
     """Same inputs and random_state: bit-identical ABHM atoms under different hash seeds."""
-    digests = []
-    for hash_seed in ("1", "2"):
-        env = {**os.environ, "PYTHONHASHSEED": hash_seed}
-        out = subprocess.run([sys.executable, "-c", _ATOMS_DIGEST], capture_output=True,
-                             text=True, timeout=120, env=env)
-        assert out.returncode == 0, out.stderr
-        digests.append(out.stdout.strip())
-    assert len(digests[0]) == 64 and digests[0] == digests[1]
+    digests = digests_under_hash_seeds(_ATOMS_DIGEST)
+    assert digests[0] == digests[1]
