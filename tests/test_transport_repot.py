@@ -128,10 +128,16 @@ def test_fill_adds_kernels_only_in_the_transport_gaps():
     assert (km.extra["scan"][km.extra["fill"]] == -1).all()
     # the transported kernels keep their hinges and gammas
     np.testing.assert_array_equal(km.hinges[: len(prior)], hinges)
-    # beyond the transported kernels the filled map learns "free"; the plain one has only
-    # its bias there
+    # beyond the transported kernels the filled map learns "free" from its own kernels;
+    # without them (and without a bias) nothing is known there
     far = np.array([[20.0, 2.0], [25.0, 7.0]])
-    assert (filled.predict_proba(far)[:, 1] < plain.predict_proba(far)[:, 1]).all()
     assert (filled.predict_proba(far)[:, 1] < 0.05).all()
+    np.testing.assert_allclose(RePOT(prior, bias=False).fit(X, y).predict_proba(far)[:, 1], 0.5)
+    # with fill there is no bias by default, so space nobody observed stays unknown; the
+    # plain RePOT's bias paints it free
+    unseen = np.array([[60.0, 50.0]])
+    assert filled.predict_proba(unseen)[0, 1] == pytest.approx(0.5)
+    assert plain.predict_proba(unseen)[0, 1] < 0.1
+    assert len(filled.mean_) == len(km) and len(plain.mean_) == len(prior) + 1
     with pytest.raises(ValidationError, match="fill_spacing"):
         RePOT(prior, fill_spacing=0.0).fit(X, y)

@@ -70,10 +70,15 @@ class RePOT:
         both town1 -> town2 (AUC 0.9893 -> 0.9936) and freiburg-079 -> csail (0.948 -> 0.979).
     min_var : float, default 1e-4
         Floor of the prior variances (a transported kernel is never certain).
-    bias : bool, default True
+    bias : bool or None, default None
         Add a bias weight (prior ``N(0, bias_prior_var)``, eliminated exactly in the solve):
         space without transported kernels then predicts what the training data say (mostly
         free) instead of exactly 0.5 (csail AUC 0.987 -> 0.993; NLL on town2 0.087 -> 0.034).
+        The price: space nobody observed is painted free too. None: a bias without
+        ``fill_spacing``, none with it (the fill kernels cover the observed space, so
+        unobserved space keeps 0.5). On town1 -> town2 with 1 m fill, no bias gives AUC
+        0.99986 against 0.99985 and NLL 0.013 against 0.010: held-out beams lie in observed
+        space, so the protocol cannot see what the bias does to unobserved space.
     bias_prior_var : float, default 10.0
     pcg_rtol : float, default 1e-4
         Relative residual of the conjugate-gradient solves for the mean (1e-4 and 1e-8 give
@@ -103,7 +108,7 @@ class RePOT:
     """
 
     def __init__(self, prior: KernelMap, *, n_iter: int = 10, tol: float = 2.5e-2,
-                 var_scale: float = 100.0, min_var: float = 1e-4, bias: bool = True,
+                 var_scale: float = 100.0, min_var: float = 1e-4, bias: bool | None = None,
                  bias_prior_var: float = 10.0, pcg_rtol: float = 1e-4,
                  fill_spacing: float | None = None, fill_lengthscale: float | None = None,
                  fill_prior_var: float = 10.0) -> None:
@@ -166,12 +171,13 @@ class RePOT:
         vs = check_positive("var_scale", self.var_scale)
         mv = check_positive("min_var", self.min_var)
         self.n_fill_ = 0
+        self._bias = (self.fill_spacing is None) if self.bias is None else bool(self.bias)
         if self.fill_spacing is not None and X is not None:
             km = self._fill(km, X)
         self._basis = km
         self.mean_ = km.weight_mean.copy()
         self._prec = 1.0 / np.maximum(km.weight_var * vs, mv)
-        if self.bias:
+        if self._bias:
             bv = check_positive("bias_prior_var", self.bias_prior_var)
             # the bias weight is stored last: prior N(prior's bias mean, bias_prior_var)
             self.mean_ = np.append(self.mean_, km.bias_mean)
@@ -235,7 +241,7 @@ class RePOT:
         self._ids.append(ids)
         self._km = None
         self.n_points_ += int(X.shape[0])
-        if active.size == 0 and not self.bias:
+        if active.size == 0 and not self._bias:
             self.fit_info_ = {"n_iter": 0, "converged": True, "max_change": 0.0, "n_active": 0}
             return self
         Fa = sp.csr_matrix(F[:, active])
@@ -248,9 +254,9 @@ class RePOT:
         # the bias (a weight on a constant feature) is eliminated exactly by a Schur
         # complement: P = [[A, c], [c^T, d]] -> two CG solves with the sparse kernel block A
         # (a dense bias column in A itself would make Jacobi-preconditioned CG crawl)
-        mb0, pb0 = (self.mean_[M], self._prec[M]) if self.bias else (0.0, np.inf)
-        bb = pb0 * mb0 + r.sum() if self.bias else 0.0
-        mb, vb = (mb0, 1.0 / pb0) if self.bias else (0.0, 0.0)
+        mb0, pb0 = (self.mean_[M], self._prec[M]) if self._bias else (0.0, np.inf)
+        bb = pb0 * mb0 + r.sum() if self._bias else 0.0
+        mb, vb = (mb0, 1.0 / pb0) if self._bias else (0.0, 0.0)
         xi = np.sqrt((Fa @ m0 + mb) ** 2 + Fa2 @ (1.0 / p0) + vb)
         m = m0.copy()
         converged, change, it = False, np.inf, 0
@@ -262,7 +268,7 @@ class RePOT:
             def matvec(v, lam2=lam2):
                 return p0 * v + FaT @ (lam2 * (Fa @ v))
 
-            if self.bias:
+            if self._bias:
                 # block Gauss-Seidel on [[A, c], [c^T, d]]: the bias from the current kernel
                 # weights, then one CG solve for the weights given the bias. Same fixed point
                 # as the exact joint solve; EM iterates anyway, and it halves the CG work.
@@ -282,7 +288,7 @@ class RePOT:
                 break
         self.mean_[active] = m
         self._prec[active] = diag
-        if self.bias:
+        if self._bias:
             self.mean_[M], self._prec[M] = mb, d
         self.fit_info_ = {"n_iter": it, "converged": converged, "max_change": change,
                           "n_active": int(active.size)}
@@ -318,7 +324,7 @@ class RePOT:
             km = self._basis
             m = len(km)
             var = self.var_
-            bm, bv = (self.mean_[m], var[m]) if self.bias else (km.bias_mean, km.bias_var)
+            bm, bv = (self.mean_[m], var[m]) if self._bias else (km.bias_mean, km.bias_var)
             self._km = KernelMap(km.hinges, km.gammas, self.mean_[:m].copy(), var[:m], bm, bv,
                                  km.cutoff, dict(km.extra))
         return self._km
