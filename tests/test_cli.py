@@ -69,14 +69,15 @@ def test_demo_smoke(tmp_path):
 
     out = tmp_path / "demo"
     cfg = DemoConfig(source_scans=20, target_scans=4, n_beams=120, source_model="bhm",
-                     abhm_target=False)
+                     abhm_target=True)
     res = run_demo(out, config=cfg)
-    for name in ("report.md", "metrics.json", "kernel_map.npz", "atoms.npz", "town2_world.png",
-                 "pot_kernels.png", "pot_map.png", "repot_map.png", "bhm_map.png",
+    for name in ("report.md", "metrics.json", "kernel_map.npz", "kernel_map_fill.npz",
+                 "atoms.npz", "town2_world.png", "pot_kernels.png", "pot_map.png",
+                 "repot_map.png", "repot_fill_map.png", "bhm_map.png", "abhm_map.png",
                  "coupling.png"):
         assert (out / name).exists(), name
     metrics = json.loads((out / "metrics.json").read_text())
-    for model in ("POT", "RePOT", "BHM"):
+    for model in ("POT", "RePOT", "RePOT + fill", "BHM", "ABHM"):
         m = metrics["models"][model]
         assert 0.5 < m["auc"] <= 1.0 and 0 < m["nll"] < 1.0 and 0.5 < m["acc"] <= 1.0, model
     assert metrics["models"]["RePOT"]["auc"] >= metrics["models"]["POT"]["auc"] - 0.02

@@ -24,6 +24,9 @@ from .io.atomic import atomic_write
 
 __all__ = ["DemoResult", "DemoConfig", "run_demo"]
 
+#: RePOT + fill's lattice spacing (m): the town1 source kernels' hinge spacing
+FILL_SPACING = 1.0
+
 log = logging.getLogger(__name__)
 
 
@@ -139,10 +142,17 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     km_repot = repot.kernel_map_
     timings["repot_s"] = time.perf_counter() - t0
     map_path = km_repot.save(out / "kernel_map.npz")
+    say("RePOT + fill: plain BHM kernels where the transport left gaps (beyond 20 m)")
+    t0 = time.perf_counter()
+    km_fill = RePOT(km_pot, fill_spacing=FILL_SPACING).fit(train_pts).kernel_map_
+    timings["repot_fill_s"] = time.perf_counter() - t0
+    km_fill.save(out / "kernel_map_fill.npz")
 
     results = {}
     for name, km, secs in (("POT", km_pot, timings["pot_s"]),
-                           ("RePOT", km_repot, timings["pot_s"] + timings["repot_s"])):
+                           ("RePOT", km_repot, timings["pot_s"] + timings["repot_s"]),
+                           ("RePOT + fill", km_fill,
+                            timings["pot_s"] + timings["repot_fill_s"])):
         m = compute_metrics(test.y, km.predict_proba(test.X)[:, 1])
         results[name] = {"auc": m.auc, "nll": m.nll, "acc": m.acc, "n_kernels": len(km),
                          "train_s": secs, "ms_per_scan": secs * 1e3 / len(train_scans)}
@@ -153,11 +163,19 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
                  measure_query=False)
     results["BHM"] = {"auc": r.auc, "nll": r.nll, "acc": r.acc, "train_s": r.fit_s,
                       "ms_per_scan": r.fit_ms_per_scan}
+    abhm = None
     if cfg.abhm_target:
         say("ABHM on the target training beams")
-        r = evaluate(target, "abhm", protocol="beams", seed=seed, measure_query=False)
-        results["ABHM"] = {"auc": r.auc, "nll": r.nll, "acc": r.acc, "train_s": r.fit_s,
-                           "ms_per_scan": r.fit_ms_per_scan, "n_kernels": r.n_kernels}
+        from .models.abhm import AutomorphingHilbertMap, TiledABHM
+
+        t0 = time.perf_counter()
+        abhm = TiledABHM(AutomorphingHilbertMap(random_state=seed), random_state=seed).fit(
+            train_pts.X, train_pts.y)
+        secs = time.perf_counter() - t0
+        m = compute_metrics(test.y, abhm.predict_proba(test.X)[:, 1])
+        results["ABHM"] = {"auc": m.auc, "nll": m.nll, "acc": m.acc, "train_s": secs,
+                           "ms_per_scan": secs * 1e3 / len(train_scans),
+                           "n_kernels": int(abhm.n_kernels_)}
     bhm = _fit_bhm(train_scans, seed)
 
     say("figures")
@@ -169,9 +187,16 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     figs["pot"] = str(plot_map(km_pot, out / "pot_map.png", bounds=bounds,
                                title="POT occupancy (no training on town2)"))
     figs["repot"] = str(plot_map(km_repot, out / "repot_map.png", bounds=bounds,
-                                 title="RePOT occupancy and uncertainty"))
+                                 title="RePOT occupancy and uncertainty (its bias paints "
+                                 "unobserved space free)"))
+    figs["repot_fill"] = str(plot_map(km_fill, out / "repot_fill_map.png", bounds=bounds,
+                                      title=f"RePOT + fill ({FILL_SPACING:g} m): occupancy "
+                                      "and uncertainty"))
     figs["bhm"] = str(plot_map(bhm, out / "bhm_map.png", bounds=bounds,
                                title="BHM trained on town2"))
+    if abhm is not None:
+        figs["abhm"] = str(plot_map(abhm, out / "abhm_map.png", bounds=bounds,
+                                    title="ABHM trained on town2"))
     figs["coupling"] = _coupling_figure(plt, atoms, train_scans, pt, out / "coupling.png")
     timings["total_s"] = time.perf_counter() - t_all
 
