@@ -139,5 +139,9 @@ def test_fill_adds_kernels_only_in_the_transport_gaps():
     assert filled.predict_proba(unseen)[0, 1] == pytest.approx(0.5)
     assert plain.predict_proba(unseen)[0, 1] < 0.1
     assert len(filled.mean_) == len(km) and len(plain.mean_) == len(prior) + 1
-    with pytest.raises(ValidationError, match="fill_spacing"):
-        RePOT(prior, fill_spacing=0.0).fit(X, y)
+    # "auto": twice the transported kernels' median lengthscale (gamma 2 -> 0.5 m -> 1 m)
+    auto = RePOT(prior, fill_spacing="auto").fit(X, y)
+    assert auto.fill_spacing_ == pytest.approx(1.0) and auto.n_fill_ == filled.n_fill_
+    for bad in (0.0, "coarse"):
+        with pytest.raises(ValidationError, match="fill_spacing"):
+            RePOT(prior, fill_spacing=bad).fit(X, y)

@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 from .._validation import check_int, check_labels, check_points, check_positive
 from ..data.points import LabelledPoints
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
-from ..features import lengthscale_to_gamma, rbf_features
+from ..features import gamma_to_lengthscale, lengthscale_to_gamma, rbf_features
 from ..models.bhm import _pcg, jj_lambda
 from ..models.kernel_map import KernelMap
 
@@ -83,9 +83,11 @@ class RePOT:
     pcg_rtol : float, default 1e-4
         Relative residual of the conjugate-gradient solves for the mean (1e-4 and 1e-8 give
         the same AUC and NLL to 4 digits on town1 -> town2, 6x faster).
-    fill_spacing : float or None, default None
+    fill_spacing : float, "auto" or None, default None
         Off by default (the basis is exactly the transported kernels). A spacing in metres
-        adds plain BHM kernels where the transport left gaps: the nodes of a lattice of that
+        (``"auto"``: twice the median lengthscale of the transported kernels, so the fill
+        kernels look like them, by BHM's rule lengthscale = spacing / 2) adds plain BHM
+        kernels where the transport left gaps: the nodes of a lattice of that
         spacing that lie next to a point of the first batch of training data (within one
         spacing) and farther than one spacing from every transported hinge, with prior
         ``N(0, fill_prior_var)``. POT only places kernels within the sector radius of each
@@ -102,6 +104,7 @@ class RePOT:
     kernel_map_ : KernelMap of the refined map (same hinges and gammas as the prior, plus
         the fill kernels, marked ``extra["fill"]``, when ``fill_spacing`` is set)
     n_fill_ : int, number of fill kernels added
+    fill_spacing_ : float, the fill lattice spacing used (m; with ``fill_spacing`` set)
     fitted_ids_ : int64 array of the ``(scan, beam)`` ids it was fitted on (see :func:`point_ids`)
     n_points_ : int, number of points fitted
     fit_info_ : dict with ``n_iter``, ``converged``, ``max_change``, ``n_active``
@@ -134,7 +137,15 @@ class RePOT:
 
     def _fill(self, km: KernelMap, X: np.ndarray) -> KernelMap:
         """The prior plus lattice kernels in the transport's gaps (see ``fill_spacing``)."""
-        s = check_positive("fill_spacing", self.fill_spacing)
+        if isinstance(self.fill_spacing, str):
+            if self.fill_spacing != "auto":
+                raise ValidationError(
+                    f"fill_spacing must be a positive number, 'auto' or None, got "
+                    f"{self.fill_spacing!r}")
+            s = 2.0 * float(np.median(gamma_to_lengthscale(km.gammas)))
+        else:
+            s = check_positive("fill_spacing", self.fill_spacing)
+        self.fill_spacing_ = s
         ls = s / 2.0 if self.fill_lengthscale is None else check_positive(
             "fill_lengthscale", self.fill_lengthscale)
         pv = check_positive("fill_prior_var", self.fill_prior_var)
