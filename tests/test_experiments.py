@@ -186,3 +186,43 @@ def test_per_time_unit_tiny(tmp_path):
         assert r["ms_per_scan"] > 0
         assert r["budget_ratio"] == pytest.approx(r["ms_per_scan"] / budget)
     assert "Calibration sweep" in md and "Budget: POT's median adaptation time" in md
+
+
+# ---------------------------------------------------------------------- transfer experiments
+def test_intra_inter_tiny(tmp_path):
+    res = run_experiment("intra-inter", tmp_path, tiny=True)
+    md, js = _check_files(res, "intra-inter")
+    rows = {(r["setting"], r["model"]): r for r in res.rows}
+    for setting in ("intra (town1 -> town1)", "inter (town1 -> town2)"):
+        for model in ("pot", "repot", "repot + fill", "bhm"):
+            r = rows[(setting, model)]
+            assert 0.6 < _mean(r["auc"]) <= 1.0 and math.isfinite(_mean(r["nll"])), (setting, model)
+        # refining never hurts much, and filling the gaps never hurts either
+        assert _mean(rows[(setting, "repot")]["auc"]) >= _mean(rows[(setting, "pot")]["auc"]) - 0.02
+        assert (_mean(rows[(setting, "repot + fill")]["auc"])
+                >= _mean(rows[(setting, "repot")]["auc"]) - 0.005)
+    assert {r["row"] for r in js["runs"]} == {"pot", "repot", "repot + fill", "bhm"}
+
+
+def test_real_transfer_tiny(tmp_path, shared_data):
+    res = run_experiment("real-transfer", tmp_path, tiny=True, data_dir=shared_data)
+    md, js = _check_files(res, "real-transfer")
+    models = {r["model"] for r in res.rows}
+    assert {"pot", "repot", "bhm"} <= models
+    for r in res.rows:
+        assert 0.5 < _mean(r["auc"]) <= 1.0, r
+
+
+def test_carla_parity_matches_the_direct_computation(tmp_path, shared_data):
+    res = run_experiment("carla-parity", tmp_path, tiny=True, data_dir=shared_data)
+    assert len(res.rows) == 2 and not res.skipped
+    for r in res.rows:
+        # potmap's truncated predictive and the dense computation of the authors' rule agree
+        assert abs(r["auc"] - r["auc_direct"]) < 2e-3 and r["max_abs_dp"] < 0.1, r
+        assert 0.7 < r["auc"] < 0.95, r
+
+
+def test_transfer_experiments_skip_cleanly_without_data(tmp_path):
+    for name in ("real-transfer", "carla-parity"):
+        res = run_experiment(name, tmp_path / name, tiny=True, data_dir=tmp_path / "absent")
+        assert res.rows == [] and res.skipped, name

@@ -51,7 +51,7 @@ def run(out: Path, *, tiny: bool = False, data_dir: Path | None = None, **_) -> 
         pts = load_carla_points(tp)
         X, y = pts.X, pts.y
         if tiny:
-            X, y = X[:200], y[:200]
+            X, y = X[::10], y[::10]  # both classes (the files list hits first)
         p_potmap = km.predict_proba(X)[:, 1]
         p_direct = direct_probability(km, X)
         mp, md = compute_metrics(y, p_potmap), compute_metrics(y, p_direct)

@@ -16,8 +16,14 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numpy as np
+
 from ..evaluation.runner import evaluate
 from .common import ExperimentResult, mean_sd, shared_data_dir, write_outputs
+
+#: the "repot + fill" rows of intra-inter: RePOT(fill_spacing=1.0), the source lattice of
+#: the simulated towns
+FILL_SPACING = 1.0
 
 COLUMNS = [("setting", "setting"), ("model", "model"), ("acc", "ACC"), ("auc", "AUC"),
            ("nll", "NLL"), ("ms_per_scan", "ms per scan"), ("n_seeds", "seeds")]
@@ -36,17 +42,56 @@ def _summarise(setting: str, runs: dict[str, list]) -> list[dict]:
     return rows
 
 
-def _compare(target, atoms, seeds, baselines, raw, setting) -> dict[str, list]:
-    runs: dict[str, list] = {m: [] for m in ("pot", "repot", *baselines)}
+def _plot(path: Path, raw: list[dict], title: str) -> Path:
+    """AUC and NLL per model and setting (mean and SD over seeds) as grouped bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .common import save_figure
+
+    settings = list(dict.fromkeys(r["setting"] for r in raw))
+    models = list(dict.fromkeys(r["row"] for r in raw))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    width = 0.8 / max(len(models), 1)
+    for ax, key, label in ((axes[0], "auc", "AUC (higher is better)"),
+                           (axes[1], "nll", "NLL (lower is better)")):
+        for k, m in enumerate(models):
+            vals = [[r[key] for r in raw if r["setting"] == st and r["row"] == m]
+                    for st in settings]
+            mean = [float(np.mean(v)) if v else np.nan for v in vals]
+            sd = [float(np.std(v)) if len(v) > 1 else 0.0 for v in vals]
+            ax.bar(np.arange(len(settings)) + (k - (len(models) - 1) / 2) * width, mean,
+                   width, yerr=sd, label=m, capsize=2)
+        ax.set_xticks(np.arange(len(settings)))
+        ax.set_xticklabels(settings, fontsize=8)
+        ax.set_ylabel(label)
+        if key == "auc":
+            lo = np.nanmin([r["auc"] for r in raw])
+            ax.set_ylim(max(0.0, lo - 0.05), 1.0)
+    axes[0].legend(fontsize=8, loc="lower left")
+    fig.suptitle(title + " (held-out beams, mean and SD over seeds)", fontsize=10)
+    return save_figure(fig, path)
+
+
+def _compare(target, atoms, seeds, baselines, raw, setting, fill: float | None = None
+             ) -> dict[str, list]:
+    """Every model on the same splits; ``fill`` adds a "repot + fill" row
+    (``RePOT(fill_spacing=fill)``)."""
+    models = ("pot", "repot", *(("repot + fill",) if fill else ()), *baselines)
+    runs: dict[str, list] = {m: [] for m in models}
     for seed in seeds:
         for m in runs:
+            kw = ({"params": {"repot_params": {"fill_spacing": fill}}}
+                  if m == "repot + fill" else {})
             try:
-                r = evaluate(target, m, protocol="beams", seed=seed, atoms=atoms,
-                             measure_query=False)
+                r = evaluate(target, m.split()[0], protocol="beams", seed=seed, atoms=atoms,
+                             measure_query=False, **kw)
             except ImportError:
                 continue
             runs[m].append(r)
-            raw.append({"setting": setting, **r.as_dict()})
+            raw.append({"setting": setting, "row": m, **r.as_dict()})
     return {k: v for k, v in runs.items() if v}
 
 
@@ -64,15 +109,20 @@ def run_intra_inter(out: Path, *, tiny: bool = False, seeds=(0, 1, 2), **_) -> E
         run2 = simulate("town2", n_scans=n_run, seed=seed + 100, lidar=lidar)
         atoms = build_atoms([run1[:10]], source_model="bhm" if tiny else "abhm",
                             random_state=seed)
-        intra = _compare(run1[10:], atoms, seeds, ("bhm",), raw, "intra (town1 -> town1)")
-        inter = _compare(run2, atoms, seeds, ("bhm",), raw, "inter (town1 -> town2)")
+        intra = _compare(run1[10:], atoms, seeds, ("bhm",), raw, "intra (town1 -> town1)",
+                         fill=FILL_SPACING)
+        inter = _compare(run2, atoms, seeds, ("bhm",), raw, "inter (town1 -> town2)",
+                         fill=FILL_SPACING)
         rows += _summarise("intra (town1 -> town1)", intra)
         rows += _summarise("inter (town1 -> town2)", inter)
     cmd = "potmap experiment intra-inter --out results/" + (" --tiny" if tiny else "")
+    fig = _plot(Path(out) / "intra-inter.png", raw, "Intra- and inter-domain transfer")
     return write_outputs(out, "intra-inter", "Intra- and inter-domain transfer", rows, COLUMNS,
-                         command=cmd, extra={"runs": raw},
+                         command=cmd, extra={"runs": raw}, files=[str(fig)],
                          notes="Atoms: the first 10 scans of the town1 run. BHM is trained on "
-                               "the target's training beams; POT trains nothing there.",
+                               "the target's training beams; POT trains nothing there. "
+                               f"repot + fill: RePOT(fill_spacing={FILL_SPACING:g}), plain BHM "
+                               "kernels where the transport left gaps.",
                          seconds=time.perf_counter() - t0)
 
 
@@ -105,8 +155,11 @@ def run_real_transfer(out: Path, *, tiny: bool = False, seeds=(0, 1, 2), data_di
                             f"freiburg-079 -> {name}")
             rows += _summarise(f"freiburg-079 -> {name}", runs)
     cmd = "potmap experiment real-transfer --out results/" + (" --tiny" if tiny else "")
+    files = ([str(_plot(Path(out) / "real-transfer.png", raw, "freiburg-079 atoms"))]
+             if raw else [])
     return write_outputs(out, "real-transfer", "Transfer between real building logs", rows,
                          COLUMNS, command=cmd, extra={"runs": raw}, skipped=skipped,
+                         files=files,
                          notes="Atoms from freiburg-079 (10 m sectors, 0.25 m source hinges); "
                                "BHM and OctoMap are trained on each target's training beams.",
                          seconds=time.perf_counter() - t0)
