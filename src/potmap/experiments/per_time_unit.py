@@ -205,10 +205,12 @@ def _plot(path: Path, cal_rows: list[dict], ref: dict[str, tuple[float, float]],
             if r["chosen"]:
                 ax.plot(r["ms_per_scan"], r["auc"], marker, ms=12, mfc="none", mec="k",
                         mew=1.5)
+    style = {"POT": ("D", "tab:orange", "adaptation"),
+             "RePOT": ("*", "tab:red", "adaptation + refinement"),
+             "RePOT + fill": ("P", "tab:purple", "adaptation + refinement")}
     for name, (ms, auc) in ref.items():
-        ax.plot(ms, auc, "*" if name == "RePOT" else "D", ms=10, ls="none",
-                color="tab:red" if name == "RePOT" else "tab:orange",
-                label=f"{name} (adaptation{' + refinement' if name == 'RePOT' else ''})")
+        marker, colour, what = style.get(name, ("x", "k", ""))
+        ax.plot(ms, auc, marker, ms=10, ls="none", color=colour, label=f"{name} ({what})")
     ax.axvline(budget, color="grey", ls="--", lw=1, label=f"budget: POT {budget:.0f} ms/scan")
     ax.set_xscale("log")
     ax.set_xlabel("time per scan [ms] (log scale)")
@@ -281,11 +283,12 @@ def run(out: Path, *, tiny: bool = False, seeds=None, config: PerTimeUnitConfig 
         cal_abhm, ka, ok_a = _sweep(cal, "abhm", abhm_c, budget, counts)
         if n_cal == len(target) and cfg.seeds[0] == 0:
             ref_cal = {name: (res[name][0].fit_ms_per_scan_median, res[name][0].auc)
-                       for name in ("POT", "RePOT")}
+                       for name in ("POT", "RePOT", "RePOT + fill")}
         else:
             ref_cal = {}
-            for name, m in (("POT", "pot"), ("RePOT", "repot")):
-                r = _evaluate(cal, m, 0, counts, atoms=atoms)
+            for name, m, kw in (("POT", "pot", {}), ("RePOT", "repot", {}),
+                                ("RePOT + fill", "repot", {"params": fill})):
+                r = _evaluate(cal, m, 0, counts, atoms=atoms, **kw)
                 ref_cal[name] = (r.fit_ms_per_scan_median, r.auc)
         # 3. the matched models on the full target, every seed
         matched = {"ABHM": ("abhm", cal_abhm[ka]["params"], ok_a),
