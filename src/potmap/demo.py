@@ -39,11 +39,13 @@ class DemoConfig:
     n_beams: int = 360
     source_model: str = "abhm"
     abhm_target: bool = True
+    #: largest raster of a map figure (cells); each figure predicts on every cell
+    figure_cells: int = 1_500_000
 
     @classmethod
     def quick(cls) -> DemoConfig:
         return cls(source_scans=30, target_scans=20, n_beams=360, source_model="bhm",
-                   abhm_target=False)
+                   abhm_target=False, figure_cells=250_000)
 
 
 @dataclass
@@ -180,23 +182,27 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
 
     say("figures")
     bounds = _bounds(target)
+    from .plotting import default_resolution
+
+    res = default_resolution(bounds, max_cells=cfg.figure_cells)
     figs = {}
     figs["town"] = str(plot_world(target, out / "town2_world.png"))
-    figs["kernels"] = str(plot_map(km_pot, out / "pot_kernels.png", bounds=bounds, kernels=True,
+    figs["kernels"] = str(plot_map(km_pot, out / "pot_kernels.png", bounds=bounds,
+                                   resolution=res, kernels=True,
                                    title="POT: transported kernels over town2"))
-    figs["pot"] = str(plot_map(km_pot, out / "pot_map.png", bounds=bounds,
+    figs["pot"] = str(plot_map(km_pot, out / "pot_map.png", bounds=bounds, resolution=res,
                                title="POT occupancy (no training on town2)"))
-    figs["repot"] = str(plot_map(km_repot, out / "repot_map.png", bounds=bounds,
-                                 title="RePOT occupancy and uncertainty (its bias paints "
-                                 "unobserved space free)"))
-    figs["repot_fill"] = str(plot_map(km_fill, out / "repot_fill_map.png", bounds=bounds,
-                                      title=f"RePOT + fill ({FILL_SPACING:g} m): occupancy "
-                                      "and uncertainty"))
-    figs["bhm"] = str(plot_map(bhm, out / "bhm_map.png", bounds=bounds,
+    figs["repot"] = str(plot_map(
+        km_repot, out / "repot_map.png", bounds=bounds, resolution=res,
+        title="RePOT occupancy and uncertainty (its bias paints unobserved space free)"))
+    figs["repot_fill"] = str(plot_map(
+        km_fill, out / "repot_fill_map.png", bounds=bounds, resolution=res,
+        title=f"RePOT + fill ({FILL_SPACING:g} m): occupancy and uncertainty"))
+    figs["bhm"] = str(plot_map(bhm, out / "bhm_map.png", bounds=bounds, resolution=res,
                                title="BHM trained on town2"))
     if abhm is not None:
         figs["abhm"] = str(plot_map(abhm, out / "abhm_map.png", bounds=bounds,
-                                    title="ABHM trained on town2"))
+                                    resolution=res, title="ABHM trained on town2"))
     figs["coupling"] = _coupling_figure(plt, atoms, train_scans, pt, out / "coupling.png")
     timings["total_s"] = time.perf_counter() - t_all
 
