@@ -129,14 +129,14 @@ def rbf_features(X, hinges, gammas, *, cutoff: float = DEFAULT_CUTOFF, tree: cKD
             r_search = float(radius[idx].max())
         for start in range(0, n, _CHUNK_POINTS):
             Xc = X[start:start + _CHUNK_POINTS]
-            neigh = t.query_ball_point(Xc, r=r_search, return_sorted=False)
-            counts = np.fromiter((len(a) for a in neigh), dtype=np.int64, count=len(neigh))
-            cols = np.fromiter((j for a in neigh for j in a), dtype=np.int64,
-                               count=int(counts.sum()))
+            # all (point, kernel) pairs within the search radius, found in C by a dual-tree
+            # search (a Python list per point costs 3x more)
+            pairs = cKDTree(Xc).sparse_distance_matrix(t, r_search, output_type="ndarray")
+            rows = pairs["i"].astype(np.int64) + start
+            cols = pairs["j"].astype(np.int64)
             if idx is not None:
                 cols = idx[cols]
-            rows = np.repeat(np.arange(start, start + len(neigh)), counts)
-            d2 = ((X[rows] - H[cols]) ** 2).sum(1)
+            d2 = pairs["v"] ** 2
             keep = d2 <= radius[cols] ** 2
             rows, cols, d2 = rows[keep], cols[keep], d2[keep]
             R.append(rows)
