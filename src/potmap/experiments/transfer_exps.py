@@ -141,8 +141,9 @@ def run_real_transfer(out: Path, *, tiny: bool = False, seeds=(0, 1, 2), data_di
     else:
         source = load_carmen(src_path)
         source = source[: 200 if tiny else 2000]
+        # BHM sources (tiny) on BHM's indoor lattice; ABHM sources with ABHM's defaults
         atoms = build_atoms([source], source_model="bhm" if tiny else "abhm",
-                            hinge_spacing=0.25, radius=10.0, random_state=0)
+                            hinge_spacing=0.25 if tiny else 1.0, radius=10.0, random_state=0)
         for name in ("csail", "freiburg-101"):
             p = root / f"{name}-corrected.log.gz"
             if not p.exists():
@@ -160,7 +161,8 @@ def run_real_transfer(out: Path, *, tiny: bool = False, seeds=(0, 1, 2), data_di
     return write_outputs(out, "real-transfer", "Transfer between real building logs", rows,
                          COLUMNS, command=cmd, extra={"runs": raw}, skipped=skipped,
                          files=files,
-                         notes="Atoms from freiburg-079 (10 m sectors, 0.25 m source hinges); "
+                         notes="Atoms from freiburg-079 (10 m sectors, ABHM source kernels from "
+                               "its default 1 m lattice and 0.2 m hit cells; tiny: BHM, 0.25 m); "
                                "BHM and OctoMap are trained on each target's training beams.",
                          seconds=time.perf_counter() - t0)
 

@@ -537,7 +537,8 @@ def _source_model_factory(source_model: str, hinge_spacing: float, params: dict)
                 def make_abhm(area, seed):
                     # ABHM draws its initial hinges and its ELBO samples: seed it from
                     # build_atoms' random_state unless source_params names its own
-                    return cls(**{"random_state": seed, **params})
+                    return cls(**{"random_state": seed, "hinge_spacing": hinge_spacing,
+                                  **params})
 
                 return "abhm", make_abhm
             if source_model == "abhm":
@@ -607,7 +608,9 @@ def build_atoms(sources: Sequence[ScanSequence], kernel_maps: Sequence[KernelMap
         Model fitted when ``kernel_maps`` is None; ``auto`` uses ABHM when
         :mod:`potmap.models.abhm` is importable, else BHM.
     hinge_spacing : float, default 1.0
-        Source BHM hinge spacing (lengthscale half of it).
+        Hinge spacing of the source model: BHM's lattice (lengthscale half of it), or ABHM's
+        initial free-space lattice (its hit-cell spacing comes from ``source_params``).
+        Recorded in ``params``; the transfer's fusion cell defaults to half of it.
     source_params : dict, optional
         Extra keyword parameters of the source model.
     random_state : None, int or numpy Generator, default 0
