@@ -145,3 +145,30 @@ def test_fill_adds_kernels_only_in_the_transport_gaps():
     for bad in (0.0, "coarse"):
         with pytest.raises(ValidationError, match="fill_spacing"):
             RePOT(prior, fill_spacing=bad).fit(X, y)
+
+
+def test_fill_pads_every_kind_of_metadata():
+    """Fill kernels get "not transported" metadata of each extra's own dtype and shape."""
+    hinges = np.array([[0.0, 0.0], [1.0, 0.0]])
+    extra = {"scan": np.array([3, 4]), "time": np.array([0.5, 1.5]),
+             "code": np.array([7, 8], dtype=np.uint8), "flag": np.array([True, False]),
+             "source": np.array(["a", "b"]), "xy": np.ones((2, 2))}
+    prior = KernelMap(hinges, [2.0, 2.0], [0.0, 0.0], [1.0, 1.0], extra=extra)
+    X = np.random.default_rng(0).uniform([0, -1], [8, 1], (400, 2))
+    y = (X[:, 0] < 1).astype(float)
+    km = RePOT(prior, fill_spacing=1.0).fit(X, y).kernel_map_
+    f = km.extra["fill"]
+    assert f.dtype == bool and f.sum() > 0 and not f[:2].any()
+    for k, v in extra.items():
+        assert km.extra[k].dtype == v.dtype and km.extra[k].shape[1:] == v.shape[1:], k
+    assert (km.extra["scan"][f] == -1).all() and np.isnan(km.extra["time"][f]).all()
+    assert (km.extra["code"][f] == 255).all() and not km.extra["flag"][f].any()
+    assert (km.extra["source"][f] == "").all()
+    # refining a filled map again keeps the old fill kernels marked
+    again = RePOT(km, fill_spacing=1.0).fit(X, y).kernel_map_
+    assert again.extra["fill"][: len(km)].tolist() == f.tolist()
+    # nothing to fill: the flag is still there, all False
+    none = RePOT(prior, fill_spacing=1.0).fit(np.array([[0.0, 0.0], [1.0, 0.0]]), [1, 0])
+    assert none.n_fill_ == 0 and none.kernel_map_.extra["fill"].tolist() == [False, False]
+    with pytest.raises(ValidationError, match="fill_spacing"):
+        RePOT(prior, fill_spacing=True).fit(X, y)

@@ -112,6 +112,26 @@ def test_ranking_picks_the_right_atom_among_decoys(source):
         ParameterTransport(atoms, rank_keep=0).fit([jitter])
 
 
+def test_halving_without_free_points_in_the_atoms(source):
+    """Atoms with hits but no free points: no coarse score is finite, and the screen falls
+    back to the hit costs, so halving still finds the atoms the full ranking finds."""
+    import dataclasses
+
+    seq, km = source
+    scan = seq[10]
+    decoys = [Atom.from_scan(seq[25], k, km, source="decoy", scan_index=0, random_state=k)
+              for k in range(5)]
+    own = list(_own_atoms(scan, km))
+    atoms = AtomDictionary([dataclasses.replace(a, free=np.zeros((0, 2)))
+                            for a in decoys + own if a.hits.shape[0]])
+    picks = {}
+    for keep in (8, None):
+        pt = ParameterTransport(atoms, rank_keep=keep, random_state=1).fit([scan])
+        picks[keep] = [(c.sector, c.atom, c.rotation) for c in pt.choices_]
+    assert picks[8] == picks[None]
+    assert all(atoms[a].source == "self" for _, a, _ in picks[8])
+
+
 def test_fusion_keeps_probabilities_bounded_where_scans_overlap(source):
     seq, km = source
     atoms = _own_atoms(seq[10], km)

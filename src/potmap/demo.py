@@ -182,9 +182,11 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
 
     say("figures")
     bounds = _bounds(target)
+    from ._validation import check_int
     from .plotting import default_resolution
 
-    res = default_resolution(bounds, max_cells=cfg.figure_cells)
+    res = default_resolution(bounds, max_cells=check_int("figure_cells", cfg.figure_cells,
+                                                         minimum=1000))
     figs = {}
     figs["town"] = str(plot_world(target, out / "town2_world.png"))
     figs["kernels"] = str(plot_map(km_pot, out / "pot_kernels.png", bounds=bounds,

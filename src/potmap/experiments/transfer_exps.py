@@ -61,7 +61,7 @@ def _plot(path: Path, raw: list[dict], title: str) -> Path:
             vals = [[r[key] for r in raw if r["setting"] == st and r["row"] == m]
                     for st in settings]
             mean = [float(np.mean(v)) if v else np.nan for v in vals]
-            sd = [float(np.std(v)) if len(v) > 1 else 0.0 for v in vals]
+            sd = [float(np.std(v, ddof=1)) if len(v) > 1 else 0.0 for v in vals]
             ax.bar(np.arange(len(settings)) + (k - (len(models) - 1) / 2) * width, mean,
                    width, yerr=sd, label=m, capsize=2)
         ax.set_xticks(np.arange(len(settings)))

@@ -50,6 +50,19 @@ def point_ids(points: LabelledPoints) -> np.ndarray:
     return np.unique(points.scan.astype(np.int64) * _ID_SHIFT + points.beam.astype(np.int64))
 
 
+def _pad_extra(v: np.ndarray, n: int) -> np.ndarray:
+    """``v`` (per-kernel metadata) followed by ``n`` "not a transported kernel" entries of
+    its own dtype and trailing shape: -1 for integers, NaN for floats, False for booleans,
+    the largest value for unsigned integers, empty strings, None for objects."""
+    k = v.dtype.kind
+    fill = {"i": -1, "f": np.nan, "c": np.nan, "b": False, "U": "", "S": b"",
+            "O": None}.get(k, 0)
+    if k == "u":
+        fill = np.iinfo(v.dtype).max
+    pad = np.full((n, *v.shape[1:]), fill, dtype=v.dtype)
+    return np.concatenate([v, pad])
+
+
 class RePOT:
     """Refined parameter optimal transport (weights only, transported prior).
 
@@ -137,6 +150,10 @@ class RePOT:
 
     def _fill(self, km: KernelMap, X: np.ndarray) -> KernelMap:
         """The prior plus lattice kernels in the transport's gaps (see ``fill_spacing``)."""
+        if isinstance(self.fill_spacing, bool):
+            raise ValidationError(
+                f"fill_spacing must be a positive number, 'auto' or None, got "
+                f"{self.fill_spacing!r}")
         if isinstance(self.fill_spacing, str):
             if self.fill_spacing != "auto":
                 raise ValidationError(
@@ -161,15 +178,13 @@ class RePOT:
         H = H[~np.isfinite(d_prior)]
         n = H.shape[0]
         self.n_fill_ = int(n)
+        extra = {k: _pad_extra(np.asarray(v), n) for k, v in km.extra.items()
+                 if k != "fill"}
+        old_fill = np.asarray(km.extra.get("fill", np.zeros(len(km), dtype=bool)), dtype=bool)
+        extra["fill"] = np.r_[old_fill, np.ones(n, dtype=bool)]
         if n == 0:
-            return km
-        extra = {}
-        for k, v in km.extra.items():
-            v = np.asarray(v)
-            pad = np.full(n, np.nan if v.dtype.kind == "f" else -1, dtype=v.dtype
-                          if v.dtype.kind in "fiu" else np.float64)
-            extra[k] = np.concatenate([v.astype(pad.dtype, copy=False), pad])
-        extra["fill"] = np.r_[np.zeros(len(km), dtype=bool), np.ones(n, dtype=bool)]
+            return KernelMap(km.hinges, km.gammas, km.weight_mean, km.weight_var,
+                             km.bias_mean, km.bias_var, km.cutoff, extra)
         return KernelMap(np.vstack([km.hinges, H]),
                          np.r_[km.gammas, np.full(n, lengthscale_to_gamma(ls))],
                          np.r_[km.weight_mean, np.zeros(n)],

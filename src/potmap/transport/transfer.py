@@ -397,9 +397,10 @@ class ParameterTransport:
         self._setup()
         if self.debias:
             p = self._p
-            for a in range(len(self.atoms)):
-                self._bank.self_map("hits", a, self._solve_hq, p["hq_eps"], p["hq_tol"])
-                if self.oos_points == "all":
+            with torch.inference_mode():
+                for a in range(len(self.atoms)):
+                    self._bank.self_map("hits", a, self._solve_hq, p["hq_eps"], p["hq_tol"])
+                    # free-point self-maps: used by oos_points="all" and by free-only sectors
                     self._bank.self_map("free_small", a, self._solve_hq, p["hq_free_eps"],
                                         p["hq_free_tol"], self.rank_dtype)
         return self
@@ -425,13 +426,16 @@ class ParameterTransport:
         if self._n_hq_unconverged:
             warnings.warn(
                 f"{self._n_hq_unconverged} high-quality Sinkhorn solves did not converge to "
-                f"hq_tol={self._p['hq_tol']:g} in hq_max_iter={self._p['hq_max_iter']}; increase "
-                "hq_max_iter or hq_eps, or raise tol", ConvergenceWarning, stacklevel=3)
+                f"hq_tol={self._p['hq_tol']:g} (free-point solves: hq_free_tol="
+                f"{self._p['hq_free_tol']:g}) in hq_max_iter={self._p['hq_max_iter']}; "
+                "increase hq_max_iter or hq_eps, or raise hq_tol", ConvergenceWarning,
+                stacklevel=3)
         if self._n_rank_unconverged:
             warnings.warn(
                 f"{self._n_rank_unconverged} ranking Sinkhorn batches did not converge to "
-                f"tol={self._p['tol']:g} in rank_max_iter={self._p['rank_max_iter']}; increase "
-                "rank_max_iter or rank_eps, or raise tol", ConvergenceWarning, stacklevel=3)
+                f"tol={self._p['tol']:g} (screening round: {_COARSE_TOL:g}) in rank_max_iter="
+                f"{self._p['rank_max_iter']}; increase rank_max_iter or rank_eps, or raise tol",
+                ConvergenceWarning, stacklevel=3)
 
     def _partial(self, scan: Scan, scan_index: int) -> None:
         if not isinstance(scan, Scan):
@@ -596,9 +600,16 @@ class ParameterTransport:
         S = len(sectors)
         coarse = self._scores(d_c, d_free).reshape(S, -1)
         keep = min(self._p["rank_keep"], coarse.shape[1])
-        # +inf (impossible) candidates sort last; they stay +inf in the second round
-        cand = np.argsort(np.where(np.isfinite(coarse), coarse, np.inf), axis=1,
-                          kind="stable")[:, :keep]
+        # +inf (impossible) candidates sort last; they stay +inf in the second round. A
+        # sector without any finite score (e.g. no atom with hits has free points) is
+        # screened on the same fallback the final choice uses: free costs, else hit costs.
+        key = np.where(np.isfinite(coarse), coarse, np.inf)
+        for i in np.flatnonzero(~np.isfinite(key).any(1)):
+            for alt in (d_free[i].reshape(-1), d_c[i].reshape(-1)):
+                if np.isfinite(alt).any():
+                    key[i] = np.where(np.isfinite(alt), alt, np.inf)
+                    break
+        cand = np.argsort(key, axis=1, kind="stable")[:, :keep]
         d_hit, c_h, it_h = self._rank_costs(sectors, "hits", cand)
         self._n_rank_unconverged += int(not c_c) + int(not c_h) + int(not c_f)
         self.stage_iters_["rank_hits_coarse"] += it_c
@@ -787,7 +798,16 @@ class ParameterTransport:
         GIL inside its kernels)."""
         if self._pool is None:
             return first(), second()
-        fut = self._pool.submit(second)
+        threads = self._threads
+
+        def worker():
+            # inference mode and torch's thread count are per thread: set them here too
+            if threads is not None:
+                torch.set_num_threads(threads)
+            with torch.inference_mode():
+                return second()
+
+        fut = self._pool.submit(worker)
         return first(), fut.result()
 
     def _tick(self, stage: str, since: float) -> float:
