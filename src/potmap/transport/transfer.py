@@ -59,6 +59,7 @@ from .._validation import check_in, check_int, check_positive, check_random_stat
 from ..data.sampling import DEFAULT_FREE_DENSITY
 from ..data.scan import Scan, ScanSequence
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
+from ..features import gamma_to_lengthscale
 from ..models.kernel_map import KernelMap
 from .aggregate import AGGREGATIONS, DEFAULT_DELTA, KernelAggregator
 from .atoms import AtomDictionary, _denormalise, _normalise, rotation_matrix, scan_sectors
@@ -231,8 +232,10 @@ class ParameterTransport:
         1e-3 give the same AUC, 1e-2 in half the iterations).
     aggregation : {"fuse", "concat"}, default "fuse"
     delta : float, optional
-        Fusion cell size (m). Default: half the source hinge spacing recorded in the
-        dictionary (``atoms.params["hinge_spacing"]``), else 0.5 m.
+        Fusion cell size (m). Default: the median lengthscale of the dictionary's kernels
+        (for BHM sources, half their hinge spacing; learned ABHM kernels are narrower near
+        walls: freiburg-079 -> csail RePOT AUC 0.971 with 0.5 m cells, 0.991 with 0.125 m),
+        else 0.5 m.
     window : int, optional
         Sliding window (scans) of the instantaneous map.
     free_density : float
@@ -377,8 +380,11 @@ class ParameterTransport:
                            self._p["rank_coarse_hits"] if self._halving else None)
         delta = self.delta
         if delta is None:
-            hs = self.atoms.params.get("hinge_spacing")
-            delta = 0.5 * float(hs) if isinstance(hs, (int, float)) and hs > 0 else DEFAULT_DELTA
+            # one fusion cell per kernel width: the median lengthscale of the dictionary's
+            # kernels (BHM sources: half their hinge spacing)
+            g = np.concatenate([np.asarray(a.gammas, dtype=np.float64) for a in self.atoms])
+            g = g[np.isfinite(g) & (g > 0)]
+            delta = float(np.median(gamma_to_lengthscale(g))) if g.size else DEFAULT_DELTA
         self._agg = KernelAggregator(self.aggregation, delta=delta,
                                      precision=self.precision, window=self.window)
         self.choices_: list[SectorChoice] = []
