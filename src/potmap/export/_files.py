@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import PotmapError
-from ..io.atomic import atomic_write
+from ..io.atomic import atomic_write, remove_quietly
 
 
 def _write_files(items: Sequence[tuple[Path, Callable[[Path], Any]]]) -> list[Path]:
@@ -51,11 +51,7 @@ def _write_files(items: Sequence[tuple[Path, Callable[[Path], Any]]]) -> list[Pa
             d.mkdir(exist_ok=True)
         nest(len(items) - 1)
     except BaseException as exc:
-        for p in created:
-            try:
-                p.unlink(missing_ok=True)
-            except OSError:
-                pass
+        remove_quietly(created)
         for d in reversed(made_dirs):
             try:
                 d.rmdir()

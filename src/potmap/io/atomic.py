@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import FileFormatError
 
-__all__ = ["atomic_write", "save_npz", "load_npz", "read_header"]
+__all__ = ["atomic_write", "remove_quietly", "save_npz", "load_npz", "read_header"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
@@ -37,6 +37,16 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
         tmp_path.unlink(missing_ok=True)
         raise
     return path
+
+
+def remove_quietly(paths) -> None:
+    """Delete each file of ``paths`` that exists, ignoring errors (clean-up after a failed
+    multi-file write, where the original error is the one to report)."""
+    for p in paths:
+        try:
+            Path(p).unlink(missing_ok=True)
+        except OSError:
+            pass
 
 
 def _json_default(o):

@@ -53,7 +53,7 @@ import numpy as np
 from .._validation import check_int, check_points, check_positive
 from ..errors import FileFormatError, PotmapError, ValidationError
 from ..features import DEFAULT_CUTOFF, gamma_to_lengthscale
-from ..io.atomic import atomic_write, load_npz, save_npz
+from ..io.atomic import atomic_write, load_npz, remove_quietly, save_npz
 from ..models.kernel_map import KernelMap
 from ..models.predictive import proba_columns, probability_mean_std, probit_probability
 
@@ -516,11 +516,7 @@ class TileStore:
             current[0] = self.path / MANIFEST
             self._write_manifest(new)  # the commit
         except BaseException as exc:
-            for p in written:
-                try:
-                    p.unlink(missing_ok=True)
-                except OSError:
-                    pass
+            remove_quietly(written)
             if isinstance(exc, OSError):
                 raise PotmapError(
                     f"cannot write the tile store {self.path} ({current[0]}: "

@@ -45,6 +45,7 @@ Examples
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time as _time
 import warnings
@@ -403,7 +404,7 @@ class ParameterTransport:
         self._setup()
         if self.debias:
             p = self._p
-            with torch.inference_mode():
+            with self._torch_scope():
                 for a in range(len(self.atoms)):
                     self._bank.self_map("hits", a, self._solve_hq, p["hq_eps"], p["hq_tol"])
                     # free-point self-maps: used by oos_points="all" and by free-only sectors
@@ -660,14 +661,21 @@ class ParameterTransport:
     def _transfer_scan(self, scan: Scan, scan_index: int) -> tuple[KernelMap, list[SectorChoice]]:
         # no autograd bookkeeping: every tensor here is internal and leaves as numpy (the
         # solves are thousands of tiny operations, where that bookkeeping is a visible cost)
+        with self._torch_scope():
+            return self._transfer_scan_impl(scan, scan_index)
+
+    @contextlib.contextmanager
+    def _torch_scope(self):
+        """``n_threads`` torch threads (restored afterwards) and inference mode."""
         old = torch.get_num_threads()
-        if self._threads is not None and self._threads != old:
+        change = self._threads is not None and self._threads != old
+        if change:
             torch.set_num_threads(self._threads)
         try:
             with torch.inference_mode():
-                return self._transfer_scan_impl(scan, scan_index)
+                yield
         finally:
-            if self._threads is not None and self._threads != old:
+            if change:
                 torch.set_num_threads(old)
 
     def _transfer_scan_impl(self, scan: Scan, scan_index: int
@@ -731,12 +739,7 @@ class ParameterTransport:
             self._n_hq_unconverged += int((~c_h).sum())
             self.stage_iters_["hq"] += n_it
             for q, j in enumerate(hit_jobs):
-                a, r = plan_info[j][1], plan_info[j][2]
-                Tq = T[q]
-                if self.debias:
-                    # displacement T_st(x) - T_ss(x): an identical target moves nothing
-                    own = bank.self_map("hits", a, self._solve_hq, p["hq_eps"], p["hq_tol"])
-                    Tq = src[q] + Tq - bank.rotate(own, r)
+                Tq = self._debiased("hits", src[q], T[q], plan_info[j][1], plan_info[j][2])
                 anchors[j] = (src[q], Tq)
                 conv[j], merr[j] = c_h[q], e_h[q]
         if free_out is not None:
@@ -744,12 +747,8 @@ class ParameterTransport:
             self._n_hq_unconverged += int((~conv_f).sum())
             self.stage_iters_["hq_free"] += n_it
             for q, j in enumerate(free_jobs):
-                a, r = plan_info[j][1], plan_info[j][2]
-                Tq = Tf[q]
-                if self.debias:
-                    own = bank.self_map("free_small", a, self._solve_hq, p["hq_free_eps"],
-                                        p["hq_free_tol"], self.rank_dtype)
-                    Tq = fs[q] + Tq - bank.rotate(own, r)
+                Tq = self._debiased("free_small", fs[q], Tf[q], plan_info[j][1],
+                                    plan_info[j][2])
                 if anchors[j] is None:  # a free-only sector
                     anchors[j] = (fs[q], Tq)
                     conv[j], merr[j] = conv_f[q], e_f[q]
@@ -798,6 +797,18 @@ class ParameterTransport:
                               "rotation": cat["rot"]})
         self._tick("map", tick)
         return km, choices
+
+    def _debiased(self, kind: str, X: np.ndarray, T: np.ndarray, atom: int, rot: int
+                  ) -> np.ndarray:
+        """The barycentric images ``T`` of the rotated atom samples ``X``, debiased (when
+        ``debias``) to ``X + T_st(X) - T_ss(X)``: an identical target moves nothing."""
+        if not self.debias:
+            return T
+        p = self._p
+        eps, tol, dt = ((p["hq_eps"], p["hq_tol"], None) if kind == "hits" else
+                        (p["hq_free_eps"], p["hq_free_tol"], self.rank_dtype))
+        own = self._bank.self_map(kind, atom, self._solve_hq, eps, tol, dt)
+        return X + T - self._bank.rotate(own, rot)
 
     def _both(self, first, second):
         """Run two independent solves, concurrently when ``n_jobs >= 2`` (torch releases the
