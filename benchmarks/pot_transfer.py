@@ -152,6 +152,12 @@ def speed(atoms, target, n_scans, n_pot_scans, log):
         pt, out[f"potmap_n_jobs{n_jobs}"] = _run(ParameterTransport, atoms, scans, n_jobs=n_jobs)
         log(f"  potmap defaults, n_jobs={n_jobs}: "
             f"{out[f'potmap_n_jobs{n_jobs}']['ms_per_scan']:.1f} ms/scan")
+    # the authors' full ranking (every atom x rotation at full size) beside successive halving
+    full, out["potmap_full_ranking"] = _run(ParameterTransport, atoms, scans, rank_keep=None)
+    out["potmap_full_ranking"]["same_choices_as_halving"] = _agree(full, pt)
+    log(f"  potmap, full ranking (rank_keep=None): "
+        f"{out['potmap_full_ranking']['ms_per_scan']:.1f} ms/scan, same choices as halving on "
+        f"{100 * out['potmap_full_ranking']['same_choices_as_halving']:.1f}% of sectors")
     best = min(("potmap_n_jobs1", "potmap_n_jobs2"), key=lambda k: out[k]["ms_per_scan"])
     out["potmap"] = dict(out[best], config=best)
     pot, out["pot_library"] = _run(POTLibraryTransport, atoms, scans[:n_pot_scans])
@@ -355,6 +361,9 @@ def main(argv=None) -> int:
                  f"{sp['potmap_n_jobs2']['ms_per_scan']:.1f}", ""),
                 ("  POT-library pipeline, same settings", f"{sp['pot_library']['ms_per_scan']:.1f}",
                  f"{sp['speedup_vs_pot_library_at_potmap_settings']:.1f}x"),
+                ("  full ranking (rank_keep=None) ms/scan; same choices",
+                 f"{sp['potmap_full_ranking']['ms_per_scan']:.1f}; "
+                 f"{100 * sp['potmap_full_ranking']['same_choices_as_halving']:.1f}%", ""),
                 ("authors' settings: potmap / POT-library ms/scan",
                  f"{sp['authors_settings']['potmap']['ms_per_scan']:.1f} / "
                  f"{sp['authors_settings']['pot_library']['ms_per_scan']:.1f}", ""),
