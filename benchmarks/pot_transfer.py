@@ -48,6 +48,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from potmap._memory import peak_rss_mb  # noqa: E402
 from potmap.errors import ConvergenceWarning  # noqa: E402
 from potmap.transport import AtomDictionary, ParameterTransport, build_atoms  # noqa: E402
 from potmap.transport.evaluate import evaluate_transfer  # noqa: E402
@@ -248,24 +249,6 @@ def real(seed, log, max_scans):
                      "bhm_fit_ms_per_scan": bh.fit_ms_per_scan}
         log(f"  {name}: POT {po['auc']:.4f} RePOT {rp['auc']:.4f} BHM {bh.auc:.4f}")
     return out
-
-
-def peak_rss_mb() -> float:
-    """This process's peak resident set (MB): ``VmHWM`` on Linux, else ``ru_maxrss``.
-
-    ``ru_maxrss`` is not reset by ``exec``: a worker started from a large parent reports the
-    parent's size. ``VmHWM`` belongs to the new address space.
-    """
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def memory_worker(n_scans: int, atoms_path: str) -> dict:

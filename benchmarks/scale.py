@@ -25,29 +25,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from potmap._memory import peak_rss_mb
+
 DEFAULT_SIZES = (100, 1000, 3000, 10000)
 LINEAR_RATIO = 1.5
-
-
-def _peak_mb() -> float:
-    """This process's peak resident memory (MB): ``VmHWM`` of ``/proc/self/status``, which
-    starts afresh at ``exec`` (``ru_maxrss`` carries over the forking parent's peak, so a
-    subprocess of a large parent would report the parent's size); ``ru_maxrss`` elsewhere."""
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def child(cfg: dict) -> dict:
@@ -79,7 +66,7 @@ def child(cfg: dict) -> dict:
             res = distributed_transfer(target, atoms, scheduler=client,
                                        batch_size=cfg["batch_size"])
             if sched == "processes":
-                workers_mb = sum(client.run(_peak_mb).values())
+                workers_mb = sum(client.run(peak_rss_mb).values())
     else:
         start_s = 0.0
         res = distributed_transfer(target, atoms, scheduler="sync", batch_size=cfg["batch_size"])
@@ -92,7 +79,7 @@ def child(cfg: dict) -> dict:
             "worker_busy": float(res.ms_per_scan.sum() / 1e3 / (res.wall_s * res.n_workers)),
             "load_avg": os.getloadavg()[0],
             "n_kernels": len(res.kernel_map), "retries": res.retries,
-            "peak_mb": _peak_mb() + workers_mb, "client_mb": _peak_mb(), "workers_mb": workers_mb}
+            "peak_mb": peak_rss_mb() + workers_mb, "client_mb": peak_rss_mb(), "workers_mb": workers_mb}
 
 
 def run_config(cfg: dict) -> dict:
