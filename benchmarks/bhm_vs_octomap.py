@@ -1,6 +1,7 @@
-"""BHM against OctoMap on the shared CARMEN logs, protocol ``blocks``, side by side.
+"""BHM against OctoMap and the kNN floor on the shared CARMEN logs, side by side.
 
-Runs with no arguments on the defaults (freiburg-079, csail, freiburg-campus; seeds 0, 1, 2),
+Runs with no arguments on the defaults (freiburg-079, csail, freiburg-campus; seeds 0, 1, 2;
+protocol ``blocks``, or ``--protocol beams|sparse|forward``; models knn, bhm, octomap),
 prints a table and, with ``--json PATH``, writes every figure. A dataset that is absent is skipped
 with a message. Both models see exactly the same split for each seed.
 
@@ -36,8 +37,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--datasets", nargs="+", default=DEFAULT_DATASETS)
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    ap.add_argument("--protocol", default="blocks", choices=["blocks", "beams"])
-    ap.add_argument("--models", nargs="+", default=["bhm", "octomap"])
+    ap.add_argument("--protocol", default="blocks", choices=["blocks", "beams", "sparse", "forward"])
+    ap.add_argument("--models", nargs="+", default=["knn", "bhm", "octomap"])
     ap.add_argument("--json", type=Path, default=None, help="write all figures to this file")
     args = ap.parse_args(argv)
 
@@ -78,15 +79,21 @@ def main(argv=None) -> int:
         for seed in args.seeds:
             b = [d for d in rows if d["dataset"] == name and d["seed"] == seed and d["model"] == "bhm"]
             o = [d for d in rows if d["dataset"] == name and d["seed"] == seed and d["model"] == "octomap"]
+            k = [d for d in rows if d["dataset"] == name and d["seed"] == seed and d["model"] == "knn"]
             if b and o:
-                checks.append({"dataset": name, "seed": seed,
-                               "auc_ge_octomap": b[0]["auc"] >= o[0]["auc"],
-                               "nll_le_octomap": b[0]["nll"] <= o[0]["nll"],
-                               "auc_ratio": b[0]["auc"] / o[0]["auc"],
-                               "nll_ratio": b[0]["nll"] / o[0]["nll"]})
+                c = {"dataset": name, "seed": seed,
+                     "auc_ge_octomap": b[0]["auc"] >= o[0]["auc"],
+                     "nll_le_octomap": b[0]["nll"] <= o[0]["nll"],
+                     "auc_ratio": b[0]["auc"] / o[0]["auc"],
+                     "nll_ratio": b[0]["nll"] / o[0]["nll"]}
+                if k:  # the floor: a 5-nearest-neighbour vote of the training points
+                    c["bhm_beats_floor"] = bool(b[0]["auc"] >= k[0]["auc"]
+                                                and b[0]["nll"] <= k[0]["nll"])
+                checks.append(c)
     for c in sorted(checks, key=lambda c: (c["dataset"], c["seed"])):
         print(f"{c['dataset']:16s} seed {c['seed']}: AUC >= OctoMap {c['auc_ge_octomap']}, "
-              f"NLL <= OctoMap {c['nll_le_octomap']} (NLL ratio {c['nll_ratio']:.2f})")
+              f"NLL <= OctoMap {c['nll_le_octomap']} (NLL ratio {c['nll_ratio']:.2f}), "
+              f"BHM beats the kNN floor {c.get('bhm_beats_floor', 'n/a')}")
     indoor = [d["fit_ms_per_scan_median"] for d in rows if d["model"] == "bhm" and d["dataset"] in INDOOR]
     if indoor:
         print(f"BHM fit time per scan, indoor logs: median of medians {np.median(indoor):.2f} ms")

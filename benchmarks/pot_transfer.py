@@ -50,8 +50,8 @@ import torch  # noqa: E402
 
 from potmap._memory import peak_rss_mb  # noqa: E402
 from potmap.errors import ConvergenceWarning  # noqa: E402
+from potmap.evaluation.transfer import evaluate_transfer  # noqa: E402
 from potmap.transport import AtomDictionary, ParameterTransport, build_atoms  # noqa: E402
-from potmap.transport.evaluate import evaluate_transfer  # noqa: E402
 
 DATA = Path(os.environ.get("POTMAP_SHARED_DATA",
                            Path(__file__).resolve().parents[1].parent / "shared" / "data"))

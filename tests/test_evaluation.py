@@ -25,7 +25,7 @@ def test_auc_ties_and_one_class():
 
 def test_nll_is_clipped():
     m = compute_metrics([1, 0], [0.0, 1.0])
-    assert np.isfinite(m.nll) and m.nll == pytest.approx(-np.log(1e-6))
+    assert np.isfinite(m.nll) and m.nll == pytest.approx(-np.log(1e-15), rel=1e-3)
 
 
 def test_metrics_bad_input():

@@ -7,10 +7,11 @@ import pytest
 
 from potmap.data.splits import make_holdout
 from potmap.errors import NotFittedError, ValidationError
+from potmap.evaluation import evaluate_transfer
 from potmap.evaluation.runner import EvaluationResult
 from potmap.models.kernel_map import KernelMap
 from potmap.sim import simulate
-from potmap.transport import RePOT, build_atoms, evaluate_transfer
+from potmap.transport import RePOT, build_atoms
 from potmap.transport.repot import point_ids
 
 

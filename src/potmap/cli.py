@@ -115,9 +115,17 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
 
 @app.command()
 def evaluate(data: Path = typer.Argument(..., help="dataset file"),
-             model: str = typer.Option("bhm", help="model: bhm, octomap, abhm, pot or repot"),
+             model: str = typer.Option(
+                 "bhm", help="model: knn (the floor), bhm, octomap, abhm, pot or repot"),
              atoms: Path = typer.Option(None, help="atom dictionary file (pot, repot)"),
-             protocol: str = typer.Option("beams", help="held-out protocol: beams or blocks"),
+             protocol: str = typer.Option(
+                 "beams", help="held-out protocol: beams, blocks, sparse or forward"),
+             keep_every: int = typer.Option(
+                 None, help="sparse: train on every K-th non-test beam (default 8)"),
+             horizon: int = typer.Option(
+                 None, help="forward: scans scored after each checkpoint (default 10)"),
+             checkpoints: int = typer.Option(
+                 None, help="forward: number of checkpoints (default 10)"),
              seed: int = typer.Option(0, help="seed of the split"),
              fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
              hinge_spacing: float = typer.Option(None, help="BHM hinge spacing [m]"),
@@ -126,9 +134,13 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
              resolution: float = typer.Option(None, help="OctoMap resolution [m]"),
              as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
     """Fit on the training beams and score ACC, AUC and NLL on the held-out beams."""
+    from .data.splits import check_protocol_options
     from .evaluation.runner import evaluate as run
 
+    bar = None
     try:
+        check_protocol_options(protocol, keep_every=keep_every, horizon=horizon,
+                               checkpoints=checkpoints)
         ds = _load(data, fmt)
         params = (_params(hinge_spacing, lengthscale, prior_var,
                           resolution if model == "octomap" else None)
@@ -136,16 +148,21 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
         n = len(ds.scans) if hasattr(ds, "scans") else 0
         bar = _progress(n, f"{model} fit")
         res = run(ds, model, protocol=protocol, seed=seed, params=params,
+                  keep_every=keep_every, horizon=horizon, checkpoints=checkpoints,
                   progress=lambda d, t: bar.update(1), atoms=atoms)
-        bar.close()
     except PotmapError as exc:
+        if bar is not None:
+            bar.close()
         _fail(exc)
+    bar.close()
     if as_json:
         typer.echo(json.dumps(res.as_dict()))
     else:
         typer.echo(f"{res.model} on {data} ({res.protocol}, seed {res.seed}): "
                    f"ACC {res.acc:.4f}  AUC {res.auc:.4f}  NLL {res.nll:.4f}  "
-                   f"({res.n_train} train / {res.n_test} test points; "
+                   f"(balanced ACC {res.acc_balanced:.4f}  NLL {res.nll_balanced:.4f}; "
+                   f"{res.n_train} train / {res.n_test} test points, median test-train "
+                   f"distance {res.test_train_distance_median_m:.3f} m; "
                    f"{res.fit_ms_per_scan_median:.2f} ms per scan median, "
                    f"{res.query_us_per_point:.2f} us per query point)")
 

@@ -1,4 +1,10 @@
-"""Occupancy metrics on held-out points: accuracy, ROC AUC and negative log-likelihood."""
+"""Occupancy metrics on held-out points: accuracy, ROC AUC and negative log-likelihood.
+
+Besides the plain metrics over every test point, :func:`compute_metrics` reports *balanced*
+accuracy and NLL: on a seeded subsample that keeps every point of the rarer class and as many
+points drawn from the other (the authors' test-set design, equal numbers of free and occupied
+points), so a map cannot score well by predicting "free" everywhere.
+"""
 
 from __future__ import annotations
 
@@ -10,15 +16,20 @@ from scipy.stats import rankdata
 from .._validation import check_labels
 from ..errors import ValidationError
 
-__all__ = ["Metrics", "compute_metrics", "roc_auc", "NLL_CLIP"]
+__all__ = ["Metrics", "compute_metrics", "roc_auc", "balanced_subsample", "NLL_CLIP"]
 
-#: probabilities are clipped to [NLL_CLIP, 1 - NLL_CLIP] before taking logs
-NLL_CLIP = 1e-6
+#: probabilities are clipped to [NLL_CLIP, 1 - NLL_CLIP] before taking logs (as scikit-learn's
+#: log loss does), so one confident wrong point costs at most about 34.5 nats
+NLL_CLIP = 1e-15
 
 
 @dataclass(frozen=True)
 class Metrics:
-    """Accuracy at threshold 0.5, ROC AUC, mean NLL (natural log, clipped) and counts."""
+    """Accuracy at threshold 0.5, ROC AUC, mean NLL (natural log, clipped) and counts.
+
+    ``acc_balanced`` and ``nll_balanced`` are the same on a seeded subsample with as many
+    free as occupied points (NaN when one class is missing).
+    """
 
     acc: float
     auc: float
@@ -26,6 +37,8 @@ class Metrics:
     n: int
     n_occupied: int
     n_free: int
+    acc_balanced: float = float("nan")
+    nll_balanced: float = float("nan")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -43,8 +56,44 @@ def roc_auc(y_true, score) -> float:
     return float((r[y].sum() - n1 * (n1 + 1) / 2.0) / (n1 * n0))
 
 
-def compute_metrics(y_true, p_occupied) -> Metrics:
+def balanced_subsample(y, seed: int = 0) -> np.ndarray:
+    """Indices of a seeded subsample of ``y`` (0/1) with equally many points of each class.
+
+    Every point of the rarer class is kept, the same number is drawn without replacement from
+    the other; the indices are sorted. Empty when one class is missing.
+
+    Examples
+    --------
+    >>> balanced_subsample([0, 0, 0, 1], seed=0).size
+    2
+    """
+    y = np.asarray(y).astype(bool)
+    occ, free = np.flatnonzero(y), np.flatnonzero(~y)
+    k = min(occ.size, free.size)
+    if k == 0:
+        return np.zeros(0, dtype=np.int64)
+    rng = np.random.default_rng([int(seed), 6151])
+    if occ.size > k:
+        occ = rng.choice(occ, size=k, replace=False)
+    if free.size > k:
+        free = rng.choice(free, size=k, replace=False)
+    return np.sort(np.concatenate([occ, free])).astype(np.int64)
+
+
+def _nll(y: np.ndarray, p: np.ndarray) -> float:
+    pc = np.clip(p, NLL_CLIP, 1.0 - NLL_CLIP)
+    return float(-np.mean(np.where(y == 1, np.log(pc), np.log1p(-pc))))
+
+
+def compute_metrics(y_true, p_occupied, *, balance_seed: int = 0) -> Metrics:
     """Metrics of occupancy probabilities ``p_occupied`` against labels ``y_true`` (0/1).
+
+    Parameters
+    ----------
+    y_true : array of 0/1
+    p_occupied : array of probabilities in [0, 1]
+    balance_seed : int
+        Seed of the balanced subsample behind ``acc_balanced`` and ``nll_balanced``.
 
     Examples
     --------
@@ -58,9 +107,11 @@ def compute_metrics(y_true, p_occupied) -> Metrics:
         raise ValidationError("no test points: metrics need at least one labelled point")
     if not np.isfinite(p).all() or (p < 0).any() or (p > 1).any():
         raise ValidationError("p_occupied must be finite probabilities in [0, 1]")
-    pc = np.clip(p, NLL_CLIP, 1.0 - NLL_CLIP)
-    nll = -np.mean(np.where(y == 1, np.log(pc), np.log1p(-pc)))
-    acc = float(np.mean((p > 0.5) == (y == 1)))
+    correct = (p > 0.5) == (y == 1)
     n1 = int(y.sum())
-    return Metrics(acc=acc, auc=roc_auc(y, p), nll=float(nll), n=int(y.size), n_occupied=n1,
-                   n_free=int(y.size - n1))
+    b = balanced_subsample(y, balance_seed)
+    acc_b = float(np.mean(correct[b])) if b.size else float("nan")
+    nll_b = _nll(y[b], p[b]) if b.size else float("nan")
+    return Metrics(acc=float(np.mean(correct)), auc=roc_auc(y, p), nll=_nll(y, p), n=int(y.size),
+                   n_occupied=n1, n_free=int(y.size - n1), acc_balanced=acc_b,
+                   nll_balanced=nll_b)

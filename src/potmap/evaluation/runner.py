@@ -1,7 +1,10 @@
 """Fit a model on the training part of a dataset and score it on the held-out part.
 
 :func:`evaluate` is the one-call Python equivalent of ``potmap evaluate``: every model sees
-exactly the same split for a given protocol and seed.
+exactly the same split for a given protocol and seed (:func:`potmap.data.splits.make_plan`).
+Sequential models (``knn``, ``bhm``, ``octomap``, ``pot``) absorb the training stream once, in
+order, and are scored at each checkpoint of the protocol; batch models (``abhm``, ``repot``)
+are fitted once per checkpoint, and their time is reported as it is.
 """
 
 from __future__ import annotations
@@ -13,26 +16,37 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .._validation import check_in
 from ..data.points import LabelledPoints
 from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN
 from ..data.scan import ScanSequence
-from ..data.splits import make_holdout, split_points
+from ..data.splits import EvaluationPlan, make_plan
 from ..errors import ValidationError
 from .metrics import Metrics, compute_metrics
 
-__all__ = ["EvaluationResult", "evaluate", "make_model", "MODELS", "raster", "time_query"]
+__all__ = ["EvaluationResult", "evaluate", "make_model", "MODELS", "SEQUENTIAL", "raster",
+           "time_query", "test_train_distances"]
 
 log = logging.getLogger(__name__)
 
-MODELS = ("bhm", "octomap", "abhm", "pot", "repot")
+MODELS = ("knn", "bhm", "octomap", "abhm", "pot", "repot")
 TRANSFER = ("pot", "repot")
+#: models that absorb the training stream once, in order (the others are refitted per checkpoint)
+SEQUENTIAL = ("knn", "bhm", "octomap", "pot")
+_NEEDS_SCANS = ("octomap", "pot", "repot")
 
 
 @dataclass
 class EvaluationResult:
-    """What ``potmap evaluate --json`` prints."""
+    """What ``potmap evaluate --json`` prints.
+
+    ``acc``, ``auc`` and ``nll`` are over every test point (pooled over the checkpoints of
+    ``forward``); ``acc_balanced`` and ``nll_balanced`` over a seeded subsample with as many
+    free as occupied test points; ``test_train_distance_median_m`` is the median distance from
+    a test point to the nearest training point the model had seen when it was scored.
+    """
 
     model: str
     protocol: str
@@ -51,20 +65,43 @@ class EvaluationResult:
     params: dict[str, Any] = field(default_factory=dict)
     adapt_ms_per_scan: float | None = None
     n_kernels: int | None = None
+    acc_balanced: float = float("nan")
+    nll_balanced: float = float("nan")
+    n_test_occupied: int = 0
+    n_test_free: int = 0
+    test_train_distance_median_m: float = float("nan")
+    protocol_options: dict[str, int] = field(default_factory=dict)
+    n_checkpoints: int = 1
+    n_fits: int = 1
+    refine_s: float | None = None
+    hq_converged_fraction: float | None = None
+    n_atoms: int | None = None
 
     def as_dict(self) -> dict:
         return asdict(self)
 
     @property
     def metrics(self) -> Metrics:
-        return Metrics(self.acc, self.auc, self.nll, self.n_test, -1, -1)
+        return Metrics(self.acc, self.auc, self.nll, self.n_test, self.n_test_occupied,
+                       self.n_test_free, self.acc_balanced, self.nll_balanced)
 
 
 def make_model(name: str, **params):
-    """A fresh, unfitted model by name (``bhm`` or ``octomap``) with keyword parameters."""
+    """A fresh, unfitted model by name (``knn``, ``bhm``, ``octomap`` or ``abhm``) with keyword
+    parameters. ``pot`` and ``repot`` are built from atoms (:func:`evaluate` with ``atoms=``).
+
+    Examples
+    --------
+    >>> make_model("knn", n_neighbors=3).n_neighbors
+    3
+    """
     check_in("model", name, MODELS)
     if name in TRANSFER:
         raise ValidationError(f"model {name!r} is built from atoms: use evaluate(..., atoms=...)")
+    if name == "knn":
+        from ..models.knn import KNNVote
+
+        return KNNVote(**params)
     if name == "abhm":
         from ..models.abhm import AutomorphingHilbertMap
 
@@ -99,10 +136,123 @@ def time_query(model, bounds, *, max_points: int = 1_000_000, resolution: float 
     return (time.perf_counter() - t0) / max(pts.shape[0], 1) * 1e6
 
 
+def test_train_distances(plan: EvaluationPlan) -> np.ndarray:
+    """Distance from every test point (pooled over checkpoints) to the nearest training point of
+    the stream prefix its map had seen, in metres."""
+    out = []
+    parts: list[LabelledPoints] = []
+    it = plan.iter_train_points()
+    for k, test in zip(plan.stream_lengths, plan.tests, strict=True):
+        while len(parts) < k:
+            parts.append(next(it))
+        X = np.concatenate([p.X for p in parts]) if parts else np.zeros((0, 2))
+        if X.shape[0] == 0 or len(test) == 0:
+            out.append(np.full(len(test), np.inf))
+            continue
+        d, _ = cKDTree(X).query(test.X, k=1)
+        out.append(d)
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+@dataclass
+class _Run:
+    """What a model's run over a plan produced (internal)."""
+
+    p: list[np.ndarray]
+    times_ms: np.ndarray
+    fit_s: float
+    n_train: int
+    model: Any
+    extra: dict = field(default_factory=dict)
+
+
+def _checkpoint_iter(plan: EvaluationPlan, i: int, pending: list, predict, out: list) -> None:
+    """Score every pending checkpoint whose stream length is ``i`` (before element ``i``)."""
+    while pending and pending[0][0] == i:
+        _, test = pending.pop(0)
+        out.append(predict(test))
+
+
+def run_sequential(plan: EvaluationPlan, absorb: Callable[[int], int],
+                   predict: Callable[[LabelledPoints], np.ndarray],
+                   progress: Callable[[int, int], None] | None = None
+                   ) -> tuple[list[np.ndarray], np.ndarray, float, int]:
+    """Drive a sequential model over ``plan``: ``absorb(i)`` takes stream element ``i`` (and
+    returns how many training items it added), ``predict(test)`` is called at each checkpoint.
+
+    Returns ``(p per checkpoint, ms per element, wall seconds of the absorbs, n_train)``.
+    """
+    pending = list(zip(plan.stream_lengths, plan.tests, strict=True))
+    out: list[np.ndarray] = []
+    times, n_train, fit_s = [], 0, 0.0
+    n = len(plan)
+    for i in range(n):
+        _checkpoint_iter(plan, i, pending, predict, out)
+        t0 = time.perf_counter()
+        n_train += absorb(i)
+        dt = time.perf_counter() - t0
+        fit_s += dt
+        times.append(dt * 1e3)
+        if progress is not None:
+            progress(i + 1, n)
+    _checkpoint_iter(plan, n, pending, predict, out)
+    return out, np.asarray(times), fit_s, n_train
+
+
+def _run_points_model(est, plan: EvaluationPlan, progress) -> _Run:
+    """knn and bhm: the stream's training points, one element at a time (sampling timed)."""
+    it = plan.iter_train_points()
+
+    def absorb(i: int) -> int:
+        pts = next(it)
+        est.partial_fit(pts.X, pts.y)
+        return len(pts)
+
+    def predict(test):
+        return est.predict_proba(test.X)[:, 1]
+
+    p, times, fit_s, n_train = run_sequential(plan, absorb, predict, progress)
+    return _Run(p, times, fit_s, n_train, est)
+
+
+def _run_octomap(est, plan: EvaluationPlan, progress) -> _Run:
+    scans = plan.train_scans
+
+    def absorb(i: int) -> int:
+        est.partial_fit(scans[i])
+        return int(scans[i].n_beams)
+
+    p, times, fit_s, n_train = run_sequential(
+        plan, absorb, lambda t: est.predict_proba(t.X)[:, 1], progress)
+    return _Run(p, times, fit_s, n_train, est)
+
+
+def _run_abhm(plan: EvaluationPlan, params: dict, seed: int) -> _Run:
+    from ..models.abhm import AutomorphingHilbertMap, TiledABHM
+
+    tile_kw = {k: params.pop(k) for k in ("region_size", "border") if k in params}
+    out, fit_s, n_train, km = [], 0.0, 0, None
+    for k, test in zip(plan.stream_lengths, plan.tests, strict=True):
+        train = plan.train_points(k)
+        if len(train) == 0:
+            raise ValidationError("the split left no training points")
+        t0 = time.perf_counter()
+        km = TiledABHM(AutomorphingHilbertMap(random_state=seed, **params), random_state=seed,
+                       **tile_kw).fit(train.X, train.y)
+        fit_s += time.perf_counter() - t0
+        out.append(km.predict_proba(test.X)[:, 1])
+        n_train = len(train)
+    n_scans = max(plan.stream_lengths[-1], 1)
+    times = np.full(n_scans, fit_s * 1e3 / n_scans)
+    return _Run(out, times, fit_s, n_train, km, {"n_kernels": int(km.n_kernels_),
+                                                 "n_fits": len(plan.tests)})
+
+
 def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protocol: str = "beams",
-             seed: int = 0, params: dict | None = None, free_density: float = DEFAULT_FREE_DENSITY,
-             margin: float = DEFAULT_MARGIN, measure_query: bool = True,
-             progress: Callable[[int, int], None] | None = None,
+             seed: int = 0, params: dict | None = None, keep_every: int | None = None,
+             horizon: int | None = None, checkpoints: int | None = None,
+             free_density: float = DEFAULT_FREE_DENSITY, margin: float = DEFAULT_MARGIN,
+             measure_query: bool = True, progress: Callable[[int, int], None] | None = None,
              atoms=None) -> EvaluationResult:
     """Fit ``model`` on the training part of ``data`` and score it on the held-out part.
 
@@ -113,151 +263,81 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
     Parameters
     ----------
     data : ScanSequence or LabelledPoints
-    model : {"bhm", "octomap", "abhm", "pot", "repot"}
-        ``pot`` and ``repot`` transfer ``atoms`` (an AtomDictionary or its file) into the
-        training scans; ``abhm`` fits the automorphing map by regions on the training points.
-    protocol : {"beams", "blocks"}
+    model : {"knn", "bhm", "octomap", "abhm", "pot", "repot"}
+        ``knn`` is the floor (a vote of the 5 nearest training points, no map); ``pot`` and
+        ``repot`` transfer ``atoms`` (an AtomDictionary or its file) into the training scans;
+        ``abhm`` fits the automorphing map by regions on the training points.
+    protocol : {"beams", "blocks", "sparse", "forward"}
+        See :mod:`potmap.data.splits`.
     seed : int
     params : dict, optional
         Keyword parameters of the model.
+    keep_every : int, optional
+        ``sparse`` only: training keeps every ``keep_every``-th non-test beam (default 8).
+    horizon, checkpoints : int, optional
+        ``forward`` only: scans scored after each checkpoint (default 10) and the number of
+        checkpoints (default 10).
     progress : callable, optional
         ``progress(done, total)`` after each training scan.
 
     Examples
     --------
-    >>> from potmap.sim import simulate                     # doctest: +SKIP
-    >>> r = evaluate(simulate("indoor", n_scans=20), "bhm")  # doctest: +SKIP
+    >>> from potmap.sim import simulate
+    >>> seq = simulate("indoor", n_scans=30, seed=1)
+    >>> r = evaluate(seq, "knn", protocol="forward", horizon=5, checkpoints=3,
+    ...              measure_query=False)
+    >>> r.n_checkpoints, r.auc > 0.5
+    (3, True)
     """
     params = dict(params or {})
     check_in("model", model, MODELS)
-    if model in TRANSFER:
-        return _evaluate_transfer(data, model, protocol, seed, params, atoms, free_density,
-                                  margin, measure_query, progress)
-    if model == "abhm":
-        return _evaluate_abhm(data, protocol, seed, params, free_density, margin, measure_query)
-    est = make_model(model, **params)
-    if isinstance(data, LabelledPoints):
-        if model == "octomap":
-            raise ValidationError("model 'octomap' needs scans (poses and beams), got point data")
-        train, test = split_points(data, protocol, seed)
-        if len(train) == 0 or len(test) == 0:
-            raise ValidationError("the split left no training or no test points")
-        # point data are grouped by scan id and mapped sequentially, like scans
-        order = np.argsort(train.scan, kind="stable")
-        ids, starts = np.unique(train.scan[order], return_index=True)
-        bounds_pts = np.r_[data.X.min(0), data.X.max(0)]
-        if model == "bhm" and est.area is None:
-            est.area = tuple(bounds_pts)
-        times = []
-        t_all = time.perf_counter()
-        for k, (a, b) in enumerate(zip(starts, np.r_[starts[1:], order.size], strict=True)):
-            t0 = time.perf_counter()
-            sel = order[a:b]
-            est.partial_fit(train.X[sel], train.y[sel])
-            times.append(time.perf_counter() - t0)
-            if progress is not None:
-                progress(k + 1, ids.size)
-        fit_s = time.perf_counter() - t_all
-        per_scan = np.array(times) * 1e3
-        n_train, n_train_scans = len(train), int(np.unique(train.scan).size)
-        bounds = (*data.X.min(0), *data.X.max(0))
-    elif isinstance(data, ScanSequence):
-        if len(data) == 0:
-            raise ValidationError("data has no scans")
-        hold = make_holdout(data, protocol, seed)
-        test = hold.test_points(data, free_density=free_density, margin=margin)
-        train_scans, _ = hold.train_scans(data)
-        rng = np.random.default_rng([seed, 104729])
-        times = []
-        n_train = 0
-        if model == "bhm" and est.area is None:
-            est.area = train_scans.bounds()
-        from ..data.sampling import scan_to_points
-
-        t_all = time.perf_counter()
-        for i, s in enumerate(train_scans):
-            t0 = time.perf_counter()
-            if model == "bhm":
-                pts = scan_to_points(s, free_density=free_density, margin=margin, scan_index=i,
-                                     random_state=rng)
-                est.partial_fit(pts.X, pts.y)
-                n_train += len(pts)
-            else:
-                est.partial_fit(s)
-                n_train += int(s.n_beams)
-            times.append(time.perf_counter() - t0)
-            if progress is not None:
-                progress(i + 1, len(train_scans))
-        fit_s = time.perf_counter() - t_all
-        per_scan = np.array(times) * 1e3
-        n_train_scans = len(train_scans)
-        bounds = data.bounds()
-    else:
-        raise ValidationError(
-            f"data must be a ScanSequence or LabelledPoints, got {type(data).__name__}")
-    if len(test) == 0:
-        raise ValidationError("the hold-out has no test points")
-    p = est.predict_proba(test.X)[:, 1]
-    m = compute_metrics(test.y, p)
-    q_us = time_query(est, bounds) if measure_query else float("nan")
-    return EvaluationResult(
-        model=model, protocol=protocol, seed=int(seed), acc=m.acc, auc=m.auc, nll=m.nll,
-        n_train=int(n_train), n_test=m.n, n_train_scans=int(n_train_scans), fit_s=float(fit_s),
-        fit_ms_per_scan=float(per_scan.mean()), fit_ms_per_scan_median=float(np.median(per_scan)),
-        query_us_per_point=float(q_us), dataset=getattr(data, "source", ""),
-        params={k: v for k, v in params.items() if isinstance(v, (int, float, str, bool, type(None)))},
-    )
-
-
-def _result_from_dict(d: dict) -> EvaluationResult:
-    names = {f for f in EvaluationResult.__dataclass_fields__}
-    return EvaluationResult(**{k: v for k, v in d.items() if k in names})
-
-
-def _evaluate_transfer(data, model, protocol, seed, params, atoms, free_density, margin,
-                       measure_query, progress) -> EvaluationResult:
-    from ..transport import AtomDictionary, evaluate_transfer
-
-    if atoms is None:
-        raise ValidationError(f"model {model!r} needs atoms: pass atoms= (or --atoms FILE)")
-    if not isinstance(atoms, AtomDictionary):
-        atoms = AtomDictionary.load(atoms)
-    if not isinstance(data, ScanSequence):
+    plan = make_plan(data, protocol, seed, keep_every=keep_every, horizon=horizon,
+                     checkpoints=checkpoints, free_density=free_density, margin=margin)
+    if model in _NEEDS_SCANS and plan.train_scans is None:
         raise ValidationError(f"model {model!r} needs scans (poses and beams), got point data")
-    repot_params = params.pop("repot_params", None)
-    d = evaluate_transfer(data, atoms, model, protocol, seed, params=params,
-                          repot_params=repot_params, free_density=free_density, margin=margin,
-                          measure_query=measure_query, progress=progress)
-    return _result_from_dict(d)
+    if len(plan) == 0:
+        raise ValidationError("the split left no training scans")
+    if any(len(t) == 0 for t in plan.tests):
+        raise ValidationError("the hold-out has no test points")
+    if model in TRANSFER:
+        from .transfer import run_transfer
 
-
-def _evaluate_abhm(data, protocol, seed, params, free_density, margin, measure_query
-                   ) -> EvaluationResult:
-    from ..models.abhm import AutomorphingHilbertMap, TiledABHM
-
-    if isinstance(data, LabelledPoints):
-        train, test = split_points(data, protocol, seed)
-        bounds = (*data.X.min(0), *data.X.max(0))
-        n_scans = int(np.unique(train.scan).size)
+        run = run_transfer(plan, model, atoms, params, seed, progress)
+    elif model == "abhm":
+        run = _run_abhm(plan, params, seed)
     else:
-        hold = make_holdout(data, protocol, seed)
-        test = hold.test_points(data, free_density=free_density, margin=margin)
-        train = hold.train_points(data, free_density=free_density, margin=margin)
-        bounds = data.bounds()
-        n_scans = len(hold.train_scans(data)[0])
-    if len(train) == 0 or len(test) == 0:
-        raise ValidationError("the split left no training or no test points")
-    t0 = time.perf_counter()
-    tile_kw = {k: params.pop(k) for k in ("region_size", "border") if k in params}
-    km = TiledABHM(AutomorphingHilbertMap(random_state=seed, **params), random_state=seed,
-                   **tile_kw).fit(train.X, train.y)
-    fit_s = time.perf_counter() - t0
-    m = compute_metrics(test.y, km.predict_proba(test.X)[:, 1])
-    q_us = time_query(km, bounds) if measure_query else float("nan")
+        est = make_model(model, **params)
+        if model == "bhm" and est.area is None:
+            est.area = (tuple(np.r_[data.X.min(0), data.X.max(0)])
+                        if isinstance(data, LabelledPoints) else plan.train_scans.bounds())
+        run = (_run_octomap if model == "octomap" else _run_points_model)(est, plan, progress)
+    return _result(plan, model, run, data, params, measure_query)
+
+
+def _result(plan: EvaluationPlan, model: str, run: _Run, data, params: dict,
+            measure_query: bool) -> EvaluationResult:
+    y = np.concatenate([t.y for t in plan.tests])
+    p = np.concatenate(run.p)
+    m = compute_metrics(y, p, balance_seed=plan.seed)
+    dist = test_train_distances(plan)
+    bounds = (*data.X.min(0), *data.X.max(0)) if isinstance(data, LabelledPoints) \
+        else data.bounds()
+    q_us = float("nan")
+    if measure_query and (model not in TRANSFER or run.extra.get("n_kernels", 1)):
+        q_us = time_query(run.model, bounds)
+    times = run.times_ms if run.times_ms.size else np.zeros(1)
+    n_scans = plan.stream_lengths[-1]
+    extra = dict(run.extra)
+    median = extra.pop("fit_ms_per_scan_median", float(np.median(times)))
     return EvaluationResult(
-        model="abhm", protocol=protocol, seed=int(seed), acc=m.acc, auc=m.auc, nll=m.nll,
-        n_train=len(train), n_test=m.n, n_train_scans=n_scans, fit_s=fit_s,
-        fit_ms_per_scan=fit_s * 1e3 / max(n_scans, 1),
-        fit_ms_per_scan_median=fit_s * 1e3 / max(n_scans, 1), query_us_per_point=q_us,
-        dataset=getattr(data, "source", ""), n_kernels=int(km.n_kernels_),
-        params={k: v for k, v in params.items() if isinstance(v, (int, float, str, bool))})
+        model=model, protocol=plan.protocol, seed=int(plan.seed), acc=m.acc, auc=m.auc,
+        nll=m.nll, n_train=int(run.n_train), n_test=m.n, n_train_scans=int(n_scans),
+        fit_s=float(run.fit_s), fit_ms_per_scan=float(extra.pop("fit_ms_per_scan",
+                                                                times.mean())),
+        fit_ms_per_scan_median=float(median), query_us_per_point=float(q_us),
+        dataset=getattr(data, "source", ""),
+        params={k: v for k, v in params.items() if isinstance(v, (int, float, str, bool,
+                                                                   type(None)))},
+        acc_balanced=m.acc_balanced, nll_balanced=m.nll_balanced, n_test_occupied=m.n_occupied,
+        n_test_free=m.n_free, test_train_distance_median_m=float(np.median(dist)),
+        protocol_options=dict(plan.options), n_checkpoints=plan.n_checkpoints, **extra)

@@ -12,19 +12,19 @@ target's training beams (RePOT).
 * :mod:`~potmap.transport.transfer`: ``ParameterTransport``, ``transfer``.
 * :mod:`~potmap.transport.aggregate`: ``KernelAggregator`` (fuse / concat, sliding window).
 * :mod:`~potmap.transport.repot`: ``RePOT``.
-* :mod:`~potmap.transport.evaluate`: ``evaluate_transfer``.
+
+Scoring them on held-out beams lives in :mod:`potmap.evaluation.transfer`.
 
 Examples
 --------
 >>> from potmap.sim import simulate                                          # doctest: +SKIP
->>> from potmap.transport import build_atoms, transfer, evaluate_transfer   # doctest: +SKIP
+>>> from potmap.transport import build_atoms, transfer                      # doctest: +SKIP
 >>> atoms = build_atoms([simulate("town1", n_scans=60)], source_model="bhm")  # doctest: +SKIP
 >>> km = transfer(simulate("town2", n_scans=60), atoms, refine=True)         # doctest: +SKIP
 """
 
 from .aggregate import AGGREGATIONS, KernelAggregator
 from .atoms import Atom, AtomDictionary, build_atoms, scan_sectors, select_sectors
-from .evaluate import TRANSFER_MODELS, evaluate_transfer
 from .mapping import (
     SinkhornTransport,
     barycentric_map,
@@ -46,10 +46,8 @@ __all__ = [
     "SectorChoice",
     "SinkhornResult",
     "SinkhornTransport",
-    "TRANSFER_MODELS",
     "barycentric_map",
     "build_atoms",
-    "evaluate_transfer",
     "knn_displacement",
     "nearest_displacement",
     "out_of_sample_map",

@@ -1,0 +1,152 @@
+"""The table of record: every model x every protocol on the dev and the test logs.
+
+Runs with no arguments on the defaults: models knn (the floor), octomap, bhm, abhm, pot, repot;
+protocols beams, blocks, sparse (keep every 8th beam) and forward (horizon 10, 10
+checkpoints); the first ``--max-scans`` (default 200) scans of every shared CARMEN log and of
+KITTI 0013, seed 0. Each row is labelled ``dev`` (freiburg-079, csail, freiburg-campus: defaults
+may be tuned on them) or ``test`` (only reported). POT and RePOT transfer atoms built from
+freiburg-079 (BHM source kernels, hinge spacing 0.25 m); freiburg-079's own rows use atoms from
+csail. Every row is written to ``--json`` as soon as it is measured, and a rerun with the same
+file skips the rows it already holds, so a long run can be resumed or split across processes
+(``--logs``). ``python benchmarks/report.py`` renders the JSON into ``docs/results.md``.
+
+    python benchmarks/record.py [--logs csail ...] [--models bhm knn] [--protocols beams]
+                                [--max-scans 200] [--seed 0] [--json docs/figures/record.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch  # noqa: E402
+
+from potmap.evaluation.runner import MODELS, evaluate  # noqa: E402
+from potmap.io import load  # noqa: E402
+from potmap.io.atomic import atomic_write  # noqa: E402
+
+DEV = ["freiburg-079", "csail", "freiburg-campus"]
+TEST = ["freiburg-101", "acapulco", "belgioioso", "edmonton", "fhw", "infinite-corridor",
+        "kitti-0013"]
+PROTOCOLS = ["beams", "blocks", "sparse", "forward"]
+ATOM_SOURCE = "freiburg-079"
+ATOM_SOURCE_FOR_ITSELF = "csail"
+
+
+def data_dir() -> Path:
+    env = os.environ.get("POTMAP_SHARED_DATA")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def log_path(name: str) -> Path:
+    if name == "kitti-0013":
+        return data_dir() / "kitti-2011_09_26_drive_0013" / "kitti0013_2d_scans.npz"
+    return data_dir() / "radish-carmen-2d" / f"{name}-corrected.log.gz"
+
+
+def load_log(name: str, max_scans: int | None):
+    seq = load(log_path(name), format="kitti" if name == "kitti-0013" else None)
+    return seq[:max_scans] if max_scans and len(seq) > max_scans else seq
+
+
+_ATOMS: dict = {}
+
+
+def atoms_for(target: str, cache: Path):
+    from potmap.transport import AtomDictionary, build_atoms
+
+    src = ATOM_SOURCE_FOR_ITSELF if target == ATOM_SOURCE else ATOM_SOURCE
+    if src not in _ATOMS:
+        path = cache / f"atoms-{src}-bhm-0.25.npz"
+        if path.exists():
+            _ATOMS[src] = AtomDictionary.load(path)
+        else:
+            seq = load(log_path(src))
+            _ATOMS[src] = build_atoms([seq], n_atoms=6, source_model="bhm", hinge_spacing=0.25,
+                                      random_state=0)
+            cache.mkdir(parents=True, exist_ok=True)
+            _ATOMS[src].save(path)
+    return src, _ATOMS[src]
+
+
+def key(row: dict) -> tuple:
+    return (row["dataset"], row["model"], row["protocol"], row["seed"])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--logs", nargs="+", default=DEV + TEST)
+    ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
+    ap.add_argument("--protocols", nargs="+", default=PROTOCOLS, choices=PROTOCOLS)
+    ap.add_argument("--max-scans", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None, help="rows are added to this file")
+    ap.add_argument("--atom-cache", type=Path, default=Path("results/atoms"))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+
+    doc = {"rows": []}
+    if args.json and args.json.exists():
+        doc = json.loads(args.json.read_text())
+    done = {key(r) for r in doc["rows"]}
+    doc["machine"] = {"platform": platform.platform(), "cpus": os.cpu_count(),
+                      "python": platform.python_version(), "torch": torch.__version__}
+    doc["command"] = "python benchmarks/record.py " + " ".join(argv or sys.argv[1:])
+    doc["max_scans"] = args.max_scans
+    for name in args.logs:
+        if not log_path(name).exists():
+            print(f"skip {name}: {log_path(name)} not found", file=sys.stderr)
+            continue
+        seq = None
+        for protocol in args.protocols:
+            for model in args.models:
+                if (name, model, protocol, args.seed) in done:
+                    continue
+                seq = seq if seq is not None else load_log(name, args.max_scans)
+                kw = {}
+                if model in ("pot", "repot"):
+                    kw["atoms_source"], kw["atoms"] = atoms_for(name, args.atom_cache)
+                t0 = time.perf_counter()
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always")
+                    try:
+                        r = evaluate(seq, model, protocol=protocol, seed=args.seed,
+                                     atoms=kw.get("atoms"))
+                    except ImportError as exc:
+                        print(f"skip {model}: {exc}", file=sys.stderr)
+                        continue
+                row = r.as_dict()
+                row.update(dataset=name, split="dev" if name in DEV else "test",
+                           n_scans_log=len(seq), wall_s=time.perf_counter() - t0,
+                           warnings=sorted({str(w.message)[:160] for w in caught}),
+                           atoms_source=kw.get("atoms_source"))
+                doc["rows"].append(row)
+                done.add(key(row))
+                print(f"{name:18s} {protocol:8s} {model:8s} AUC {r.auc:.4f} NLL {r.nll:.4f} "
+                      f"bNLL {r.nll_balanced:.4f} d {r.test_train_distance_median_m:.3f} m "
+                      f"fit {r.fit_ms_per_scan:8.2f} ms/scan ({row['wall_s']:.0f} s)",
+                      file=sys.stderr, flush=True)
+                if args.json:
+                    args.json.parent.mkdir(parents=True, exist_ok=True)
+                    text = json.dumps(doc, indent=1, default=float)
+                    atomic_write(args.json, lambda p, t=text: p.write_text(t))
+    rows = [r for r in doc["rows"] if r["dataset"] in args.logs]
+    print(f"{'log':18s} {'split':5s} {'protocol':8s} {'model':8s} {'AUC':>7s} {'NLL':>7s} "
+          f"{'bACC':>7s} {'bNLL':>7s} {'dist m':>7s} {'ms/scan':>8s}")
+    for r in rows:
+        print(f"{r['dataset']:18s} {r['split']:5s} {r['protocol']:8s} {r['model']:8s} "
+              f"{r['auc']:7.4f} {r['nll']:7.4f} {r['acc_balanced']:7.4f} {r['nll_balanced']:7.4f} "
+              f"{r['test_train_distance_median_m']:7.3f} {r['fit_ms_per_scan']:8.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,126 @@
+"""Score POT and RePOT on the same held-out splits as every other potmap model.
+
+The target is split by :func:`potmap.data.splits.make_plan` (same protocol, seed and test
+points as BHM and OctoMap), kernels are transported into the **training** beams of every scan
+in order (POT is sequential), and RePOT (batch: refitted at every checkpoint of the protocol)
+is fitted on the training beams' points only.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .._validation import check_in
+from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN
+from ..data.splits import EvaluationPlan
+from ..errors import ValidationError
+
+__all__ = ["evaluate_transfer", "run_transfer", "TRANSFER_MODELS"]
+
+TRANSFER_MODELS = ("pot", "repot")
+
+
+def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: int,
+                 progress=None):
+    """Run POT or RePOT over ``plan``; returns the runner's internal ``_Run`` record."""
+    from ..transport import AtomDictionary, ParameterTransport, RePOT
+    from .runner import _Run, run_sequential
+
+    check_in("model", model, TRANSFER_MODELS)
+    if atoms is None:
+        raise ValidationError(f"model {model!r} needs atoms: pass atoms= (or --atoms FILE)")
+    if not isinstance(atoms, AtomDictionary):
+        atoms = AtomDictionary.load(atoms)
+    params = dict(params)
+    repot_params = params.pop("repot_params", None) or {}
+    params.setdefault("free_density", plan.free_density)
+    params.setdefault("random_state", seed)
+    scans, idx = plan.train_scans, plan.train_index
+    t_all = time.perf_counter()
+    pt = ParameterTransport(atoms, **params).prepare()
+    state = {"refine_s": 0.0, "n_train": 0, "km": None}
+
+    def absorb(i: int) -> int:
+        pt.partial_fit(scans[i], scan_index=int(idx[i]))
+        return int(scans[i].n_beams)
+
+    def predict(test):
+        km = pt.kernel_map_
+        if model == "repot":
+            k = len(pt.adapt_ms_per_scan_)
+            train = plan.train_points(k)
+            t0 = time.perf_counter()
+            rep = RePOT(km, **repot_params).fit(train)
+            state["refine_s"] += time.perf_counter() - t0
+            rep.assert_not_fitted_on(test)
+            km = rep.kernel_map_
+            state["n_train"] = len(train)
+        state["km"] = km
+        return km.predict_proba(test.X)[:, 1] if len(km) else np.full(len(test), 0.5)
+
+    p, _, _, n_beams = run_sequential(plan, absorb, predict, progress)
+    pt._warn()
+    fit_s = time.perf_counter() - t_all
+    n_scans = max(1, len(plan))
+    adapt = float(np.median(pt.adapt_ms_per_scan_)) if pt.adapt_ms_per_scan_ else 0.0
+    ch = pt.choices_
+    km = state["km"]
+    extra = {
+        "adapt_ms_per_scan": adapt, "refine_s": float(state["refine_s"]),
+        "n_kernels": len(km),
+        "hq_converged_fraction": float(np.mean([c.hq_converged for c in ch])) if ch else 1.0,
+        "n_atoms": len(atoms), "n_fits": plan.n_checkpoints if model == "repot" else 1,
+        "fit_ms_per_scan": float(fit_s * 1e3 / n_scans),
+        "fit_ms_per_scan_median": adapt + state["refine_s"] * 1e3 / n_scans,
+    }
+    n_train = state["n_train"] if model == "repot" else n_beams
+    return _Run(p, np.asarray(pt.adapt_ms_per_scan_), fit_s, n_train, km, extra)
+
+
+def evaluate_transfer(target, atoms, model: str = "pot", protocol: str = "beams",
+                      seed: int = 0, *, params: dict | None = None,
+                      repot_params: dict | None = None,
+                      free_density: float = DEFAULT_FREE_DENSITY, margin: float = DEFAULT_MARGIN,
+                      measure_query: bool = True, progress=None, **protocol_options) -> dict:
+    """Transfer ``atoms`` into the training part of ``target`` and score on the held-out part.
+
+    The dict form of :func:`potmap.evaluation.runner.evaluate` for ``pot`` and ``repot``:
+    the fields of :class:`~potmap.evaluation.runner.EvaluationResult`, with
+    ``adapt_ms_per_scan`` (median adaptation time per scan: ranking + transport +
+    aggregation), ``refine_s`` (RePOT's refinement, summed over checkpoints; 0 for POT),
+    ``n_kernels``, ``hq_converged_fraction`` and ``n_atoms``. ``fit_ms_per_scan_median`` is
+    ``adapt_ms_per_scan`` plus ``refine_s`` spread over the scans; ``fit_s`` is the whole wall
+    time.
+
+    Parameters
+    ----------
+    target : ScanSequence
+    atoms : AtomDictionary or path
+    model : {"pot", "repot"}
+    protocol : {"beams", "blocks", "sparse", "forward"}
+    seed : int
+    params : dict, optional
+        Keyword parameters of :class:`~potmap.transport.transfer.ParameterTransport`.
+    repot_params : dict, optional
+        Keyword parameters of :class:`~potmap.transport.repot.RePOT`.
+    **protocol_options
+        ``keep_every``, ``horizon``, ``checkpoints`` (see :func:`potmap.data.splits.make_plan`).
+
+    Examples
+    --------
+    >>> r = evaluate_transfer(simulate("town2", n_scans=50), atoms, "repot")  # doctest: +SKIP
+    >>> r["auc"], r["adapt_ms_per_scan"]                                       # doctest: +SKIP
+    """
+    from ..transport.transfer import _check_target
+    from .runner import evaluate
+
+    check_in("model", model, TRANSFER_MODELS)
+    target = _check_target(target)
+    params = dict(params or {})
+    if repot_params:
+        params["repot_params"] = repot_params
+    return evaluate(target, model, protocol=protocol, seed=seed, params=params, atoms=atoms,
+                    free_density=free_density, margin=margin, measure_query=measure_query,
+                    progress=progress, **protocol_options).as_dict()

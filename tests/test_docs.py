@@ -1,0 +1,41 @@
+"""The documents cannot drift from their JSON: every table in docs/*.md is rendered from
+docs/figures/ by benchmarks/report.py."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _report():
+    spec = importlib.util.spec_from_file_location("potmap_report", ROOT / "benchmarks" / "report.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_docs_tables_match_their_json():
+    report = _report()
+    problems = report.check(ROOT / "docs", ROOT / "docs" / "figures")
+    assert not problems, "run `python benchmarks/report.py`:\n" + "\n".join(problems)
+
+
+def test_the_check_catches_drift_and_stray_tables(tmp_path):
+    report = _report()
+    figures = ROOT / "docs" / "figures"
+    doc = "# t\n\n<!-- table: bhm-octomap -->\n<!-- /table -->\n"
+    rendered, problems = report.render_document(doc, figures)
+    assert not problems and rendered.count("\n|") > 3
+    (tmp_path / "figures").symlink_to(figures)
+    (tmp_path / "a.md").write_text(rendered.replace("| bhm |", "| BHM |", 1))
+    assert any("differ" in p for p in report.check(tmp_path, tmp_path / "figures"))
+    (tmp_path / "a.md").write_text(rendered + "\n| a | b |\n|---|---|\n| 1 | 2 |\n")
+    assert any("outside the markers" in p for p in report.check(tmp_path, tmp_path / "figures"))
+    (tmp_path / "a.md").write_text(rendered + "\n<!-- static table -->\n| a | b |\n|---|---|\n")
+    assert report.check(tmp_path, tmp_path / "figures") == []
+    with pytest.raises(KeyError):
+        report.RENDERERS["no-such-table"]
