@@ -59,6 +59,7 @@ from potmap.models.abhm import (
     VariationalELBO,
     VariationalPosterior,
 )
+from potmap.models.knn import KNNVote
 
 DEFAULT_DATASETS = ["town1", "freiburg-079", "csail"]
 #: scans per region (evenly spaced among those taken inside it): about 45,000 training points
@@ -109,7 +110,9 @@ def score(name, model, kind, test, fit_s, n_kernels, extra=None, proba=None):
     p = model.predict_proba(test.X)[:, 1] if proba is None else proba
     m = compute_metrics(test.y, p)
     row = {"dataset": name, "model": kind, "auc": m.auc, "nll": m.nll, "acc": m.acc,
-           "n_test": m.n, "kernels": int(n_kernels), "fit_s": float(fit_s)}
+           "acc_balanced": m.acc_balanced, "nll_balanced": m.nll_balanced,
+           "n_test": m.n, "n_test_occupied": m.n_occupied, "n_test_free": m.n_free,
+           "kernels": int(n_kernels), "fit_s": float(fit_s)}
     row.update(extra or {})
     return row
 
@@ -126,6 +129,9 @@ def run_region(name, scans, args):
     rows.append(score(name, bhm, "bhm", test, time.perf_counter() - t0, len(bhm.to_kernel_map()),
                       base))
     print(f"{name}: BHM done ({rows[-1]['fit_s']:.1f} s)", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    knn = KNNVote().fit(train.X, train.y)  # the floor: a 5-nearest-neighbour vote, no map
+    rows.append(score(name, knn, "knn", test, time.perf_counter() - t0, 0, base))
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConvergenceWarning)

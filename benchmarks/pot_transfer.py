@@ -199,6 +199,11 @@ def speed(atoms, target, n_scans, n_pot_scans, log):
     return out
 
 
+#: the protocol fields every result carries beside AUC / NLL / ACC (issue 12)
+BALANCED = ("acc_balanced", "nll_balanced", "n_test_occupied", "n_test_free",
+            "test_train_distance_median_m")
+
+
 def quality(atoms, target, seed, log):
     from potmap.evaluation.runner import evaluate
 
@@ -209,12 +214,15 @@ def quality(atoms, target, seed, log):
                               repot_params=rp)
         res[name] = {k: r[k] for k in ("auc", "acc", "nll", "adapt_ms_per_scan", "refine_s",
                                         "fit_ms_per_scan", "n_kernels", "n_test",
-                                        "hq_converged_fraction")}
+                                        "hq_converged_fraction", *BALANCED)}
         log(f"  {name}: AUC {r['auc']:.4f}")
-    for name, params in (("bhm", {}), ("bhm_spacing1", {"hinge_spacing": 1.0})):
-        r = evaluate(target, "bhm", protocol="beams", seed=seed, params=params, measure_query=False)
+    for name, model, params in (("bhm", "bhm", {}), ("bhm_spacing1", "bhm", {"hinge_spacing": 1.0}),
+                                ("knn", "knn", {})):
+        r = evaluate(target, model, protocol="beams", seed=seed, params=params,
+                     measure_query=False)
         res[name] = {"auc": r.auc, "acc": r.acc, "nll": r.nll,
-                     "fit_ms_per_scan": r.fit_ms_per_scan, "params": params}
+                     "fit_ms_per_scan": r.fit_ms_per_scan, "params": params,
+                     **{k: getattr(r, k) for k in BALANCED}}
         log(f"  {name}: AUC {r.auc:.4f}")
     return res
 
@@ -242,8 +250,12 @@ def real(seed, log, max_scans):
         rp = evaluate_transfer(tgt, atoms, "repot", "beams", seed, measure_query=False)
         po = evaluate_transfer(tgt, atoms, "pot", "beams", seed, measure_query=False)
         bh = evaluate(tgt, "bhm", protocol="beams", seed=seed, measure_query=False)
+        kn = evaluate(tgt, "knn", protocol="beams", seed=seed, measure_query=False)
         out[name] = {"n_scans": len(tgt), "pot_auc": po["auc"], "repot_auc": rp["auc"],
                      "bhm_auc": bh.auc, "repot_nll": rp["nll"], "bhm_nll": bh.nll,
+                     "knn_auc": kn.auc, "knn_nll": kn.nll, "pot_nll": po["nll"],
+                     "repot_nll_balanced": rp["nll_balanced"], "bhm_nll_balanced": bh.nll_balanced,
+                     "knn_nll_balanced": kn.nll_balanced,
                      "adapt_ms_per_scan": rp["adapt_ms_per_scan"],
                      "repot_fit_ms_per_scan": rp["fit_ms_per_scan"],
                      "bhm_fit_ms_per_scan": bh.fit_ms_per_scan}
