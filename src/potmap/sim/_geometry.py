@@ -194,3 +194,16 @@ def point_in_polygon(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
         xc = a[None, :, 0] + (y - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (
             b[None, :, 1] - a[None, :, 1])
     return (np.sum(cond & (x < xc), axis=1) % 2) == 1
+
+
+def poses_along(path: np.ndarray, s: np.ndarray, smooth: float = 0.5) -> np.ndarray:
+    """Poses ``(x, y, yaw)`` at arc lengths ``s`` of ``path``; yaw from a centred difference."""
+    cum = cumlen(path)
+    pts, tan = interp(path, cum, s)
+    a, _ = interp(path, cum, np.asarray(s) - smooth)
+    b, _ = interp(path, cum, np.asarray(s) + smooth)
+    d = b - a
+    ok = np.hypot(d[..., 0], d[..., 1]) > 0.25 * smooth
+    d = np.where(ok[..., None], d, tan)
+    yaw = np.arctan2(d[..., 1], d[..., 0])
+    return np.concatenate([pts, yaw[..., None]], axis=-1)

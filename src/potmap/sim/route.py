@@ -15,16 +15,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from .._validation import check_int, check_positive, check_random_state
 from ..errors import ValidationError
-from ._geometry import bezier2, cumlen, dedupe, interp, offset, sub_path
-
-if TYPE_CHECKING:  # pragma: no cover
-    from .world import RoadNetwork, World
+from ._geometry import bezier2, cumlen, dedupe, offset, poses_along, sub_path
+from .world import RoadNetwork, World
 
 __all__ = ["Route", "make_route", "route_from_waypoints", "check_route", "walk_path",
            "poses_along"]
@@ -173,19 +171,6 @@ def walk_path(net: RoadNetwork, length: float, rng, *, lane_offset: float = 0.0,
     return dedupe(np.vstack(pieces))
 
 
-def poses_along(path: np.ndarray, s: np.ndarray, smooth: float = 0.5) -> np.ndarray:
-    """Poses ``(x, y, yaw)`` at arc lengths ``s`` of ``path``; yaw from a centred difference."""
-    cum = cumlen(path)
-    pts, tan = interp(path, cum, s)
-    a, _ = interp(path, cum, np.asarray(s) - smooth)
-    b, _ = interp(path, cum, np.asarray(s) + smooth)
-    d = b - a
-    ok = np.hypot(d[..., 0], d[..., 1]) > 0.25 * smooth
-    d = np.where(ok[..., None], d, tan)
-    yaw = np.arctan2(d[..., 1], d[..., 0])
-    return np.concatenate([pts, yaw[..., None]], axis=-1)
-
-
 def check_route(world: World, poses, *, what: str = "route") -> None:
     """Raise :class:`ValidationError` unless every pose is inside the map and off obstacles."""
     p = np.asarray(poses, dtype=np.float64)
@@ -248,8 +233,6 @@ def make_route(world: World, n_poses: int, *, dt: float | None = None,
     >>> r.poses.shape, float(r.times[-1])
     ((50, 3), 4.9)
     """
-    from .world import World
-
     if not isinstance(world, World):
         raise ValidationError(f"world must be a potmap.sim.World, got {type(world).__name__}")
     n = check_int("n_poses", n_poses, minimum=1)

@@ -6,7 +6,10 @@ A :class:`World` holds
   each with a *kind* label and a *height* in metres;
 * a :class:`RoadNetwork` (junction nodes and road centrelines with their widths) that routes
   and agents drive or walk along;
-* moving :class:`~potmap.sim.agents.Agent` objects whose footprints depend on time.
+* moving :class:`Agent` objects (rigid footprints moving along a path at constant speed:
+  at time ``t`` an agent is ``s0 + speed * t`` metres along its path, facing the direction
+  of travel) whose footprints depend on time; :func:`potmap.sim.agents.make_agents` places
+  them on a world's roads.
 
 A 2-D LIDAR scans a horizontal plane at some height above the ground: polygons no taller
 than that plane (a 0.15 m kerb under a sensor at 0.5 m) are invisible to it, and the ground
@@ -23,13 +26,13 @@ import numpy as np
 
 from .._validation import check_points, check_positive
 from ..errors import ValidationError
-from ._geometry import cumlen, poly_segments
+from ._geometry import chamfered_rect, cumlen, ellipse, poly_segments, poses_along, transform
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .agents import Agent
     from .raycast import RayCaster
 
-__all__ = ["World", "RoadNetwork", "Road", "DEFAULT_SCAN_HEIGHT", "KINDS"]
+__all__ = ["World", "RoadNetwork", "Road", "Agent", "car_footprint", "pedestrian_footprint",
+           "DEFAULT_SCAN_HEIGHT", "KINDS"]
 
 #: height of the scan plane above the ground (m) used when none is given
 DEFAULT_SCAN_HEIGHT = 0.5
@@ -156,6 +159,98 @@ class _PolygonIndex:
             self.vstart, self.bbox, active, self.x0, self.y0, self.cell, self.nx, self.ny,
             self.cstart, self.citems, out)
         return out
+
+
+def car_footprint(length: float = 4.5, width: float = 1.9) -> np.ndarray:
+    """A car's outline in its own frame (an octagon with cut corners)."""
+    return chamfered_rect(0.0, 0.0, length, width, 0.0, 0.35)
+
+
+def pedestrian_footprint(depth: float = 0.35, width: float = 0.55) -> np.ndarray:
+    """A pedestrian's outline at leg/hip height in its own frame (an 8-sided ellipse)."""
+    return ellipse(0.0, 0.0, 0.5 * depth, 0.5 * width, 0.0, 8)
+
+
+@dataclass(eq=False)
+class Agent:
+    """A rigid shape moving along a path at constant speed.
+
+    Parameters
+    ----------
+    footprint : array-like of shape (k, 2)
+        Outline in the agent's frame (x forward, metres).
+    path : array-like of shape (m, 2), m >= 2
+        The path it follows (world frame).
+    speed : float
+        Metres per second, >= 0.
+    s0 : float
+        Distance along the path at ``t = 0``.
+    kind : str
+        ``"car"`` or ``"pedestrian"`` (any label is allowed).
+    height : float
+        Height above the ground (m); a scan plane above it does not see the agent.
+    loop : bool
+        Wrap around to the start at the end of the path (otherwise stop at its end).
+
+    Examples
+    --------
+    >>> a = Agent(car_footprint(), [[0, 0], [100, 0]], speed=10.0)
+    >>> a.pose(2.0).round(6).tolist()
+    [20.0, 0.0, 0.0]
+    """
+
+    footprint: np.ndarray
+    path: np.ndarray
+    speed: float
+    s0: float = 0.0
+    kind: str = "car"
+    height: float = 1.5
+    loop: bool = False
+
+    def __post_init__(self) -> None:
+        fp = np.asarray(self.footprint, dtype=np.float64)
+        if fp.ndim != 2 or fp.shape[1] != 2 or fp.shape[0] < 3 or not np.isfinite(fp).all():
+            raise ValidationError(f"footprint must be a finite (k, 2) array with k >= 3, got "
+                                  f"shape {fp.shape}")
+        path = np.asarray(self.path, dtype=np.float64)
+        if path.ndim != 2 or path.shape[1] != 2 or path.shape[0] < 2 or not np.isfinite(
+                path).all():
+            raise ValidationError(f"path must be a finite (m, 2) array with m >= 2, got shape "
+                                  f"{path.shape}")
+        self.footprint = fp
+        self.path = path
+        self._cum = cumlen(path)
+        if self._cum[-1] <= 0:
+            raise ValidationError("path must have positive length")
+        self.speed = check_positive("speed", self.speed, strict=False)
+        self.s0 = float(self.s0)
+        self.height = check_positive("height", self.height)
+
+    @property
+    def length(self) -> float:
+        """Path length (m)."""
+        return float(self._cum[-1])
+
+    def distance(self, t: float) -> float:
+        """Distance along the path at time ``t``."""
+        s = self.s0 + self.speed * float(t)
+        if self.loop:
+            return float(s % self.length)
+        return float(min(max(s, 0.0), self.length))
+
+    def pose(self, t: float = 0.0) -> np.ndarray:
+        """``(x, y, yaw)`` at time ``t``."""
+        return poses_along(self.path, np.array([self.distance(t)]), smooth=0.5)[0]
+
+    def polygon(self, t: float = 0.0) -> np.ndarray:
+        """The footprint placed at the pose at time ``t``, ``(k, 2)``."""
+        x, y, yaw = self.pose(t)
+        return transform(self.footprint, x, y, yaw)
+
+    @property
+    def radius(self) -> float:
+        """Distance from the agent's origin to its farthest footprint vertex."""
+        return float(np.hypot(self.footprint[:, 0], self.footprint[:, 1]).max())
 
 
 class World:
@@ -334,8 +429,6 @@ class World:
 
     def add_agent(self, agent: Agent) -> None:
         """Add one moving agent (it is seen by scans and by :meth:`occupied`)."""
-        from .agents import Agent
-
         if not isinstance(agent, Agent):
             raise ValidationError(f"agent must be a potmap.sim.Agent, got {type(agent).__name__}")
         self.agents.append(agent)
@@ -343,8 +436,6 @@ class World:
     def with_agents(self, agents: Sequence[Agent]) -> World:
         """A copy of this world (sharing its static geometry) with ``agents`` instead."""
         import copy
-
-        from .agents import Agent
 
         for i, a in enumerate(agents):
             if not isinstance(a, Agent):
