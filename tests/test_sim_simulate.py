@@ -86,7 +86,7 @@ def test_simulating_a_world_object_records_how_to_rebuild_it():
 def test_plot_world(tmp_path):
     seq = simulate("town2", n_scans=10, n_beams=60, seed=0, dynamic=4)
     path = save_scans(tmp_path / "s.npz", seq)
-    out = plot_world(path, tmp_path / "world.png", n_scans=3)
+    out = plot_world(load_scans(path), tmp_path / "world.png", n_scans=3)
     assert out.exists() and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     out2 = plot_world(make_world("indoor", 0), tmp_path / "indoor.png")
     assert out2.stat().st_size > 10_000

@@ -3,15 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..data.scan import ScanSequence
 from ..errors import ValidationError
-
-if TYPE_CHECKING:  # pragma: no cover
-    pass
 
 __all__ = ["plot_world"]
 
@@ -27,9 +23,11 @@ def plot_world(world_or_scans, out_png: str | Path, route=None, scans=None, *,
 
     Parameters
     ----------
-    world_or_scans : World, ScanSequence, or path to a scan-sequence file
+    world_or_scans : World or ScanSequence
         A scan sequence from :func:`potmap.sim.simulate` regenerates its world from the
-        metadata; its poses are the route and a few of its scans are drawn.
+        metadata; its poses are the route and a few of its scans are drawn. (A scan file is
+        read by the caller, e.g. with :func:`potmap.io.load_scans`: ``sim`` does not import
+        ``io``.)
     out_png : str or Path
     route : Route or array-like (n, 2|3), optional
     scans : ScanSequence or list of Scan, optional
@@ -49,12 +47,9 @@ def plot_world(world_or_scans, out_png: str | Path, route=None, scans=None, *,
     from matplotlib.collections import LineCollection, PolyCollection
     from matplotlib.figure import Figure
 
-    from ..io.scanfile import load_scans
     from .simulate import world_from_metadata
     from .world import World
 
-    if isinstance(world_or_scans, (str, Path)):
-        world_or_scans = load_scans(world_or_scans)
     if isinstance(world_or_scans, ScanSequence):
         seq = world_or_scans
         world = world_from_metadata(seq.metadata)
@@ -66,8 +61,8 @@ def plot_world(world_or_scans, out_png: str | Path, route=None, scans=None, *,
         world = world_or_scans
     else:
         raise ValidationError(
-            "world_or_scans must be a World, a ScanSequence or a scan file path, got "
-            f"{type(world_or_scans).__name__}")
+            "world_or_scans must be a World or a ScanSequence (read a scan file with "
+            f"potmap.io.load_scans first), got {type(world_or_scans).__name__}")
     drawn = []
     if scans is not None and len(scans):
         k = min(int(n_scans), len(scans))
