@@ -65,7 +65,7 @@ def test_cli_errors_are_clear(tmp_path):
 
 def test_demo_smoke(tmp_path):
     """The demo pipeline end to end on a tiny configuration: files exist, metrics are sane."""
-    from potmap.demo import DemoConfig, run_demo
+    from potmap.experiments.demo import DemoConfig, run_demo
 
     out = tmp_path / "demo"
     cfg = DemoConfig(source_scans=20, target_scans=4, n_beams=120, source_model="bhm",

@@ -12,9 +12,10 @@ Two graphs are built:
   edge is *not* added (a submodule importing a sibling does not create a cycle
   through its own package), while an explicit ``import pkg`` / ``from pkg import
   x`` (where ``x`` is not a submodule) is an edge to ``pkg``;
-* the **package graph**: every module is collapsed onto its package
-  (``potmap.transport.sinkhorn`` -> ``potmap.transport``; top-level modules
-  such as ``potmap.api`` stay themselves), self-edges dropped.
+* the **package graph**: every module is collapsed onto its top-level package
+  (``potmap.transport.sinkhorn`` -> ``potmap.transport``,
+  ``potmap.models.abhm.tiles`` -> ``potmap.models``; top-level modules such as
+  ``potmap.api`` stay themselves), self-edges dropped.
 
 Cycles are the strongly connected components with more than one node.
 
@@ -101,23 +102,24 @@ def module_graph(root: Path = ROOT, package: str = PACKAGE) -> dict[str, set[str
     return {m: imports_of(m, files, package) for m in files}
 
 
-def package_of(module: str, files: dict[str, Path]) -> str:
-    """The package a module belongs to (a package is its own package)."""
-    if _is_package(module, files):
-        return module
-    parent = module.rsplit(".", 1)[0]
-    return parent if parent != PACKAGE else module
+def package_of(module: str, files: dict[str, Path] | None = None) -> str:
+    """The top-level package of ``potmap`` a module belongs to.
+
+    ``potmap.models.abhm.estimator`` -> ``potmap.models``; a top-level module such as
+    ``potmap.api`` is its own package, and ``potmap`` itself stays ``potmap``.
+    """
+    parts = module.split(".")
+    return ".".join(parts[:2])
 
 
-def package_graph(graph: dict[str, set[str]], root: Path = ROOT) -> dict[str, set[str]]:
+def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
     """Collapse ``graph`` onto packages; top-level modules stay themselves."""
-    files = module_files(root)
     out: dict[str, set[str]] = {}
     for a, targets in graph.items():
-        pa = package_of(a, files)
+        pa = package_of(a)
         out.setdefault(pa, set())
         for b in targets:
-            pb = package_of(b, files)
+            pb = package_of(b)
             if pb != pa:
                 out[pa].add(pb)
     return out
@@ -168,9 +170,9 @@ def cycle_edges(graph: dict[str, set[str]], comp: Iterable[str]) -> list[tuple[s
 
 
 def line_counts(root: Path = ROOT, package: str = PACKAGE) -> dict[str, int]:
-    """Number of lines of every source file, keyed by path relative to ``root``'s parent."""
+    """Number of lines of every source file, keyed by path relative to ``root`` (``src``)."""
     return {
-        str(p.relative_to(root.parent)): len(p.read_text(encoding="utf-8").splitlines())
+        p.relative_to(root).as_posix(): len(p.read_text(encoding="utf-8").splitlines())
         for p in sorted((root / package).rglob("*.py"))
     }
 

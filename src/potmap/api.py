@@ -18,7 +18,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -29,18 +28,12 @@ import numpy as np
 from .data.points import LabelledPoints
 from .data.scan import ScanSequence
 from .errors import ValidationError
-from .io.atomic import atomic_write
+from .experiments.common import write_json
 
 __all__ = ["fit_dataset", "describe", "run_demo", "write_json",
            "build_atom_dictionary", "transfer_dataset"]
 
 log = logging.getLogger(__name__)
-
-
-def write_json(path: str | Path, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON, atomically."""
-    text = json.dumps(obj, indent=2, default=float)
-    return atomic_write(path, lambda tmp: tmp.write_text(text + "\n"))
 
 
 def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
@@ -141,8 +134,8 @@ def describe(model) -> dict:
 def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int = 0,
              stage: Callable[[str], None] | None = None,
              progress: Callable[[str, int, int], None] | None = None):
-    """The main job (``potmap demo``); see :func:`potmap.demo.run_demo`."""
-    from .demo import run_demo as _run
+    """The main job (``potmap demo``); see :func:`potmap.experiments.demo.run_demo`."""
+    from .experiments.demo import run_demo as _run
 
     return _run(out, quick=quick, seed=seed, stage=stage, progress=progress)
 

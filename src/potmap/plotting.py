@@ -1,29 +1,45 @@
 """Map figures: occupancy probability and its standard deviation in world coordinates.
 
-matplotlib is imported lazily with the Agg backend, so ``import potmap`` never needs a display.
+matplotlib is imported lazily and figures are :class:`matplotlib.figure.Figure` objects on an
+Agg canvas (no pyplot), so ``import potmap`` never needs a display and drawing a figure never
+changes the caller's matplotlib backend. Rasters follow :mod:`potmap.data.raster`.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .data.raster import default_resolution, model_bounds, raster
 from .io.atomic import atomic_write
 
-__all__ = ["map_raster", "plot_map", "default_resolution"]
+if TYPE_CHECKING:  # pragma: no cover
+    from matplotlib.figure import Figure
+
+__all__ = ["map_raster", "plot_map", "default_resolution", "model_bounds", "new_figure"]
 
 
-def default_resolution(bounds, max_cells: int = 1_500_000, finest: float = 0.05) -> float:
-    xmin, ymin, xmax, ymax = bounds
-    area = max((xmax - xmin) * (ymax - ymin), 1e-9)
-    return max(finest, float(np.sqrt(area / max_cells)))
+def new_figure(figsize: tuple[float, float] | None = None, **kwargs) -> Figure:
+    """A headless :class:`~matplotlib.figure.Figure` on an Agg canvas (pyplot is not used).
+
+    Parameters
+    ----------
+    figsize : (width, height) in inches, optional
+    **kwargs
+        Passed to :class:`~matplotlib.figure.Figure`.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, **kwargs)
+    FigureCanvasAgg(fig)
+    return fig
 
 
 def map_raster(model, bounds, resolution: float):
     """Probability and standard deviation rasters ``(ny, nx)`` over ``bounds``."""
-    from .evaluation.runner import raster
-
     pts, shape = raster(bounds, resolution)
     if hasattr(model, "predict_std"):
         p, sd = model.predict_std(pts)
@@ -53,10 +69,6 @@ def plot_map(model, out: str | Path, *, bounds=None, resolution: float | None = 
     kernels : draw kernel centres and widths (for kernel maps)
     points : optional (n, 2) array drawn as small dots (e.g. LIDAR hits)
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.collections import EllipseCollection
 
     if bounds is None:
@@ -66,7 +78,8 @@ def plot_map(model, out: str | Path, *, bounds=None, resolution: float | None = 
     xmin, ymin, xmax, ymax = bounds
     extent = (xmin, xmax, ymin, ymax)
     aspect = (ymax - ymin) / max(xmax - xmin, 1e-9)
-    fig, axes = plt.subplots(1, 2, figsize=(13, max(3.5, min(12, 6.2 * aspect)) + 0.6))
+    fig = new_figure(figsize=(13, max(3.5, min(12, 6.2 * aspect)) + 0.6))
+    axes = fig.subplots(1, 2)
     panels = [(p, "occupancy probability P(occupied)", "RdYlBu_r", (0, 1)),
               (sd, "standard deviation of P(occupied)", "viridis", (0, None))]
     for ax, (img, label, cmap, (lo, hi)) in zip(axes, panels, strict=True):
@@ -91,20 +104,4 @@ def plot_map(model, out: str | Path, *, bounds=None, resolution: float | None = 
         axes[0].plot(pts[:, 0], pts[:, 1], ",", color="k", alpha=0.3)
     if title:
         fig.suptitle(title)
-    path = _savefig(fig, out)
-    plt.close(fig)
-    return path
-
-
-def model_bounds(model) -> tuple[float, float, float, float]:
-    """The area a fitted model covers."""
-    if hasattr(model, "grid_"):
-        g = model.grid_
-        lo = np.asarray(g.origin)
-        hi = lo + (np.asarray(g.shape) - 1) * g.spacing
-        return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
-    if hasattr(model, "bounds"):
-        return model.bounds()
-    from .errors import ValidationError
-
-    raise ValidationError("cannot tell this model's area; pass bounds=(xmin, ymin, xmax, ymax)")
+    return _savefig(fig, out)

@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import ValidationError
 from ..io.atomic import atomic_write
 
-__all__ = ["ExperimentResult", "mean_sd", "markdown_table", "machine_info", "shared_data_dir",
+__all__ = ["ExperimentResult", "write_json", "mean_sd", "markdown_table", "machine_info", "shared_data_dir",
            "write_outputs", "summarise", "torch_threads", "polygon_distance", "points_in_polygon",
            "save_figure", "finite_or_none"]
 
@@ -36,6 +36,12 @@ class ExperimentResult:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+def write_json(path: str | Path, obj: Any) -> Path:
+    """Write ``obj`` as indented JSON, atomically."""
+    text = json.dumps(obj, indent=2, default=float)
+    return atomic_write(path, lambda tmp: tmp.write_text(text + "\n"))
 
 
 def mean_sd(values, digits: int = 4) -> str:
@@ -245,13 +251,8 @@ def points_in_polygon(points, polygon) -> np.ndarray:
 
 
 def save_figure(fig, path: str | Path, *, dpi: int = 80) -> Path:
-    """Write ``fig`` as a PNG (atomically, tight bounding box) and close it."""
-    import matplotlib.pyplot as plt
-
+    """Write ``fig`` (a :func:`potmap.plotting.new_figure`) as a PNG, atomically, tight box."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        return atomic_write(path, lambda t: fig.savefig(t, format="png", dpi=dpi,
-                                                        bbox_inches="tight"))
-    finally:
-        plt.close(fig)
+    return atomic_write(path, lambda t: fig.savefig(t, format="png", dpi=dpi,
+                                                    bbox_inches="tight"))

@@ -403,12 +403,8 @@ def _abhm_window(pts, Xt: np.ndarray, cfg: InstantaneousConfig, seed: int,
 
 # ---------------------------------------------------------------------- figure
 def _plot(path: Path, maps: dict, target, world, cfg: InstantaneousConfig, label: str) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..evaluation.runner import raster
+    from ..data.raster import raster
+    from ..plotting import new_figure
 
     t = maps["t"]
     scan = target[t]
@@ -418,8 +414,8 @@ def _plot(path: Path, maps: dict, target, world, cfg: InstantaneousConfig, label
     pts, shape = raster(bounds, 0.25)
     names = [n for n in ("POT (window)", "RePOT (window)", "BHM (window)", "POT (all scans)")
              if maps.get(n) is not None]
-    fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names) + 0.8, 3.9),
-                             squeeze=False)
+    fig = new_figure(figsize=(3.6 * len(names) + 0.8, 3.9))
+    axes = fig.subplots(1, len(names), squeeze=False)
     hits = scan.endpoints()[scan.returned]
     im = None
     for ax, n in zip(axes[0], names, strict=True):

@@ -189,12 +189,10 @@ def _sweep(cal, model: str, candidates: list[dict], budget: float, counts: dict
 
 def _plot(path: Path, cal_rows: list[dict], ref: dict[str, tuple[float, float]], budget: float,
           n_cal: int) -> Path:
-    import matplotlib
+    from ..plotting import new_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig = new_figure(figsize=(6.4, 4.2))
+    ax = fig.subplots()
     for model, marker, colour in (("BHM", "o", "tab:blue"), ("ABHM", "s", "tab:green")):
         rs = [r for r in cal_rows if r["model"] == model]
         if not rs:

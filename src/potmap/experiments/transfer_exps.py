@@ -44,16 +44,13 @@ def _summarise(setting: str, runs: dict[str, list]) -> list[dict]:
 
 def _plot(path: Path, raw: list[dict], title: str) -> Path:
     """AUC and NLL per model and setting (mean and SD over seeds) as grouped bars."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    from ..plotting import new_figure
     from .common import save_figure
 
     settings = list(dict.fromkeys(r["setting"] for r in raw))
     models = list(dict.fromkeys(r["row"] for r in raw))
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig = new_figure(figsize=(11, 3.8))
+    axes = fig.subplots(1, 2)
     width = 0.8 / max(len(models), 1)
     for ax, key, label in ((axes[0], "auc", "AUC (higher is better)"),
                            (axes[1], "nll", "NLL (lower is better)")):

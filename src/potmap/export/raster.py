@@ -1,14 +1,22 @@
-"""Rasters of a fitted map: :class:`MapRaster`, :func:`rasterize` and :func:`unknown_mask`."""
+"""Rasters of a fitted map: :func:`rasterize` and :func:`unknown_mask`.
+
+:class:`MapRaster` and the cell convention live in :mod:`potmap.data.raster` (re-exported here).
+"""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from .._validation import check_positive
+from ..data.raster import MapRaster, check_area, default_resolution, grid_shape, model_bounds
+from ..data.raster import cell_centres as _cell_centres
 from ..errors import ValidationError
+
+_check_area = check_area  # the old private name (mapping.tiles used it)
+
+__all__ = ["DEFAULT_STD_THRESHOLD", "MapRaster", "rasterize", "unknown_mask"]
 
 #: predictive standard deviation of P(occupied) above which a cell is unknown. Unobserved
 #: space of a BHM with the default prior (``prior_var=10``) has a std of about 0.35, observed
@@ -17,90 +25,6 @@ DEFAULT_STD_THRESHOLD = 0.2
 
 _MAX_CELLS = 100_000_000
 _PREDICT_CHUNK = 1_000_000
-
-
-@dataclass(frozen=True, eq=False)
-class MapRaster:
-    """Occupancy probability and its standard deviation on a regular raster.
-
-    Attributes
-    ----------
-    probability, std : (height, width) float64 arrays
-        ``P(occupied)`` and its standard deviation at the cell centres; row 0 is the bottom
-        row. ``std`` is NaN for models that give no uncertainty.
-    resolution : float
-        Cell size in metres.
-    origin : (x, y)
-        Lower-left corner of the lower-left cell (cell ``[0, 0]``), in metres.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> r = MapRaster(np.full((2, 3), 0.5), np.zeros((2, 3)), 0.1, (0.0, 0.0))
-    >>> r.width, r.height
-    (3, 2)
-    """
-
-    probability: np.ndarray
-    std: np.ndarray
-    resolution: float
-    origin: tuple[float, float]
-
-    def __post_init__(self) -> None:
-        p = np.asarray(self.probability, dtype=np.float64)
-        s = np.asarray(self.std, dtype=np.float64)
-        if p.ndim != 2 or p.shape[0] < 1 or p.shape[1] < 1:
-            raise ValidationError(f"probability must be a non-empty 2-D array, got shape {p.shape}")
-        if s.shape != p.shape:
-            raise ValidationError(f"std must have the shape of probability {p.shape}, got {s.shape}")
-        object.__setattr__(self, "probability", p)
-        object.__setattr__(self, "std", s)
-        object.__setattr__(self, "resolution", check_positive("resolution", self.resolution))
-        ox, oy = (float(v) for v in self.origin)
-        if not (math.isfinite(ox) and math.isfinite(oy)):
-            raise ValidationError(f"origin must be finite, got {self.origin!r}")
-        object.__setattr__(self, "origin", (ox, oy))
-
-    @property
-    def height(self) -> int:
-        return int(self.probability.shape[0])
-
-    @property
-    def width(self) -> int:
-        return int(self.probability.shape[1])
-
-    @property
-    def extent(self) -> tuple[float, float, float, float]:
-        """``(xmin, ymin, xmax, ymax)`` of the raster's outer edges."""
-        x0, y0 = self.origin
-        return (x0, y0, x0 + self.width * self.resolution, y0 + self.height * self.resolution)
-
-    def cell_centres(self) -> np.ndarray:
-        """``(height * width, 2)`` cell centres, row-major from the lower-left."""
-        return _cell_centres(self.origin, self.resolution, self.width, self.height)
-
-
-def _cell_centres(origin, res: float, nx: int, ny: int) -> np.ndarray:
-    xs = origin[0] + (np.arange(nx) + 0.5) * res
-    ys = origin[1] + (np.arange(ny) + 0.5) * res
-    gx, gy = np.meshgrid(xs, ys)
-    return np.column_stack([gx.ravel(), gy.ravel()])
-
-
-def _check_area(area) -> tuple[float, float, float, float]:
-    try:
-        vals = tuple(float(v) for v in area)
-    except (TypeError, ValueError):
-        raise ValidationError(
-            f"area must be four numbers (xmin, ymin, xmax, ymax), got {area!r}") from None
-    if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
-        raise ValidationError(
-            f"area must be four finite numbers (xmin, ymin, xmax, ymax), got {area!r}")
-    xmin, ymin, xmax, ymax = vals
-    if not (xmax > xmin and ymax > ymin):
-        raise ValidationError(
-            f"area must have xmax > xmin and ymax > ymin, got {area!r}")
-    return vals
 
 
 def _predict_p_std(model, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -129,9 +53,9 @@ def rasterize(model, *, resolution: float | None = None, area=None) -> MapRaster
         Uses ``predict_std`` when present, else ``predict_logit`` (std by quadrature), else
         ``predict_proba`` (std NaN).
     resolution : float, optional
-        Cell size in metres; default :func:`potmap.plotting.default_resolution` of the area.
+        Cell size in metres; default :func:`potmap.data.raster.default_resolution` of the area.
     area : (xmin, ymin, xmax, ymax), optional
-        Default :func:`potmap.plotting.model_bounds`. The raster starts at ``(xmin, ymin)``
+        Default :func:`potmap.data.raster.model_bounds`. The raster starts at ``(xmin, ymin)``
         and has ``ceil((xmax - xmin) / resolution)`` columns (likewise rows), so it may reach
         up to one cell beyond ``xmax`` / ``ymax``.
 
@@ -143,14 +67,11 @@ def rasterize(model, *, resolution: float | None = None, area=None) -> MapRaster
     >>> r.probability.shape, r.origin
     ((2, 4), (0.0, 0.0))
     """
-    from ..plotting import default_resolution, model_bounds
-
-    bounds = _check_area(model_bounds(model) if area is None else area)
+    bounds = check_area(model_bounds(model) if area is None else area)
     res = default_resolution(bounds) if resolution is None else check_positive(
         "resolution", resolution)
     xmin, ymin, xmax, ymax = bounds
-    nx = max(1, math.ceil((xmax - xmin) / res - 1e-9))
-    ny = max(1, math.ceil((ymax - ymin) / res - 1e-9))
+    ny, nx = grid_shape(bounds, res)
     if nx * ny > _MAX_CELLS:
         raise ValidationError(
             f"resolution={resolution!r} gives {nx} x {ny} = {nx * ny} cells over area {bounds}; "

@@ -642,9 +642,9 @@ class TileStore:
         infos = self.tiles()
         box = None
         if area is not None:
-            from ..export import _check_area
+            from ..data.raster import check_area
 
-            box = _check_area(area)
+            box = check_area(area)
             infos = [t for t in infos if _gap2(t.bounds, box) <= _reach(t.radius) ** 2]
         parts = []
         for t in infos:

@@ -1,0 +1,288 @@
+"""The main job, ``potmap demo``: map a town from atoms of another town, and compare.
+
+1. simulate ``town1`` (source) and ``town2`` (target);
+2. fit the source map only where the atoms need it and build the dictionary of atoms;
+3. hold out 20% of the beams of every target scan (protocol ``beams``);
+4. transfer the atoms into every target training scan (POT) and refine the weights on the
+   training beams (RePOT);
+5. fit BHM and ABHM on the same target training beams for comparison;
+6. score all on the held-out beams; write ``report.md``, figures, ``metrics.json``, the kernel
+   map and the dictionary.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..io.atomic import atomic_write
+
+__all__ = ["DemoResult", "DemoConfig", "run_demo"]
+
+#: RePOT + fill's lattice spacing (m): the town1 source kernels' hinge spacing
+FILL_SPACING = 1.0
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Sizes of the demo run."""
+
+    source_scans: int = 60
+    target_scans: int = 80
+    n_beams: int = 360
+    source_model: str = "abhm"
+    abhm_target: bool = True
+    #: largest raster of a map figure (cells); each figure predicts on every cell
+    figure_cells: int = 1_500_000
+
+    @classmethod
+    def quick(cls) -> DemoConfig:
+        return cls(source_scans=30, target_scans=20, n_beams=360, source_model="bhm",
+                   abhm_target=False, figure_cells=250_000)
+
+
+@dataclass
+class DemoResult:
+    """Files written by :func:`run_demo` and the headline metrics."""
+
+    out_dir: str
+    report: str
+    metrics_json: str
+    kernel_map: str
+    atoms: str
+    figures: dict
+    metrics: dict
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _fig(path: Path, fig) -> str:
+    from ..plotting import _savefig
+
+    _savefig(fig, path)
+    return str(path)
+
+
+def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int = 0,
+             config: DemoConfig | None = None, stage: Callable[[str], None] | None = None,
+             progress: Callable[[str, int, int], None] | None = None) -> DemoResult:
+    """Run the demo and write everything to ``out`` (the one-call ``potmap demo``).
+
+    Parameters
+    ----------
+    out : output folder
+    quick : a smaller run (about a minute) for a first look
+    seed : seeds the towns, the split and every model
+    stage : ``stage(name)`` at the start of each stage (the CLI logs it)
+    progress : ``progress(stage, done, total)`` within long stages (the CLI draws bars)
+    """
+    from ..data.splits import make_holdout
+    from ..evaluation.metrics import compute_metrics
+    from ..evaluation.runner import evaluate
+    from ..plotting import plot_map
+    from ..sim import Lidar, plot_world, simulate
+    from ..transport import ParameterTransport, RePOT, build_atoms
+    from .common import write_json
+
+    cfg = config or (DemoConfig.quick() if quick else DemoConfig())
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    say = stage or (lambda s: None)
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+
+    def bar(name):
+        return (lambda d, t: progress(name, d, t)) if progress else None
+
+    say("simulate town1 (source) and town2 (target)")
+    t0 = time.perf_counter()
+    lidar = Lidar(n_beams=cfg.n_beams, max_range=50.0)
+    source = simulate("town1", n_scans=cfg.source_scans, seed=seed, lidar=lidar)
+    target = simulate("town2", n_scans=cfg.target_scans, seed=seed + 1, lidar=lidar)
+    timings["simulate_s"] = time.perf_counter() - t0
+
+    say(f"fit the source map ({cfg.source_model}) where atoms need it; build the dictionary")
+    t0 = time.perf_counter()
+    atoms = build_atoms([source], source_model=cfg.source_model, random_state=seed)
+    timings["atoms_s"] = time.perf_counter() - t0
+    atoms_path = atoms.save(out / "atoms.npz")
+
+    hold = make_holdout(target, "beams", seed)
+    test = hold.test_points(target)
+    train_scans, _ = hold.train_scans(target)
+    train_pts = hold.train_points(target)
+
+    say("POT: transfer the atoms into every target scan")
+    t0 = time.perf_counter()
+    pt = ParameterTransport(atoms, random_state=seed)
+    cb = bar("POT")
+    for i, s in enumerate(train_scans):
+        pt.partial_fit(s, scan_index=i)
+        if cb:
+            cb(i + 1, len(train_scans))
+    km_pot = pt.kernel_map_
+    timings["pot_s"] = time.perf_counter() - t0
+    adapt = float(np.median(pt.adapt_ms_per_scan_))
+
+    say("RePOT: refine the transported weights on the training beams")
+    t0 = time.perf_counter()
+    repot = RePOT(km_pot).fit(train_pts)
+    km_repot = repot.kernel_map_
+    timings["repot_s"] = time.perf_counter() - t0
+    map_path = km_repot.save(out / "kernel_map.npz")
+    say("RePOT + fill: plain BHM kernels where the transport left gaps (beyond 20 m)")
+    t0 = time.perf_counter()
+    km_fill = RePOT(km_pot, fill_spacing=FILL_SPACING).fit(train_pts).kernel_map_
+    timings["repot_fill_s"] = time.perf_counter() - t0
+    km_fill.save(out / "kernel_map_fill.npz")
+
+    results = {}
+    for name, km, secs in (("POT", km_pot, timings["pot_s"]),
+                           ("RePOT", km_repot, timings["pot_s"] + timings["repot_s"]),
+                           ("RePOT + fill", km_fill,
+                            timings["pot_s"] + timings["repot_fill_s"])):
+        m = compute_metrics(test.y, km.predict_proba(test.X)[:, 1])
+        results[name] = {"auc": m.auc, "nll": m.nll, "acc": m.acc, "n_kernels": len(km),
+                         "train_s": secs, "ms_per_scan": secs * 1e3 / len(train_scans)}
+    results["POT"]["adapt_ms_per_scan_median"] = adapt
+
+    say("BHM on the target training beams")
+    r = evaluate(target, "bhm", protocol="beams", seed=seed, progress=bar("BHM"),
+                 measure_query=False)
+    results["BHM"] = {"auc": r.auc, "nll": r.nll, "acc": r.acc, "train_s": r.fit_s,
+                      "ms_per_scan": r.fit_ms_per_scan}
+    abhm = None
+    if cfg.abhm_target:
+        say("ABHM on the target training beams")
+        from ..models.abhm import AutomorphingHilbertMap, TiledABHM
+
+        t0 = time.perf_counter()
+        abhm = TiledABHM(AutomorphingHilbertMap(random_state=seed), random_state=seed).fit(
+            train_pts.X, train_pts.y)
+        secs = time.perf_counter() - t0
+        m = compute_metrics(test.y, abhm.predict_proba(test.X)[:, 1])
+        results["ABHM"] = {"auc": m.auc, "nll": m.nll, "acc": m.acc, "train_s": secs,
+                           "ms_per_scan": secs * 1e3 / len(train_scans),
+                           "n_kernels": int(abhm.n_kernels_)}
+    bhm = _fit_bhm(train_scans, seed)
+
+    say("figures")
+    bounds = _bounds(target)
+    from .._validation import check_int
+    from ..data.raster import default_resolution
+
+    res = default_resolution(bounds, max_cells=check_int("figure_cells", cfg.figure_cells,
+                                                         minimum=1000))
+    figs = {}
+    figs["town"] = str(plot_world(target, out / "town2_world.png"))
+    figs["kernels"] = str(plot_map(km_pot, out / "pot_kernels.png", bounds=bounds,
+                                   resolution=res, kernels=True,
+                                   title="POT: transported kernels over town2"))
+    figs["pot"] = str(plot_map(km_pot, out / "pot_map.png", bounds=bounds, resolution=res,
+                               title="POT occupancy (no training on town2)"))
+    figs["repot"] = str(plot_map(
+        km_repot, out / "repot_map.png", bounds=bounds, resolution=res,
+        title="RePOT occupancy and uncertainty (its bias paints unobserved space free)"))
+    figs["repot_fill"] = str(plot_map(
+        km_fill, out / "repot_fill_map.png", bounds=bounds, resolution=res,
+        title=f"RePOT + fill ({FILL_SPACING:g} m): occupancy and uncertainty"))
+    figs["bhm"] = str(plot_map(bhm, out / "bhm_map.png", bounds=bounds, resolution=res,
+                               title="BHM trained on town2"))
+    if abhm is not None:
+        figs["abhm"] = str(plot_map(abhm, out / "abhm_map.png", bounds=bounds,
+                                    resolution=res, title="ABHM trained on town2"))
+    figs["coupling"] = _coupling_figure(atoms, train_scans, pt, out / "coupling.png")
+    timings["total_s"] = time.perf_counter() - t_all
+
+    metrics = {"config": asdict(cfg), "seed": seed, "protocol": "beams",
+               "n_test": len(test), "n_train": len(train_pts), "n_atoms": len(atoms),
+               "models": results, "timings": timings}
+    mpath = write_json(out / "metrics.json", metrics)
+    report = _report(out, cfg, results, timings, figs, len(test), len(atoms))
+    return DemoResult(str(out), str(report), str(mpath), str(map_path), str(atoms_path), figs,
+                      {k: {kk: v[kk] for kk in ("auc", "nll", "acc")} for k, v in results.items()})
+
+
+def _fit_bhm(scans, seed):
+    """BHM with its defaults on the scans' area, fitted scan by scan (as ``potmap fit``)."""
+    from ..evaluation.runner import make_model
+
+    est = make_model("bhm")
+    if est.area is None:
+        est.area = scans.bounds()
+    est.fit_scans(scans, random_state=seed, callback=None)
+    return est
+
+
+def _bounds(scans):
+    P = np.vstack([s.hits() for s in scans] + [scans.poses[:, :2]])
+    lo, hi = P.min(0) - 2, P.max(0) + 2
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def _coupling_figure(atoms, scans, pt, path: Path) -> str:
+    """The entropic coupling between the chosen atom and one target sector (world frame)."""
+    from ..plotting import new_figure
+    from ..transport import SinkhornTransport, scan_sectors
+
+    choice = next((c for c in getattr(pt, "choices_", []) if c.used == "hits"), None)
+    fig = new_figure(figsize=(7, 6.5))
+    ax = fig.subplots()
+    if choice is None:
+        ax.set_title("no sector was transported")
+    else:
+        sec = scan_sectors(scans[choice.scan] if choice.scan < len(scans) else scans[0])
+        hits, _ = sec.sector(choice.sector)
+        atom = atoms[choice.atom]
+        c, s = np.cos(choice.rotation), np.sin(choice.rotation)
+        R = np.array([[c, -s], [s, c]])
+        src = atom.hits @ R.T * atom.length_scale
+        tgt = hits - hits.mean(0)
+        rng = np.random.default_rng(0)
+        src = src[rng.choice(len(src), min(300, len(src)), replace=False)]
+        tgt = tgt[rng.choice(len(tgt), min(300, len(tgt)), replace=False)]
+        ot = SinkhornTransport(reg_e=5e-3).fit(src / atom.length_scale, tgt / atom.length_scale)
+        P = ot.coupling_
+        mapped = (P / P.sum(1, keepdims=True)) @ tgt
+        for a, b in zip(src[::3], mapped[::3], strict=False):
+            ax.plot([a[0], b[0]], [a[1], b[1]], color="0.6", lw=0.5)
+        ax.plot(src[:, 0], src[:, 1], ".", ms=3, label=f"atom {choice.atom} hits (rotated)")
+        ax.plot(tgt[:, 0], tgt[:, 1], ".", ms=3, label=f"target scan {choice.scan}, sector "
+                f"{choice.sector}")
+        ax.set_title(f"Sinkhorn coupling, one sector (marginal error "
+                     f"{ot.log_['marginal_error']:.1e})")
+        ax.legend(loc="upper right", fontsize=8)
+    ax.set_xlabel("x [m] (sector frame)")
+    ax.set_ylabel("y [m] (sector frame)")
+    ax.set_aspect("equal")
+    return _fig(path, fig)
+
+
+def _report(out: Path, cfg, results, timings, figs, n_test, n_atoms) -> Path:
+    lines = ["# potmap demo: town2 mapped from atoms of town1", "",
+             f"{cfg.source_scans} simulated town1 scans give {n_atoms} atoms "
+             f"(source model {cfg.source_model}); {cfg.target_scans} town2 scans of "
+             f"{cfg.n_beams} beams are the target. 20% of the beams of every target scan are "
+             f"held out ({n_test} test points); every model is scored on them.", "",
+             "| model | AUC | NLL | ACC | training on town2 (s) | ms per scan | kernels |",
+             "|---|---|---|---|---|---|---|"]
+    for k, v in results.items():
+        lines.append(f"| {k} | {v['auc']:.4f} | {v['nll']:.4f} | {v['acc']:.4f} | "
+                     f"{v['train_s']:.1f} | {v['ms_per_scan']:.1f} | {v.get('n_kernels', '')} |")
+    pot = results["POT"]
+    lines += ["", f"POT adaptation per scan (ranking + transport + aggregation): median "
+              f"{pot['adapt_ms_per_scan_median']:.0f} ms. POT trains nothing on town2; RePOT "
+              "only updates the transported weights.", "",
+              "Stage times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), ""]
+    for name, f in figs.items():
+        lines += [f"## {name}", "", f"![{name}]({Path(f).name})", ""]
+    text = "\n".join(lines)
+    return atomic_write(out / "report.md", lambda t: t.write_text(text))

@@ -1,0 +1,102 @@
+"""The import rule of ``docs/architecture.md``: no import cycle in ``src/potmap``, small files.
+
+Imports inside functions and under ``if TYPE_CHECKING:`` count (``tools/import_graph.py``
+parses every module with :mod:`ast`).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_tool():
+    spec = importlib.util.spec_from_file_location("_import_graph", ROOT / "tools" / "import_graph.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+ig = _load_tool()
+
+#: cycles that are known and owned elsewhere; every other cycle fails the test. An entry may
+#: shrink (a cycle that is a subset of an entry passes) and should be deleted once it is gone.
+ALLOWED_MODULE_CYCLES = [
+    # issue 15: owned by evaluation / cli rework (transfer evaluation moves into evaluation/)
+    frozenset({"potmap.evaluation.runner", "potmap.transport", "potmap.transport.evaluate"}),
+]
+ALLOWED_PACKAGE_CYCLES = [
+    # issue 15: owned by evaluation / cli rework (transport/evaluate.py imports evaluation)
+    frozenset({"potmap.evaluation", "potmap.transport"}),
+    # issue 15: owned by io rework (io builds KernelMaps; it should return data only)
+    frozenset({"potmap.io", "potmap.models"}),
+]
+
+#: modules of potmap that cli.py may import besides potmap.api and potmap.errors
+ALLOWED_CLI_IMPORTS = {
+    # issue 15: owned by evaluation / cli rework (cli.py should import only api and errors)
+    "potmap.evaluation.runner", "potmap.experiments", "potmap.export", "potmap.io",
+    "potmap.mapping", "potmap.models", "potmap.plotting", "potmap.sim", "potmap.sim.simulate",
+    "potmap.transport", "potmap.transport.transfer",
+}
+
+MAX_LINES = 700
+#: files allowed over MAX_LINES (path relative to src/)
+ALLOWED_LONG_FILES: set[str] = {
+    # issue 15: being split (this change)
+    "potmap/transport/sinkhorn.py", "potmap/transport/transfer.py",
+    "potmap/mapping/distributed.py", "potmap/models/abhm/estimator.py", "potmap/sim/presets.py",
+}
+
+
+@pytest.fixture(scope="module")
+def graph() -> dict[str, set[str]]:
+    return ig.module_graph()
+
+
+def _unexpected(found, allowed) -> list[tuple[str, ...]]:
+    return [c for c in found if not any(set(c) <= a for a in allowed)]
+
+
+def test_the_graph_sees_imports_inside_functions(graph):
+    # a known import made inside a function body (the tile store's area query)
+    assert "potmap.data.raster" in graph["potmap.mapping.tiles"]
+    # relative imports resolve: ``from .world import World`` in sim/route.py
+    assert "potmap.sim.world" in graph["potmap.sim.route"]
+    assert all(m.startswith("potmap") for deps in graph.values() for m in deps)
+
+
+def test_cycle_finder_finds_a_planted_cycle():
+    g = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert ig.cycles(g) == [("a", "b", "c")]
+    assert ig.cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_module_import_cycles(graph):
+    bad = _unexpected(ig.cycles(graph), ALLOWED_MODULE_CYCLES)
+    detail = {c: ig.cycle_edges(graph, c) for c in bad}
+    assert not bad, f"import cycles between modules: {detail}"
+
+
+def test_no_package_import_cycles(graph):
+    pg = ig.package_graph(graph)
+    bad = _unexpected(ig.cycles(pg), ALLOWED_PACKAGE_CYCLES)
+    detail = {c: ig.cycle_edges(pg, c) for c in bad}
+    assert not bad, f"import cycles between packages: {detail}"
+
+
+def test_cli_imports_only_the_api(graph):
+    extra = graph["potmap.cli"] - {"potmap.api", "potmap.errors"} - ALLOWED_CLI_IMPORTS
+    assert not extra, f"cli.py imports {sorted(extra)}; go through potmap.api"
+
+
+def test_no_source_file_over_700_lines():
+    long = {p: n for p, n in ig.line_counts().items()
+            if n > MAX_LINES and p not in ALLOWED_LONG_FILES}
+    assert not long, f"files over {MAX_LINES} lines: {long}"
