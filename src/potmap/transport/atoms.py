@@ -45,7 +45,6 @@ Examples
 
 from __future__ import annotations
 
-import importlib
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -517,33 +516,21 @@ class AtomDictionary(Sequence):
 def _source_model_factory(source_model: str, hinge_spacing: float, params: dict):
     check_in("source_model", source_model, SOURCE_MODELS)
     if source_model in ("auto", "abhm"):
-        try:
-            mod = importlib.import_module("potmap.models.abhm")
+        try:  # ABHM needs torch; "auto" falls back to BHM without it
+            from ..models.abhm import AutomorphingHilbertMap
         except ImportError:
             if source_model == "abhm":
                 raise ValidationError(
                     "source_model='abhm' needs potmap.models.abhm, which is not available; use "
                     "source_model='bhm'") from None
-            mod = None
-        if mod is not None:
-            cls = None
-            for name in getattr(mod, "__all__", []) + ["AutomorphingHilbertMap", "ABHM",
-                                                         "AutomorphingBHM"]:
-                c = getattr(mod, name, None)
-                if isinstance(c, type) and hasattr(c, "to_kernel_map") and hasattr(c, "fit"):
-                    cls = c
-                    break
-            if cls is not None:
-                def make_abhm(area, seed):
-                    # ABHM draws its initial hinges and its ELBO samples: seed it from
-                    # build_atoms' random_state unless source_params names its own
-                    return cls(**{"random_state": seed, "hinge_spacing": hinge_spacing,
-                                  **params})
+        else:
+            def make_abhm(area, seed):
+                # ABHM draws its initial hinges and its ELBO samples: seed it from
+                # build_atoms' random_state unless source_params names its own
+                return AutomorphingHilbertMap(**{"random_state": seed,
+                                                 "hinge_spacing": hinge_spacing, **params})
 
-                return "abhm", make_abhm
-            if source_model == "abhm":
-                raise ValidationError("potmap.models.abhm has no model class with fit and "
-                                      "to_kernel_map; use source_model='bhm'")
+            return "abhm", make_abhm
     from ..models.bhm import BayesianHilbertMap
 
     def make_bhm(area, seed):
