@@ -2,20 +2,21 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import platform
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .._threads import torch_threads
 from ..errors import ValidationError
 from ..io.atomic import atomic_write
+from ..sim._geometry import point_in_polygon
 
 __all__ = ["ExperimentResult", "write_json", "mean_sd", "markdown_table", "machine_info", "shared_data_dir",
            "write_outputs", "summarise", "torch_threads", "polygon_distance", "points_in_polygon",
@@ -176,26 +177,6 @@ def summarise(raw: Sequence[dict[str, Any]], group: Sequence[str], values: Seque
     return out
 
 
-@contextlib.contextmanager
-def torch_threads(n: int = 1) -> Iterator[None]:
-    """Run the block with ``torch.set_num_threads(n)``, restoring the previous value after.
-
-    The transport's small batched solves are faster on one intra-op thread, and timings on a
-    shared machine are steadier (see :class:`potmap.transport.ParameterTransport`).
-    """
-    try:
-        import torch
-    except ImportError:  # pragma: no cover - torch is a dependency
-        yield
-        return
-    old = torch.get_num_threads()
-    torch.set_num_threads(int(n))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
 def polygon_distance(points, polygon) -> np.ndarray:
     """Distance (m) from each point to the boundary of a closed polygon.
 
@@ -241,13 +222,7 @@ def points_in_polygon(points, polygon) -> np.ndarray:
     V = np.asarray(polygon, dtype=np.float64)
     if V.ndim != 2 or V.shape[1] != 2 or V.shape[0] < 3:
         raise ValidationError(f"polygon must be a (k, 2) array with k >= 3, got shape {V.shape}")
-    x, y = P[:, :1], P[:, 1:]
-    x0, y0 = V[None, :, 0], V[None, :, 1]
-    x1, y1 = np.roll(V[:, 0], -1)[None], np.roll(V[:, 1], -1)[None]
-    crosses = (y0 > y) != (y1 > y)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xc = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
-    return (crosses & (x < xc)).sum(1) % 2 == 1
+    return point_in_polygon(P, V)  # the simulator's crossing-number test (the same rule)
 
 
 def save_figure(fig, path: str | Path, *, dpi: int = 80) -> Path:

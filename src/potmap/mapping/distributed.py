@@ -67,12 +67,9 @@ Examples
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import math
 import re
-import threading
 import time as _time
 import uuid
 from collections.abc import Callable
@@ -82,11 +79,27 @@ from typing import Any
 
 import numpy as np
 
+from .._threads import torch_threads as scoped_torch_threads
 from .._validation import check_int, check_positive
 from ..data.scan import Scan, ScanSequence
-from ..errors import PotmapError, ValidationError
-from ..io.atomic import atomic_write
+from ..errors import ValidationError
 from ..models.kernel_map import KernelMap
+from ._dask import _CACHE as _CACHE  # re-exported: tests check the worker cache here
+from ._dask import (
+    _Dask,
+    _forget,
+    _run_batch,
+    _run_dask,
+)
+from .journal import (
+    RUN_FILE,
+    _check_run_record,
+    _check_seed,
+    _concat_scans,
+    _open_store,
+    _run_record,
+    aggregate_store,
+)
 from .tiles import TileStore
 
 __all__ = ["distributed_transfer", "aggregate_store", "DistributedResult", "SCHEDULERS",
@@ -96,13 +109,7 @@ log = logging.getLogger(__name__)
 
 #: the scheduler names; a ``"tcp://HOST:PORT"`` address or a ``distributed.Client`` also work
 SCHEDULERS = ("sync", "local", "processes")
-#: the file, next to a tile store's manifest, that records what the store is a transfer of
-RUN_FILE = "transfer.json"
-_RUN_KIND = "potmap-transfer-run"
-_RUN_VERSION = 1
 _ADDRESS_RE = re.compile(r"^(tcp|tls)://([A-Za-z0-9._-]+|\[[0-9A-Fa-f:.]+\]):(\d{1,5})$")
-# parameters that only change how kernels are reduced, not the transported kernels themselves
-_REDUCE_PARAMS = ("aggregation", "delta", "precision", "window")
 
 
 @dataclass
@@ -167,50 +174,6 @@ class DistributedResult:
         return self.n_done / self.wall_s if self.wall_s > 0 else math.nan
 
 
-# ---------------------------------------------------------------------- worker side
-_CACHE: dict[tuple[str, int], Any] = {}
-_CACHE_LOCK = threading.Lock()
-
-
-def _run_batch(atoms, spec: dict, batch_id: int, items: list[tuple[int, Scan]]) -> dict:
-    """Transport one batch of ``(scan index, scan)`` on a worker (or in the client for
-    ``"sync"``). One :class:`ParameterTransport` per (run, thread), built on first use."""
-    from ..transport.transfer import ParameterTransport
-
-    key = (spec["token"], threading.get_ident())
-    with _CACHE_LOCK:
-        pt = _CACHE.get(key)
-    if pt is None:
-        pt = ParameterTransport(atoms, random_state=spec["seed"], **spec["params"]).prepare()
-        with _CACHE_LOCK:
-            _CACHE[key] = pt
-    hq0, rank0 = pt._n_hq_unconverged, pt._n_rank_unconverged
-    out = []
-    for i, scan in items:
-        t0 = _time.perf_counter()
-        km = pt.transfer_scan(scan, i)
-        out.append((int(i), km, (_time.perf_counter() - t0) * 1e3))
-    return {"batch": batch_id, "scans": out, "hq_unconverged": pt._n_hq_unconverged - hq0,
-            "rank_unconverged": pt._n_rank_unconverged - rank0}
-
-
-def _forget(token: str) -> int:
-    """Drop this run's cached transports (run on every worker at the end)."""
-    with _CACHE_LOCK:
-        keys = [k for k in _CACHE if k[0] == token]
-        for k in keys:
-            del _CACHE[k]
-    return len(keys)
-
-
-def _set_torch_threads(n: int) -> int:
-    import torch
-
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    return old
-
-
 # ---------------------------------------------------------------------- checks
 def _check_scheduler(scheduler) -> str | Any:
     if isinstance(scheduler, str):
@@ -225,300 +188,6 @@ def _check_scheduler(scheduler) -> str | Any:
         f"scheduler must be one of {SCHEDULERS}, a Dask scheduler address 'tcp://HOST:PORT' "
         f"(port 1-65535) or a distributed.Client; got {scheduler!r}")
 
-
-def _import_distributed():
-    try:
-        import distributed
-    except ImportError as exc:
-        raise PotmapError(
-            "a Dask scheduler needs the optional dependency dask[distributed], which is not "
-            f"installed ({exc}); install it with: pip install 'potmap[distributed]' "
-            "(or use scheduler='sync', which runs without Dask)") from None
-    return distributed
-
-
-def _check_seed(random_state) -> int:
-    """Workers must all draw the same per-scan streams: resolve the seed to one integer."""
-    if isinstance(random_state, (bool, np.bool_)):
-        raise ValidationError(f"random_state must be an int, a Generator or None, got {random_state!r}")
-    if isinstance(random_state, (int, np.integer)):
-        if random_state < 0:
-            raise ValidationError(f"random_state must be >= 0, got {random_state!r}")
-        return int(random_state)
-    if random_state is None or isinstance(random_state, np.random.Generator):
-        return int(np.random.default_rng(random_state).integers(2**63))
-    raise ValidationError(f"random_state must be an int, a Generator or None, got {random_state!r}")
-
-
-def _fingerprint_target(target: ScanSequence) -> str:
-    h = hashlib.sha256()
-    h.update(str(len(target)).encode())
-    for s in target:
-        for a in (s.pose, s.angles, s.ranges, np.array([s.max_range, s.time], dtype=np.float64)):
-            h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
-    return h.hexdigest()
-
-
-def _fingerprint_atoms(atoms) -> str:
-    h = hashlib.sha256()
-    h.update(str(len(atoms)).encode())
-    for a in atoms:
-        for name in ("hits", "free", "hinges", "gammas", "weight_mean", "weight_var", "center"):
-            h.update(np.ascontiguousarray(getattr(a, name), dtype=np.float64).tobytes())
-        h.update(np.array([a.heading, a.length_scale, a.radius], dtype=np.float64).tobytes())
-    h.update(json.dumps(atoms.params, sort_keys=True, default=repr).encode())
-    return h.hexdigest()
-
-
-def _run_record(target, atoms, seed: int, params: dict) -> dict:
-    kept = {k: repr(v) for k, v in sorted(params.items()) if k not in _REDUCE_PARAMS}
-    return {"kind": _RUN_KIND, "version": _RUN_VERSION, "n_scans": len(target),
-            "target_sha256": _fingerprint_target(target), "atoms_sha256": _fingerprint_atoms(atoms),
-            "random_state": seed, "params": kept}
-
-
-def _check_run_record(store: TileStore, record: dict) -> None:
-    """Write the run record into a new store, or check that a resumed store matches it."""
-    path = store.path / RUN_FILE
-    if path.exists():
-        try:
-            have = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise PotmapError(f"{path}: corrupt or unreadable transfer record ({exc})") from None
-        if not isinstance(have, dict) or have.get("kind") != _RUN_KIND:
-            raise PotmapError(f"{path}: not a potmap transfer record")
-        if have.get("version") != _RUN_VERSION:
-            raise PotmapError(f"{path}: transfer record version {have.get('version')!r} is not "
-                              f"supported (this potmap reads [{_RUN_VERSION}])")
-        for key, what in (("n_scans", "number of target scans"), ("target_sha256", "target"),
-                          ("atoms_sha256", "atom dictionary"), ("random_state", "random_state"),
-                          ("params", "transport parameters")):
-            if have.get(key) != record[key]:
-                raise ValidationError(
-                    f"tiles={str(store.path)!r} holds a transfer with another {what} "
-                    f"({key}: {have.get(key)!r}, this run: {record[key]!r}); allowed: resume "
-                    "with the same target, dictionary, random_state and parameters, or give a "
-                    "new folder")
-        return
-    if store.done_scans():
-        raise ValidationError(
-            f"tiles={str(store.path)!r} is a tile store with scans done but no {RUN_FILE}: it "
-            "was not written by distributed_transfer; allowed: a new or empty folder, or a "
-            "store of an interrupted distributed_transfer")
-    text = json.dumps(record, indent=1)
-    try:
-        atomic_write(path, lambda tmp: tmp.write_text(text + "\n"))
-    except OSError as exc:
-        raise PotmapError(f"cannot write the tile store {store.path} ({path}: "
-                          f"{exc.strerror or exc}); the store is unchanged") from exc
-
-
-def _open_store(tiles, tile_size) -> TileStore:
-    if isinstance(tiles, TileStore):
-        if tile_size is not None and check_positive("tile_size", tile_size) != tiles.tile_size:
-            raise ValidationError(f"tile_size={tile_size!r} does not match the given TileStore "
-                                  f"(allowed: {tiles.tile_size!r} or None)")
-        return tiles
-    if isinstance(tiles, (str, Path)):
-        return TileStore(tiles, tile_size=tile_size)
-    raise ValidationError(f"tiles must be None, a TileStore or a folder path, got {tiles!r}")
-
-
-# ---------------------------------------------------------------------- reduction
-def _concat_scans(kms: list[KernelMap]) -> KernelMap:
-    """One scan batch as one kernel map, with ``extra["kernel"]``: index within its scan."""
-    kms = [km for km in kms if len(km)]
-    if not kms:
-        z = np.zeros(0)
-        return KernelMap(np.zeros((0, 2)), z, z, z, extra={
-            k: z for k in ("time", "scan", "sector", "atom", "rotation", "kernel")})
-    keys = list(kms[0].extra)
-    extra = {k: np.concatenate([km.extra[k] for km in kms]) for k in keys}
-    extra["kernel"] = np.concatenate([np.arange(len(km), dtype=np.int64) for km in kms])
-    return KernelMap(np.vstack([km.hinges for km in kms]),
-                     np.concatenate([km.gammas for km in kms]),
-                     np.concatenate([km.weight_mean for km in kms]),
-                     np.concatenate([km.weight_var for km in kms]), extra=extra)
-
-
-def _journal_order(km: KernelMap, what: str) -> KernelMap:
-    if "scan" not in km.extra or "kernel" not in km.extra:
-        raise ValidationError(
-            f"{what} has no per-kernel extra['scan'] and extra['kernel']: it is not a transfer "
-            "journal written by distributed_transfer")
-    order = np.lexsort((km.extra["kernel"], km.extra["scan"]))
-    return km.select(order)
-
-
-def _feed(agg, km: KernelMap, scan_ids: list[int]) -> None:
-    """Add a journal's kernels (sorted by scan, kernel) scan by scan to ``agg``."""
-    scans = np.asarray(km.extra["scan"]).astype(np.int64)
-    times = np.asarray(km.extra["time"], dtype=np.float64)
-    lo = np.searchsorted(scans, scan_ids, side="left")
-    hi = np.searchsorted(scans, scan_ids, side="right")
-    for s, a, b in zip(scan_ids, lo.tolist(), hi.tolist(), strict=True):
-        sub = km.select(np.arange(a, b))
-        agg.add(sub, scan=s, time=float(times[a]) if b > a else math.nan)
-
-
-def aggregate_store(store: TileStore | str | Path, *, aggregation: str = "fuse",
-                    delta: float = 0.5, precision: str = "average", window: int | None = None,
-                    out: TileStore | str | Path | None = None) -> KernelMap | TileStore:
-    """Rebuild the aggregated map from a transfer journal store, in scan order.
-
-    Parameters
-    ----------
-    store : TileStore or folder
-        Written by :func:`distributed_transfer` (per-kernel ``extra["scan"]`` and
-        ``extra["kernel"]``).
-    aggregation, delta, precision, window
-        As for :class:`~potmap.transport.aggregate.KernelAggregator` (``delta``: the fusion
-        cell; :func:`distributed_transfer` passes the one its transport used).
-    out : TileStore or folder, optional
-        Write the fused map tile by tile into this (new, empty) store instead of returning it,
-        reading one journal tile at a time: memory is bounded by the largest tile (the
-        aggregator's ``extra["scan"]`` is stored as ``extra["last_scan"]``, since a store
-        takes ``extra["scan"]`` for its resume bookkeeping; the store's done scans are the
-        journal's). Needs
-        ``aggregation="fuse"``, no window, and a journal ``tile_size`` that is a whole multiple
-        of ``delta`` (so no fusion cell straddles two tiles).
-
-    Returns
-    -------
-    KernelMap
-        Equal to the aggregator's map of a serial run (same kernels, same order), or the
-        ``out`` store.
-
-    Examples
-    --------
-    >>> km = aggregate_store("town2-tiles", delta=0.5)                        # doctest: +SKIP
-    >>> aggregate_store("town2-tiles", delta=0.5, out="town2-fused")          # doctest: +SKIP
-    """
-    from ..transport.aggregate import KernelAggregator
-
-    st = store if isinstance(store, TileStore) else TileStore(store)
-    done = sorted(int(s) for s in st.done_scans())
-    if out is None:
-        agg = KernelAggregator(aggregation, delta=delta, precision=precision, window=window)
-        _feed(agg, _journal_order(st.to_kernel_map(), f"the tile store {st.path}"), done)
-        return agg.kernel_map()
-    if aggregation != "fuse" or window is not None:
-        raise ValidationError(
-            f"aggregate_store(out=...) fuses tile by tile: needs aggregation='fuse' and "
-            f"window=None, got aggregation={aggregation!r}, window={window!r}")
-    delta = check_positive("delta", delta)
-    ratio = st.tile_size / delta
-    if abs(ratio - round(ratio)) > 1e-9 * ratio:
-        raise ValidationError(
-            f"aggregate_store(out=...) needs the journal tile_size ({st.tile_size!r}) to be a "
-            f"whole multiple of delta ({delta!r}), so that fusion cells do not straddle tiles; "
-            "allowed: such a delta, or out=None (in memory)")
-    dst = out if isinstance(out, TileStore) else TileStore(out, tile_size=st.tile_size)
-    if dst.n_kernels or dst.done_scans():
-        raise ValidationError(f"out={str(dst.path)!r} is not empty; allowed: a new or empty "
-                              "tile store")
-    for info in st.tiles():
-        part = _journal_order(st._load_tile(info), f"tile {info.file} of {st.path}")
-        agg = KernelAggregator("fuse", delta=delta, precision=precision)
-        ids = np.unique(np.asarray(part.extra["scan"]).astype(np.int64)).tolist()
-        _feed(agg, part, ids)
-        fused = agg.kernel_map()
-        # a store reads extra["scan"] as resume bookkeeping: keep the fused one as last_scan
-        fused.extra["last_scan"] = fused.extra.pop("scan")
-        dst.add(fused)
-    st.clear_cache()
-    z = np.zeros(0)
-    dst.add(KernelMap(np.zeros((0, 2)), z, z, z), scan_ids=done)
-    return dst
-
-
-# ---------------------------------------------------------------------- the driver
-class _Dask:
-    """The client side of one run: connect or start a cluster, submit, clean up."""
-
-    def __init__(self, scheduler, n_workers: int, threads_per_worker: int,
-                 connect_timeout: float, torch_threads: int | None) -> None:
-        self.scheduler = scheduler
-        self.cluster = None
-        self.client = None
-        self.own_client = True
-        self._torch_restore: int | None = None
-        distributed = _import_distributed()
-        try:
-            self._connect(distributed, scheduler, n_workers, threads_per_worker,
-                          connect_timeout, torch_threads)
-        except BaseException:
-            self.close()
-            raise
-
-    def _connect(self, distributed, scheduler, n_workers, threads_per_worker, connect_timeout,
-                 torch_threads) -> None:
-        if not isinstance(scheduler, str):
-            self.client = scheduler
-            self.own_client = False
-        elif scheduler in ("local", "processes"):
-            self.cluster = distributed.LocalCluster(
-                n_workers=n_workers, threads_per_worker=threads_per_worker,
-                processes=scheduler == "processes",
-                host="127.0.0.1" if scheduler == "processes" else None,  # threads: inproc://
-                dashboard_address=None,  # no dashboard; its HTTP server on a free port:
-                scheduler_kwargs={"dashboard_address": ":0"},
-                silence_logs=logging.ERROR)
-            self.client = distributed.Client(self.cluster, timeout=connect_timeout)
-        else:
-            try:
-                self.client = distributed.Client(scheduler, timeout=connect_timeout)
-            except (OSError, TimeoutError) as exc:
-                raise PotmapError(
-                    f"cannot connect to the Dask scheduler at scheduler={scheduler!r} within "
-                    f"connect_timeout={connect_timeout:g} s ({exc}); start one with "
-                    "'dask scheduler' and 'dask worker ADDRESS', or use scheduler='local'"
-                ) from None
-        try:
-            self.client.wait_for_workers(1, timeout=connect_timeout)
-        except (OSError, TimeoutError) as exc:
-            raise PotmapError(
-                f"the Dask scheduler {self.address} has no workers after connect_timeout="
-                f"{connect_timeout:g} s ({exc}); start workers with 'dask worker "
-                f"{self.address}'") from None
-        if torch_threads is not None:
-            if scheduler == "local":
-                self._torch_restore = _set_torch_threads(torch_threads)  # shared process
-            else:
-                self.client.run(_set_torch_threads, torch_threads)
-
-    @property
-    def address(self) -> str:
-        try:
-            return str(self.client.scheduler.address)
-        except AttributeError:
-            return repr(self.scheduler)
-
-    @property
-    def n_workers(self) -> int:
-        return max(1, len(self.client.scheduler_info(n_workers=-1)["workers"]))
-
-    def close(self, token: str | None = None) -> None:
-        if self.client is not None and token is not None:
-            try:
-                self.client.run(_forget, token)
-            except Exception as exc:  # noqa: BLE001 - best effort cleanup
-                log.debug("could not clear the worker caches: %s", exc)
-        if self._torch_restore is not None:
-            _set_torch_threads(self._torch_restore)
-            self._torch_restore = None
-        quiet = logging.getLogger("distributed")
-        level = quiet.level
-        if self.cluster is not None:  # Dask logs every closing comm at INFO; keep that quiet
-            quiet.setLevel(logging.ERROR)
-        try:
-            if self.own_client and self.client is not None:
-                self.client.close()
-            if self.cluster is not None:
-                self.cluster.close()
-        finally:
-            quiet.setLevel(level)
-            self.client = self.cluster = None
 
 
 def _check_target(target) -> ScanSequence:
@@ -669,14 +338,12 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     workers = 1
     t0 = _time.perf_counter()
     if sched == "sync":
-        old_threads = None if torch_threads is None else _set_torch_threads(torch_threads)
         try:
-            for b in range(n_run):
-                commit(_run_batch(atoms, spec, b, [(i, target[i]) for i in batches[b]]))
+            with scoped_torch_threads(torch_threads):
+                for b in range(n_run):
+                    commit(_run_batch(atoms, spec, b, [(i, target[i]) for i in batches[b]]))
         finally:
             _forget(spec["token"])
-            if old_threads is not None:
-                _set_torch_threads(old_threads)
         wall = _time.perf_counter() - t0
     else:
         dask = _Dask(sched, n_workers, threads_per_worker, connect_timeout, torch_threads)
@@ -721,56 +388,3 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         complete=complete, refined=refined, stats=stats)
 
 
-def _run_dask(client, atoms, spec, target, batches, n_run, max_retries, window, commit
-              ) -> tuple[int, float]:
-    """Submit batches (at most ``window`` in flight or waiting), reduce them in order."""
-    from distributed import as_completed
-
-    atoms_f = client.scatter(atoms, broadcast=True, hash=False)
-    t0 = _time.perf_counter()
-    ac = as_completed()
-    flight: dict = {}
-    attempts: dict[int, int] = {}
-    ready: dict[int, dict] = {}
-    nxt = 0      # next batch to submit
-    red = 0      # next batch to reduce
-    retries = 0
-
-    def submit(b: int) -> None:
-        attempts[b] = attempts.get(b, 0) + 1
-        items = [(i, target[i]) for i in batches[b]]
-        fut = client.submit(_run_batch, atoms_f, spec, b, items, pure=False,
-                            key=f"potmap-transfer-{spec['token']}-{b}-{attempts[b]}")
-        flight[fut] = b
-        ac.add(fut)
-
-    try:
-        while red < n_run:
-            while nxt < n_run and nxt < red + window:
-                submit(nxt)
-                nxt += 1
-            fut = next(ac)
-            b = flight.pop(fut)
-            try:
-                res = fut.result()
-            except PotmapError:
-                raise
-            except Exception as exc:  # noqa: BLE001 - a lost worker, a cancelled task, ...
-                if attempts[b] > max_retries:
-                    raise PotmapError(
-                        f"batch {b} (scans {batches[b][0]}..{batches[b][-1]}) failed "
-                        f"{attempts[b]} times, last with {type(exc).__name__}: {exc}; "
-                        f"allowed retries: max_retries={max_retries}") from exc
-                log.warning("batch %d failed (%s: %s); resubmitting", b, type(exc).__name__, exc)
-                retries += 1
-                submit(b)
-                continue
-            ready[b] = res
-            while red in ready:
-                commit(ready.pop(red))
-                red += 1
-    finally:
-        for fut in list(flight):
-            fut.cancel()
-        flight.clear()
-    return retries, _time.perf_counter() - t0

@@ -195,10 +195,7 @@ def _norm_ids(scan_ids: Any) -> list[ScanId]:
 
 
 def _concat(a: KernelMap, b: KernelMap) -> KernelMap:
-    return KernelMap(np.vstack([a.hinges, b.hinges]), np.r_[a.gammas, b.gammas],
-                     np.r_[a.weight_mean, b.weight_mean], np.r_[a.weight_var, b.weight_var],
-                     0.0, 0.0, a.cutoff,
-                     {k: np.concatenate([a.extra[k], b.extra[k]]) for k in a.extra})
+    return KernelMap.concatenate([a, b])
 
 
 def _box_dist2(P: np.ndarray, box) -> np.ndarray:
@@ -655,12 +652,8 @@ class TileStore:
             parts.append(km)
         extra_keys = (st.extra or {})
         if parts:
-            extra = {k: np.concatenate([p.extra[k] for p in parts]) for k in extra_keys}
-            return KernelMap(np.vstack([p.hinges for p in parts]),
-                             np.concatenate([p.gammas for p in parts]),
-                             np.concatenate([p.weight_mean for p in parts]),
-                             np.concatenate([p.weight_var for p in parts]),
-                             st.bias_mean, st.bias_var, self.cutoff, extra)
+            return KernelMap.concatenate(parts, bias_mean=st.bias_mean, bias_var=st.bias_var,
+                                         cutoff=self.cutoff, extra_keys=extra_keys)
         extra = {k: np.zeros((0, *shape), dtype=np.dtype(dt))
                  for k, (dt, shape) in extra_keys.items()}
         return KernelMap(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0),

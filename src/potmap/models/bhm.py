@@ -43,6 +43,8 @@ from .._validation import check_in, check_int, check_labels, check_points, check
 from ..errors import ConvergenceWarning, FileFormatError, NotFittedError, ValidationError
 from ..features import DEFAULT_CUTOFF, HingeGrid, lengthscale_to_gamma
 from ..io.atomic import load_npz, save_npz
+from .jj import jj_lambda, jj_system
+from .jj import pcg as _pcg
 from .kernel_map import KernelMap
 from .predictive import proba_columns, probit_probability
 
@@ -56,14 +58,6 @@ _MAX_FULL = 6000
 _PCG_RTOL = 1e-5  # relative residual of the CG solve in partial_fit (fit uses 1e-10)
 
 
-def jj_lambda(xi: np.ndarray) -> np.ndarray:
-    """Jaakkola-Jordan ``lambda(xi) = tanh(xi/2) / (4 xi)``, safe at 0 (limit 1/8)."""
-    xi = np.abs(np.asarray(xi, dtype=np.float64))
-    small = xi < 1e-4
-    safe = np.where(small, 1.0, xi)
-    return np.where(small, 0.125 - xi * xi / 96.0, np.tanh(safe / 2.0) / (4.0 * safe))
-
-
 @dataclass(frozen=True)
 class FitInfo:
     """Convergence report of the last ``fit`` or ``partial_fit`` call."""
@@ -73,39 +67,6 @@ class FitInfo:
     max_change: float
     n_points: int
     n_active: int
-
-
-def _dot(a: np.ndarray, b: np.ndarray) -> float:
-    # numpy's own loop, not BLAS: OpenBLAS threads long vector dots, and on a loaded machine
-    # waking its thread pool costs far more than the dot itself
-    return float(np.einsum("i,i->", a, b))
-
-
-def _pcg(matvec, b: np.ndarray, diag: np.ndarray, x0: np.ndarray, rtol: float, maxiter: int
-         ) -> tuple[np.ndarray, int, float]:
-    """Jacobi-preconditioned conjugate gradients for an SPD operator."""
-    x = x0.copy()
-    r = b - matvec(x)
-    bnorm = np.sqrt(_dot(b, b)) or 1.0
-    z = r / diag
-    p = z.copy()
-    rz = _dot(r, z)
-    res = np.sqrt(_dot(r, r)) / bnorm
-    it = 0
-    while res > rtol and it < maxiter:
-        Ap = matvec(p)
-        alpha = rz / _dot(p, Ap)
-        x += alpha * p
-        r -= alpha * Ap
-        res = np.sqrt(_dot(r, r)) / bnorm
-        it += 1
-        if res <= rtol:
-            break
-        z = r / diag
-        rz_new = _dot(r, z)
-        p = z + (rz_new / rz) * p
-        rz = rz_new
-    return x, it, float(res)
 
 
 class BayesianHilbertMap:
@@ -404,12 +365,7 @@ class BayesianHilbertMap:
         converged, change, it = False, np.inf, 0
         for it in range(1, p["n_iter"] + 1):
             # E-step at the current xi: exact mean-field mean P^-1 b and precisions diag(P)
-            lam2 = 2.0 * jj_lambda(xi)
-            diag = p0 + Fa2T @ lam2
-
-            def matvec(v, lam2=lam2):
-                return p0 * v + FaT @ (lam2 * (Fa @ v))
-
+            lam2, diag, matvec = jj_system(p0, Fa, FaT, Fa2T, xi)
             m, _, _ = _pcg(matvec, b, diag, m, rtol=_PCG_RTOL if sequential else 1e-10,
                            maxiter=200 if sequential else 2000)
             # M-step

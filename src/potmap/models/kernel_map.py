@@ -12,6 +12,7 @@ and ``P(occupied | x) = sigmoid(E[a] / sqrt(1 + pi Var[a] / 8))`` (probit approx
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -129,6 +130,40 @@ class KernelMap:
         return KernelMap(self.hinges[mask], self.gammas[mask], self.weight_mean[mask],
                          self.weight_var[mask], self.bias_mean, self.bias_var, self.cutoff,
                          {k: v[mask] for k, v in self.extra.items()})
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[KernelMap], *, bias_mean: float = 0.0,
+                    bias_var: float = 0.0, cutoff: float | None = None,
+                    extra_keys: Iterable[str] | None = None) -> KernelMap:
+        """The kernels of ``parts``, in order, as one kernel map.
+
+        Parameters
+        ----------
+        parts : sequence of KernelMap
+            At least one. Each must carry every key of ``extra_keys``.
+        bias_mean, bias_var : float
+            The result's bias (the parts' biases are not combined).
+        cutoff : float, optional
+            Default: the first part's.
+        extra_keys : iterable of str, optional
+            The per-kernel ``extra`` arrays to concatenate; default the first part's keys.
+
+        Examples
+        --------
+        >>> a = KernelMap([[0.0, 0.0]], [1.0], [2.0], [0.1])
+        >>> len(KernelMap.concatenate([a, a]))
+        2
+        """
+        parts = list(parts)
+        if not parts:
+            raise ValidationError("concatenate needs at least one kernel map")
+        keys = list(parts[0].extra) if extra_keys is None else list(extra_keys)
+        return cls(np.concatenate([p.hinges for p in parts]),
+                   np.concatenate([p.gammas for p in parts]),
+                   np.concatenate([p.weight_mean for p in parts]),
+                   np.concatenate([p.weight_var for p in parts]), bias_mean, bias_var,
+                   parts[0].cutoff if cutoff is None else cutoff,
+                   {k: np.concatenate([p.extra[k] for p in parts]) for k in keys})
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> Path:

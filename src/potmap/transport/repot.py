@@ -6,7 +6,7 @@ A Bayesian Hilbert map whose basis is the transported kernels (hinges ``h_m`` an
 optional bias weight. Only the weights are updated, by the same variational EM as :mod:`potmap.models.bhm` (Jaakkola-Jordan
 bound, proper mean-field: the exact mean ``P^-1 b`` by preconditioned conjugate gradients on
 the sparse precision, variances ``1 / P_dd``), reusing :func:`potmap.features.rbf_features`,
-:func:`potmap.models.bhm.jj_lambda` and the BHM's conjugate-gradient solver.
+:mod:`potmap.models.jj` (the Jaakkola-Jordan step and the conjugate-gradient solver).
 
 Data discipline: RePOT is fitted on the target's **training** beams only. It records the
 ``(scan, beam)`` ids of every point it was fitted on (:attr:`RePOT.fitted_ids_`), and
@@ -37,7 +37,8 @@ from .._validation import check_int, check_labels, check_points, check_positive
 from ..data.points import LabelledPoints
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
 from ..features import gamma_to_lengthscale, lengthscale_to_gamma, rbf_features
-from ..models.bhm import _pcg, jj_lambda
+from ..models.jj import jj_system
+from ..models.jj import pcg as _pcg
 from ..models.kernel_map import KernelMap
 
 __all__ = ["RePOT", "point_ids"]
@@ -75,27 +76,25 @@ class RePOT:
         fit needs 6-8 to reach ``tol``).
     tol : float, default 2.5e-2
         EM stops when 99 % of the ``xi`` change by less than ``tol * (1 + xi)`` (a few points
-        at kernel edges keep moving long after the map has settled; AUC and NLL are stable to
-        4 digits from the 6th iteration on town1 -> town2).
+        at kernel edges keep moving long after the map has settled).
     var_scale : float, default 100
         Multiplies the transported variances. The source posterior is certain about the
-        *source*; as a prior for another place it must be much weaker: 100 beat 1 and 10 on
-        both town1 -> town2 (AUC 0.9893 -> 0.9936) and freiburg-079 -> csail (0.948 -> 0.979).
+        *source*; as a prior for another place it must be much weaker (100 beat 1 and 10,
+        ``docs/architecture.md``).
     min_var : float, default 1e-4
         Floor of the prior variances (a transported kernel is never certain).
     bias : bool or None, default None
         Add a bias weight (prior ``N(0, bias_prior_var)``, eliminated exactly in the solve):
         space without transported kernels then predicts what the training data say (mostly
-        free) instead of exactly 0.5 (csail AUC 0.987 -> 0.993; NLL on town2 0.087 -> 0.034).
-        The price: space nobody observed is painted free too. None: a bias without
-        ``fill_spacing``, none with it (the fill kernels cover the observed space, so
-        unobserved space keeps 0.5). On town1 -> town2 with 1 m fill, no bias gives AUC
-        0.99986 against 0.99985 and NLL 0.013 against 0.010: held-out beams lie in observed
-        space, so the protocol cannot see what the bias does to unobserved space.
+        free) instead of exactly 0.5. The price: space nobody observed is painted free too.
+        None: a bias without ``fill_spacing``, none with it (the fill kernels cover the
+        observed space, so unobserved space keeps 0.5; held-out beams lie in observed space,
+        so the protocol cannot see what the bias does to unobserved space)
+        (measurements: ``docs/architecture.md``).
     bias_prior_var : float, default 10.0
     pcg_rtol : float, default 1e-4
-        Relative residual of the conjugate-gradient solves for the mean (1e-4 and 1e-8 give
-        the same AUC and NLL to 4 digits on town1 -> town2, 6x faster).
+        Relative residual of the conjugate-gradient solves for the mean (1e-4 gives the maps
+        of 1e-8, faster; ``docs/architecture.md``).
     fill_spacing : float, "auto" or None, default None
         Off by default (the basis is exactly the transported kernels). A spacing in metres
         (``"auto"``: twice the median lengthscale of the transported kernels, so the fill
@@ -288,12 +287,7 @@ class RePOT:
         converged, change, it = False, np.inf, 0
         diag, d = p0, pb0
         for it in range(1, n_iter + 1):
-            lam2 = 2.0 * jj_lambda(xi)
-            diag = p0 + Fa2T @ lam2
-
-            def matvec(v, lam2=lam2):
-                return p0 * v + FaT @ (lam2 * (Fa @ v))
-
+            lam2, diag, matvec = jj_system(p0, Fa, FaT, Fa2T, xi)
             if self._bias:
                 # block Gauss-Seidel on [[A, c], [c^T, d]]: the bias from the current kernel
                 # weights, then one CG solve for the weights given the bias. Same fixed point

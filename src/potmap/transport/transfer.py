@@ -23,10 +23,9 @@ Per target scan (:meth:`ParameterTransport.partial_fit`):
    max-normalised cost, until the marginal error is below ``tol`` (converged; the authors'
    2000-iteration plain solve does not converge at this eps). Free points are used instead
    when either side has no hits, with the free-point settings (``hq_free_samples`` = 200,
-   ``hq_free_tol``) in the free-point batch: padded into the hit batch, one free-only sector
-   of 600 x 500 points made every hit problem of its scan that size and cost 10x the
-   adaptation time (intra-domain town1: 1,620 -> 156 ms/scan). All hit problems of a scan are
-   one batched solve, all free-point problems another.
+   ``hq_free_tol``) in the free-point batch (padded into the hit batch, one large free-only
+   sector would make every hit problem of its scan that size). All hit problems of a scan
+   are one batched solve, all free-point problems another.
 4. **Moving the hinges.** The atom's hinges (rotated like its points) move by an out-of-sample
    map of the barycentric displacements (``"ferradans"``: nearest source sample's
    displacement, the authors' choice; or ``"knn"``), are mapped back to world coordinates,
@@ -56,32 +55,19 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from .._threads import set_torch_threads, torch_threads
 from .._validation import check_in, check_int, check_positive, check_random_state
 from ..data.sampling import DEFAULT_FREE_DENSITY
 from ..data.scan import Scan, ScanSequence
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
-from ..features import gamma_to_lengthscale
+from ..features import DEFAULT_CUTOFF, gamma_to_lengthscale
 from ..models.kernel_map import KernelMap
 from .aggregate import AGGREGATIONS, DEFAULT_DELTA, KernelAggregator
-from .atoms import AtomDictionary, _denormalise, _normalise, rotation_matrix, scan_sectors
+from .atoms import AtomDictionary, _denormalise
 from .mapping import OOS_MAPS, knn_displacement, nearest_displacement
-from .sinkhorn import sinkhorn_points
+from .ranking import _COARSE_TOL, _Bank, _SectorRanking, _subsample, default_rotations
 
 __all__ = ["ParameterTransport", "SectorChoice", "transfer", "default_rotations"]
-
-
-#: L1 marginal error of the first (screening) round of successive halving
-_COARSE_TOL = 1e-2
-
-
-def default_rotations(n: int = 9) -> np.ndarray:
-    """``n`` rotation angles evenly spaced over the circle, centred on 0 (9: 0, +-40, ..., +-160 deg).
-
-    (The authors use 0, +-45, +-90, +-135 and both +-180 deg, i.e. 8 distinct rotations.)
-    """
-    n = check_int("n_rotations", n, minimum=1)
-    k = np.arange(n) - (n - 1) // 2
-    return 2 * math.pi * k / n
 
 
 @dataclass(frozen=True)
@@ -101,72 +87,8 @@ class SectorChoice:
     used: str  # "hits" or "free": which points the HQ solve transported
 
 
-def _subsample(P: np.ndarray, n: int, rng=None) -> np.ndarray:
-    """At most ``n`` points, evenly strided in beam order (deterministic: identical inputs give
-    identical subsamples; the authors draw at random)."""
-    if P.shape[0] <= n:
-        return P
-    return P[np.linspace(0, P.shape[0] - 1, n).round().astype(np.int64)]
 
-
-def _pad(arrs: list[np.ndarray], n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    n = max((a.shape[0] for a in arrs), default=0) if n is None else n
-    n = max(n, 1)
-    X = np.zeros((len(arrs), n, 2))
-    w = np.zeros((len(arrs), n))
-    for i, a in enumerate(arrs):
-        X[i, : a.shape[0]] = a
-        w[i, : a.shape[0]] = 1.0
-    return X, w
-
-
-class _Bank:
-    """Fixed subsamples of every atom, rotated by every candidate rotation (as tensors)."""
-
-    def __init__(self, atoms: AtomDictionary, rotations: np.ndarray, rank_hits: int,
-                 rank_free: int, hq_samples: int, hq_free_samples: int, rng, dtype,
-                 coarse_hits: int | None = None):
-        self.R = np.stack([rotation_matrix(t) for t in rotations])  # (R, 2, 2)
-        self.n_rot = len(rotations)
-        self.A = len(atoms)
-        self.has_hits = np.array([a.hits.shape[0] > 0 for a in atoms])
-        self.has_free = np.array([a.free.shape[0] > 0 for a in atoms])
-        rh = [_subsample(a.hits, rank_hits, rng) for a in atoms]
-        rf = [_subsample(a.free, rank_free, rng) for a in atoms]
-        self.hq_hits = [_subsample(a.hits, hq_samples, rng) for a in atoms]
-        self.hq_free_small = [_subsample(a.free, hq_free_samples, rng) for a in atoms]
-        self.rank_hits, self.rank_hits_w = self._rotated(rh, dtype)
-        self.rank_free, self.rank_free_w = self._rotated(rf, dtype)
-        if coarse_hits is not None:
-            ch = [_subsample(h, coarse_hits) for h in rh]  # nested in the ranking subsample
-            self.coarse_hits, self.coarse_hits_w = self._rotated(ch, dtype)
-        self._self: dict[tuple[str, int], np.ndarray] = {}
-
-    def _rotated(self, arrs, dtype):
-        X, w = _pad(arrs)
-        Xr = np.einsum("anc,rdc->arnd", X, self.R)  # (A, R, n, 2)
-        wr = np.repeat(w[:, None, :], self.n_rot, axis=1)
-        return (torch.as_tensor(Xr.reshape(-1, X.shape[1], 2), dtype=dtype),
-                torch.as_tensor(wr.reshape(-1, X.shape[1]), dtype=dtype))
-
-    def rotate(self, P: np.ndarray, r: int) -> np.ndarray:
-        return P @ self.R[r].T
-
-    def self_map(self, kind: str, a: int, solve_hq, eps: float, tol: float, dtype=None
-                 ) -> np.ndarray:
-        """Atom ``a``'s barycentric map onto itself (the entropic bias, for debiasing),
-        computed on first use and cached."""
-        key = (kind, a)
-        if key not in self._self:
-            P = {"hits": self.hq_hits, "free_small": self.hq_free_small}[kind][a]
-            if P.shape[0] == 0:
-                self._self[key] = P
-            else:
-                self._self[key] = solve_hq([P], [P], eps, tol, dtype)[0][0]
-        return self._self[key]
-
-
-class ParameterTransport:
+class ParameterTransport(_SectorRanking):
     """Transfer a dictionary of source kernels into target scans (POT), ``ot.da`` style.
 
     Parameters
@@ -207,7 +129,7 @@ class ParameterTransport:
         Which transported samples move the hinges: ``"hits"`` (the authors: every hinge takes
         the displacement of its nearest source hit) or ``"all"`` (free points are transported
         too, by a second batched solve, and each hinge follows its nearest source sample of
-        either class; POT AUC 0.80 -> 0.94 on town1 -> town2).
+        either class; better maps, see ``docs/architecture.md``).
     hq_free_samples : int, default 200
         Free points per side of that second solve.
     hq_free_eps : float, optional
@@ -215,8 +137,8 @@ class ParameterTransport:
     anchor_radius : float or None, default 1.0
         Keep only hinges within this many metres of a transported source sample: a hinge that
         no sample of the atom's own scan constrains (e.g. behind a wall, seen only from other
-        source scans) moves arbitrarily. None keeps all (the authors). POT AUC 0.935 -> 0.959
-        on town1 -> town2.
+        source scans) moves arbitrarily. None keeps all (the authors; measurements in
+        ``docs/architecture.md``).
     warm_start : bool, default False
         Start each ranking solve from the previous scan's atom-side potentials of the same
         (sector, atom, rotation): consecutive scans see similar sectors and the atom samples
@@ -229,14 +151,13 @@ class ParameterTransport:
         (computed once per dictionary) removes that bias, so an identical target leaves the
         hinges exactly in place.
     hq_free_tol : float, default 1e-2
-        Its L1 marginal error (these problems are too large for Newton polishing; 1e-2 and
-        1e-3 give the same AUC, 1e-2 in half the iterations).
+        Its L1 marginal error (these problems are too large for Newton polishing; 1e-2 gives
+        the maps of 1e-3 in fewer iterations, ``docs/architecture.md``).
     aggregation : {"fuse", "concat"}, default "fuse"
     delta : float, optional
         Fusion cell size (m). Default: the median lengthscale of the dictionary's kernels
         (for BHM sources, half their hinge spacing; learned ABHM kernels are narrower near
-        walls: freiburg-079 -> csail RePOT AUC 0.971 with 0.5 m cells, 0.991 with 0.125 m),
-        else 0.5 m.
+        walls, so a fixed coarse cell loses detail, ``docs/architecture.md``), else 0.5 m.
     window : int, optional
         Sliding window (scans) of the instantaneous map.
     free_density : float
@@ -249,9 +170,8 @@ class ParameterTransport:
         threads cost more than they give).
     n_threads : int or None, default 1
         Torch intra-op threads while a scan is transferred (restored afterwards); None keeps
-        torch's setting. The solves are thousands of tiny operations: on 2 cores shared with
-        another process, torch's default of 2 threads made ``potmap demo``'s adaptation
-        876 ms per scan against 78 ms with 1.
+        torch's setting. The solves are thousands of tiny operations, where more intra-op
+        threads cost more than they give (measurements: ``docs/architecture.md``).
     rank_dtype : torch dtype, default float32
         Precision of the ranking solves and of the free-point solves of ``oos_points="all"``
         (half the memory traffic; same decisions).
@@ -473,11 +393,7 @@ class ParameterTransport:
         parts = [self.transfer_scan(s, i) for i, s in enumerate(scans)]
         if not parts:
             raise ValidationError("transform needs at least one scan")
-        extra = {k: np.concatenate([p.extra[k] for p in parts]) for k in parts[0].extra}
-        return KernelMap(np.concatenate([p.hinges for p in parts]),
-                         np.concatenate([p.gammas for p in parts]),
-                         np.concatenate([p.weight_mean for p in parts]),
-                         np.concatenate([p.weight_var for p in parts]), extra=extra)
+        return KernelMap.concatenate(parts, cutoff=DEFAULT_CUTOFF)
 
     @property
     def kernel_map_(self) -> KernelMap:
@@ -495,169 +411,6 @@ class ParameterTransport:
             raise NotFittedError("no scan has been transferred yet")
         return float(np.median(self.adapt_ms_per_scan_))
 
-    # ------------------------------------------------------------------ one scan
-    def _target_sectors(self, scan: Scan, rng: np.random.Generator):
-        p = self._p
-        secs = scan_sectors(scan, n_sectors=p["n_sectors"], radius=p["radius"],
-                            free_density=p["free_density"], random_state=rng)
-        ls = self.atoms.length_scale
-        out = []
-        for k in range(secs.n_sectors):
-            H, F = secs.sector(k)
-            if H.shape[0] + F.shape[0] == 0:
-                continue  # empty sector: skipped
-            c = H.mean(0) if H.shape[0] else F.mean(0)
-            psi = secs.heading(k)
-            Hn, Fn = _normalise(H, c, psi, ls), _normalise(F, c, psi, ls)
-            out.append(dict(k=k, c=c, psi=psi, hits=Hn, free=Fn,
-                            rank_hits=_subsample(Hn, p["rank_hits"], rng),
-                            coarse_hits=_subsample(_subsample(Hn, p["rank_hits"]),
-                                                   p["rank_coarse_hits"]),
-                            rank_free=_subsample(Fn, p["rank_free"], rng)))
-        return secs, out
-
-    def _rank_costs(self, sectors, kind: str, cand: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, bool, int]:
-        """``(S, A, R)`` transport costs of one class (``"hits"``, ``"coarse_hits"`` or
-        ``"free"``); +inf where the atom lacks the class, 0 where the sector lacks it.
-
-        ``cand`` (``(S, K)`` flat candidate indices ``atom * R + rotation``) restricts the
-        solves to those candidates per sector; the others get +inf.
-        """
-        bank = self._bank
-        S, A, R = len(sectors), bank.A, bank.n_rot
-        has_atom = bank.has_free if kind == "free" else bank.has_hits
-        Xa, wa = {"hits": (bank.rank_hits, bank.rank_hits_w),
-                  "free": (bank.rank_free, bank.rank_free_w),
-                  "coarse_hits": (getattr(bank, "coarse_hits", None),
-                                  getattr(bank, "coarse_hits_w", None))}[kind]
-        key = {"hits": "rank_hits", "free": "rank_free", "coarse_hits": "coarse_hits"}[kind]
-        out = np.zeros((S, A * R))
-        ok = np.repeat(has_atom, R)
-        out[:, ~ok] = np.inf
-        if cand is not None:
-            mask = np.zeros((S, A * R), dtype=bool)
-            np.put_along_axis(mask, cand, True, axis=1)
-            out[~mask] = np.inf
-        with_pts = [i for i, s in enumerate(sectors) if s[key].shape[0] > 0]
-        for i, s in enumerate(sectors):
-            if s[key].shape[0] == 0:
-                out[i] = 0.0
-        sel = [np.flatnonzero(ok & (True if cand is None else mask[i])) for i in with_pts]
-        if not with_pts or sum(x.size for x in sel) == 0:
-            return out.reshape(S, A, R), True, 0
-        counts = np.array([x.size for x in sel])
-        flat = torch.as_tensor(np.concatenate(sel))
-        X, a = Xa[flat], wa[flat]
-        Yt, wt = _pad([sectors[i][key] for i in with_pts])
-        rep = torch.as_tensor(counts)
-        Y = torch.as_tensor(Yt, dtype=self.rank_dtype).repeat_interleave(rep, dim=0)
-        b = torch.as_tensor(wt, dtype=self.rank_dtype).repeat_interleave(rep, dim=0)
-        init = None
-        warm = self.warm_start and cand is None
-        if warm:
-            rows = [self._warm.get((kind, sectors[i]["k"])) for i in with_pts]
-            if any(r is not None for r in rows):
-                init = torch.cat([torch.zeros(c, X.shape[1], dtype=self.rank_dtype)
-                                  if r is None else r for r, c in zip(rows, counts, strict=True)])
-        if kind == "coarse_hits":
-            # a screen: its costs only decide which candidates the full solve sees
-            cost, conv, n_iter, f = self._solve_rank(X, Y, a, b, init,
-                                                     tol=max(self._p["tol"], _COARSE_TOL))
-        else:
-            cost, conv, n_iter, f = self._solve_rank(X, Y, a, b, init)
-        starts = np.r_[0, np.cumsum(counts)]
-        for j, i in enumerate(with_pts):
-            out[i, sel[j]] = cost[starts[j]:starts[j + 1]]
-            if warm and f is not None:
-                self._warm[(kind, sectors[i]["k"])] = f[starts[j]:starts[j + 1]]
-        return out.reshape(S, A, R), conv, n_iter
-
-    @staticmethod
-    def _scores(d_hit: np.ndarray, d_free: np.ndarray, hit_scale: np.ndarray | None = None
-                ) -> np.ndarray:
-        """Each class's cost divided by its largest finite value over the sector's candidates
-        (``hit_scale`` overrides that divisor for the hits), summed."""
-        S = d_hit.shape[0]
-        scores = np.zeros_like(d_hit)
-        for D, given in ((d_hit, hit_scale), (d_free, None)):
-            if given is None:
-                fin = np.where(np.isfinite(D), D, -np.inf)
-                mx = fin.reshape(S, -1).max(1)
-            else:
-                mx = given
-            mx = np.where(mx > 0, mx, 1.0)
-            scores += D / mx[:, None, None]
-        return scores
-
-    def _rank(self, sectors) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Scores, hit costs and free costs ``(S, A, R)`` of every candidate (+inf for
-        candidates that successive halving dropped)."""
-        if not self._halving:
-            (d_hit, c_h, it_h), (d_free, c_f, it_f) = self._both(
-                lambda: self._rank_costs(sectors, "hits"),
-                lambda: self._rank_costs(sectors, "free"))
-            self._n_rank_unconverged += int(not c_h) + int(not c_f)
-            self.stage_iters_["rank_hits"] += it_h
-            self.stage_iters_["rank_free"] += it_f
-            return self._scores(d_hit, d_free), d_hit, d_free
-        (d_c, c_c, it_c), (d_free, c_f, it_f) = self._both(
-            lambda: self._rank_costs(sectors, "coarse_hits"),
-            lambda: self._rank_costs(sectors, "free"))
-        S = len(sectors)
-        coarse = self._scores(d_c, d_free).reshape(S, -1)
-        keep = min(self._p["rank_keep"], coarse.shape[1])
-        # +inf (impossible) candidates sort last; they stay +inf in the second round. A
-        # sector without any finite score (e.g. no atom with hits has free points) is
-        # screened on the same fallback the final choice uses: free costs, else hit costs.
-        key = np.where(np.isfinite(coarse), coarse, np.inf)
-        for i in np.flatnonzero(~np.isfinite(key).any(1)):
-            for alt in (d_free[i].reshape(-1), d_c[i].reshape(-1)):
-                if np.isfinite(alt).any():
-                    key[i] = np.where(np.isfinite(alt), alt, np.inf)
-                    break
-        cand = np.argsort(key, axis=1, kind="stable")[:, :keep]
-        d_hit, c_h, it_h = self._rank_costs(sectors, "hits", cand)
-        self._n_rank_unconverged += int(not c_c) + int(not c_h) + int(not c_f)
-        self.stage_iters_["rank_hits_coarse"] += it_c
-        self.stage_iters_["rank_hits"] += it_h
-        self.stage_iters_["rank_free"] += it_f
-        # the hits' divisor: the largest coarse cost over all candidates, times how much the
-        # full subsample's cost differs from the coarse one on the survivors (so the hit and
-        # free terms keep the weights they have in the full ranking)
-        fin_c = np.where(np.isfinite(d_c), d_c, -np.inf).reshape(S, -1).max(1)
-        both = np.isfinite(d_hit) & np.isfinite(d_c) & (d_c > 0)
-        ratio = np.array([np.median(d_hit[i][both[i]] / d_c[i][both[i]]) if both[i].any()
-                          else 1.0 for i in range(S)])
-        return self._scores(d_hit, d_free, hit_scale=fin_c * ratio), d_hit, d_free
-
-    # ------------------------------------------------------------------ solver hooks
-    def _solve_rank(self, X: torch.Tensor, Y: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
-                    init: torch.Tensor | None = None, tol: float | None = None
-                    ) -> tuple[np.ndarray, bool, int, torch.Tensor | None]:
-        """Ranking costs ``<C, P>`` of a padded batch:
-        ``(costs (B,), all converged, n_iter, source potentials or None)``."""
-        res = sinkhorn_points(X, Y, a, b, eps=self._p["rank_eps"], cost_norm=None,
-                              max_iter=self._p["rank_max_iter"],
-                              tol=self._p["tol"] if tol is None else tol,
-                              eps_scaling=False, dtype=self.rank_dtype, init=init, warn=False)
-        return res.cost.double().numpy(), res.all_converged, res.n_iter, res.f
-
-    def _solve_hq(self, src: list[np.ndarray], tgt: list[np.ndarray], eps: float, tol: float,
-                  dtype=None) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, int]:
-        """High-quality solves (one batch): barycentric images of every source sample,
-        converged flags, marginal errors and iterations."""
-        Xp, wx = _pad(src)
-        Yp, wy = _pad(tgt)
-        res = sinkhorn_points(Xp, Yp, wx, wy, eps=eps, cost_norm="max",
-                              max_iter=self._p["hq_max_iter"], tol=tol,
-                              eps_scaling=True, eps_decay=0.25, iters_per_level=30,
-                              level_tol=1e-2, dtype=self.dtype if dtype is None else dtype,
-                              warn=False)
-        T = res.barycentric_map().double().numpy()
-        return ([T[j, : src[j].shape[0]] for j in range(len(src))], res.converged.numpy(),
-                res.marginal_error.double().numpy(), res.n_iter)
-
     def _transfer_scan(self, scan: Scan, scan_index: int) -> tuple[KernelMap, list[SectorChoice]]:
         # no autograd bookkeeping: every tensor here is internal and leaves as numpy (the
         # solves are thousands of tiny operations, where that bookkeeping is a visible cost)
@@ -667,16 +420,8 @@ class ParameterTransport:
     @contextlib.contextmanager
     def _torch_scope(self):
         """``n_threads`` torch threads (restored afterwards) and inference mode."""
-        old = torch.get_num_threads()
-        change = self._threads is not None and self._threads != old
-        if change:
-            torch.set_num_threads(self._threads)
-        try:
-            with torch.inference_mode():
-                yield
-        finally:
-            if change:
-                torch.set_num_threads(old)
+        with torch_threads(self._threads), torch.inference_mode():
+            yield
 
     def _transfer_scan_impl(self, scan: Scan, scan_index: int
                             ) -> tuple[KernelMap, list[SectorChoice]]:
@@ -820,7 +565,7 @@ class ParameterTransport:
         def worker():
             # inference mode and torch's thread count are per thread: set them here too
             if threads is not None:
-                torch.set_num_threads(threads)
+                set_torch_threads(threads)
             with torch.inference_mode():
                 return second()
 

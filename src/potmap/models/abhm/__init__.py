@@ -19,11 +19,13 @@ Examples
 True
 """
 
-from .estimator import AutomorphingHilbertMap, hit_hinges, initial_hinges, mc_predict
+from .estimator import AutomorphingHilbertMap
 from .features import NeighbourList
+from .hinges import hit_hinges, initial_hinges
 from .likelihood import BernoulliLogitLikelihood
 from .objective import ELBOTerms, VariationalELBO
 from .posterior import ABHMPrior, Positive, VariationalPosterior
+from .prediction import mc_predict
 from .tiles import TiledABHM, fit_abhm_scans
 
 __all__ = ["AutomorphingHilbertMap", "TiledABHM", "fit_abhm_scans", "load", "initial_hinges",

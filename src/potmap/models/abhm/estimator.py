@@ -23,9 +23,9 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
 import torch
 
+from ..._threads import torch_threads
 from ..._validation import (
     check_in,
     check_int,
@@ -35,14 +35,24 @@ from ..._validation import (
     check_random_state,
 )
 from ...errors import ConvergenceWarning, FileFormatError, NotFittedError, ValidationError
-from ...features import DEFAULT_CUTOFF, gamma_to_lengthscale, lengthscale_to_gamma, rbf_features
+from ...features import DEFAULT_CUTOFF, gamma_to_lengthscale, lengthscale_to_gamma
 from ...io.atomic import load_npz, save_npz
 from ..kernel_map import KernelMap
 from ..predictive import proba_columns, probability_mean_std, probit_probability
 from .features import NeighbourList
+from .hinges import (
+    hit_hinges,
+    initial_hinges,
+)
 from .likelihood import BernoulliLogitLikelihood
 from .objective import VariationalELBO
 from .posterior import ABHMPrior, VariationalPosterior
+from .prediction import (
+    mc_predict,
+)
+from .warm_start import (
+    _jj_weights,
+)
 
 __all__ = ["AutomorphingHilbertMap", "initial_hinges", "hit_hinges", "mc_predict"]
 
@@ -58,132 +68,12 @@ _PARAMS = ("hinge_spacing", "hit_spacing", "n_hinges", "hinges", "init", "area",
            "refresh_margin", "cutoff", "device", "dtype", "n_threads", "random_state")
 
 
-def initial_hinges(area, *, spacing: float | None = None, n_hinges: int | None = None,
-                   method: str = "halton", random_state=None) -> np.ndarray:
-    """Initial hinges over ``area = (xmin, ymin, xmax, ymax)``.
-
-    ``method="halton"``: a scrambled Halton set (``scipy.stats.qmc.Halton``) of ``n_hinges``
-    points (default ``area / spacing^2``); ``"grid"``: a lattice of the given ``spacing`` (or the
-    spacing that gives about ``n_hinges`` points), centred in the area.
-
-    Examples
-    --------
-    >>> initial_hinges((0, 0, 10, 10), spacing=1.0, random_state=0).shape
-    (100, 2)
-    >>> initial_hinges((0, 0, 10, 10), spacing=1.0, method="grid").shape
-    (100, 2)
-    """
-    check_in("init", method, ("halton", "grid"))
-    a = np.asarray(area, dtype=np.float64).reshape(-1)
-    if a.shape != (4,) or not np.isfinite(a).all() or a[2] < a[0] or a[3] < a[1]:
-        raise ValidationError(
-            f"area must be (xmin, ymin, xmax, ymax) with xmin <= xmax, ymin <= ymax, got {area!r}")
-    w, h = max(a[2] - a[0], 1e-9), max(a[3] - a[1], 1e-9)
-    if n_hinges is None:
-        spacing = check_positive("hinge_spacing", spacing)
-        n_hinges = max(1, int(round(w * h / spacing ** 2)))
-    n_hinges = check_int("n_hinges", n_hinges, minimum=1)
-    if n_hinges > 5_000_000:
-        raise ValidationError(f"{n_hinges} hinges requested; allowed at most 5,000,000 "
-                              "(use a larger hinge_spacing or fit by regions with TiledABHM)")
-    if method == "halton":
-        from scipy.stats import qmc
-
-        rng = check_random_state(random_state)
-        u = qmc.Halton(d=2, scramble=True, seed=rng).random(n_hinges)
-        return a[:2] + u * np.array([w, h])
-    sp_ = spacing if spacing is not None else math.sqrt(w * h / n_hinges)
-    nx, ny = max(1, int(round(w / sp_))), max(1, int(round(h / sp_)))
-    xs = a[0] + (np.arange(nx) + 0.5) * (w / nx)
-    ys = a[1] + (np.arange(ny) + 0.5) * (h / ny)
-    gx, gy = np.meshgrid(xs, ys, indexing="ij")
-    return np.column_stack([gx.ravel(), gy.ravel()])
-
-
 def _progress(history: list[float], window: int) -> tuple[float, float]:
     """ELBO rise over the last ``window`` steps and since the first window (window means)."""
     h = np.asarray(history, dtype=np.float64)
     w = max(1, min(window, h.size // 2))
     last, prev, first = h[-w:].mean(), h[-2 * w:-w].mean(), h[:w].mean()
     return float(last - prev), float(max(last - first, 0.0))
-
-
-def hit_hinges(hits, spacing: float) -> np.ndarray:
-    """Hinges on the occupied points: the centroid of the hits in each ``spacing`` square cell.
-
-    Examples
-    --------
-    >>> hit_hinges([[0.1, 0.1], [0.3, 0.1], [5.0, 5.0]], 1.0).tolist()
-    [[0.2, 0.1], [5.0, 5.0]]
-    """
-    hits = check_points("hits", hits)
-    spacing = check_positive("hit_spacing", spacing)
-    if hits.shape[0] == 0:
-        return np.zeros((0, 2))
-    cell = np.floor(hits / spacing).astype(np.int64)
-    _, inv = np.unique(cell, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    cnt = np.bincount(inv)
-    return np.column_stack([np.bincount(inv, hits[:, 0]) / cnt, np.bincount(inv, hits[:, 1]) / cnt])
-
-
-def mc_predict(X: np.ndarray, hinges: np.ndarray, hinge_scale: np.ndarray,
-               log_gamma_loc: np.ndarray, log_gamma_scale: np.ndarray, w_mean: np.ndarray,
-               w_var: np.ndarray, bias_mean: float, bias_var: float, *, cutoff: float,
-               n_samples: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Probability and std under ``q(h, gamma, w)``: MC over ``(h, gamma)``, ``w`` integrated.
-
-    For each of ``n_samples`` draws of the geometry the logit is Gaussian under ``q(w)``; its
-    ``E[sigmoid]`` (probit) and ``Var[sigmoid]`` (Gauss-Hermite) are averaged by the law of
-    total variance: ``p = mean_s p_s``, ``std^2 = mean_s (std_s^2 + p_s^2) - p^2``.
-    """
-    m1 = np.zeros(X.shape[0])
-    m2 = np.zeros(X.shape[0])
-    for _ in range(n_samples):
-        H = hinges + hinge_scale * rng.standard_normal(hinges.shape)
-        G = np.exp(log_gamma_loc + log_gamma_scale * rng.standard_normal(log_gamma_loc.shape))
-        F = rbf_features(X, H, G, cutoff=cutoff)
-        mean = bias_mean + F @ w_mean
-        F.data **= 2
-        var = bias_var + F @ w_var
-        p, sd = probability_mean_std(mean, var)
-        m1 += p
-        m2 += sd * sd + p * p
-    m1 /= n_samples
-    m2 /= n_samples
-    return m1, np.sqrt(np.maximum(m2 - m1 * m1, 0.0))
-
-
-def _jj_weights(X, y, hinges, gammas, *, prior_var, bias_mode, bias_value, bias_var0, cutoff,
-                n_iter=8):
-    """Mean-field JJ solution of ``q(w)`` for the fixed initial geometry (a warm start)."""
-    from ..bhm import _pcg, jj_lambda
-
-    F = rbf_features(X, hinges, gammas, cutoff=cutoff)
-    c = np.zeros(X.shape[0])
-    p0 = np.full(F.shape[1], 1.0 / prior_var)
-    if bias_mode == "learn":
-        F = sp.hstack([F, np.ones((X.shape[0], 1))], format="csr")
-        p0 = np.append(p0, 1.0 / bias_var0)
-    elif bias_mode == "fixed":
-        c[:] = bias_value
-    F = F.tocsr()
-    F2 = F.multiply(F).tocsr()
-    FT, F2T = F.T.tocsr(), F2.T.tocsr()
-    m = np.zeros(F.shape[1])
-    diag = p0.copy()
-    xi = np.sqrt(c * c + F2 @ (1.0 / p0))
-    for _ in range(n_iter):
-        lam2 = 2.0 * jj_lambda(xi)
-        diag = p0 + F2T @ lam2
-        b = FT @ ((y - 0.5) - lam2 * c)
-
-        def matvec(v, lam2=lam2):
-            return p0 * v + FT @ (lam2 * (F @ v))
-
-        m, _, _ = _pcg(matvec, b, diag, m, rtol=1e-6, maxiter=300)
-        xi = np.sqrt((F @ m + c) ** 2 + F2 @ (1.0 / diag))
-    return m, 1.0 / diag
 
 
 class AutomorphingHilbertMap:
@@ -202,8 +92,8 @@ class AutomorphingHilbertMap:
         ``n_hinges = area / hinge_spacing^2`` before pruning.
     hit_spacing : float, default 0.2
         With ``init="hits"``: one extra initial hinge per ``hit_spacing`` square cell that holds
-        occupied points, at their centroid (0.35 m lost 0.002 AUC on csail: thin structures
-        need their own kernels; ``docs/abhm.md``).
+        occupied points, at their centroid (thin structures need their own kernels;
+        ``docs/abhm.md``).
     n_hinges : int, optional
         Number of space-filling initial hinges (overrides ``hinge_spacing``).
     hinges : (M, 2) array, optional
@@ -226,17 +116,17 @@ class AutomorphingHilbertMap:
         and measurably worse (``docs/abhm.md``).
     prior_gamma_shape, prior_gamma_rate : float, default 1.05 and 0.03
         Gamma prior on the precisions: the authors' shape; their rate 12 (prior mean
-        lengthscale 2.4 m) forces wide kernels and costs 0.02 AUC indoors. Rate 0.03 (prior
-        mean lengthscale 0.12 m, as narrow as the finest hit kernels) with ``hit_spacing``
-        0.2 m beat 0.1 and 0.01 on all three benchmark regions.
+        lengthscale 2.4 m) forces wide kernels. Rate 0.03 (prior mean lengthscale 0.12 m, as
+        narrow as the finest hit kernels) suits ``hit_spacing`` 0.2 m
+        (``docs/architecture.md``, ``docs/abhm.md``).
     prior_weight_std : float, default 10.0
-        ``s_w`` of the kernel weights (the authors' 900 makes maps over-confident: NLL 3x
-        worse; 3 under-fits).
+        ``s_w`` of the kernel weights (the authors' 900 makes maps over-confident; 3
+        under-fits).
     prior_bias_std : float, default 0.3
         ``s_b`` of the bias weight. A loose prior (10) lets the bias run to -10: the map then
         calls every gap between hits "free" with confidence. 0.3 keeps it near -4.5, so
-        free space is carried by kernels and unseen space stays uncertain (csail AUC
-        0.9880 -> 0.9883, freiburg 0.9856 -> 0.9869, town1 0.9986 -> 0.9993; ``docs/abhm.md``).
+        free space is carried by kernels and unseen space stays uncertain
+        (``docs/architecture.md``, ``docs/abhm.md``).
     bias : bool or float, default True
         True: a learned bias weight; a float: a fixed bias of that value (tiles share one);
         False: no bias (unseen space predicts 0.5).
@@ -450,14 +340,8 @@ class AutomorphingHilbertMap:
 
     def _fit(self, X: np.ndarray, y: np.ndarray) -> AutomorphingHilbertMap:
         p = self._validated()
-        old_threads = torch.get_num_threads()
-        if p["n_threads"] is not None:
-            torch.set_num_threads(p["n_threads"])
-        try:
+        with torch_threads(p["n_threads"]):
             return self._fit_inner(X, y, p)
-        finally:
-            if p["n_threads"] is not None:
-                torch.set_num_threads(old_threads)
 
     def _fit_inner(self, X: np.ndarray, y: np.ndarray, p: dict) -> AutomorphingHilbertMap:
         t_start = time.perf_counter()

@@ -39,7 +39,8 @@ from ...errors import ConvergenceWarning, FileFormatError, NotFittedError, Valid
 from ...io.atomic import load_npz, save_npz
 from ..kernel_map import KernelMap
 from ..predictive import proba_columns, probability_mean_std, probit_probability
-from .estimator import AutomorphingHilbertMap, mc_predict
+from .estimator import AutomorphingHilbertMap
+from .prediction import mc_predict
 
 __all__ = ["TiledABHM", "fit_abhm_scans"]
 
@@ -335,12 +336,7 @@ class TiledABHM:
 
 def _concatenate(parts: list[KernelMap], bias: float, bias_var: float, cutoff: float
                  ) -> KernelMap:
-    keys = parts[0].extra.keys()
-    return KernelMap(np.concatenate([p.hinges for p in parts]),
-                     np.concatenate([p.gammas for p in parts]),
-                     np.concatenate([p.weight_mean for p in parts]),
-                     np.concatenate([p.weight_var for p in parts]), bias, bias_var, cutoff,
-                     {k: np.concatenate([p.extra[k] for p in parts]) for k in keys})
+    return KernelMap.concatenate(parts, bias_mean=bias, bias_var=bias_var, cutoff=cutoff)
 
 
 def fit_abhm_scans(scans, *, region_size: float = 40.0, border: float = 5.0, bias="shared",

@@ -1,0 +1,266 @@
+"""Sector ranking of parameter transport: the atom bank and the batched ranking solves.
+
+:class:`_SectorRanking` is the part of :class:`potmap.transport.ParameterTransport` that cuts a
+target scan into normalised sectors, scores every atom x rotation against each sector with one
+batched Sinkhorn (successive halving) and runs the high-quality solves; :class:`_Bank` holds
+the fixed, rotated subsamples of every atom. The pipeline is described in
+:mod:`potmap.transport.transfer`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from .._validation import check_int
+from ..data.scan import Scan
+from .atoms import AtomDictionary, _normalise, rotation_matrix, scan_sectors
+from .sinkhorn import sinkhorn_points
+
+#: L1 marginal error of the first (screening) round of successive halving
+_COARSE_TOL = 1e-2
+
+
+def default_rotations(n: int = 9) -> np.ndarray:
+    """``n`` rotation angles evenly spaced over the circle, centred on 0 (9: 0, +-40, ..., +-160 deg).
+
+    (The authors use 0, +-45, +-90, +-135 and both +-180 deg, i.e. 8 distinct rotations.)
+    """
+    n = check_int("n_rotations", n, minimum=1)
+    k = np.arange(n) - (n - 1) // 2
+    return 2 * math.pi * k / n
+
+
+def _subsample(P: np.ndarray, n: int, rng=None) -> np.ndarray:
+    """At most ``n`` points, evenly strided in beam order (deterministic: identical inputs give
+    identical subsamples; the authors draw at random)."""
+    if P.shape[0] <= n:
+        return P
+    return P[np.linspace(0, P.shape[0] - 1, n).round().astype(np.int64)]
+
+
+def _pad(arrs: list[np.ndarray], n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    n = max((a.shape[0] for a in arrs), default=0) if n is None else n
+    n = max(n, 1)
+    X = np.zeros((len(arrs), n, 2))
+    w = np.zeros((len(arrs), n))
+    for i, a in enumerate(arrs):
+        X[i, : a.shape[0]] = a
+        w[i, : a.shape[0]] = 1.0
+    return X, w
+
+
+class _Bank:
+    """Fixed subsamples of every atom, rotated by every candidate rotation (as tensors)."""
+
+    def __init__(self, atoms: AtomDictionary, rotations: np.ndarray, rank_hits: int,
+                 rank_free: int, hq_samples: int, hq_free_samples: int, rng, dtype,
+                 coarse_hits: int | None = None):
+        self.R = np.stack([rotation_matrix(t) for t in rotations])  # (R, 2, 2)
+        self.n_rot = len(rotations)
+        self.A = len(atoms)
+        self.has_hits = np.array([a.hits.shape[0] > 0 for a in atoms])
+        self.has_free = np.array([a.free.shape[0] > 0 for a in atoms])
+        rh = [_subsample(a.hits, rank_hits, rng) for a in atoms]
+        rf = [_subsample(a.free, rank_free, rng) for a in atoms]
+        self.hq_hits = [_subsample(a.hits, hq_samples, rng) for a in atoms]
+        self.hq_free_small = [_subsample(a.free, hq_free_samples, rng) for a in atoms]
+        self.rank_hits, self.rank_hits_w = self._rotated(rh, dtype)
+        self.rank_free, self.rank_free_w = self._rotated(rf, dtype)
+        if coarse_hits is not None:
+            ch = [_subsample(h, coarse_hits) for h in rh]  # nested in the ranking subsample
+            self.coarse_hits, self.coarse_hits_w = self._rotated(ch, dtype)
+        self._self: dict[tuple[str, int], np.ndarray] = {}
+
+    def _rotated(self, arrs, dtype):
+        X, w = _pad(arrs)
+        Xr = np.einsum("anc,rdc->arnd", X, self.R)  # (A, R, n, 2)
+        wr = np.repeat(w[:, None, :], self.n_rot, axis=1)
+        return (torch.as_tensor(Xr.reshape(-1, X.shape[1], 2), dtype=dtype),
+                torch.as_tensor(wr.reshape(-1, X.shape[1]), dtype=dtype))
+
+    def rotate(self, P: np.ndarray, r: int) -> np.ndarray:
+        return P @ self.R[r].T
+
+    def self_map(self, kind: str, a: int, solve_hq, eps: float, tol: float, dtype=None
+                 ) -> np.ndarray:
+        """Atom ``a``'s barycentric map onto itself (the entropic bias, for debiasing),
+        computed on first use and cached."""
+        key = (kind, a)
+        if key not in self._self:
+            P = {"hits": self.hq_hits, "free_small": self.hq_free_small}[kind][a]
+            if P.shape[0] == 0:
+                self._self[key] = P
+            else:
+                self._self[key] = solve_hq([P], [P], eps, tol, dtype)[0][0]
+        return self._self[key]
+
+
+class _SectorRanking:
+    """Ranking and solver hooks of :class:`~potmap.transport.ParameterTransport` (a mixin:
+    it reads the transport's validated settings ``_p``, its ``_bank`` and counters)."""
+
+    # ------------------------------------------------------------------ one scan
+    def _target_sectors(self, scan: Scan, rng: np.random.Generator):
+        p = self._p
+        secs = scan_sectors(scan, n_sectors=p["n_sectors"], radius=p["radius"],
+                            free_density=p["free_density"], random_state=rng)
+        ls = self.atoms.length_scale
+        out = []
+        for k in range(secs.n_sectors):
+            H, F = secs.sector(k)
+            if H.shape[0] + F.shape[0] == 0:
+                continue  # empty sector: skipped
+            c = H.mean(0) if H.shape[0] else F.mean(0)
+            psi = secs.heading(k)
+            Hn, Fn = _normalise(H, c, psi, ls), _normalise(F, c, psi, ls)
+            out.append(dict(k=k, c=c, psi=psi, hits=Hn, free=Fn,
+                            rank_hits=_subsample(Hn, p["rank_hits"], rng),
+                            coarse_hits=_subsample(_subsample(Hn, p["rank_hits"]),
+                                                   p["rank_coarse_hits"]),
+                            rank_free=_subsample(Fn, p["rank_free"], rng)))
+        return secs, out
+
+    def _rank_costs(self, sectors, kind: str, cand: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, bool, int]:
+        """``(S, A, R)`` transport costs of one class (``"hits"``, ``"coarse_hits"`` or
+        ``"free"``); +inf where the atom lacks the class, 0 where the sector lacks it.
+
+        ``cand`` (``(S, K)`` flat candidate indices ``atom * R + rotation``) restricts the
+        solves to those candidates per sector; the others get +inf.
+        """
+        bank = self._bank
+        S, A, R = len(sectors), bank.A, bank.n_rot
+        has_atom = bank.has_free if kind == "free" else bank.has_hits
+        Xa, wa = {"hits": (bank.rank_hits, bank.rank_hits_w),
+                  "free": (bank.rank_free, bank.rank_free_w),
+                  "coarse_hits": (getattr(bank, "coarse_hits", None),
+                                  getattr(bank, "coarse_hits_w", None))}[kind]
+        key = {"hits": "rank_hits", "free": "rank_free", "coarse_hits": "coarse_hits"}[kind]
+        out = np.zeros((S, A * R))
+        ok = np.repeat(has_atom, R)
+        out[:, ~ok] = np.inf
+        if cand is not None:
+            mask = np.zeros((S, A * R), dtype=bool)
+            np.put_along_axis(mask, cand, True, axis=1)
+            out[~mask] = np.inf
+        with_pts = [i for i, s in enumerate(sectors) if s[key].shape[0] > 0]
+        for i, s in enumerate(sectors):
+            if s[key].shape[0] == 0:
+                out[i] = 0.0
+        sel = [np.flatnonzero(ok & (True if cand is None else mask[i])) for i in with_pts]
+        if not with_pts or sum(x.size for x in sel) == 0:
+            return out.reshape(S, A, R), True, 0
+        counts = np.array([x.size for x in sel])
+        flat = torch.as_tensor(np.concatenate(sel))
+        X, a = Xa[flat], wa[flat]
+        Yt, wt = _pad([sectors[i][key] for i in with_pts])
+        rep = torch.as_tensor(counts)
+        Y = torch.as_tensor(Yt, dtype=self.rank_dtype).repeat_interleave(rep, dim=0)
+        b = torch.as_tensor(wt, dtype=self.rank_dtype).repeat_interleave(rep, dim=0)
+        init = None
+        warm = self.warm_start and cand is None
+        if warm:
+            rows = [self._warm.get((kind, sectors[i]["k"])) for i in with_pts]
+            if any(r is not None for r in rows):
+                init = torch.cat([torch.zeros(c, X.shape[1], dtype=self.rank_dtype)
+                                  if r is None else r for r, c in zip(rows, counts, strict=True)])
+        if kind == "coarse_hits":
+            # a screen: its costs only decide which candidates the full solve sees
+            cost, conv, n_iter, f = self._solve_rank(X, Y, a, b, init,
+                                                     tol=max(self._p["tol"], _COARSE_TOL))
+        else:
+            cost, conv, n_iter, f = self._solve_rank(X, Y, a, b, init)
+        starts = np.r_[0, np.cumsum(counts)]
+        for j, i in enumerate(with_pts):
+            out[i, sel[j]] = cost[starts[j]:starts[j + 1]]
+            if warm and f is not None:
+                self._warm[(kind, sectors[i]["k"])] = f[starts[j]:starts[j + 1]]
+        return out.reshape(S, A, R), conv, n_iter
+
+    @staticmethod
+    def _scores(d_hit: np.ndarray, d_free: np.ndarray, hit_scale: np.ndarray | None = None
+                ) -> np.ndarray:
+        """Each class's cost divided by its largest finite value over the sector's candidates
+        (``hit_scale`` overrides that divisor for the hits), summed."""
+        S = d_hit.shape[0]
+        scores = np.zeros_like(d_hit)
+        for D, given in ((d_hit, hit_scale), (d_free, None)):
+            if given is None:
+                fin = np.where(np.isfinite(D), D, -np.inf)
+                mx = fin.reshape(S, -1).max(1)
+            else:
+                mx = given
+            mx = np.where(mx > 0, mx, 1.0)
+            scores += D / mx[:, None, None]
+        return scores
+
+    def _rank(self, sectors) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Scores, hit costs and free costs ``(S, A, R)`` of every candidate (+inf for
+        candidates that successive halving dropped)."""
+        if not self._halving:
+            (d_hit, c_h, it_h), (d_free, c_f, it_f) = self._both(
+                lambda: self._rank_costs(sectors, "hits"),
+                lambda: self._rank_costs(sectors, "free"))
+            self._n_rank_unconverged += int(not c_h) + int(not c_f)
+            self.stage_iters_["rank_hits"] += it_h
+            self.stage_iters_["rank_free"] += it_f
+            return self._scores(d_hit, d_free), d_hit, d_free
+        (d_c, c_c, it_c), (d_free, c_f, it_f) = self._both(
+            lambda: self._rank_costs(sectors, "coarse_hits"),
+            lambda: self._rank_costs(sectors, "free"))
+        S = len(sectors)
+        coarse = self._scores(d_c, d_free).reshape(S, -1)
+        keep = min(self._p["rank_keep"], coarse.shape[1])
+        # +inf (impossible) candidates sort last; they stay +inf in the second round. A
+        # sector without any finite score (e.g. no atom with hits has free points) is
+        # screened on the same fallback the final choice uses: free costs, else hit costs.
+        key = np.where(np.isfinite(coarse), coarse, np.inf)
+        for i in np.flatnonzero(~np.isfinite(key).any(1)):
+            for alt in (d_free[i].reshape(-1), d_c[i].reshape(-1)):
+                if np.isfinite(alt).any():
+                    key[i] = np.where(np.isfinite(alt), alt, np.inf)
+                    break
+        cand = np.argsort(key, axis=1, kind="stable")[:, :keep]
+        d_hit, c_h, it_h = self._rank_costs(sectors, "hits", cand)
+        self._n_rank_unconverged += int(not c_c) + int(not c_h) + int(not c_f)
+        self.stage_iters_["rank_hits_coarse"] += it_c
+        self.stage_iters_["rank_hits"] += it_h
+        self.stage_iters_["rank_free"] += it_f
+        # the hits' divisor: the largest coarse cost over all candidates, times how much the
+        # full subsample's cost differs from the coarse one on the survivors (so the hit and
+        # free terms keep the weights they have in the full ranking)
+        fin_c = np.where(np.isfinite(d_c), d_c, -np.inf).reshape(S, -1).max(1)
+        both = np.isfinite(d_hit) & np.isfinite(d_c) & (d_c > 0)
+        ratio = np.array([np.median(d_hit[i][both[i]] / d_c[i][both[i]]) if both[i].any()
+                          else 1.0 for i in range(S)])
+        return self._scores(d_hit, d_free, hit_scale=fin_c * ratio), d_hit, d_free
+
+    # ------------------------------------------------------------------ solver hooks
+    def _solve_rank(self, X: torch.Tensor, Y: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
+                    init: torch.Tensor | None = None, tol: float | None = None
+                    ) -> tuple[np.ndarray, bool, int, torch.Tensor | None]:
+        """Ranking costs ``<C, P>`` of a padded batch:
+        ``(costs (B,), all converged, n_iter, source potentials or None)``."""
+        res = sinkhorn_points(X, Y, a, b, eps=self._p["rank_eps"], cost_norm=None,
+                              max_iter=self._p["rank_max_iter"],
+                              tol=self._p["tol"] if tol is None else tol,
+                              eps_scaling=False, dtype=self.rank_dtype, init=init, warn=False)
+        return res.cost.double().numpy(), res.all_converged, res.n_iter, res.f
+
+    def _solve_hq(self, src: list[np.ndarray], tgt: list[np.ndarray], eps: float, tol: float,
+                  dtype=None) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, int]:
+        """High-quality solves (one batch): barycentric images of every source sample,
+        converged flags, marginal errors and iterations."""
+        Xp, wx = _pad(src)
+        Yp, wy = _pad(tgt)
+        res = sinkhorn_points(Xp, Yp, wx, wy, eps=eps, cost_norm="max",
+                              max_iter=self._p["hq_max_iter"], tol=tol,
+                              eps_scaling=True, eps_decay=0.25, iters_per_level=30,
+                              level_tol=1e-2, dtype=self.dtype if dtype is None else dtype,
+                              warn=False)
+        T = res.barycentric_map().double().numpy()
+        return ([T[j, : src[j].shape[0]] for j in range(len(src))], res.converged.numpy(),
+                res.marginal_error.double().numpy(), res.n_iter)
