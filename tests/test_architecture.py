@@ -46,13 +46,35 @@ ALLOWED_CLI_IMPORTS = {
     "potmap.transport", "potmap.transport.transfer",
 }
 
+#: the layers of docs/architecture.md, bottom first: a package may import its own layer and
+#: the layers below it, never a layer above (every top-level package must be listed)
+LAYERS = [
+    {"potmap.errors", "potmap._validation", "potmap._threads", "potmap._memory"},
+    {"potmap.data"},
+    {"potmap.io", "potmap.sim"},
+    {"potmap.features"},
+    {"potmap.models"},
+    {"potmap.transport"},
+    {"potmap.mapping"},
+    {"potmap.evaluation", "potmap.plotting", "potmap.export", "potmap.rerun_log"},
+    {"potmap.experiments", "potmap.demo"},
+    {"potmap.api"},
+    {"potmap.cli"},
+    {"potmap"},
+]
+#: known upward imports (module -> module); every other one fails the test
+ALLOWED_UPWARD = {
+    # issue 15: owned by io rework (io builds KernelMaps; it should return data only)
+    ("potmap.io", "potmap.models.kernel_map"),
+    ("potmap.io.carla", "potmap.models.kernel_map"),
+    # issue 15: owned by evaluation / cli rework (transfer evaluation moves into evaluation/)
+    ("potmap.transport.evaluate", "potmap.evaluation.metrics"),
+    ("potmap.transport.evaluate", "potmap.evaluation.runner"),
+}
+
 MAX_LINES = 700
 #: files allowed over MAX_LINES (path relative to src/)
-ALLOWED_LONG_FILES: set[str] = {
-    # issue 15: being split (this change)
-    "potmap/transport/sinkhorn.py", "potmap/transport/transfer.py",
-    "potmap/mapping/distributed.py", "potmap/models/abhm/estimator.py", "potmap/sim/presets.py",
-}
+ALLOWED_LONG_FILES: set[str] = set()
 
 
 @pytest.fixture(scope="module")
@@ -89,6 +111,20 @@ def test_no_package_import_cycles(graph):
     bad = _unexpected(ig.cycles(pg), ALLOWED_PACKAGE_CYCLES)
     detail = {c: ig.cycle_edges(pg, c) for c in bad}
     assert not bad, f"import cycles between packages: {detail}"
+
+
+def test_every_package_has_a_layer(graph):
+    layered = set().union(*LAYERS)
+    missing = {ig.package_of(m) for m in graph} - layered
+    assert not missing, f"add {sorted(missing)} to LAYERS here and to docs/architecture.md"
+
+
+def test_layers_only_point_down(graph):
+    rank = {pkg: i for i, layer in enumerate(LAYERS) for pkg in layer}
+    up = sorted((a, b) for a, deps in graph.items() for b in deps
+                if rank[ig.package_of(b)] > rank[ig.package_of(a)]
+                and (a, b) not in ALLOWED_UPWARD)
+    assert not up, f"imports from a lower layer into a higher one: {up}"
 
 
 def test_cli_imports_only_the_api(graph):
