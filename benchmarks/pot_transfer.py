@@ -50,7 +50,7 @@ import torch  # noqa: E402
 
 from potmap._memory import peak_rss_mb  # noqa: E402
 from potmap.errors import ConvergenceWarning  # noqa: E402
-from potmap.evaluation.transfer import evaluate_transfer  # noqa: E402
+from potmap.evaluation import evaluate_transfer  # noqa: E402
 from potmap.transport import AtomDictionary, ParameterTransport, build_atoms  # noqa: E402
 
 DATA = Path(os.environ.get("POTMAP_SHARED_DATA",

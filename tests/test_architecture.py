@@ -27,13 +27,8 @@ ig = _load_tool()
 
 #: cycles that are known and owned elsewhere; every other cycle fails the test. An entry may
 #: shrink (a cycle that is a subset of an entry passes) and should be deleted once it is gone.
-ALLOWED_MODULE_CYCLES = [
-    # issue 15: owned by evaluation / cli rework (transfer evaluation moves into evaluation/)
-    frozenset({"potmap.evaluation.runner", "potmap.transport", "potmap.transport.evaluate"}),
-]
+ALLOWED_MODULE_CYCLES: list[frozenset] = []
 ALLOWED_PACKAGE_CYCLES = [
-    # issue 15: owned by evaluation / cli rework (transport/evaluate.py imports evaluation)
-    frozenset({"potmap.evaluation", "potmap.transport"}),
     # issue 15: owned by io rework (io builds KernelMaps; it should return data only)
     frozenset({"potmap.io", "potmap.models"}),
 ]
@@ -41,7 +36,7 @@ ALLOWED_PACKAGE_CYCLES = [
 #: modules of potmap that cli.py may import besides potmap.api and potmap.errors
 ALLOWED_CLI_IMPORTS = {
     # issue 15: owned by evaluation / cli rework (cli.py should import only api and errors)
-    "potmap.evaluation.runner", "potmap.experiments", "potmap.export", "potmap.io",
+    "potmap.experiments", "potmap.export", "potmap.io",
     "potmap.mapping", "potmap.models", "potmap.plotting", "potmap.sim", "potmap.sim.simulate",
     "potmap.transport", "potmap.transport.transfer",
 }
@@ -67,9 +62,6 @@ ALLOWED_UPWARD = {
     # issue 15: owned by io rework (io builds KernelMaps; it should return data only)
     ("potmap.io", "potmap.models.kernel_map"),
     ("potmap.io.carla", "potmap.models.kernel_map"),
-    # issue 15: owned by evaluation / cli rework (transfer evaluation moves into evaluation/)
-    ("potmap.transport.evaluate", "potmap.evaluation.metrics"),
-    ("potmap.transport.evaluate", "potmap.evaluation.runner"),
 }
 
 MAX_LINES = 700

@@ -2,7 +2,7 @@
 
 ============================  =========================================
 ``potmap fit``                :func:`fit_dataset`
-``potmap evaluate``           :func:`potmap.evaluation.runner.evaluate`
+``potmap evaluate``           :func:`evaluate` (= :func:`potmap.evaluation.runner.evaluate`)
 ``potmap plot``               :func:`potmap.plotting.plot_map`
 ``potmap info``               :func:`describe`
 ``potmap simulate``           :func:`potmap.sim.simulate` + :func:`potmap.io.save_scans`
@@ -27,11 +27,14 @@ import numpy as np
 
 from .data.points import LabelledPoints
 from .data.scan import ScanSequence
+from .data.splits import PROTOCOLS, check_protocol_options
 from .errors import ValidationError
+from .evaluation.runner import MODELS, EvaluationResult, evaluate
 from .experiments.common import write_json
 
 __all__ = ["fit_dataset", "describe", "run_demo", "write_json",
-           "build_atom_dictionary", "transfer_dataset"]
+           "build_atom_dictionary", "transfer_dataset", "evaluate", "EvaluationResult",
+           "check_protocol_options", "MODELS", "PROTOCOLS"]
 
 log = logging.getLogger(__name__)
 

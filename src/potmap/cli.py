@@ -134,8 +134,8 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
              resolution: float = typer.Option(None, help="OctoMap resolution [m]"),
              as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
     """Fit on the training beams and score ACC, AUC and NLL on the held-out beams."""
-    from .data.splits import check_protocol_options
-    from .evaluation.runner import evaluate as run
+    from .api import check_protocol_options
+    from .api import evaluate as run
 
     bar = None
     try:

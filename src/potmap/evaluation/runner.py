@@ -16,23 +16,25 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .._validation import check_in
 from ..data.points import LabelledPoints
+from ..data.raster import raster
 from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN
 from ..data.scan import ScanSequence
 from ..data.splits import EvaluationPlan, make_plan
 from ..errors import ValidationError
 from .metrics import Metrics, compute_metrics
+from .pipeline import Run, run_sequential, test_train_distances
+from .transfer import TRANSFER_MODELS, run_transfer
 
-__all__ = ["EvaluationResult", "evaluate", "make_model", "MODELS", "SEQUENTIAL", "raster",
-           "time_query", "test_train_distances"]
+__all__ = ["EvaluationResult", "evaluate", "evaluate_transfer", "make_model", "MODELS",
+           "SEQUENTIAL", "raster", "time_query", "test_train_distances"]
 
 log = logging.getLogger(__name__)
 
 MODELS = ("knn", "bhm", "octomap", "abhm", "pot", "repot")
-TRANSFER = ("pot", "repot")
+TRANSFER = TRANSFER_MODELS
 #: models that absorb the training stream once, in order (the others are refitted per checkpoint)
 SEQUENTIAL = ("knn", "bhm", "octomap", "pot")
 _NEEDS_SCANS = ("octomap", "pot", "repot")
@@ -115,16 +117,6 @@ def make_model(name: str, **params):
     return OctoMapBaseline(**params)
 
 
-def raster(bounds, resolution: float) -> tuple[np.ndarray, tuple[int, int]]:
-    """Cell centres of a raster over ``bounds = (xmin, ymin, xmax, ymax)``, row-major from the
-    lower-left; returns ``(points (ny*nx, 2), (ny, nx))``."""
-    xmin, ymin, xmax, ymax = bounds
-    xs = np.arange(xmin + resolution / 2, xmax, resolution)
-    ys = np.arange(ymin + resolution / 2, ymax, resolution)
-    gx, gy = np.meshgrid(xs, ys)
-    return np.column_stack([gx.ravel(), gy.ravel()]), (ys.size, xs.size)
-
-
 def time_query(model, bounds, *, max_points: int = 1_000_000, resolution: float = 0.1) -> float:
     """Microseconds per point to predict a full map raster (at most ``max_points`` points)."""
     xmin, ymin, xmax, ymax = bounds
@@ -136,70 +128,7 @@ def time_query(model, bounds, *, max_points: int = 1_000_000, resolution: float 
     return (time.perf_counter() - t0) / max(pts.shape[0], 1) * 1e6
 
 
-def test_train_distances(plan: EvaluationPlan) -> np.ndarray:
-    """Distance from every test point (pooled over checkpoints) to the nearest training point of
-    the stream prefix its map had seen, in metres."""
-    out = []
-    parts: list[LabelledPoints] = []
-    it = plan.iter_train_points()
-    for k, test in zip(plan.stream_lengths, plan.tests, strict=True):
-        while len(parts) < k:
-            parts.append(next(it))
-        X = np.concatenate([p.X for p in parts]) if parts else np.zeros((0, 2))
-        if X.shape[0] == 0 or len(test) == 0:
-            out.append(np.full(len(test), np.inf))
-            continue
-        d, _ = cKDTree(X).query(test.X, k=1)
-        out.append(d)
-    return np.concatenate(out) if out else np.zeros(0)
-
-
-@dataclass
-class _Run:
-    """What a model's run over a plan produced (internal)."""
-
-    p: list[np.ndarray]
-    times_ms: np.ndarray
-    fit_s: float
-    n_train: int
-    model: Any
-    extra: dict = field(default_factory=dict)
-
-
-def _checkpoint_iter(plan: EvaluationPlan, i: int, pending: list, predict, out: list) -> None:
-    """Score every pending checkpoint whose stream length is ``i`` (before element ``i``)."""
-    while pending and pending[0][0] == i:
-        _, test = pending.pop(0)
-        out.append(predict(test))
-
-
-def run_sequential(plan: EvaluationPlan, absorb: Callable[[int], int],
-                   predict: Callable[[LabelledPoints], np.ndarray],
-                   progress: Callable[[int, int], None] | None = None
-                   ) -> tuple[list[np.ndarray], np.ndarray, float, int]:
-    """Drive a sequential model over ``plan``: ``absorb(i)`` takes stream element ``i`` (and
-    returns how many training items it added), ``predict(test)`` is called at each checkpoint.
-
-    Returns ``(p per checkpoint, ms per element, wall seconds of the absorbs, n_train)``.
-    """
-    pending = list(zip(plan.stream_lengths, plan.tests, strict=True))
-    out: list[np.ndarray] = []
-    times, n_train, fit_s = [], 0, 0.0
-    n = len(plan)
-    for i in range(n):
-        _checkpoint_iter(plan, i, pending, predict, out)
-        t0 = time.perf_counter()
-        n_train += absorb(i)
-        dt = time.perf_counter() - t0
-        fit_s += dt
-        times.append(dt * 1e3)
-        if progress is not None:
-            progress(i + 1, n)
-    _checkpoint_iter(plan, n, pending, predict, out)
-    return out, np.asarray(times), fit_s, n_train
-
-
-def _run_points_model(est, plan: EvaluationPlan, progress) -> _Run:
+def _run_points_model(est, plan: EvaluationPlan, progress) -> Run:
     """knn and bhm: the stream's training points, one element at a time (sampling timed)."""
     it = plan.iter_train_points()
 
@@ -212,10 +141,10 @@ def _run_points_model(est, plan: EvaluationPlan, progress) -> _Run:
         return est.predict_proba(test.X)[:, 1]
 
     p, times, fit_s, n_train = run_sequential(plan, absorb, predict, progress)
-    return _Run(p, times, fit_s, n_train, est)
+    return Run(p, times, fit_s, n_train, est)
 
 
-def _run_octomap(est, plan: EvaluationPlan, progress) -> _Run:
+def _run_octomap(est, plan: EvaluationPlan, progress) -> Run:
     scans = plan.train_scans
 
     def absorb(i: int) -> int:
@@ -224,10 +153,10 @@ def _run_octomap(est, plan: EvaluationPlan, progress) -> _Run:
 
     p, times, fit_s, n_train = run_sequential(
         plan, absorb, lambda t: est.predict_proba(t.X)[:, 1], progress)
-    return _Run(p, times, fit_s, n_train, est)
+    return Run(p, times, fit_s, n_train, est)
 
 
-def _run_abhm(plan: EvaluationPlan, params: dict, seed: int) -> _Run:
+def _run_abhm(plan: EvaluationPlan, params: dict, seed: int) -> Run:
     from ..models.abhm import AutomorphingHilbertMap, TiledABHM
 
     tile_kw = {k: params.pop(k) for k in ("region_size", "border") if k in params}
@@ -244,7 +173,7 @@ def _run_abhm(plan: EvaluationPlan, params: dict, seed: int) -> _Run:
         n_train = len(train)
     n_scans = max(plan.stream_lengths[-1], 1)
     times = np.full(n_scans, fit_s * 1e3 / n_scans)
-    return _Run(out, times, fit_s, n_train, km, {"n_kernels": int(km.n_kernels_),
+    return Run(out, times, fit_s, n_train, km, {"n_kernels": int(km.n_kernels_),
                                                  "n_fits": len(plan.tests)})
 
 
@@ -300,8 +229,6 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
     if any(len(t) == 0 for t in plan.tests):
         raise ValidationError("the hold-out has no test points")
     if model in TRANSFER:
-        from .transfer import run_transfer
-
         run = run_transfer(plan, model, atoms, params, seed, progress)
     elif model == "abhm":
         run = _run_abhm(plan, params, seed)
@@ -314,7 +241,7 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
     return _result(plan, model, run, data, params, measure_query)
 
 
-def _result(plan: EvaluationPlan, model: str, run: _Run, data, params: dict,
+def _result(plan: EvaluationPlan, model: str, run: Run, data, params: dict,
             measure_query: bool) -> EvaluationResult:
     y = np.concatenate([t.y for t in plan.tests])
     p = np.concatenate(run.p)
@@ -341,3 +268,49 @@ def _result(plan: EvaluationPlan, model: str, run: _Run, data, params: dict,
         acc_balanced=m.acc_balanced, nll_balanced=m.nll_balanced, n_test_occupied=m.n_occupied,
         n_test_free=m.n_free, test_train_distance_median_m=float(np.median(dist)),
         protocol_options=dict(plan.options), n_checkpoints=plan.n_checkpoints, **extra)
+
+
+def evaluate_transfer(target, atoms, model: str = "pot", protocol: str = "beams",
+                      seed: int = 0, *, params: dict | None = None,
+                      repot_params: dict | None = None,
+                      free_density: float = DEFAULT_FREE_DENSITY, margin: float = DEFAULT_MARGIN,
+                      measure_query: bool = True, progress=None, **protocol_options) -> dict:
+    """Transfer ``atoms`` into the training part of ``target`` and score on the held-out part.
+
+    The dict form of :func:`potmap.evaluation.runner.evaluate` for ``pot`` and ``repot``:
+    the fields of :class:`~potmap.evaluation.runner.EvaluationResult`, with
+    ``adapt_ms_per_scan`` (median adaptation time per scan: ranking + transport +
+    aggregation), ``refine_s`` (RePOT's refinement, summed over checkpoints; 0 for POT),
+    ``n_kernels``, ``hq_converged_fraction`` and ``n_atoms``. ``fit_ms_per_scan_median`` is
+    ``adapt_ms_per_scan`` plus ``refine_s`` spread over the scans; ``fit_s`` is the whole wall
+    time.
+
+    Parameters
+    ----------
+    target : ScanSequence
+    atoms : AtomDictionary or path
+    model : {"pot", "repot"}
+    protocol : {"beams", "blocks", "sparse", "forward"}
+    seed : int
+    params : dict, optional
+        Keyword parameters of :class:`~potmap.transport.transfer.ParameterTransport`.
+    repot_params : dict, optional
+        Keyword parameters of :class:`~potmap.transport.repot.RePOT`.
+    **protocol_options
+        ``keep_every``, ``horizon``, ``checkpoints`` (see :func:`potmap.data.splits.make_plan`).
+
+    Examples
+    --------
+    >>> r = evaluate_transfer(simulate("town2", n_scans=50), atoms, "repot")  # doctest: +SKIP
+    >>> r["auc"], r["adapt_ms_per_scan"]                                       # doctest: +SKIP
+    """
+    from ..transport.transfer import _check_target
+
+    check_in("model", model, TRANSFER_MODELS)
+    target = _check_target(target)
+    params = dict(params or {})
+    if repot_params:
+        params["repot_params"] = repot_params
+    return evaluate(target, model, protocol=protocol, seed=seed, params=params, atoms=atoms,
+                    free_density=free_density, margin=margin, measure_query=measure_query,
+                    progress=progress, **protocol_options).as_dict()

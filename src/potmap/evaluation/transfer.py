@@ -13,20 +13,19 @@ import time
 import numpy as np
 
 from .._validation import check_in
-from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN
 from ..data.splits import EvaluationPlan
 from ..errors import ValidationError
+from .pipeline import Run, run_sequential
 
-__all__ = ["evaluate_transfer", "run_transfer", "TRANSFER_MODELS"]
+__all__ = ["run_transfer", "TRANSFER_MODELS"]
 
 TRANSFER_MODELS = ("pot", "repot")
 
 
 def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: int,
                  progress=None):
-    """Run POT or RePOT over ``plan``; returns the runner's internal ``_Run`` record."""
+    """Run POT or RePOT over ``plan``; returns a :class:`~potmap.evaluation.pipeline.Run`."""
     from ..transport import AtomDictionary, ParameterTransport, RePOT
-    from .runner import _Run, run_sequential
 
     check_in("model", model, TRANSFER_MODELS)
     if atoms is None:
@@ -76,51 +75,4 @@ def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: in
         "fit_ms_per_scan_median": adapt + state["refine_s"] * 1e3 / n_scans,
     }
     n_train = state["n_train"] if model == "repot" else n_beams
-    return _Run(p, np.asarray(pt.adapt_ms_per_scan_), fit_s, n_train, km, extra)
-
-
-def evaluate_transfer(target, atoms, model: str = "pot", protocol: str = "beams",
-                      seed: int = 0, *, params: dict | None = None,
-                      repot_params: dict | None = None,
-                      free_density: float = DEFAULT_FREE_DENSITY, margin: float = DEFAULT_MARGIN,
-                      measure_query: bool = True, progress=None, **protocol_options) -> dict:
-    """Transfer ``atoms`` into the training part of ``target`` and score on the held-out part.
-
-    The dict form of :func:`potmap.evaluation.runner.evaluate` for ``pot`` and ``repot``:
-    the fields of :class:`~potmap.evaluation.runner.EvaluationResult`, with
-    ``adapt_ms_per_scan`` (median adaptation time per scan: ranking + transport +
-    aggregation), ``refine_s`` (RePOT's refinement, summed over checkpoints; 0 for POT),
-    ``n_kernels``, ``hq_converged_fraction`` and ``n_atoms``. ``fit_ms_per_scan_median`` is
-    ``adapt_ms_per_scan`` plus ``refine_s`` spread over the scans; ``fit_s`` is the whole wall
-    time.
-
-    Parameters
-    ----------
-    target : ScanSequence
-    atoms : AtomDictionary or path
-    model : {"pot", "repot"}
-    protocol : {"beams", "blocks", "sparse", "forward"}
-    seed : int
-    params : dict, optional
-        Keyword parameters of :class:`~potmap.transport.transfer.ParameterTransport`.
-    repot_params : dict, optional
-        Keyword parameters of :class:`~potmap.transport.repot.RePOT`.
-    **protocol_options
-        ``keep_every``, ``horizon``, ``checkpoints`` (see :func:`potmap.data.splits.make_plan`).
-
-    Examples
-    --------
-    >>> r = evaluate_transfer(simulate("town2", n_scans=50), atoms, "repot")  # doctest: +SKIP
-    >>> r["auc"], r["adapt_ms_per_scan"]                                       # doctest: +SKIP
-    """
-    from ..transport.transfer import _check_target
-    from .runner import evaluate
-
-    check_in("model", model, TRANSFER_MODELS)
-    target = _check_target(target)
-    params = dict(params or {})
-    if repot_params:
-        params["repot_params"] = repot_params
-    return evaluate(target, model, protocol=protocol, seed=seed, params=params, atoms=atoms,
-                    free_density=free_density, margin=margin, measure_query=measure_query,
-                    progress=progress, **protocol_options).as_dict()
+    return Run(p, np.asarray(pt.adapt_ms_per_scan_), fit_s, n_train, km, extra)
