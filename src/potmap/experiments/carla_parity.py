@@ -57,6 +57,8 @@ def run(out: Path, *, tiny: bool = False, data_dir: Path | None = None, **_) -> 
         mp, md = compute_metrics(y, p_potmap), compute_metrics(y, p_direct)
         rows.append({"pair": label, "n_kernels": len(km), "n_test": int(y.size),
                      "acc": mp.acc, "auc": mp.auc, "nll": mp.nll,
+                     "acc_balanced": mp.acc_balanced, "nll_balanced": mp.nll_balanced,
+                     "n_test_occupied": mp.n_occupied, "n_test_free": mp.n_free,
                      "acc_direct": md.acc, "auc_direct": md.auc, "nll_direct": md.nll,
                      "max_abs_dp": float(np.abs(p_potmap - p_direct).max())})
     cols = [("pair", "parameters -> test set"), ("n_kernels", "kernels"), ("n_test", "test points"),

@@ -150,15 +150,22 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
                            ("RePOT + fill", km_fill,
                             timings["pot_s"] + timings["repot_fill_s"])):
         m = compute_metrics(test.y, km.predict_proba(test.X)[:, 1])
-        results[name] = {"auc": m.auc, "nll": m.nll, "acc": m.acc, "n_kernels": len(km),
+        results[name] = {**_scores(m), "n_kernels": len(km),
                          "train_s": secs, "ms_per_scan": secs * 1e3 / len(train_scans)}
     results["POT"]["adapt_ms_per_scan_median"] = adapt
 
     say("BHM on the target training beams")
     r = evaluate(target, "bhm", protocol="beams", seed=seed, progress=bar("BHM"),
                  measure_query=False)
-    results["BHM"] = {"auc": r.auc, "nll": r.nll, "acc": r.acc, "train_s": r.fit_s,
+    results["BHM"] = {**_scores(r.metrics), "train_s": r.fit_s,
                       "ms_per_scan": r.fit_ms_per_scan}
+    # the floor every map must beat: a 5-nearest-neighbour vote of the training points
+    from ..models.knn import KNNVote
+
+    t0 = time.perf_counter()
+    m = compute_metrics(test.y, KNNVote().fit(train_pts.X, train_pts.y).predict_proba(test.X)[:, 1])
+    results["kNN floor"] = {**_scores(m), "train_s": time.perf_counter() - t0,
+                            "ms_per_scan": (time.perf_counter() - t0) * 1e3 / len(train_scans)}
     abhm = None
     if cfg.abhm_target:
         say("ABHM on the target training beams")
@@ -169,7 +176,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
             train_pts.X, train_pts.y)
         secs = time.perf_counter() - t0
         m = compute_metrics(test.y, abhm.predict_proba(test.X)[:, 1])
-        results["ABHM"] = {"auc": m.auc, "nll": m.nll, "acc": m.acc, "train_s": secs,
+        results["ABHM"] = {**_scores(m), "train_s": secs,
                            "ms_per_scan": secs * 1e3 / len(train_scans),
                            "n_kernels": int(abhm.n_kernels_)}
     bhm = _fit_bhm(train_scans, seed)
@@ -209,6 +216,13 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     report = _report(out, cfg, results, timings, figs, len(test), len(atoms))
     return DemoResult(str(out), str(report), str(mpath), str(map_path), str(atoms_path), figs,
                       {k: {kk: v[kk] for kk in ("auc", "nll", "acc")} for k, v in results.items()})
+
+
+def _scores(m) -> dict:
+    """The metrics every result carries (see ``docs/protocols.md``)."""
+    return {"auc": m.auc, "nll": m.nll, "acc": m.acc, "acc_balanced": m.acc_balanced,
+            "nll_balanced": m.nll_balanced, "n_test_occupied": m.n_occupied,
+            "n_test_free": m.n_free}
 
 
 def _fit_bhm(scans, seed):
@@ -271,11 +285,14 @@ def _report(out: Path, cfg, results, timings, figs, n_test, n_atoms) -> Path:
              f"{cfg.source_scans} simulated town1 scans give {n_atoms} atoms "
              f"(source model {cfg.source_model}); {cfg.target_scans} town2 scans of "
              f"{cfg.n_beams} beams are the target. 20% of the beams of every target scan are "
-             f"held out ({n_test} test points); every model is scored on them.", "",
-             "| model | AUC | NLL | ACC | training on town2 (s) | ms per scan | kernels |",
-             "|---|---|---|---|---|---|---|"]
+             f"held out ({n_test} test points); every model is scored on them. The kNN floor "
+             "is no map, a vote of the 5 nearest training points: every map must beat it.", "",
+             "| model | AUC | NLL | ACC | balanced NLL | training on town2 (s) | ms per scan | "
+             "kernels |",
+             "|---|---|---|---|---|---|---|---|"]
     for k, v in results.items():
         lines.append(f"| {k} | {v['auc']:.4f} | {v['nll']:.4f} | {v['acc']:.4f} | "
+                     f"{v['nll_balanced']:.4f} | "
                      f"{v['train_s']:.1f} | {v['ms_per_scan']:.1f} | {v.get('n_kernels', '')} |")
     pot = results["POT"]
     lines += ["", f"POT adaptation per scan (ranking + transport + aggregation): median "

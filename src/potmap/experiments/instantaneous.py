@@ -366,6 +366,8 @@ def _run_target(label: str, target, world, dicts: dict, cfg: InstantaneousConfig
         out.append({
             "target": label, "atoms": atoms, "model": _short(model), "seed": int(seed),
             "acc": m.acc, "auc": m.auc, "nll": m.nll,
+            "acc_balanced": m.acc_balanced, "nll_balanced": m.nll_balanced,
+            "n_test_occupied": m.n_occupied, "n_test_free": m.n_free,
             "auc_near": finite_or_none(mn.auc) if mn is not None else None,
             "p_moving": float(p[mov_all].mean()) if mov_all.any() and world is not None else None,
             "n_moving_hits": int(mov_all.sum()),

@@ -308,6 +308,9 @@ def run(out: Path, *, tiny: bool = False, seeds=None, config: PerTimeUnitConfig 
             ms = float(r.fit_ms_per_scan_median)  # RePOT: adaptation + refinement per scan
             raw.append({"model": name, "setting": setting, "seed": r.seed, "acc": r.acc,
                         "auc": r.auc, "nll": r.nll, "ms_per_scan": ms,
+                        "acc_balanced": r.acc_balanced, "nll_balanced": r.nll_balanced,
+                        "n_test_occupied": r.n_test_occupied, "n_test_free": r.n_test_free,
+                        "test_train_distance_median_m": r.test_train_distance_median_m,
                         "adapt_ms_per_scan": r.adapt_ms_per_scan,
                         "budget_ratio": ms / budget, "n_kernels": r.n_kernels,
                         "fit_s": r.fit_s, "n_test": r.n_test, "params": r.params})

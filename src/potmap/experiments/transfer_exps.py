@@ -35,6 +35,10 @@ def _summarise(setting: str, runs: dict[str, list]) -> list[dict]:
         rows.append({"setting": setting, "model": model,
                      "acc": mean_sd([r.acc for r in rs]), "auc": mean_sd([r.auc for r in rs]),
                      "nll": mean_sd([r.nll for r in rs]),
+                     "acc_balanced": mean_sd([r.acc_balanced for r in rs]),
+                     "nll_balanced": mean_sd([r.nll_balanced for r in rs]),
+                     "test_train_distance_median_m": mean_sd(
+                         [r.test_train_distance_median_m for r in rs], digits=3),
                      "ms_per_scan": mean_sd([r.adapt_ms_per_scan if r.adapt_ms_per_scan
                                              is not None else r.fit_ms_per_scan_median
                                              for r in rs], digits=1),
