@@ -195,3 +195,13 @@ def test_forward_distance_on_a_real_log(shared_data):
     s = evaluate(seq, "knn", protocol="sparse", measure_query=False)
     assert f.test_train_distance_median_m > 1.5 * b.test_train_distance_median_m
     assert s.n_test == b.n_test
+
+
+def test_result_carries_the_scored_estimator(indoor):
+    """The estimator a result carries is the model that was scored (the demo draws it)."""
+    r = evaluate(indoor, "bhm", protocol="beams", seed=5, measure_query=False)
+    test = make_plan(indoor, "beams", seed=5).tests[0]
+    p = r.estimator.predict_proba(test.X)[:, 1]
+    assert compute_metrics(test.y, p).nll == pytest.approx(r.nll, rel=1e-12)
+    assert "estimator" not in r.as_dict()
+    json.dumps(r.as_dict())

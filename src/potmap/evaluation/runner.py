@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -78,9 +78,14 @@ class EvaluationResult:
     refine_s: float | None = None
     hq_converged_fraction: float | None = None
     n_atoms: int | None = None
+    #: the fitted model that was scored (at the last checkpoint); not part of ``as_dict``
+    estimator: Any = field(default=None, repr=False, compare=False)
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        """The JSON-able fields (everything but ``estimator``)."""
+        return {f.name: (dict(getattr(self, f.name)) if isinstance(getattr(self, f.name), dict)
+                         else getattr(self, f.name))
+                for f in fields(self) if f.name != "estimator"}
 
     @property
     def metrics(self) -> Metrics:
@@ -267,7 +272,8 @@ def _result(plan: EvaluationPlan, model: str, run: Run, data, params: dict,
                                                                    type(None)))},
         acc_balanced=m.acc_balanced, nll_balanced=m.nll_balanced, n_test_occupied=m.n_occupied,
         n_test_free=m.n_free, test_train_distance_median_m=float(np.median(dist)),
-        protocol_options=dict(plan.options), n_checkpoints=plan.n_checkpoints, **extra)
+        protocol_options=dict(plan.options), n_checkpoints=plan.n_checkpoints,
+        estimator=run.model, **extra)
 
 
 def evaluate_transfer(target, atoms, model: str = "pot", protocol: str = "beams",

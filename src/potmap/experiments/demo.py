@@ -159,6 +159,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
                  measure_query=False)
     results["BHM"] = {**_scores(r.metrics), "train_s": r.fit_s,
                       "ms_per_scan": r.fit_ms_per_scan}
+    bhm = r.estimator  # the figure shows the model that was scored
     # the floor every map must beat: a 5-nearest-neighbour vote of the training points
     from ..models.knn import KNNVote
 
@@ -169,17 +170,11 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     abhm = None
     if cfg.abhm_target:
         say("ABHM on the target training beams")
-        from ..models.abhm import AutomorphingHilbertMap, TiledABHM
-
-        t0 = time.perf_counter()
-        abhm = TiledABHM(AutomorphingHilbertMap(random_state=seed), random_state=seed).fit(
-            train_pts.X, train_pts.y)
-        secs = time.perf_counter() - t0
-        m = compute_metrics(test.y, abhm.predict_proba(test.X)[:, 1])
-        results["ABHM"] = {**_scores(m), "train_s": secs,
+        ra = evaluate(target, "abhm", protocol="beams", seed=seed, measure_query=False)
+        abhm, secs = ra.estimator, ra.fit_s
+        results["ABHM"] = {**_scores(ra.metrics), "train_s": secs,
                            "ms_per_scan": secs * 1e3 / len(train_scans),
                            "n_kernels": int(abhm.n_kernels_)}
-    bhm = _fit_bhm(train_scans, seed)
 
     say("figures")
     bounds = _bounds(target)
@@ -223,17 +218,6 @@ def _scores(m) -> dict:
     return {"auc": m.auc, "nll": m.nll, "acc": m.acc, "acc_balanced": m.acc_balanced,
             "nll_balanced": m.nll_balanced, "n_test_occupied": m.n_occupied,
             "n_test_free": m.n_free}
-
-
-def _fit_bhm(scans, seed):
-    """BHM with its defaults on the scans' area, fitted scan by scan (as ``potmap fit``)."""
-    from ..evaluation.runner import make_model
-
-    est = make_model("bhm")
-    if est.area is None:
-        est.area = scans.bounds()
-    est.fit_scans(scans, random_state=seed, callback=None)
-    return est
 
 
 def _bounds(scans):
