@@ -17,18 +17,41 @@ from .errors import PotmapError
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="potmap: probabilistic occupancy maps from 2-D LIDAR.")
 
-FORMAT_HELP = "input format (default: from the extension): carmen, bhm-csv, kitti, carla, potmap"
+FORMAT_HELP = ("input format (default: from the extension): carmen, bhm-csv, kitti, carla, "
+               "potmap, rosbag")
+# ROS bag inputs (.bag, ROS 2 bag folder, .mcap): shared by every command that reads a dataset
+SCAN_TOPIC = typer.Option(None, "--scan-topic",
+                          help="bags: the sensor_msgs/LaserScan topic (needed if several)")
+POSE_TOPIC = typer.Option(None, "--pose-topic",
+                          help="bags: a nav_msgs/Odometry or geometry_msgs/PoseStamped topic "
+                          "for the poses (default: /tf and /tf_static)")
+FIXED_FRAME = typer.Option(None, "--fixed-frame",
+                           help="bags: the world frame (default: the root of the tf tree)")
+# what a command turns into one 'error:' line and exit status 2
+_ERRORS = (PotmapError, OSError)
 
 
 def _fail(exc: Exception) -> None:
-    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+    if isinstance(exc, OSError) and not isinstance(exc, PotmapError):
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        msg = f"{where}{exc.strerror or exc}"
+    else:
+        msg = str(exc)
+    typer.secho(f"error: {' '.join(msg.split())}", fg=typer.colors.RED, err=True)
     raise typer.Exit(2)
 
 
-def _load(path: Path, fmt: str | None):
-    from .io import load
+def _load(path: Path, fmt: str | None, scan_topic: str | None = None,
+          pose_topic: str | None = None, fixed_frame: str | None = None):
+    from .errors import ValidationError
+    from .io import detect_format, load
 
-    return load(path, format=fmt)
+    bag = {k: v for k, v in (("scan_topic", scan_topic), ("pose_topic", pose_topic),
+                             ("fixed_frame", fixed_frame)) if v is not None}
+    if bag and (fmt or detect_format(path)) != "rosbag":
+        raise ValidationError(f"--scan-topic, --pose-topic and --fixed-frame apply to ROS bags "
+                              f"only, and {path} is not one")
+    return load(path, format=fmt, **bag)
 
 
 def _progress(total: int, desc: str):
@@ -75,7 +98,7 @@ def demo(out: Path = typer.Option(Path("potmap-demo"), help="output folder"),
 
     try:
         res = run_demo(out, quick=quick, seed=seed, stage=stage, progress=progress)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     for name, m in res.metrics.items():
         typer.echo(f"{name:6s} AUC {m['auc']:.4f}  NLL {m['nll']:.4f}  ACC {m['acc']:.4f}")
@@ -95,12 +118,14 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
         lengthscale: float = typer.Option(None, help="BHM RBF lengthscale [m]"),
         prior_var: float = typer.Option(None, help="BHM prior weight variance"),
         free_density: float = typer.Option(None, help="free points per metre of beam"),
-        seed: int = typer.Option(0, help="random seed of the free-point sampler")) -> None:
+        seed: int = typer.Option(0, help="random seed of the free-point sampler"),
+        scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
+        fixed_frame: str = FIXED_FRAME) -> None:
     """Fit a map on a whole dataset and save it."""
     from .api import fit_dataset
 
     try:
-        ds = _load(data, fmt)
+        ds = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
         bar = _progress(len(ds) if hasattr(ds, "scans") else 0, "fit")
         params = _params(hinge_spacing, lengthscale, prior_var) if model == "bhm" else {}
         est = fit_dataset(ds, model, params=params,
@@ -108,7 +133,7 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
                           callback=lambda i, s: bar.update(1))
         bar.close()
         path = est.save(out)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {path}")
 
@@ -124,12 +149,14 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
              lengthscale: float = typer.Option(None, help="BHM RBF lengthscale [m]"),
              prior_var: float = typer.Option(None, help="BHM prior weight variance"),
              resolution: float = typer.Option(None, help="OctoMap resolution [m]"),
-             as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
+             as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
+             scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
+             fixed_frame: str = FIXED_FRAME) -> None:
     """Fit on the training beams and score ACC, AUC and NLL on the held-out beams."""
     from .evaluation.runner import evaluate as run
 
     try:
-        ds = _load(data, fmt)
+        ds = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
         params = (_params(hinge_spacing, lengthscale, prior_var,
                           resolution if model == "octomap" else None)
                   if model in ("bhm", "octomap") else {})
@@ -138,7 +165,7 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
         res = run(ds, model, protocol=protocol, seed=seed, params=params,
                   progress=lambda d, t: bar.update(1), atoms=atoms)
         bar.close()
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     if as_json:
         typer.echo(json.dumps(res.as_dict()))
@@ -166,7 +193,7 @@ def plot(model_file: Path = typer.Argument(..., help="model file"),
         bounds = None if not area or area[0] is None else area
         path = plot_map(m, out, bounds=bounds, resolution=resolution, kernels=kernels,
                         title=str(model_file.name))
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {path}")
 
@@ -179,7 +206,7 @@ def info(model_file: Path = typer.Argument(..., help="model file")) -> None:
 
     try:
         typer.echo(json.dumps(describe(load_model(model_file)), indent=2, default=str))
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
 
 
@@ -197,7 +224,7 @@ def simulate(world: str = typer.Option("town1", help="preset: town1, town2 or in
     try:
         seq = sim(world, n_scans=scans, n_beams=beams, seed=seed, dynamic=dynamic)
         path = save_scans(out, seq)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {len(seq)} scans to {path}")
 
@@ -211,22 +238,54 @@ def plot_world_cmd(scan_file: Path = typer.Argument(..., help="simulated scan fi
 
     try:
         path = plot_world(load_scans(scan_file), out)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {path}")
 
 
 @app.command()
+def convert(data: Path = typer.Argument(..., help="scan dataset (CARMEN log, KITTI npz, bag, ...)"),
+            out: Path = typer.Option(..., "--out", help="output: NAME.bag (ROS 1), NAME.mcap or a "
+                                     "folder (ROS 2 bag), NAME.npz (potmap scan file)"),
+            fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
+            storage: str = typer.Option("mcap", help="storage of a ROS 2 bag folder: mcap or "
+                                        "sqlite3"),
+            scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
+            fixed_frame: str = FIXED_FRAME) -> None:
+    """Convert scans to a ROS bag (LaserScan on /scan, poses on /tf) or a potmap scan file."""
+    from .data.scan import ScanSequence
+    from .errors import ValidationError
+    from .io import save_rosbag, save_scans
+
+    try:
+        seq = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
+        if not isinstance(seq, ScanSequence):
+            raise ValidationError(f"{data} holds {type(seq).__name__}, not scans; convert "
+                                  "reads scan datasets (carmen, kitti, potmap scan files, bags)")
+        if out.suffix.lower() == ".npz":
+            path = save_scans(out, seq)
+        else:
+            path = save_rosbag(out, seq, storage=storage)
+    except _ERRORS as exc:
+        _fail(exc)
+    typer.echo(f"wrote {len(seq)} scans to {path}")
+
+
+@app.command()
 def export(map_file: Path = typer.Argument(..., help="model file or tile-store folder"),
-           fmt: str = typer.Option("pgm", "--format", help="pgm (ROS map_server), png, npz, grid"),
-           out: Path = typer.Option(..., "--out", help="output path (pgm: PATH.pgm + PATH.yaml)"),
+           fmt: str = typer.Option("pgm", "--format",
+                                   help="pgm (ROS map_server), png, npz, grid, mcap (a ROS 2 "
+                                   "nav_msgs/OccupancyGrid; needs potmap[ros])"),
+           out: Path = typer.Option(..., "--out", help="output path (pgm: PATH.pgm + PATH.yaml; "
+                                    "mcap: PATH.mcap)"),
            resolution: float = typer.Option(None, help="cell size [m]"),
            area: tuple[float, float, float, float] | None = typer.Option(
                None, help="XMIN YMIN XMAX YMAX [m]"),
            mode: str = typer.Option("trinary", help="ROS map mode: trinary or scale"),
            std_threshold: float = typer.Option(0.2, help="cells with a larger std are unknown")
            ) -> None:
-    """Export a map for ROS map_server (PGM + YAML), as PNG, npz or an OccupancyGrid array."""
+    """Export a map for ROS map_server (PGM + YAML), as PNG, npz, an OccupancyGrid array or an
+    OccupancyGrid message in an MCAP file (Foxglove, ros2 bag play)."""
     from .export import export_map
     from .mapping import TileStore
     from .models import load_model
@@ -236,7 +295,7 @@ def export(map_file: Path = typer.Argument(..., help="model file or tile-store f
         files = export_map(model, out, fmt, resolution=resolution,
                            area=None if not area or area[0] is None else area, mode=mode,
                            std_threshold=std_threshold)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     for f in files:
         typer.echo(f"wrote {f}")
@@ -255,16 +314,18 @@ def atoms_build(sources: list[Path] = typer.Argument(..., help="source scan data
                                                     help="saved map of each source (skips fitting)"),
                 n_atoms: int = typer.Option(6, help="number of atoms"),
                 fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
-                seed: int = typer.Option(0, help="random seed")) -> None:
+                seed: int = typer.Option(0, help="random seed"),
+                scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
+                fixed_frame: str = FIXED_FRAME) -> None:
     """Build an atom dictionary from source datasets (fits only the regions atoms need)."""
     from .api import build_atom_dictionary
 
     try:
-        seqs = [_load(p, fmt) for p in sources]
+        seqs = [_load(p, fmt, scan_topic, pose_topic, fixed_frame) for p in sources]
         atoms = build_atom_dictionary(seqs, maps=map_file or None, source_model=source_model,
                                       n_atoms=n_atoms, random_state=seed)
         path = atoms.save(out)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {len(atoms)} atoms to {path}")
 
@@ -292,8 +353,9 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
              rerun: Path = typer.Option(None, help="also write a rerun recording (.rrd) of "
                                         "scans, kernels and map (needs potmap[rerun])"),
              connect_timeout: float = typer.Option(
-                 10.0, help="seconds to wait for a tcp:// scheduler and its first worker")
-             ) -> None:
+                 10.0, help="seconds to wait for a tcp:// scheduler and its first worker"),
+             scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
+             fixed_frame: str = FIXED_FRAME) -> None:
     """Map a target without training: move the atoms' kernels into every scan (POT/RePOT)."""
     from .transport import AtomDictionary
     from .transport import transfer as run_transfer
@@ -303,11 +365,11 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
     repot_params = None if fill_spacing is None else {"fill_spacing": fill_spacing}
     if scheduler is None and tiles is None and rerun is None and not resume:
         try:
-            ds = _load(target, fmt)
+            ds = _load(target, fmt, scan_topic, pose_topic, fixed_frame)
             km = run_transfer(ds, AtomDictionary.load(atoms), refine=refine, random_state=seed,
                               repot_params=repot_params)
             path = km.save(out)
-        except PotmapError as exc:
+        except _ERRORS as exc:
             _fail(exc)
         typer.echo(f"wrote {len(km)} kernels to {path}")
         return
@@ -322,7 +384,7 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
         bar.update(done - bar.n)
 
     try:
-        ds = _load(target, fmt)
+        ds = _load(target, fmt, scan_topic, pose_topic, fixed_frame)
         res = transfer_dataset(ds, AtomDictionary.load(atoms), refine=refine,
                                scheduler="sync" if scheduler is None else scheduler,
                                n_workers=workers, batch_size=batch_size, tiles=tiles,
@@ -331,7 +393,7 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
                                connect_timeout=connect_timeout, progress=progress,
                                repot_params=repot_params)
         path = res.kernel_map.save(out)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     finally:
         if bar is not None:
@@ -356,7 +418,7 @@ def experiment(name: str = typer.Argument(..., help="experiment name"),
 
     try:
         res = run_experiment(name, out, tiny=tiny)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     typer.echo(res.table_md)
     for f in res.files:

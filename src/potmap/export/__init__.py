@@ -18,6 +18,9 @@ format        files written by :func:`export_map`
 ``png``       ``PATH.png``: probability image with a colour bar, unknown cells grey
 ``npz``       ``PATH.npz``: probability, std, resolution, origin (potmap versioned npz)
 ``grid``      ``PATH.npz``: the :class:`OccupancyGrid` (int8 0..100, -1 unknown)
+``mcap``      ``PATH.mcap``: a ``nav_msgs/OccupancyGrid`` on ``/map`` in a ROS 2 MCAP file
+              (Foxglove, ``ros2 bag play``; values by map_server's ``mode`` rules;
+              needs ``potmap[ros]``)
 ============  =======================================================================
 
 Every file is written atomically; when a call fails, no file it would have written is left
@@ -44,6 +47,7 @@ from .._validation import check_in, check_positive
 from ..errors import ValidationError
 from .grid import OccupancyGrid, occupancy_grid
 from .image import write_png
+from .mcap import occupancy_values, write_occupancy_mcap
 from .npz import load_occupancy_grid, load_raster, save_occupancy_grid, save_raster
 from .raster import (
     DEFAULT_STD_THRESHOLD,
@@ -81,10 +85,12 @@ __all__ = [
     "save_occupancy_grid",
     "load_occupancy_grid",
     "export_map",
+    "occupancy_values",
+    "write_occupancy_mcap",
 ]
 
 #: formats of :func:`export_map`
-FORMATS = ("pgm", "png", "npz", "grid")
+FORMATS = ("pgm", "png", "npz", "grid", "mcap")
 
 
 def _with_ext(path: str | os.PathLike, ext: str) -> Path:
@@ -105,8 +111,8 @@ def export_map(model, path: str | os.PathLike, format: str = "pgm", *,
     path : output path
         ``pgm``: the common stem of ``PATH.pgm`` and ``PATH.yaml`` (``PATH.png`` in scale
         mode); ``png``: ``PATH`` (``.png`` appended when missing); ``npz`` and ``grid``:
-        ``PATH`` (``.npz`` appended when missing).
-    format : {"pgm", "png", "npz", "grid"}
+        ``PATH`` (``.npz`` appended when missing); ``mcap``: ``PATH`` (``.mcap`` appended).
+    format : {"pgm", "png", "npz", "grid", "mcap"}
     resolution : float, optional
         Cell size in metres (default: fine enough, at most 1.5 M cells).
     area : (xmin, ymin, xmax, ymax), optional
@@ -115,9 +121,9 @@ def export_map(model, path: str | os.PathLike, format: str = "pgm", *,
         Cells whose predictive std of P(occupied) exceeds this are unknown (and always cells
         with P exactly 0.5); None turns the std rule off.
     occupied_thresh, free_thresh : float
-        map_server thresholds (``pgm`` only).
+        map_server thresholds (``pgm`` and ``mcap``).
     mode : {"trinary", "scale"}
-        map_server mode (``pgm`` only).
+        map_server mode (``pgm`` and ``mcap``).
     negate : bool
         map_server's ``negate`` (``pgm`` only).
 
@@ -143,8 +149,9 @@ def export_map(model, path: str | os.PathLike, format: str = "pgm", *,
     format = check_in("format", format, FORMATS)
     mode = check_in("mode", mode, MODES)
     _check_std_threshold(std_threshold)
-    if format == "pgm":
+    if format in ("pgm", "mcap"):
         occupied_thresh, free_thresh = _check_thresholds(occupied_thresh, free_thresh)
+    if format == "pgm":
         _unknown_pixel(occupied_thresh, free_thresh, prefer_205=False)
     if not isinstance(negate, (bool, np.bool_, int)):
         raise ValidationError(f"negate must be a bool, got {negate!r}")
@@ -166,6 +173,10 @@ def export_map(model, path: str | os.PathLike, format: str = "pgm", *,
         return [write_png(raster, _with_ext(path, ".png"), std_threshold=std_threshold)]
     if format == "npz":
         return [save_raster(raster, _with_ext(path, ".npz"))]
+    if format == "mcap":
+        return [write_occupancy_mcap(raster, _with_ext(path, ".mcap"), mode=mode,
+                                     occupied_thresh=occupied_thresh, free_thresh=free_thresh,
+                                     std_threshold=std_threshold)]
     grid = occupancy_grid(raster, std_threshold=std_threshold)
     thr = None if std_threshold is None else float(std_threshold)
     return [save_occupancy_grid(grid, _with_ext(path, ".npz"), std_threshold=thr)]

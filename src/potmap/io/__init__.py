@@ -13,6 +13,8 @@ format          files                        returns
                 or ``X_test``
 ``potmap``      ``.npz`` with ``__format__``  ScanSequence (``scan-sequence`` files) or
                                              KernelMap (``kernel-map`` files)
+``rosbag``      ``.bag`` ``.mcap`` ``.db3``  :class:`~potmap.data.scan.ScanSequence`
+                or a ROS 2 bag folder        (LaserScan + tf; needs ``potmap[ros]``)
 ==============  ===========================  =========================================
 
 This module imports only numpy and potmap's data layer; KernelMap (and scipy) load on demand.
@@ -34,6 +36,7 @@ from .bhm_csv import load_bhm_csv
 from .carla import load_carla, load_carla_params, load_carla_points
 from .carmen import carmen_beam_angles, load_carmen
 from .kitti import _open_npz, load_kitti
+from .rosbag import is_rosbag_path, load_rosbag, save_rosbag
 from .scanfile import load_scans, save_scans
 
 if TYPE_CHECKING:
@@ -52,13 +55,17 @@ __all__ = [
     "load_carla_points",
     "load_scans",
     "save_scans",
+    "load_rosbag",
+    "save_rosbag",
 ]
 
-FORMATS: tuple[str, ...] = ("carmen", "bhm-csv", "kitti", "carla", "potmap")
+FORMATS: tuple[str, ...] = ("carmen", "bhm-csv", "kitti", "carla", "potmap", "rosbag")
 
-_EXTENSIONS = {".log": "carmen", ".log.gz": "carmen", ".csv": "bhm-csv", ".csv.gz": "bhm-csv"}
+_EXTENSIONS = {".log": "carmen", ".log.gz": "carmen", ".csv": "bhm-csv", ".csv.gz": "bhm-csv",
+               ".bag": "rosbag", ".mcap": "rosbag", ".db3": "rosbag"}
 _ALLOWED = (f"allowed formats: {', '.join(FORMATS)} (.log/.log.gz = carmen, .csv = bhm-csv, "
-            ".npz = kitti, carla or potmap by its keys)")
+            ".npz = kitti, carla or potmap by its keys, .bag/.mcap/.db3 or a ROS 2 bag folder "
+            "= rosbag)")
 
 
 def _normalise_format(fmt: str) -> str:
@@ -108,6 +115,11 @@ def detect_format(path: str | Path) -> str:
     path = Path(path)
     if not path.exists():
         raise FileFormatError(f"{path}: no such file")
+    if path.is_dir() and is_rosbag_path(path):
+        return "rosbag"
+    if path.is_dir():
+        raise FileFormatError(f"{path}: a folder, not a data file (a folder is read only as a "
+                              f"ROS 2 bag, which has a metadata.yaml); {_ALLOWED}")
     if not path.is_file():
         raise FileFormatError(f"{path}: not a regular file")
     name = path.name.lower()
@@ -165,11 +177,12 @@ def load(path: str | Path, format: str | None = None, **kwargs: Any
     ----------
     path : str or Path
         The file.
-    format : {"carmen", "bhm-csv", "kitti", "carla", "potmap"}, optional
+    format : {"carmen", "bhm-csv", "kitti", "carla", "potmap", "rosbag"}, optional
         The format; by default it is detected from the name and contents (see
         :func:`detect_format`).
     **kwargs
-        Passed to the format's loader (e.g. ``max_range=`` for carmen and kitti).
+        Passed to the format's loader (e.g. ``max_range=`` for carmen and kitti,
+        ``scan_topic=``, ``pose_topic=``, ``fixed_frame=`` for rosbag).
 
     Returns
     -------
@@ -203,6 +216,8 @@ def load(path: str | Path, format: str | None = None, **kwargs: Any
         return load_kitti(path, **kwargs)
     if fmt == "carla":
         return load_carla(path, **kwargs)
+    if fmt == "rosbag":
+        return load_rosbag(path, **kwargs)
     if kwargs:
         raise ValidationError(f"the potmap format takes no options, got {sorted(kwargs)}")
     return _load_potmap(path)
