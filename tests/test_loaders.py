@@ -556,7 +556,7 @@ def small_sequence() -> ScanSequence:
 
 class TestPotmapAndDispatch:
     def test_formats(self):
-        assert FORMATS == ("carmen", "bhm-csv", "kitti", "carla", "potmap")
+        assert FORMATS == ("carmen", "bhm-csv", "kitti", "carla", "potmap", "rosbag")
 
     def test_round_trip(self, tmp_path):
         seq = small_sequence()
@@ -597,7 +597,7 @@ class TestPotmapAndDispatch:
     def test_unknown_format_name(self, tmp_path):
         p = write(tmp_path / "a.log", CARMEN_LOG)
         with pytest.raises(ValidationError, match="format must be one of"):
-            load(p, format="rosbag")
+            load(p, format="pcap")
 
     def test_potmap_takes_no_options(self, tmp_path):
         p = save_scans(tmp_path / "s.npz", small_sequence())

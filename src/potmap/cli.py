@@ -286,11 +286,16 @@ def export(map_file: Path = typer.Argument(..., help="model file or tile-store f
            ) -> None:
     """Export a map for ROS map_server (PGM + YAML), as PNG, npz, an OccupancyGrid array or an
     OccupancyGrid message in an MCAP file (Foxglove, ros2 bag play)."""
+    from .errors import FileFormatError
     from .export import export_map
     from .mapping import TileStore
+    from .mapping.tiles import MANIFEST
     from .models import load_model
 
     try:
+        if map_file.is_dir() and not (map_file / MANIFEST).is_file():
+            raise FileFormatError(f"{map_file}: a folder without {MANIFEST}, so not a tile store "
+                                  "(expected a model file or a tile-store folder)")
         model = TileStore(map_file) if map_file.is_dir() else load_model(map_file)
         files = export_map(model, out, fmt, resolution=resolution,
                            area=None if not area or area[0] is None else area, mode=mode,

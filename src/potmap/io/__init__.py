@@ -118,7 +118,7 @@ def detect_format(path: str | Path) -> str:
     if path.is_dir() and is_rosbag_path(path):
         return "rosbag"
     if path.is_dir():
-        raise FileFormatError(f"{path}: a folder, not a data file (a folder is read only as a "
+        raise FileFormatError(f"{path}: not a regular file but a folder (a folder is read only as a "
                               f"ROS 2 bag, which has a metadata.yaml); {_ALLOWED}")
     if not path.is_file():
         raise FileFormatError(f"{path}: not a regular file")

@@ -21,20 +21,37 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
     """Call ``write(tmp_path)`` and move the result onto ``path`` atomically.
 
     The temporary file lives in the destination folder, so the final ``os.replace`` is atomic:
-    readers see either the old file or the complete new one, never a partial file.
+    readers see either the old file or the complete new one, never a partial file. On failure
+    nothing is left behind (neither the temporary file nor folders this call created), and an
+    ``OSError`` names ``path`` (not the temporary file).
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    created: list[Path] = []
+    d = path.parent
+    while not d.exists() and d != d.parent:
+        created.append(d)
+        d = d.parent
+    tmp_path: Path | None = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        tmp_path = Path(tmp)
         write(tmp_path)
         with open(tmp_path, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp_path, path)
-    except BaseException:
-        tmp_path.unlink(missing_ok=True)
+    except BaseException as exc:
+        if tmp_path is not None:
+            remove_quietly([tmp_path])
+        for c in created:  # deepest first
+            try:
+                c.rmdir()
+            except OSError:
+                pass
+        if isinstance(exc, OSError) and exc.errno is not None \
+                and exc.filename in (None, str(tmp_path), tmp_path):
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
         raise
     return path
 
@@ -80,6 +97,50 @@ def save_npz(path: str | os.PathLike, *, kind: str, version: int, meta: dict[str
     return atomic_write(path, _write)
 
 
+def _foreign(path: Path) -> str:
+    """``" (it is a <format> file)"`` when ``path`` is a dataset potmap can read, else ``""``."""
+    try:
+        from . import detect_format  # lazily: potmap.io imports this module
+
+        fmt = detect_format(path)
+    except Exception:  # noqa: BLE001 - any failure just means "not a known dataset"
+        return ""
+    return "" if fmt == "potmap" else f" (it is a {fmt} dataset file)"
+
+
+def _read_npz(path: Path, what: str) -> tuple[Any, dict[str, np.ndarray]]:
+    """``(header or None, arrays)`` of an npz; FileFormatError for anything else."""
+    if not path.exists():
+        raise FileFormatError(f"{path}: no such file (expected {what})")
+    if not path.is_file():
+        raise FileFormatError(f"{path}: not a regular file (expected {what})")
+    if not zipfile.is_zipfile(path):
+        raise FileFormatError(f"{path}: not an npz file (not a zip archive, or a corrupt or truncated "
+                              f"one){_foreign(path)}; "
+                              f"expected {what}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not isinstance(z, np.lib.npyio.NpzFile):  # pragma: no cover
+                raise FileFormatError(f"{path}: not an npz archive; expected {what}")
+            header = None
+            if "__format__" in z.files:
+                try:
+                    header = json.loads(str(z["__format__"][()]))
+                except (ValueError, json.JSONDecodeError) as exc:
+                    raise FileFormatError(f"{path}: unreadable potmap '__format__' header "
+                                          f"({exc}); expected {what}") from None
+                if not isinstance(header, dict):
+                    raise FileFormatError(
+                        f"{path}: the potmap '__format__' header is a JSON "
+                        f"{type(header).__name__}, not an object; expected {what}")
+            arrays = {k: z[k] for k in z.files if k != "__format__"}
+    except FileFormatError:
+        raise
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError, TypeError) as exc:
+        raise FileFormatError(f"{path}: corrupt npz file ({exc}); expected {what}") from None
+    return header, arrays
+
+
 def load_npz(path: str | os.PathLike, *, kind: str, versions: tuple[int, ...]
              ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Read a file written by :func:`save_npz`, checking its kind and version.
@@ -88,19 +149,10 @@ def load_npz(path: str | os.PathLike, *, kind: str, versions: tuple[int, ...]
     corrupt, foreign or wrong-version file.
     """
     path = Path(path)
-    if not path.exists():
-        raise FileFormatError(f"{path}: no such file")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if "__format__" not in z.files:
-                raise FileFormatError(
-                    f"{path}: not a potmap {kind} file (no '__format__' header key)")
-            header = json.loads(str(z["__format__"][()]))
-            arrays = {k: z[k] for k in z.files if k != "__format__"}
-    except FileFormatError:
-        raise
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError, json.JSONDecodeError) as exc:
-        raise FileFormatError(f"{path}: corrupt or not an npz file ({exc})") from None
+    header, arrays = _read_npz(path, f"a potmap {kind} file")
+    if header is None:
+        raise FileFormatError(
+            f"{path}: not a potmap {kind} file (no '__format__' header key){_foreign(path)}")
     if header.get("kind") != kind:
         raise FileFormatError(
             f"{path}: holds a {header.get('kind')!r} file, expected a potmap {kind!r} file")
@@ -108,15 +160,23 @@ def load_npz(path: str | os.PathLike, *, kind: str, versions: tuple[int, ...]
         raise FileFormatError(
             f"{path}: {kind} format version {header.get('version')!r} is not supported "
             f"(this potmap reads versions {list(versions)})")
-    return header.get("meta", {}), arrays
+    meta = header.get("meta", {})
+    if not isinstance(meta, dict):
+        raise FileFormatError(f"{path}: the '__format__' header's meta is not a JSON object")
+    return meta, arrays
 
 
 def read_header(path: str | os.PathLike) -> dict[str, Any] | None:
-    """The ``__format__`` header of a potmap npz file, or None for any other file."""
+    """The ``__format__`` header of a potmap npz file, or None for any other file (including a
+    file whose header is not a JSON object)."""
     try:
+        if not zipfile.is_zipfile(path):
+            return None
         with np.load(path, allow_pickle=False) as z:
             if "__format__" not in z.files:
                 return None
-            return json.loads(str(z["__format__"][()]))
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError, json.JSONDecodeError):
+            header = json.loads(str(z["__format__"][()]))
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError, TypeError,
+            AttributeError, json.JSONDecodeError):
         return None
+    return header if isinstance(header, dict) else None

@@ -3,7 +3,9 @@
 This is the input format of the BHM reference code (``RansML/Bayesian_Hilbert_Maps``, e.g. its
 ``intel.csv``): comma-separated columns *time step*, *x*, *y* (metres) and *occupied* (1 = hit,
 0 = free point on a beam). An optional header line is recognised when its fields are not all
-numbers; the columns are always read in the order ``t, x, y, occupied``. Gzip-compressed files
+numbers (none of them is a number: a first row with a typo such as ``0,1.0,2.O,1`` is a bad
+data row, not a header); the columns are always read in the order ``t, x, y, occupied``. A
+UTF-8 byte-order mark at the start of the file is ignored. Gzip-compressed files
 (``.csv.gz``) are read transparently.
 
 The ``t`` column becomes :attr:`LabelledPoints.scan`: ``int(t)`` when every ``t`` is a whole
@@ -32,6 +34,8 @@ _COLUMNS = ("t", "x", "y", "occupied")
 
 def _time_to_scan(t: np.ndarray) -> np.ndarray:
     """Scan ids for times ``t``: ``int(t)`` if all are whole numbers, else their dense rank."""
+    if t.size and np.abs(t).max() >= 2.0**62:
+        raise ValueError("times must have |t| < 2**62")
     if t.size == 0 or np.array_equal(t, np.round(t)):
         return t.astype(np.int64)
     logger.info("time column has fractional values; using the rank of each distinct time as "
@@ -78,6 +82,9 @@ def load_bhm_csv(path: str | Path) -> LabelledPoints:
     """
     path = Path(path)
     text = _read_text(path, what="a BHM CSV file with columns t, x, y, occupied")
+    for bom in ("\ufeff", "\xef\xbb\xbf"):  # a UTF-8 BOM, decoded or read as latin-1
+        if text.startswith(bom):
+            text = text[len(bom):]
     rows: list[list[str]] = []
     linenos: list[int] = []
     header_seen = False
@@ -86,7 +93,7 @@ def load_bhm_csv(path: str | Path) -> LabelledPoints:
         if not s:
             continue
         parts = [p.strip() for p in s.split(",")]
-        if not rows and not header_seen and not all(_is_number(p) for p in parts):
+        if not rows and not header_seen and not any(_is_number(p) for p in parts):
             header_seen = True
             if len(parts) != len(_COLUMNS):
                 raise FileFormatError(

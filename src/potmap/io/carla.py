@@ -49,6 +49,9 @@ def _params_from(z: np.lib.npyio.NpzFile, path: Path) -> KernelMap:
         raise FileFormatError(f"{path}: key 'qhinge_mean' must have shape (M, 2), got "
                               f"{hinges.shape}")
     m = hinges.shape[0]
+    if m == 0:
+        raise FileFormatError(f"{path}: key 'qhinge_mean' holds no kernels (shape "
+                              f"{hinges.shape}); expected {_WHAT_PARAMS} with at least one")
     for k in _PARAM_KEYS[1:]:
         if arr[k].size != m or (arr[k].ndim == 2 and 1 not in arr[k].shape) or arr[k].ndim > 2:
             raise FileFormatError(f"{path}: key {k!r} must hold {m} values ((1, {m}), ({m}, 1) "
@@ -84,6 +87,14 @@ def _points_from(z: np.lib.npyio.NpzFile, path: Path, split: str) -> LabelledPoi
     if not np.isfinite(X).all():
         i = int(np.argwhere(~np.isfinite(X))[0, 0])
         raise FileFormatError(f"{path}: key {xk!r} is not finite at row {i}: {X[i].tolist()}")
+    if X.shape[0] == 0:
+        raise FileFormatError(f"{path}: key {xk!r} holds no points (shape {X.shape}); expected "
+                              f"{what} with at least one point")
+    big = np.abs(X[:, 0]) >= 2.0**62
+    if big.any():
+        i = int(np.argmax(big))
+        raise FileFormatError(f"{path}: key {xk!r} has time t = {float(X[i, 0])!r} at row {i}, "
+                              "out of range (allowed: |t| < 2**62, a scan index or seconds)")
     bad = (y != 0) & (y != 1)
     if bad.any():
         i = int(np.argmax(bad))

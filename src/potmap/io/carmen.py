@@ -17,8 +17,10 @@ Conventions used by :func:`load_carmen`:
   81.83, about 51, 32.77, ...). Some corrected logs spread it over a few centimetres (e.g.
   51.05-51.16 in the 50-m logs), so every reading within ``no_return_tolerance`` (0.25 m) of the
   largest value counts as no return, and ``max_range`` is set to the smallest of those readings
-  (:class:`~potmap.data.scan.Scan` treats ``range >= max_range`` as no return). An explicit
-  ``max_range=`` overrides this rule.
+  (:class:`~potmap.data.scan.Scan` treats ``range >= max_range`` as no return). Readings above
+  10 km (no 2-D laser reaches that far; e.g. a corrupt ``1e308``) take no part in this rule
+  and count as no return, so one such reading cannot turn every genuine no-return into a hit.
+  An explicit ``max_range=`` overrides this rule.
 * **Time**: the logs' timestamps are unreliable (0 everywhere, printed with too few digits, or
   wrapping around), so each scan's ``time`` is its index in file order (0, 1, 2, ...). The raw
   ``ipc_timestamp`` values are kept in ``metadata["ipc_timestamps"]`` (one per scan, in the order
@@ -55,6 +57,8 @@ _KNOWN_BEAM_COUNTS = (180, 181, 360, 361)
 _FLASER_LAYOUT = ("FLASER n r_1..r_n x y theta odom_x odom_y odom_theta ipc_timestamp "
                   "ipc_hostname logger_timestamp")
 _TRAILING_FIELDS = 9  # x y theta odom_x odom_y odom_theta ipc_timestamp ipc_hostname logger_ts
+#: readings above this many metres are implausible for a 2-D laser (corrupt values such as 1e308)
+IMPLAUSIBLE_RANGE = 1e4
 
 
 def _read_text(path: Path, *, what: str) -> str:
@@ -241,8 +245,18 @@ def load_carmen(path: str | Path, *, max_range: float | None = None,
                               f"CARMEN log with lines '{_FLASER_LAYOUT}'")
 
     flat = np.concatenate(ranges)
-    largest = float(flat.max())
+    implausible = flat > IMPLAUSIBLE_RANGE
+    n_implausible = int(implausible.sum())
+    if n_implausible:
+        logger.warning("%s: %d readings above %g m (largest %r) are implausible; they count as "
+                       "no return", path, n_implausible, IMPLAUSIBLE_RANGE, float(flat.max()))
+    plausible = flat[~implausible]
+    if plausible.size == 0 and max_range is None:
+        raise FileFormatError(f"{path}: every range reading is above {IMPLAUSIBLE_RANGE:g} m; "
+                              "cannot infer max_range (pass max_range=)")
+    largest = float(plausible.max()) if plausible.size else float(flat.max())
     if max_range is None:
+        flat = plausible
         if largest <= 0:
             raise FileFormatError(f"{path}: every range reading is 0; cannot infer max_range "
                                   "(pass max_range=)")
@@ -267,12 +281,14 @@ def load_carmen(path: str | Path, *, max_range: float | None = None,
             scans.append(Scan(pose, angles[r.shape[0]], r, mr, float(i)))
         except ValidationError as exc:  # pragma: no cover - checked above
             raise FileFormatError(f"{path}, line {linenos[i]}: invalid scan: {exc}") from None
+    flat = np.concatenate(ranges)
     no_return = float(np.mean(flat >= mr))
     metadata = {
         "format": "carmen",
         "max_range": mr,
         "max_range_rule": rule,
         "largest_range": largest,
+        "implausible_readings": n_implausible,
         "no_return_fraction": no_return,
         "beam_counts": beam_counts,
         "angle_convention": ("-pi/2 + i*Delta, Delta = pi/n (even n) or pi/(n-1) (odd n)"

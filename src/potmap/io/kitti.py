@@ -119,6 +119,9 @@ def load_kitti(path: str | Path, *, max_range: float = 80.0, rate_hz: float = 10
             raise FileFormatError(f"{path}: key 'ranges' must have shape (frames, beams), "
                                   f"got {ranges.shape}")
         f, b = ranges.shape
+        if f == 0 or b == 0:
+            raise FileFormatError(f"{path}: key 'ranges' holds no scans (shape {ranges.shape}); "
+                                  f"expected {what} with at least one frame of beams")
         if angles.shape != (b,):
             raise FileFormatError(f"{path}: key 'angles' must have shape ({b},) to match "
                                   f"'ranges' {ranges.shape}, got {angles.shape}")

@@ -515,6 +515,14 @@ def _even_spacing(s: Scan, i: int) -> tuple[float, float]:
     return float(a[0]), inc
 
 
+def _float32_ranges(r: np.ndarray) -> np.ndarray:
+    """Ranges as float32; readings too large for float32 become +inf (REP 117: no return)."""
+    big = r > np.finfo(np.float32).max
+    out = np.where(big, 0.0, r).astype(np.float32)
+    out[big] = np.inf
+    return out
+
+
 def _stamps(scans: ScanSequence) -> np.ndarray:
     t = scans.times
     if len(t) and (t >= 0).all() and (t < 2.0**31).all() and (np.diff(t) > 0).all():
@@ -701,7 +709,7 @@ def save_rosbag(path: str | os.PathLike, scans: ScanSequence, *, storage: str = 
                     angle_min=amin, angle_max=amin + (n - 1) * ainc, angle_increment=ainc,
                     time_increment=0.0, scan_time=0.0, range_min=0.0,
                     range_max=float(s.max_range),
-                    ranges=np.asarray(s.ranges, dtype=np.float32),
+                    ranges=_float32_ranges(s.ranges),
                     intensities=np.zeros(0, dtype=np.float32))
                 bw.write(c_scan, t, msg)
         except BaseException:

@@ -14,10 +14,16 @@ def load_model(path):
     --------
     >>> model = load_model("map.npz")  # doctest: +SKIP
     """
-    from ..errors import FileFormatError
-    from ..io.atomic import read_header
+    from pathlib import Path
 
+    from ..errors import FileFormatError
+    from ..io.atomic import _foreign, _read_npz, read_header
+
+    path = Path(path)
     header = read_header(path)
+    if header is None:  # say why: missing, a folder, not an npz, a bad header, ...
+        header, _ = _read_npz(path, "a potmap model file ('bhm', 'abhm', 'abhm-tiled' or "
+                              "'kernel-map')")
     kind = None if header is None else header.get("kind")
     if kind == "bhm":
         return BayesianHilbertMap.load(path)
@@ -27,8 +33,11 @@ def load_model(path):
         from .abhm import load
 
         return load(path)
+    what = (f"a potmap {kind!r} file" if header is not None
+            else f"an npz without a potmap '__format__' header{_foreign(path)}")
     raise FileFormatError(
-        f"{path}: not a potmap model file (kind {kind!r}); expected a 'bhm', 'abhm', 'abhm-tiled' or 'kernel-map' file")
+        f"{path}: {what}, not a potmap model file; expected a 'bhm', 'abhm', 'abhm-tiled' or "
+        "'kernel-map' file")
 
 
 __all__ += ["load_model"]
