@@ -115,9 +115,11 @@ def _read_npz(path: Path, what: str) -> tuple[Any, dict[str, np.ndarray]]:
     if not path.is_file():
         raise FileFormatError(f"{path}: not a regular file (expected {what})")
     if not zipfile.is_zipfile(path):
-        raise FileFormatError(f"{path}: not an npz file (not a zip archive, or a corrupt or truncated "
-                              f"one){_foreign(path)}; "
-                              f"expected {what}")
+        foreign = _foreign(path)
+        if foreign:
+            raise FileFormatError(f"{path}: not an npz file{foreign}; expected {what}")
+        raise FileFormatError(f"{path}: not an npz file (not a zip archive, or a corrupt or "
+                              f"truncated one); expected {what}")
     try:
         with np.load(path, allow_pickle=False) as z:
             if not isinstance(z, np.lib.npyio.NpzFile):  # pragma: no cover
