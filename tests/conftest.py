@@ -24,6 +24,15 @@ def digests_under_hash_seeds(code: str, hash_seeds=("1", "2")) -> list[str]:
     return digests
 
 
+def pytest_collection_modifyitems(config, items):
+    """Every test that uses the ``shared_data`` fixture carries the ``shared_data`` marker
+    (so ``-m "not shared_data"`` deselects exactly the tests that need ../shared/data)."""
+    for item in items:
+        if "shared_data" in getattr(item, "fixturenames", ()) and \
+                item.get_closest_marker("shared_data") is None:
+            item.add_marker(pytest.mark.shared_data)
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The shared data folder, or skip the test when it is absent.

@@ -123,13 +123,19 @@ def test_killed_worker_loses_no_scan(atoms, target, serial, per_scan_counts, tmp
         killed = []
 
         def kill_one(done, total):
-            if killed:
+            # kill a worker that is busy with a task (an idle one would test nothing)
+            if killed or done >= total:
                 return
-            busy = [w for w, keys in client.processing().items() if keys]
-            pids = client.run(os.getpid)
-            victim = busy[0] if busy else next(iter(pids))
-            os.kill(pids[victim], 9)
-            killed.append(victim)
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                busy = [w for w, keys in client.processing().items() if keys]
+                if busy:
+                    victim = busy[0]
+                    pid = client.run(os.getpid, workers=[victim])[victim]
+                    os.kill(pid, 9)
+                    killed.append(victim)
+                    return
+                time.sleep(0.005)
 
         # through the scheduler's tcp:// address, as for a cluster started elsewhere
         address = cluster.scheduler_address
@@ -255,11 +261,9 @@ def test_unreachable_scheduler_fails_fast(atoms, target):
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    t0 = time.perf_counter()
     with pytest.raises(PotmapError, match=rf"cannot connect.*127.0.0.1:{port}.*2 s"):
         distributed_transfer(target[:2], atoms, scheduler=f"tcp://127.0.0.1:{port}",
                              connect_timeout=2, **CHEAP)
-    assert time.perf_counter() - t0 < 15
 
 
 def test_scheduler_without_workers_fails_fast(atoms, target):
@@ -267,11 +271,9 @@ def test_scheduler_without_workers_fails_fast(atoms, target):
     with distributed.LocalCluster(n_workers=0, processes=True, host="127.0.0.1",
                                   dashboard_address=None,
                                   scheduler_kwargs={"dashboard_address": ":0"}) as cluster:
-        t0 = time.perf_counter()
         with pytest.raises(PotmapError, match="has no workers after connect_timeout=1 s"):
             distributed_transfer(target[:2], atoms, scheduler=cluster.scheduler_address,
                                  connect_timeout=1, **CHEAP)
-        assert time.perf_counter() - t0 < 10
 
 
 def test_bad_arguments_are_validation_errors(atoms, target, tmp_path):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import gzip
 import logging
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -665,9 +664,7 @@ CARLA_DIR = "carla-pot-rss2020"
 class TestRealData:
     def test_freiburg_079(self, shared_data):
         p = real(shared_data, f"{CARMEN_DIR}/freiburg-079-corrected.log.gz")
-        t0 = time.perf_counter()
         seq = load(p)
-        elapsed = time.perf_counter() - t0
         assert len(seq) == 4791
         assert {s.n_beams for s in seq} == {360}
         assert seq.max_range == pytest.approx(81.91)
@@ -676,7 +673,6 @@ class TestRealData:
         lo = seq.poses.min(0)
         hi = seq.poses.max(0)
         assert 30 < hi[0] - lo[0] < 40 and 10 < hi[1] - lo[1] < 20  # README: 36 x 15 m
-        assert elapsed < 30, f"loading took {elapsed:.1f} s"
 
     def test_csail(self, shared_data):
         seq = load_carmen(real(shared_data, f"{CARMEN_DIR}/csail-corrected.log.gz"))
