@@ -402,3 +402,79 @@ def test_cli_unwritable_out(matrix_root, target):
         assert str(out.name) in r.output or "a_file" in r.output or "busy" in r.output, r.output
         assert ".tmp" not in r.output                 # the destination is named, not a temp
         assert _tree(root) == before, f"{name} wrote files"
+
+
+# -- model files: mutations of valid files ---------------------------------------------------
+JSON = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-3, 10**6),
+                              st.floats(allow_nan=False), st.text(max_size=4)),
+                    lambda inner: st.one_of(st.lists(inner, max_size=3),
+                                            st.dictionaries(st.text(max_size=6), inner,
+                                                            max_size=3)),
+                    max_leaves=6)
+
+
+def _valid_model_files() -> dict[str, Path]:
+    from potmap.api import fit_dataset
+    from potmap.sim import simulate
+
+    d = Path(tempfile.mkdtemp(prefix="potmap-models-"))
+    km = KernelMap([[0.0, 0.0], [1.0, 1.0]], [1.0, 2.0], [3.0, -3.0], [0.1, 0.1],
+                   extra={"time": np.array([0.0, 1.0])})
+    bhm = fit_dataset(simulate("indoor", n_scans=2, seed=0), "bhm",
+                      params={"hinge_spacing": 2.0})
+    return {"kernel-map": km.save(d / "km.npz"), "bhm": bhm.save(d / "bhm.npz")}
+
+
+VALID_MODELS = _valid_model_files()
+
+
+@st.composite
+def mutated_model(draw):
+    kind = draw(st.sampled_from(sorted(VALID_MODELS)))
+    with np.load(VALID_MODELS[kind], allow_pickle=False) as z:
+        header = json.loads(str(z["__format__"][()]))
+        arrays = {k: z[k] for k in z.files if k != "__format__"}
+    for _ in range(draw(st.integers(1, 3))):
+        op = draw(st.sampled_from(["drop", "array", "meta", "meta-key", "version"]))
+        if op == "drop" and arrays:
+            arrays.pop(draw(st.sampled_from(sorted(arrays))))
+        elif op == "array" and arrays:
+            arrays[draw(st.sampled_from(sorted(arrays)))] = draw(array())
+        elif op == "meta":
+            header["meta"] = draw(JSON)
+        elif op == "meta-key" and isinstance(header.get("meta"), dict) and header["meta"]:
+            header["meta"][draw(st.sampled_from(sorted(header["meta"])))] = draw(JSON)
+        elif op == "version":
+            header["version"] = draw(JSON)
+    return kind, json.dumps(header), arrays
+
+
+@CONTRACT
+@given(mutated_model())
+def test_model_file_contract(case):
+    from potmap.models import BayesianHilbertMap
+
+    kind, header, arrays = case
+    p = _npz({"__format__": np.array(header), **arrays})
+    loader = {"kernel-map": KernelMap.load, "bhm": BayesianHilbertMap.load}[kind]
+    for f in (loader, load_model):
+        try:
+            m = f(p)
+        except FileFormatError:
+            continue
+        assert isinstance(m, (KernelMap, BayesianHilbertMap))
+
+
+@CONTRACT
+@given(JSON, keyed([], ["hits", "free", "hinges", "gammas", "weight_mean", "weight_var",
+                        "center", "scalars", "pose", "index", "hits_count", "free_count",
+                        "hinges_count"]))
+def test_atom_dictionary_contract(meta, arrays):
+    from potmap.transport import AtomDictionary
+
+    header = json.dumps({"kind": "atom-dictionary", "version": 1, "meta": meta})
+    p = _npz({"__format__": np.array(header), **arrays})
+    try:
+        AtomDictionary.load(p)
+    except FileFormatError:
+        pass

@@ -565,9 +565,14 @@ class BayesianHilbertMap:
             else:
                 model._full_prec = model._cov = None
             model.n_scans_ = int(meta.get("n_scans", 0))
-        except (KeyError, TypeError) as exc:
+            expected = model.grid_.n_hinges + int(bool(model.bias))
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
+                OverflowError) as exc:  # ValidationError is a ValueError
             raise FileFormatError(f"{path}: bhm file is missing or has a bad entry {exc}") from None
-        expected = model.grid_.n_hinges + int(bool(model.bias))
         if model.mean_.shape != (expected,) or model._prec.shape != (expected,):
             raise FileFormatError(f"{path}: bhm weights have the wrong shape for its grid")
+        if model._full_prec is not None and (model._full_prec.shape != (expected, expected)
+                                             or model._cov.shape != (expected, expected)):
+            raise FileFormatError(f"{path}: bhm full precision / covariance have the wrong shape "
+                                  "for its grid")
         return model

@@ -150,3 +150,7 @@ class KernelMap:
             from ..errors import FileFormatError
 
             raise FileFormatError(f"{path}: kernel-map file lacks key {exc}") from None
+        except (ValueError, TypeError, AttributeError) as exc:  # ValidationError included
+            from ..errors import FileFormatError
+
+            raise FileFormatError(f"{path}: kernel-map file has a bad entry: {exc}") from None
