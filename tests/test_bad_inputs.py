@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import functools
 import gzip
 import json
 import tempfile
@@ -413,6 +414,7 @@ JSON = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-3, 10**6),
                     max_leaves=6)
 
 
+@functools.cache
 def _valid_model_files() -> dict[str, Path]:
     from potmap.api import fit_dataset
     from potmap.sim import simulate
@@ -425,13 +427,12 @@ def _valid_model_files() -> dict[str, Path]:
     return {"kernel-map": km.save(d / "km.npz"), "bhm": bhm.save(d / "bhm.npz")}
 
 
-VALID_MODELS = _valid_model_files()
-
 
 @st.composite
 def mutated_model(draw):
-    kind = draw(st.sampled_from(sorted(VALID_MODELS)))
-    with np.load(VALID_MODELS[kind], allow_pickle=False) as z:
+    valid = _valid_model_files()
+    kind = draw(st.sampled_from(sorted(valid)))
+    with np.load(valid[kind], allow_pickle=False) as z:
         header = json.loads(str(z["__format__"][()]))
         arrays = {k: z[k] for k in z.files if k != "__format__"}
     for _ in range(draw(st.integers(1, 3))):

@@ -731,7 +731,8 @@ class AutomorphingHilbertMap:
             model.n_points_ = int(meta.get("n_points", 0))
             model.n_neighbour_builds_ = int(meta.get("n_neighbour_builds", 0))
             model._kmap = None
-        except (KeyError, TypeError, ValidationError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
+                OverflowError) as exc:  # ValidationError is a ValueError
             raise FileFormatError(f"{path}: abhm file is missing or has a bad entry ({exc})"
                                   ) from None
         shapes = {"hinges": (m, 2), "hinge_scales": (m, 2), "log_gamma_loc": (m,),

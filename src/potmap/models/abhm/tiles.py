@@ -324,7 +324,8 @@ class TiledABHM:
                 {k[7:]: v for k, v in arr.items() if k.startswith("extra__")})
             model.tiles_ = list(meta["tiles"])
             model.fit_time_ = float(meta.get("fit_time", 0.0))
-        except (KeyError, TypeError, ValidationError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
+                OverflowError) as exc:  # ValidationError is a ValueError
             raise FileFormatError(f"{path}: abhm-tiled file is missing or has a bad entry "
                                   f"({exc})") from None
         for k in ("hinge_scale", "log_gamma_loc", "log_gamma_scale"):
