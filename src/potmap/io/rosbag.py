@@ -22,7 +22,8 @@ Reading (:func:`load_rosbag`)
   finite readings below ``range_min`` carry no usable information and are **dropped** from the
   scan; finite readings ``>= range_max`` are kept and count as no return (``max_range`` of the
   scan is the message's ``range_max``). The counts are in ``metadata["beams"]``.
-* **Poses** come from ``/tf`` and ``/tf_static`` (``tf2_msgs/TFMessage``): the transform chain
+* **Poses** come from ``/tf`` and ``/tf_static`` (``tf2_msgs/TFMessage``, or the old ROS 1
+  ``tf/tfMessage``): the transform chain
   from ``fixed_frame`` to the scan's frame (for example ``map -> base_link -> laser``) at the
   scan's stamp, each dynamic transform interpolated between its two neighbouring samples
   (linear in translation, slerp in rotation). The default ``fixed_frame`` is the root of the
@@ -76,6 +77,7 @@ logger = logging.getLogger(__name__)
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 _LASERSCAN = "sensor_msgs/msg/LaserScan"
 _TFMESSAGE = "tf2_msgs/msg/TFMessage"
+_TF_TYPES = (_TFMESSAGE, "tf/msg/tfMessage")  # the second: old ROS 1 bags (before tf2)
 _ODOMETRY = "nav_msgs/msg/Odometry"
 _POSESTAMPED = "geometry_msgs/msg/PoseStamped"
 _POSE_TYPES = (_ODOMETRY, _POSESTAMPED)
@@ -302,7 +304,7 @@ def _read_bag(path: Path, scan_topic: str | None, pose_topic: str | None):
                     f"{sorted(_topics_of(topics, _ODOMETRY) + _topics_of(topics, _POSESTAMPED))})")
         wanted = {topic} | ({pose_topic} if pose_topic else set())
         conns = [c for c in reader.connections
-                 if c.topic in wanted or c.msgtype == _TFMESSAGE]
+                 if c.topic in wanted or c.msgtype in _TF_TYPES]
         for conn, _, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
             if conn.topic == topic:
