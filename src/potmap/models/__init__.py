@@ -21,9 +21,15 @@ def load_model(path):
 
     path = Path(path)
     header = read_header(path)
+    what = "a 'bhm', 'abhm', 'abhm-tiled' or 'kernel-map' file"
     if header is None:  # say why: missing, a folder, not an npz, a bad header, ...
-        header, _ = _read_npz(path, "a potmap model file ('bhm', 'abhm', 'abhm-tiled' or "
-                              "'kernel-map')")
+        try:
+            header, _ = _read_npz(path, what)
+        except FileFormatError as exc:
+            reason = str(exc).removeprefix(f"{path}: ").split("; expected")[0]
+            reason = reason.split(" (expected")[0]
+            raise FileFormatError(f"{path}: not a potmap model file ({reason}); expected "
+                                  f"{what}") from None
     kind = None if header is None else header.get("kind")
     if kind == "bhm":
         return BayesianHilbertMap.load(path)
@@ -33,11 +39,9 @@ def load_model(path):
         from .abhm import load
 
         return load(path)
-    what = (f"a potmap {kind!r} file" if header is not None
-            else f"an npz without a potmap '__format__' header{_foreign(path)}")
-    raise FileFormatError(
-        f"{path}: {what}, not a potmap model file; expected a 'bhm', 'abhm', 'abhm-tiled' or "
-        "'kernel-map' file")
+    holds = (f"a potmap {kind!r} file" if header is not None
+             else f"an npz without a potmap '__format__' header{_foreign(path)}")
+    raise FileFormatError(f"{path}: {holds}, not a potmap model file; expected {what}")
 
 
 __all__ += ["load_model"]
