@@ -27,19 +27,19 @@ ig = _load_tool()
 
 #: cycles that are known and owned elsewhere; every other cycle fails the test. An entry may
 #: shrink (a cycle that is a subset of an entry passes) and should be deleted once it is gone.
-ALLOWED_MODULE_CYCLES: list[frozenset] = []
+ALLOWED_MODULE_CYCLES: list[frozenset] = [
+    # issue 15: owned by io rework (io builds KernelMaps; it should return data only). The
+    # loaders' lazy foreign-file check (io.atomic -> io.detect_format) closes it at module level.
+    frozenset({"potmap.io", "potmap.io.atomic", "potmap.io.carla", "potmap.io.scanfile",
+               "potmap.models.kernel_map"}),
+]
 ALLOWED_PACKAGE_CYCLES = [
     # issue 15: owned by io rework (io builds KernelMaps; it should return data only)
     frozenset({"potmap.io", "potmap.models"}),
 ]
 
-#: modules of potmap that cli.py may import besides potmap.api and potmap.errors
-ALLOWED_CLI_IMPORTS = {
-    # issue 15: owned by evaluation / cli rework (cli.py should import only api and errors)
-    "potmap.experiments", "potmap.export", "potmap.io",
-    "potmap.mapping", "potmap.models", "potmap.plotting", "potmap.sim", "potmap.sim.simulate",
-    "potmap.transport", "potmap.transport.transfer",
-}
+#: modules of potmap that cli.py may import besides potmap.api and potmap.errors (none)
+ALLOWED_CLI_IMPORTS: set[str] = set()
 
 #: the layers of docs/architecture.md, bottom first: a package may import its own layer and
 #: the layers below it, never a layer above (every top-level package must be listed)

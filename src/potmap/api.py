@@ -1,17 +1,19 @@
 """One-call Python equivalents of the command-line subcommands.
 
 ============================  =========================================
+``DATA`` of any command      :func:`load_dataset`
 ``potmap fit``                :func:`fit_dataset`
 ``potmap evaluate``           :func:`evaluate` (= :func:`potmap.evaluation.runner.evaluate`)
-``potmap plot``               :func:`potmap.plotting.plot_map`
-``potmap info``               :func:`describe`
-``potmap simulate``           :func:`potmap.sim.simulate` + :func:`potmap.io.save_scans`
-``potmap plot-world``         :func:`potmap.sim.plot_world`
+``potmap plot``               :func:`plot_model_file`
+``potmap info``               :func:`describe_file`
+``potmap simulate``           :func:`simulate_to_file`
+``potmap plot-world``         :func:`plot_world_file`
+``potmap convert``            :func:`convert_dataset`
 ``potmap atoms build``        :func:`build_atom_dictionary`
-``potmap transfer``           :func:`potmap.transport.transfer`; with ``--scheduler``,
-                              ``--tiles`` or ``--rerun``: :func:`transfer_dataset`
-``potmap export``             :func:`potmap.export.export_map`
-``potmap experiment``         :func:`potmap.experiments.run_experiment`
+``potmap transfer``           :func:`transfer_dataset` (serial = the synchronous scheduler;
+                              the same map as :func:`potmap.transport.transfer`)
+``potmap export``             :func:`export_file`
+``potmap experiment``         :func:`run_experiment`
 ``potmap demo``               :func:`run_demo`
 ============================  =========================================
 """
@@ -241,3 +243,107 @@ def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
             rec.abort()
         raise
     return res
+
+
+def load_dataset(path: str | Path, format: str | None = None, *, scan_topic: str | None = None,
+                 pose_topic: str | None = None, fixed_frame: str | None = None):
+    """Read a dataset (what every command's ``DATA`` argument does): :func:`potmap.io.load`,
+    with the ROS bag options refused for anything that is not a bag."""
+    from .io import detect_format, load
+
+    bag = {k: v for k, v in (("scan_topic", scan_topic), ("pose_topic", pose_topic),
+                             ("fixed_frame", fixed_frame)) if v is not None}
+    if bag and (format or detect_format(path)) != "rosbag":
+        raise ValidationError(f"--scan-topic, --pose-topic and --fixed-frame apply to ROS bags "
+                              f"only, and {path} is not one")
+    return load(path, format=format, **bag)
+
+
+def load_atoms(path: str | Path):
+    """An atom dictionary file (``--atoms``)."""
+    from .transport import AtomDictionary
+
+    return AtomDictionary.load(path)
+
+
+def load_model_file(path: str | Path):
+    """Any potmap model file: :func:`potmap.models.load_model`."""
+    from .models import load_model
+
+    return load_model(path)
+
+
+def plot_model_file(model_file: str | Path, out: str | Path, *, bounds=None,
+                    resolution: float | None = None, kernels: bool = False) -> Path:
+    """``potmap plot``: the probability and standard deviation maps of a model file."""
+    from .plotting import plot_map
+
+    return plot_map(load_model_file(model_file), out, bounds=bounds, resolution=resolution,
+                    kernels=kernels, title=str(Path(model_file).name))
+
+
+def describe_file(model_file: str | Path) -> dict:
+    """``potmap info``: :func:`describe` of a model file."""
+    return describe(load_model_file(model_file))
+
+
+def simulate_to_file(out: str | Path, world: str = "town1", *, n_scans: int = 200,
+                     n_beams: int | None = None, seed: int = 0, dynamic: int = 0
+                     ) -> tuple[Path, ScanSequence]:
+    """``potmap simulate``: a simulated drive, saved as a potmap scan file."""
+    from .io import save_scans
+    from .sim import simulate
+
+    seq = simulate(world, n_scans=n_scans, n_beams=n_beams, seed=seed, dynamic=dynamic)
+    return save_scans(out, seq), seq
+
+
+def plot_world_file(scan_file: str | Path, out: str | Path) -> Path:
+    """``potmap plot-world``: the world, route and scans of a simulated scan file."""
+    from .io import load_scans
+    from .sim import plot_world
+
+    return plot_world(load_scans(scan_file), out)
+
+
+def convert_dataset(data, out: str | Path, *, storage: str = "mcap") -> Path:
+    """``potmap convert``: scans to a ROS bag (``.bag``, ``.mcap``, a ROS 2 folder) or a potmap
+    scan file (``.npz``)."""
+    from .io import save_rosbag, save_scans
+
+    if not isinstance(data, ScanSequence):
+        raise ValidationError(f"convert reads scan datasets (carmen, kitti, potmap scan files, "
+                              f"bags), got {type(data).__name__}")
+    if Path(out).suffix.lower() == ".npz":
+        return save_scans(out, data)
+    return save_rosbag(out, data, storage=storage)
+
+
+def export_file(map_file: str | Path, out: str | Path, fmt: str = "pgm", *,
+                resolution: float | None = None, area=None, mode: str = "trinary",
+                std_threshold: float = 0.2) -> list[Path]:
+    """``potmap export``: a model file or a tile-store folder, exported as ``fmt``."""
+    from .errors import FileFormatError
+    from .export import export_map
+    from .mapping import TileStore
+    from .mapping.tiles import MANIFEST
+
+    map_file = Path(map_file)
+    if map_file.is_dir() and not (map_file / MANIFEST).is_file():
+        raise FileFormatError(f"{map_file}: a folder without {MANIFEST}, so not a tile store "
+                              "(expected a model file or a tile-store folder)")
+    model = TileStore(map_file) if map_file.is_dir() else load_model_file(map_file)
+    return export_map(model, out, fmt, resolution=resolution, area=area, mode=mode,
+                      std_threshold=std_threshold)
+
+
+def run_experiment(name: str, out: str | Path = "results", *, tiny: bool = False):
+    """``potmap experiment``: :func:`potmap.experiments.run_experiment`."""
+    from .experiments import run_experiment as _run
+
+    return _run(name, out, tiny=tiny)
+
+
+__all__ += ["load_dataset", "load_atoms", "load_model_file", "plot_model_file", "describe_file",
+            "simulate_to_file", "plot_world_file", "convert_dataset", "export_file",
+            "run_experiment"]

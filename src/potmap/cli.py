@@ -17,18 +17,36 @@ from .errors import PotmapError
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="potmap: probabilistic occupancy maps from 2-D LIDAR.")
 
-FORMAT_HELP = "input format (default: from the extension): carmen, bhm-csv, kitti, carla, potmap"
+FORMAT_HELP = ("input format (default: from the extension): carmen, bhm-csv, kitti, carla, "
+               "potmap, rosbag")
+# ROS bag inputs (.bag, ROS 2 bag folder, .mcap): shared by every command that reads a dataset
+SCAN_TOPIC = typer.Option(None, "--scan-topic",
+                          help="bags: the sensor_msgs/LaserScan topic (needed if several)")
+POSE_TOPIC = typer.Option(None, "--pose-topic",
+                          help="bags: a nav_msgs/Odometry or geometry_msgs/PoseStamped topic "
+                          "for the poses (default: /tf and /tf_static)")
+FIXED_FRAME = typer.Option(None, "--fixed-frame",
+                           help="bags: the world frame (default: the root of the tf tree)")
+# what a command turns into one 'error:' line and exit status 2
+_ERRORS = (PotmapError, OSError)
 
 
 def _fail(exc: Exception) -> None:
-    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+    if isinstance(exc, OSError) and not isinstance(exc, PotmapError):
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        msg = f"{where}{exc.strerror or exc}"
+    else:
+        msg = str(exc)
+    typer.secho(f"error: {' '.join(msg.split())}", fg=typer.colors.RED, err=True)
     raise typer.Exit(2)
 
 
-def _load(path: Path, fmt: str | None):
-    from .io import load
+def _load(path: Path, fmt: str | None, scan_topic: str | None = None,
+          pose_topic: str | None = None, fixed_frame: str | None = None):
+    from .api import load_dataset
 
-    return load(path, format=fmt)
+    return load_dataset(path, fmt, scan_topic=scan_topic, pose_topic=pose_topic,
+                        fixed_frame=fixed_frame)
 
 
 def _progress(total: int, desc: str):
@@ -75,7 +93,7 @@ def demo(out: Path = typer.Option(Path("potmap-demo"), help="output folder"),
 
     try:
         res = run_demo(out, quick=quick, seed=seed, stage=stage, progress=progress)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     for name, m in res.metrics.items():
         typer.echo(f"{name:6s} AUC {m['auc']:.4f}  NLL {m['nll']:.4f}  ACC {m['acc']:.4f}")
@@ -95,12 +113,14 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
         lengthscale: float = typer.Option(None, help="BHM RBF lengthscale [m]"),
         prior_var: float = typer.Option(None, help="BHM prior weight variance"),
         free_density: float = typer.Option(None, help="free points per metre of beam"),
-        seed: int = typer.Option(0, help="random seed of the free-point sampler")) -> None:
+        seed: int = typer.Option(0, help="random seed of the free-point sampler"),
+        scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
+        fixed_frame: str = FIXED_FRAME) -> None:
     """Fit a map on a whole dataset and save it."""
     from .api import fit_dataset
 
     try:
-        ds = _load(data, fmt)
+        ds = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
         bar = _progress(len(ds) if hasattr(ds, "scans") else 0, "fit")
         params = _params(hinge_spacing, lengthscale, prior_var) if model == "bhm" else {}
         est = fit_dataset(ds, model, params=params,
@@ -108,7 +128,7 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
                           callback=lambda i, s: bar.update(1))
         bar.close()
         path = est.save(out)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {path}")
 
@@ -132,7 +152,9 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
              lengthscale: float = typer.Option(None, help="BHM RBF lengthscale [m]"),
              prior_var: float = typer.Option(None, help="BHM prior weight variance"),
              resolution: float = typer.Option(None, help="OctoMap resolution [m]"),
-             as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
+             as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
+             scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
+             fixed_frame: str = FIXED_FRAME) -> None:
     """Fit on the training beams and score ACC, AUC and NLL on the held-out beams."""
     from .api import check_protocol_options
     from .api import evaluate as run
@@ -141,7 +163,7 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
     try:
         check_protocol_options(protocol, keep_every=keep_every, horizon=horizon,
                                checkpoints=checkpoints)
-        ds = _load(data, fmt)
+        ds = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
         params = (_params(hinge_spacing, lengthscale, prior_var,
                           resolution if model == "octomap" else None)
                   if model in ("bhm", "octomap") else {})
@@ -150,7 +172,7 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
         res = run(ds, model, protocol=protocol, seed=seed, params=params,
                   keep_every=keep_every, horizon=horizon, checkpoints=checkpoints,
                   progress=lambda d, t: bar.update(1), atoms=atoms)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         if bar is not None:
             bar.close()
         _fail(exc)
@@ -175,15 +197,13 @@ def plot(model_file: Path = typer.Argument(..., help="model file"),
              None, help="XMIN YMIN XMAX YMAX [m]"),
          kernels: bool = typer.Option(False, help="draw kernel centres and widths")) -> None:
     """Plot a model's probability and standard deviation maps."""
-    from .models import load_model
-    from .plotting import plot_map
+    from .api import plot_model_file
 
     try:
-        m = load_model(model_file)
         bounds = None if not area or area[0] is None else area
-        path = plot_map(m, out, bounds=bounds, resolution=resolution, kernels=kernels,
-                        title=str(model_file.name))
-    except PotmapError as exc:
+        path = plot_model_file(model_file, out, bounds=bounds, resolution=resolution,
+                               kernels=kernels)
+    except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {path}")
 
@@ -191,12 +211,11 @@ def plot(model_file: Path = typer.Argument(..., help="model file"),
 @app.command()
 def info(model_file: Path = typer.Argument(..., help="model file")) -> None:
     """Print what a model file holds (JSON)."""
-    from .api import describe
-    from .models import load_model
+    from .api import describe_file
 
     try:
-        typer.echo(json.dumps(describe(load_model(model_file)), indent=2, default=str))
-    except PotmapError as exc:
+        typer.echo(json.dumps(describe_file(model_file), indent=2, default=str))
+    except _ERRORS as exc:
         _fail(exc)
 
 
@@ -208,13 +227,12 @@ def simulate(world: str = typer.Option("town1", help="preset: town1, town2 or in
              dynamic: int = typer.Option(0, help="number of moving agents"),
              out: Path = typer.Option(..., "--out", help="scan file to write (.npz)")) -> None:
     """Simulate a LIDAR drive through a generated world and save the scans."""
-    from .io import save_scans
-    from .sim import simulate as sim
+    from .api import simulate_to_file
 
     try:
-        seq = sim(world, n_scans=scans, n_beams=beams, seed=seed, dynamic=dynamic)
-        path = save_scans(out, seq)
-    except PotmapError as exc:
+        path, seq = simulate_to_file(out, world, n_scans=scans, n_beams=beams, seed=seed,
+                                     dynamic=dynamic)
+    except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {len(seq)} scans to {path}")
 
@@ -223,37 +241,57 @@ def simulate(world: str = typer.Option("town1", help="preset: town1, town2 or in
 def plot_world_cmd(scan_file: Path = typer.Argument(..., help="simulated scan file"),
                    out: Path = typer.Option(..., "--out", help="PNG to write")) -> None:
     """Draw a simulated world, its route and a few scans."""
-    from .io import load_scans
-    from .sim import plot_world
+    from .api import plot_world_file
 
     try:
-        path = plot_world(load_scans(scan_file), out)
-    except PotmapError as exc:
+        path = plot_world_file(scan_file, out)
+    except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {path}")
 
 
 @app.command()
+def convert(data: Path = typer.Argument(..., help="scan dataset (CARMEN log, KITTI npz, bag, ...)"),
+            out: Path = typer.Option(..., "--out", help="output: NAME.bag (ROS 1), NAME.mcap or a "
+                                     "folder (ROS 2 bag), NAME.npz (potmap scan file)"),
+            fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
+            storage: str = typer.Option("mcap", help="storage of a ROS 2 bag folder: mcap or "
+                                        "sqlite3"),
+            scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
+            fixed_frame: str = FIXED_FRAME) -> None:
+    """Convert scans to a ROS bag (LaserScan on /scan, poses on /tf) or a potmap scan file."""
+    from .api import convert_dataset
+
+    try:
+        seq = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
+        path = convert_dataset(seq, out, storage=storage)
+    except _ERRORS as exc:
+        _fail(exc)
+    typer.echo(f"wrote {len(seq)} scans to {path}")
+
+
+@app.command()
 def export(map_file: Path = typer.Argument(..., help="model file or tile-store folder"),
-           fmt: str = typer.Option("pgm", "--format", help="pgm (ROS map_server), png, npz, grid"),
-           out: Path = typer.Option(..., "--out", help="output path (pgm: PATH.pgm + PATH.yaml)"),
+           fmt: str = typer.Option("pgm", "--format",
+                                   help="pgm (ROS map_server), png, npz, grid, mcap (a ROS 2 "
+                                   "nav_msgs/OccupancyGrid; needs potmap[ros])"),
+           out: Path = typer.Option(..., "--out", help="output path (pgm: PATH.pgm + PATH.yaml; "
+                                    "mcap: PATH.mcap)"),
            resolution: float = typer.Option(None, help="cell size [m]"),
            area: tuple[float, float, float, float] | None = typer.Option(
                None, help="XMIN YMIN XMAX YMAX [m]"),
            mode: str = typer.Option("trinary", help="ROS map mode: trinary or scale"),
            std_threshold: float = typer.Option(0.2, help="cells with a larger std are unknown")
            ) -> None:
-    """Export a map for ROS map_server (PGM + YAML), as PNG, npz or an OccupancyGrid array."""
-    from .export import export_map
-    from .mapping import TileStore
-    from .models import load_model
+    """Export a map for ROS map_server (PGM + YAML), as PNG, npz, an OccupancyGrid array or an
+    OccupancyGrid message in an MCAP file (Foxglove, ros2 bag play)."""
+    from .api import export_file
 
     try:
-        model = TileStore(map_file) if map_file.is_dir() else load_model(map_file)
-        files = export_map(model, out, fmt, resolution=resolution,
-                           area=None if not area or area[0] is None else area, mode=mode,
-                           std_threshold=std_threshold)
-    except PotmapError as exc:
+        files = export_file(map_file, out, fmt, resolution=resolution,
+                            area=None if not area or area[0] is None else area, mode=mode,
+                            std_threshold=std_threshold)
+    except _ERRORS as exc:
         _fail(exc)
     for f in files:
         typer.echo(f"wrote {f}")
@@ -272,16 +310,18 @@ def atoms_build(sources: list[Path] = typer.Argument(..., help="source scan data
                                                     help="saved map of each source (skips fitting)"),
                 n_atoms: int = typer.Option(6, help="number of atoms"),
                 fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
-                seed: int = typer.Option(0, help="random seed")) -> None:
+                seed: int = typer.Option(0, help="random seed"),
+                scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
+                fixed_frame: str = FIXED_FRAME) -> None:
     """Build an atom dictionary from source datasets (fits only the regions atoms need)."""
     from .api import build_atom_dictionary
 
     try:
-        seqs = [_load(p, fmt) for p in sources]
+        seqs = [_load(p, fmt, scan_topic, pose_topic, fixed_frame) for p in sources]
         atoms = build_atom_dictionary(seqs, maps=map_file or None, source_model=source_model,
                                       n_atoms=n_atoms, random_state=seed)
         path = atoms.save(out)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {len(atoms)} atoms to {path}")
 
@@ -309,26 +349,17 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
              rerun: Path = typer.Option(None, help="also write a rerun recording (.rrd) of "
                                         "scans, kernels and map (needs potmap[rerun])"),
              connect_timeout: float = typer.Option(
-                 10.0, help="seconds to wait for a tcp:// scheduler and its first worker")
-             ) -> None:
+                 10.0, help="seconds to wait for a tcp:// scheduler and its first worker"),
+             scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
+             fixed_frame: str = FIXED_FRAME) -> None:
     """Map a target without training: move the atoms' kernels into every scan (POT/RePOT)."""
-    from .transport import AtomDictionary
-    from .transport import transfer as run_transfer
+    from .api import load_atoms, transfer_dataset
 
     if fill_spacing is not None and not refine:
         _fail(PotmapError("--fill-spacing applies to the refinement: add --refine"))
     repot_params = None if fill_spacing is None else {"fill_spacing": fill_spacing}
-    if scheduler is None and tiles is None and rerun is None and not resume:
-        try:
-            ds = _load(target, fmt)
-            km = run_transfer(ds, AtomDictionary.load(atoms), refine=refine, random_state=seed,
-                              repot_params=repot_params)
-            path = km.save(out)
-        except PotmapError as exc:
-            _fail(exc)
-        typer.echo(f"wrote {len(km)} kernels to {path}")
-        return
-    from .api import transfer_dataset
+    # one transfer path: serial is the synchronous scheduler (the same map, tested)
+    plain = scheduler is None and tiles is None and rerun is None and not resume
 
     bar = None
 
@@ -339,8 +370,8 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
         bar.update(done - bar.n)
 
     try:
-        ds = _load(target, fmt)
-        res = transfer_dataset(ds, AtomDictionary.load(atoms), refine=refine,
+        ds = _load(target, fmt, scan_topic, pose_topic, fixed_frame)
+        res = transfer_dataset(ds, load_atoms(atoms), refine=refine,
                                scheduler="sync" if scheduler is None else scheduler,
                                n_workers=workers, batch_size=batch_size, tiles=tiles,
                                tile_size=tile_size,
@@ -348,11 +379,14 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
                                connect_timeout=connect_timeout, progress=progress,
                                repot_params=repot_params)
         path = res.kernel_map.save(out)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     finally:
         if bar is not None:
             bar.close()
+    if plain:
+        typer.echo(f"wrote {len(res.kernel_map)} kernels to {path}")
+        return
     typer.echo(f"transferred {res.n_done} scans ({res.n_skipped} already in the tile store) "
                f"in {res.wall_s:.1f} s on {res.n_workers} worker(s), scheduler "
                f"{res.scheduler}, {res.retries} retries")
@@ -369,11 +403,11 @@ def experiment(name: str = typer.Argument(..., help="experiment name"),
                out: Path = typer.Option(Path("results"), "--out", help="output folder"),
                tiny: bool = typer.Option(False, help="a tiny configuration (seconds)")) -> None:
     """Re-run one of the paper's experiments: writes a markdown table, figures and JSON."""
-    from .experiments import run_experiment
+    from .api import run_experiment
 
     try:
         res = run_experiment(name, out, tiny=tiny)
-    except PotmapError as exc:
+    except _ERRORS as exc:
         _fail(exc)
     typer.echo(res.table_md)
     for f in res.files:

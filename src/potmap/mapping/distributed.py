@@ -368,13 +368,10 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     refined = False
     if refine and km is not None:
         if complete:
-            from ..data.sampling import scans_to_points
-            from ..transport.repot import RePOT
+            from ..transport.transfer import refine_map
 
-            if points is None:
-                points = scans_to_points(target, free_density=ref._p["free_density"],
-                                         random_state=np.random.default_rng([seed, 31]))
-            km = RePOT(km, **(repot_params or {})).fit(points).kernel_map_
+            km = refine_map(km, target, free_density=ref._p["free_density"], random_state=seed,
+                            points=points, repot_params=repot_params)
             refined = True
         else:
             log.warning("refine=True: the run stopped after %d of %d batches, so the map is "

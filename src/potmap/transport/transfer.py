@@ -67,7 +67,7 @@ from .atoms import AtomDictionary, _denormalise
 from .mapping import OOS_MAPS, knn_displacement, nearest_displacement
 from .ranking import _COARSE_TOL, _Bank, _SectorRanking, _subsample, default_rotations
 
-__all__ = ["ParameterTransport", "SectorChoice", "transfer", "default_rotations"]
+__all__ = ["ParameterTransport", "SectorChoice", "transfer", "refine_map", "default_rotations"]
 
 
 @dataclass(frozen=True)
@@ -638,11 +638,23 @@ def transfer(target, atoms: AtomDictionary, refine: bool = False, *, points=None
     km = pt.kernel_map_
     if not refine:
         return km
+    return refine_map(km, target, free_density=pt._p["free_density"],
+                      random_state=random_state, points=points, repot_params=repot_params)
+
+
+def refine_map(km: KernelMap, target, *, free_density: float, random_state=0, points=None,
+               repot_params: dict | None = None) -> KernelMap:
+    """RePOT of a transported map on the target's own beams: the one refinement step of every
+    transfer path (serial :func:`transfer` and the Dask driver).
+
+    ``points`` default to all target beams, sampled with a generator seeded from
+    ``random_state``.
+    """
     from ..data.sampling import scans_to_points
     from .repot import RePOT
 
     if points is None:
-        points = scans_to_points(target, free_density=pt._p["free_density"],
+        points = scans_to_points(target, free_density=free_density,
                                  random_state=np.random.default_rng([int(random_state), 31]))
     return RePOT(km, **(repot_params or {})).fit(points).kernel_map_
 
