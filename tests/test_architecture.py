@@ -44,7 +44,7 @@ ALLOWED_CLI_IMPORTS: set[str] = set()
 #: the layers of docs/architecture.md, bottom first: a package may import its own layer and
 #: the layers below it, never a layer above (every top-level package must be listed)
 LAYERS = [
-    {"potmap.errors", "potmap._validation", "potmap._threads", "potmap._memory"},
+    {"potmap.errors", "potmap._validation", "potmap._threads", "potmap._memory", "potmap._base"},
     {"potmap.data"},
     {"potmap.io", "potmap.sim"},
     {"potmap.features"},

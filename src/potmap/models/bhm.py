@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from .._base import ParamsMixin
 from .._validation import check_in, check_int, check_labels, check_points, check_positive
 from ..errors import ConvergenceWarning, FileFormatError, NotFittedError, ValidationError
 from ..features import DEFAULT_CUTOFF, HingeGrid, lengthscale_to_gamma
@@ -69,7 +70,7 @@ class FitInfo:
     n_active: int
 
 
-class BayesianHilbertMap:
+class BayesianHilbertMap(ParamsMixin):
     """Bayesian Hilbert Map on a regular hinge lattice (scikit-learn conventions).
 
     Parameters
@@ -143,18 +144,7 @@ class BayesianHilbertMap:
         self.random_state = random_state
 
     # ------------------------------------------------------------------ params
-    def get_params(self, deep: bool = True) -> dict:
-        return {k: getattr(self, k) for k in (
-            "hinge_spacing", "lengthscale", "gamma", "prior_var", "covariance", "bias", "n_iter",
-            "scan_n_iter",
-            "tol", "max_precision", "area", "cutoff", "random_state")}
 
-    def set_params(self, **params) -> BayesianHilbertMap:
-        for k, v in params.items():
-            if k not in self.get_params():
-                raise ValidationError(f"unknown parameter {k!r} for BayesianHilbertMap")
-            setattr(self, k, v)
-        return self
 
     def _validated(self) -> dict:
         spacing = check_positive("hinge_spacing", self.hinge_spacing)

@@ -12,13 +12,14 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .._base import ParamsMixin
 from .._validation import check_int, check_labels, check_points, check_positive
 from ..errors import NotFittedError, ValidationError
 
 __all__ = ["KNNVote"]
 
 
-class KNNVote:
+class KNNVote(ParamsMixin):
     """Mean label of the ``n_neighbors`` nearest training points (scikit-learn conventions).
 
     Parameters
@@ -46,16 +47,7 @@ class KNNVote:
         self.n_neighbors = n_neighbors
         self.clip = clip
 
-    def get_params(self, deep: bool = True) -> dict:
-        return {"n_neighbors": self.n_neighbors, "clip": self.clip}
 
-    def set_params(self, **params) -> KNNVote:
-        for k, v in params.items():
-            if k not in self.get_params():
-                raise ValidationError(
-                    f"unknown parameter {k!r} for KNNVote; allowed: n_neighbors, clip")
-            setattr(self, k, v)
-        return self
 
     def _validated(self) -> tuple[int, float]:
         k = check_int("n_neighbors", self.n_neighbors, minimum=1)

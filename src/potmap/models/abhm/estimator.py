@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..._base import ParamsMixin
 from ..._threads import torch_threads
 from ..._validation import (
     check_in,
@@ -62,6 +63,7 @@ _KIND = "abhm"
 _VERSION = 1
 _SCALE_GAIN = 5.0
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+#: the constructor parameters (kept for callers; get_params reads the signature)
 _PARAMS = ("hinge_spacing", "hit_spacing", "n_hinges", "hinges", "init", "area", "prune_empty", "lengthscale",
            "prior_hinge_std", "prior_gamma_shape", "prior_gamma_rate", "prior_weight_std",
            "prior_bias_std", "bias", "init_weights", "n_samples", "n_steps", "lr", "batch_size", "tol",
@@ -76,7 +78,7 @@ def _progress(history: list[float], window: int) -> tuple[float, float]:
     return float(last - prev), float(max(last - first, 0.0))
 
 
-class AutomorphingHilbertMap:
+class AutomorphingHilbertMap(ParamsMixin):
     """Automorphing Bayesian Hilbert Map: kernels whose location, width and weight are learned.
 
     Generative model: ``h_m ~ N(h_m0, s_h^2 I)``, ``gamma_m ~ Gamma(a, b)``,
@@ -222,15 +224,7 @@ class AutomorphingHilbertMap:
         self.random_state = random_state
 
     # ------------------------------------------------------------------ params
-    def get_params(self, deep: bool = True) -> dict:
-        return {k: getattr(self, k) for k in _PARAMS}
 
-    def set_params(self, **params) -> AutomorphingHilbertMap:
-        for k, v in params.items():
-            if k not in _PARAMS:
-                raise ValidationError(f"unknown parameter {k!r} for AutomorphingHilbertMap")
-            setattr(self, k, v)
-        return self
 
     def _validated(self) -> dict:
         spacing = check_positive("hinge_spacing", self.hinge_spacing)

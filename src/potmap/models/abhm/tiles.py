@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..._base import ParamsMixin
 from ..._validation import (
     check_in,
     check_int,
@@ -51,7 +52,7 @@ _VERSION = 1
 _TILE_PARAMS = ("region_size", "border", "bias", "min_points", "random_state")
 
 
-class TiledABHM:
+class TiledABHM(ParamsMixin):
     """ABHM fitted tile by tile, joined into one :class:`KernelMap` without seams.
 
     Parameters
@@ -101,17 +102,7 @@ class TiledABHM:
         self.min_points = min_points
         self.random_state = random_state
 
-    def get_params(self, deep: bool = True) -> dict:
-        out = {"estimator": self.estimator}
-        out.update({k: getattr(self, k) for k in _TILE_PARAMS})
-        return out
 
-    def set_params(self, **params) -> TiledABHM:
-        for k, v in params.items():
-            if k not in self.get_params():
-                raise ValidationError(f"unknown parameter {k!r} for TiledABHM")
-            setattr(self, k, v)
-        return self
 
     def _template(self) -> AutomorphingHilbertMap:
         if self.estimator is None:
