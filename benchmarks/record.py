@@ -2,7 +2,7 @@
 
 Runs with no arguments on the defaults: models knn (the floor), octomap, bhm, abhm, pot, repot;
 protocols beams, blocks, sparse (keep every 8th beam) and forward (horizon 10, 10
-checkpoints); the first ``--max-scans`` (default 200) scans of every shared CARMEN log and of
+checkpoints); the first ``--max-scans`` (default 100) scans of every shared CARMEN log and of
 KITTI 0013, seed 0. Each row is labelled ``dev`` (freiburg-079, csail, freiburg-campus: defaults
 may be tuned on them) or ``test`` (only reported). POT and RePOT transfer atoms built from
 freiburg-079 (BHM source kernels, hinge spacing 0.25 m); freiburg-079's own rows use atoms from
@@ -11,7 +11,7 @@ file skips the rows it already holds, so a long run can be resumed or split acro
 (``--logs``). ``python benchmarks/report.py`` renders the JSON into ``docs/results.md``.
 
     python benchmarks/record.py [--logs csail ...] [--models bhm knn] [--protocols beams]
-                                [--max-scans 200] [--seed 0] [--json docs/figures/record.json]
+                                [--max-scans 100] [--seed 0] [--json docs/figures/record.json]
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     ap.add_argument("--logs", nargs="+", default=DEV + TEST)
     ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     ap.add_argument("--protocols", nargs="+", default=PROTOCOLS, choices=PROTOCOLS)
-    ap.add_argument("--max-scans", type=int, default=200)
+    ap.add_argument("--max-scans", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None, help="rows are added to this file")
     ap.add_argument("--atom-cache", type=Path, default=Path("results/atoms"))

@@ -74,7 +74,7 @@ def render_record(figures: Path, protocol: str, split: str, metric: str = "auc-n
     rows = record_rows(figures)
     logs = _logs(rows, split)
     bal = metric == "balanced"
-    head = ("| log | scans | test-train distance (m) | "
+    head = ("| log | training scans | test-train distance (m) | "
             + " | ".join(MODELS) + " |")
     out = [head, "|" + "---|" * (3 + len(MODELS))]
     for log in logs:
@@ -96,7 +96,7 @@ def render_record(figures: Path, protocol: str, split: str, metric: str = "auc-n
             if m != "knn" and floor is not None and not bal and not beats_floor(r, floor):
                 txt += " ▼"
             cells.append(txt)
-        out.append(f"| {log} | {any_row['n_train_scans'] if protocol != 'forward' else any_row['n_scans_log']} | "
+        out.append(f"| {log} | {any_row['n_train_scans']} | "
                    f"{_fmt(any_row['test_train_distance_median_m'], 3)} | " + " | ".join(cells) + " |")
     return out
 
