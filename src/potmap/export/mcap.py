@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 
 from .._validation import check_in
-from ..errors import PotmapError
 from .raster import DEFAULT_STD_THRESHOLD, MapRaster, unknown_mask
 from .ros import MODES, _check_thresholds
 
@@ -73,7 +72,7 @@ def write_occupancy_mcap(raster: MapRaster, path: str | os.PathLike, *, mode: st
     PosixPath('maps/floor1.mcap')
     """
     from ..io.rosbag import _import_rosbags
-    from ..io.rosbag_write import _atomic_output, _BagWriter, _header, _latched_qos
+    from ..io.rosbag_write import _BagWriter, _header, _latched_qos, _write_output
 
     data = occupancy_values(raster, mode=mode, occupied_thresh=occupied_thresh,
                             free_thresh=free_thresh, std_threshold=std_threshold)
@@ -99,9 +98,4 @@ def write_occupancy_mcap(raster: MapRaster, path: str | os.PathLike, *, mode: st
         bw.write(conn, 0.0, msg)
         bw.close()
 
-    try:
-        return _atomic_output(path, write)
-    except PotmapError:
-        raise
-    except Exception as exc:  # rosbags' WriterError and the like
-        raise PotmapError(f"cannot write {path}: {type(exc).__name__}: {exc}") from None
+    return _write_output(path, write)

@@ -248,9 +248,14 @@ def save_rosbag(path: str | os.PathLike, scans: ScanSequence, *, storage: str = 
             raise
         bw.close()
 
+    return _write_output(path, write, "the bag ")
+
+
+def _write_output(path: Path, write: Callable[[Path], None], what: str = "") -> Path:
+    """:func:`_atomic_output`, with rosbags' own errors turned into one PotmapError."""
     try:
         return _atomic_output(path, write)
     except PotmapError:
         raise
     except Exception as exc:  # rosbags' WriterError and the like
-        raise PotmapError(f"cannot write the bag {path}: {type(exc).__name__}: {exc}") from None
+        raise PotmapError(f"cannot write {what}{path}: {type(exc).__name__}: {exc}") from None
