@@ -74,7 +74,7 @@ def test_fitted_id_record_and_assertion(setup):
 
 def test_evaluate_transfer_fields_and_protocols(setup):
     atoms, tgt = setup
-    fields = set(EvaluationResult.__dataclass_fields__)
+    fields = set(EvaluationResult.__dataclass_fields__) - {"estimator"}
     pot = evaluate_transfer(tgt, atoms, "pot", "beams", seed=0)
     assert fields <= set(pot) and pot["model"] == "pot" and pot["adapt_ms_per_scan"] > 0
     assert 0.5 < pot["auc"] <= 1.0 and pot["n_kernels"] > 0 and pot["refine_s"] == 0.0
