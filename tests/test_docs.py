@@ -6,8 +6,6 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -37,5 +35,6 @@ def test_the_check_catches_drift_and_stray_tables(tmp_path):
     assert any("outside the markers" in p for p in report.check(tmp_path, tmp_path / "figures"))
     (tmp_path / "a.md").write_text(rendered + "\n<!-- static table -->\n| a | b |\n|---|---|\n")
     assert report.check(tmp_path, tmp_path / "figures") == []
-    with pytest.raises(KeyError):
-        report.RENDERERS["no-such-table"]
+    _, problems = report.render_document("<!-- table: no-such-table -->\n<!-- /table -->\n",
+                                         figures)
+    assert any("unknown table 'no-such-table'" in p for p in problems)

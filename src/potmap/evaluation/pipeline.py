@@ -52,7 +52,7 @@ class Run:
     extra: dict = field(default_factory=dict)
 
 
-def _checkpoint_iter(plan: EvaluationPlan, i: int, pending: list, predict, out: list) -> None:
+def _score_due(i: int, pending: list, predict, out: list) -> None:
     """Score every pending checkpoint whose stream length is ``i`` (before element ``i``)."""
     while pending and pending[0][0] == i:
         _, test = pending.pop(0)
@@ -73,7 +73,7 @@ def run_sequential(plan: EvaluationPlan, absorb: Callable[[int], int],
     times, n_train, fit_s = [], 0, 0.0
     n = len(plan)
     for i in range(n):
-        _checkpoint_iter(plan, i, pending, predict, out)
+        _score_due(i, pending, predict, out)
         t0 = time.perf_counter()
         n_train += absorb(i)
         dt = time.perf_counter() - t0
@@ -81,5 +81,5 @@ def run_sequential(plan: EvaluationPlan, absorb: Callable[[int], int],
         times.append(dt * 1e3)
         if progress is not None:
             progress(i + 1, n)
-    _checkpoint_iter(plan, n, pending, predict, out)
+    _score_due(n, pending, predict, out)
     return out, np.asarray(times), fit_s, n_train
