@@ -26,7 +26,8 @@ def wall_data(n=600, seed=0, x0=0.0):
 
 
 def dense_design(model, X):
-    F = model.grid_.features(X).toarray()
+    """Every lattice's features (fine, then coarse), then the bias column."""
+    F = np.hstack([g.features(X).toarray() for g in model.grids_])
     if model.bias:
         F = np.hstack([F, np.ones((X.shape[0], 1))])
     return F
@@ -63,7 +64,7 @@ def test_lambda_safe_at_zero():
 def test_full_covariance_equals_direct_computation(bias):
     X, y = wall_data(300)
     model = BayesianHilbertMap(hinge_spacing=1.0, covariance="full", bias=bias, n_iter=300,
-                               tol=1e-10, prior_var=10.0).fit(X, y)
+                               tol=1e-10, prior_var=10.0, coarse_spacing=None).fit(X, y)
     F = dense_design(model, X)
     M = F.shape[1]
     m, P, S = reference_em(F, y, np.zeros(M), np.eye(M) / 10.0, n_iter=150)
@@ -80,9 +81,11 @@ def test_full_covariance_equals_direct_computation(bias):
 @pytest.mark.parametrize("bias", [False, True])
 def test_mean_field_fixed_point(bias):
     X, y = wall_data(400, seed=1)
-    model = BayesianHilbertMap(hinge_spacing=0.8, bias=bias, n_iter=300, tol=1e-10).fit(X, y)
+    model = BayesianHilbertMap(hinge_spacing=0.8, bias=bias, n_iter=300, tol=1e-10,
+                               prior_var=10.0).fit(X, y)
     F = dense_design(model, X)
     M = F.shape[1]
+    assert M > model.grid_.n_hinges + bias  # the default coarse lattice is in the model
     m, P, S = reference_em(F, y, np.zeros(M), np.eye(M) / 10.0, n_iter=150, diag=True)
     # the exact mean P^-1 b -- not the authors' b / diag(P)
     np.testing.assert_allclose(model.mean_, m, rtol=1e-4, atol=1e-5)
@@ -100,7 +103,7 @@ def test_sequential_equals_fit_with_first_posterior_as_prior(covariance):
     Xa, ya = wall_data(300, seed=2)
     Xb, yb = wall_data(300, seed=3)
     kw = dict(hinge_spacing=1.0, covariance=covariance, scan_n_iter=150, tol=1e-10,
-              area=(-2, -2, 6, 6))
+              area=(-2, -2, 6, 6), coarse_spacing=None, bias=False, precision_discount=1.0)
     model = BayesianHilbertMap(**kw).partial_fit(Xa, ya)
     m_a = model.mean_.copy()
     if covariance == "full":
@@ -117,32 +120,58 @@ def test_sequential_equals_fit_with_first_posterior_as_prior(covariance):
     assert model.n_scans_ == 2
 
 
+@pytest.mark.parametrize("discount", [1.0, 2.0])
+def test_sequential_multiscale_with_discount(discount):
+    """Fine + coarse lattice + bias: the mean is the JJ mean under the previous posterior; the
+    precision a scan adds is divided by ``precision_discount``."""
+    Xa, ya = wall_data(300, seed=2)
+    Xb, yb = wall_data(300, seed=3)
+    model = BayesianHilbertMap(hinge_spacing=1.0, coarse_spacing=3.0, scan_n_iter=150,
+                               tol=1e-10, area=(-2, -2, 6, 6), precision_discount=discount)
+    model.partial_fit(Xa, ya)
+    m_a, p_a = model.mean_.copy(), 1.0 / model.var_
+    model.partial_fit(Xb, yb)
+    F = dense_design(model, Xb)
+    assert F.shape[1] == model.n_weights_ > model.grid_.n_hinges + 1
+    m, P, _ = reference_em(F, yb, m_a, np.diag(p_a), n_iter=150, diag=True)
+    np.testing.assert_allclose(model.mean_, m, rtol=1e-3, atol=1e-3)  # partial_fit's CG tol
+    np.testing.assert_allclose(1.0 / model.var_, p_a + (np.diag(P) - p_a) / discount,
+                               rtol=1e-4)
+
+
 def test_sequential_counts_each_scan_once():
     """Re-fitting the same scan's data many EM iterations must not keep adding precision."""
     X, y = wall_data(300)
-    few = BayesianHilbertMap(hinge_spacing=SPACING, scan_n_iter=1).partial_fit(X, y)
-    many = BayesianHilbertMap(hinge_spacing=SPACING, scan_n_iter=50).partial_fit(X, y)
-    ratio = many.var_ / few.var_
-    assert 0.5 < ratio.min() and ratio.max() < 2.0
+    for kw, low in (({"coarse_spacing": None, "bias": False}, 0.5), ({}, 0.2)):
+        few = BayesianHilbertMap(hinge_spacing=SPACING, scan_n_iter=1, **kw).partial_fit(X, y)
+        many = BayesianHilbertMap(hinge_spacing=SPACING, scan_n_iter=50, **kw).partial_fit(X, y)
+        ratio = many.var_ / few.var_  # counting the data 50 times would give about 1/50
+        assert low < ratio.min() and ratio.max() < 2.0
 
 
 def test_wall_map_accuracy_and_std():
     X, y = wall_data(2000)
     Xt, yt = wall_data(1000, seed=9)
-    model = BayesianHilbertMap(hinge_spacing=SPACING, area=(-5, -5, 10, 10)).fit(X, y)
-    m = compute_metrics(yt, model.predict_proba(Xt)[:, 1])
-    assert m.auc > 0.9 and m.acc > 0.9
-    p, sd = model.predict_std(np.array([[1.0, 2.0], [8.0, 8.0], [100.0, 100.0]]))
-    assert p[1] == pytest.approx(0.5) and p[2] == pytest.approx(0.5)  # unseen space is unknown
-    assert sd[1] > sd[0] > 0  # the prior is more uncertain than the fitted map
+    for kw in ({}, {"coarse_spacing": None, "bias": False}):
+        model = BayesianHilbertMap(hinge_spacing=SPACING, area=(-5, -5, 10, 10), **kw).fit(X, y)
+        m = compute_metrics(yt, model.predict_proba(Xt)[:, 1])
+        assert m.auc > 0.9 and m.acc > 0.9
+        p, sd = model.predict_std(np.array([[1.0, 2.0], [8.0, 8.0], [100.0, 100.0]]))
+        assert sd[1] > sd[0] > 0  # unseen space is more uncertain than the fitted map
+        if kw:  # a single lattice without bias knows nothing of unseen space
+            assert p[1] == pytest.approx(0.5) and p[2] == pytest.approx(0.5)
+        else:  # the bias carries the background occupancy (here about half the data)
+            assert abs(p[2] - y.mean()) < 0.2
 
 
 def test_grows_area_for_later_scans():
     Xa, ya = wall_data(300)
     Xb, yb = wall_data(300, x0=20.0)
-    model = BayesianHilbertMap(hinge_spacing=SPACING).partial_fit(Xa, ya)
+    model = BayesianHilbertMap(hinge_spacing=SPACING, bias=False).partial_fit(Xa, ya)
     before = model.predict_proba(Xa)[:, 1]
+    shapes = [g.shape for g in model.grids_]
     model.partial_fit(Xb, yb)
+    assert all(g.shape[0] > s[0] for g, s in zip(model.grids_, shapes))  # both lattices grew
     after_a = model.predict_proba(Xa)[:, 1]
     np.testing.assert_allclose(before, after_a, atol=1e-9)  # old region untouched by the move
     pb = model.predict_proba(Xb)[:, 1]
@@ -278,3 +307,37 @@ def test_lengthscale_much_larger_than_spacing_is_refused():
 def test_grid_shape_matches_area():
     g = HingeGrid.from_area((0, 0, 4, 2), 0.5, 2.0)
     assert g.shape == (9, 5)
+
+
+def test_loads_version_1_file_as_single_lattice(tmp_path):
+    """A file written before the coarse lattice existed reads back as the model it was."""
+    from potmap.io.atomic import save_npz
+
+    X, y = wall_data(300)
+    old = BayesianHilbertMap(hinge_spacing=SPACING, bias=True, coarse_spacing=None,
+                             precision_discount=1.0, prior_var=10.0).fit(X, y)
+    params = {k: v for k, v in old.get_params().items()
+              if k not in ("random_state", "coarse_spacing", "coarse_lengthscale",
+                           "coarse_prior_var", "precision_discount")}
+    g = old.grid_
+    meta = {"params": params, "n_scans": 0,
+            "grid": {"origin": list(map(float, g.origin)), "spacing": g.spacing,
+                     "shape": list(map(int, g.shape)), "gamma": g.gamma, "cutoff": g.cutoff}}
+    path = save_npz(tmp_path / "v1.npz", kind="bhm", version=1, meta=meta,
+                    arrays={"mean": old.mean_, "prec": 1.0 / old.var_})
+    loaded = BayesianHilbertMap.load(path)
+    assert loaded.coarse_spacing is None and len(loaded.grids_) == 1
+    Xq = np.random.default_rng(1).uniform(-1, 5, (100, 2))
+    np.testing.assert_array_equal(loaded.predict_proba(Xq), old.predict_proba(Xq))
+
+
+@pytest.mark.parametrize(("kw", "match"), [
+    ({"coarse_spacing": 0.1}, "coarse_spacing"), ({"coarse_spacing": "big"}, "coarse_spacing"),
+    ({"precision_discount": 0.5}, "precision_discount"),
+    ({"coarse_spacing": None, "coarse_lengthscale": 1.0}, "needs coarse_spacing"),
+    ({"coarse_lengthscale": -1.0}, "coarse_lengthscale"),
+])
+def test_bad_multiscale_parameters(kw, match):
+    X, y = wall_data(50)
+    with pytest.raises(ValidationError, match=match):
+        BayesianHilbertMap(hinge_spacing=0.5, **kw).fit(X, y)

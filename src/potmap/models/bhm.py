@@ -3,8 +3,10 @@
 Model
 -----
 ``y_n ~ Bernoulli(sigmoid(phi(x_n) . w))`` with ``phi`` the truncated squared-exponential
-features of a regular hinge lattice (:class:`potmap.features.HingeGrid`), an optional bias
-feature, and a Gaussian prior ``w ~ N(0, prior_var I)``.
+features of a regular hinge lattice (:class:`potmap.features.HingeGrid`), by default a second,
+coarse lattice of wide kernels under it and a bias feature, and a Gaussian prior
+``w ~ N(0, prior_var I)``. The fine kernels draw walls; the coarse ones and the bias carry the
+free space between and beyond them, which a single narrow lattice leaves at the prior 0.5.
 
 Inference
 ---------
@@ -24,7 +26,9 @@ The M-step sets ``xi_n^2 = E[(phi_n . w)^2]``. The data of one call are counted 
 
 Sequential mapping (:meth:`BayesianHilbertMap.partial_fit`): the posterior after scan ``t`` is
 the prior of scan ``t+1``. The prior is held fixed during the scan's EM iterations and ``xi`` is
-initialised from the prior predictive. Only hinges that the scan touches are updated.
+initialised from the prior predictive. Only hinges that the scan touches are updated. The
+precision a scan adds is divided by ``precision_discount``, because the diagonal of the
+mean-field precision overstates the marginal precision of the correlated weights.
 ``max_precision`` optionally caps each weight's precision (a forgetting floor, like OctoMap's
 clamping), so that a static-world posterior seen a thousand times can still change.
 """
@@ -49,13 +53,19 @@ from .jj import pcg as _pcg
 from .kernel_map import KernelMap
 from .predictive import proba_columns, probit_probability
 
-__all__ = ["BayesianHilbertMap", "jj_lambda", "FitInfo"]
+__all__ = ["BayesianHilbertMap", "jj_lambda", "FitInfo", "SINGLE_SCALE", "COARSE_FACTOR"]
 
 log = logging.getLogger(__name__)
 
 _KIND = "bhm"
-_VERSION = 1
+_VERSION = 2  # 2: optional coarse lattice (version-1 files load unchanged)
 _MAX_FULL = 6000
+#: ``coarse_spacing="auto"`` is this many fine hinge spacings (2 m at the default 0.25 m)
+COARSE_FACTOR = 8.0
+#: the single-lattice model of Senanayake and Ramos (2017): no bias, no coarse lattice, no
+#: precision discount (the defaults before issue 13; ``BayesianHilbertMap(**SINGLE_SCALE)``)
+SINGLE_SCALE = {"bias": False, "coarse_spacing": None, "prior_var": 10.0,
+                "precision_discount": 1.0}
 _PCG_RTOL = 1e-5  # relative residual of the CG solve in partial_fit (fit uses 1e-10)
 
 
@@ -82,12 +92,13 @@ class BayesianHilbertMap(ParamsMixin):
         ``0.5 * hinge_spacing``. Give either ``lengthscale`` or ``gamma``, not both.
     gamma : float, optional
         RBF precision (sklearn's parameterisation).
-    prior_var : float, default 10.0
+    prior_var : float, default 30.0
         Prior variance of every weight (prior mean 0).
     covariance : {"diag", "full"}, default "diag"
         Mean-field (sparse, any size) or full covariance (dense, at most 6000 weights).
-    bias : bool, default False
-        Add a bias feature. Without it, unseen space predicts exactly 0.5.
+    bias : bool, default True
+        Add a bias feature (the map's background logit, learned). Without it and without a
+        coarse lattice, unseen space predicts exactly 0.5.
     n_iter : int, default 20
         Maximum EM iterations of a batch ``fit``.
     scan_n_iter : int, default 3
@@ -103,6 +114,21 @@ class BayesianHilbertMap(ParamsMixin):
         and grown automatically when later data fall outside.
     cutoff : float, default 3.5
         Feature truncation radius in lengthscales.
+    coarse_spacing : "auto", float or None, default "auto"
+        Spacing of a second, coarse hinge lattice under the fine one, whose wide kernels carry
+        the occupancy of the space between and beyond the fine kernels (free space seen by few
+        beams, sparse scans). ``"auto"`` is ``8 * hinge_spacing``; None gives the single fine
+        lattice. Its weights follow the fine ones in ``mean_`` (before the bias).
+    coarse_lengthscale : float, optional
+        Lengthscale of the coarse kernels; default ``0.5 * coarse_spacing``.
+    coarse_prior_var : float, optional
+        Prior variance of the coarse weights; default ``prior_var``.
+    precision_discount : float, default 2.0
+        ``partial_fit`` divides the precision each scan adds by this factor (>= 1; 1 keeps the
+        mean-field precision). The diagonal of the mean-field precision overstates the marginal
+        precision of correlated weights, so without a discount each new scan moves the weights
+        too little and the map stays under-confident; the default was measured on the dev logs
+        (``docs/defaults.md``). Batch ``fit`` is not affected.
     random_state : None or int
         Unused by the deterministic VI; kept for a uniform API.
 
@@ -125,9 +151,12 @@ class BayesianHilbertMap(ParamsMixin):
     """
 
     def __init__(self, *, hinge_spacing: float = 0.25, lengthscale: float | None = None,
-                 gamma: float | None = None, prior_var: float = 10.0, covariance: str = "diag",
-                 bias: bool = False, n_iter: int = 20, scan_n_iter: int = 3, tol: float = 1e-2,
+                 gamma: float | None = None, prior_var: float = 30.0, covariance: str = "diag",
+                 bias: bool = True, n_iter: int = 20, scan_n_iter: int = 3, tol: float = 1e-2,
                  max_precision: float | None = None, area=None, cutoff: float = DEFAULT_CUTOFF,
+                 coarse_spacing: float | str | None = "auto",
+                 coarse_lengthscale: float | None = None, coarse_prior_var: float | None = None,
+                 precision_discount: float = 2.0,
                  random_state=None) -> None:
         self.hinge_spacing = hinge_spacing
         self.lengthscale = lengthscale
@@ -141,6 +170,10 @@ class BayesianHilbertMap(ParamsMixin):
         self.max_precision = max_precision
         self.area = area
         self.cutoff = cutoff
+        self.coarse_spacing = coarse_spacing
+        self.coarse_lengthscale = coarse_lengthscale
+        self.coarse_prior_var = coarse_prior_var
+        self.precision_discount = precision_discount
         self.random_state = random_state
 
     # ------------------------------------------------------------------ params
@@ -173,7 +206,46 @@ class BayesianHilbertMap(ParamsMixin):
             max_precision=None if self.max_precision is None else check_positive(
                 "max_precision", self.max_precision),
             cutoff=cutoff,
+            discount=self._validated_discount(),
+            coarse=self._validated_coarse(spacing, gamma, cutoff),
         )
+
+    def _validated_discount(self) -> float:
+        d = check_positive("precision_discount", self.precision_discount)
+        if d < 1.0:
+            raise ValidationError(
+                f"precision_discount must be >= 1 (1 keeps the mean-field precision), got {d!r}")
+        return float(d)
+
+    def _validated_coarse(self, spacing: float, gamma: float, cutoff: float):
+        """``(spacing, gamma, prior_var)`` of the coarse lattice, or None without one."""
+        if self.coarse_spacing is None:
+            for name in ("coarse_lengthscale", "coarse_prior_var"):
+                if getattr(self, name) is not None:
+                    raise ValidationError(f"{name}={getattr(self, name)!r} needs coarse_spacing")
+            return None
+        if isinstance(self.coarse_spacing, str):
+            if self.coarse_spacing != "auto":
+                raise ValidationError(
+                    f"coarse_spacing must be 'auto', a number of metres or None, got "
+                    f"{self.coarse_spacing!r}")
+            cs = COARSE_FACTOR * spacing
+        else:
+            cs = check_positive("coarse_spacing", self.coarse_spacing)
+        if cs <= spacing:
+            raise ValidationError(
+                f"coarse_spacing={cs!r} must be larger than hinge_spacing={spacing!r} (it is the "
+                "spacing of a second, coarser lattice under the fine one)")
+        cls = 0.5 * cs if self.coarse_lengthscale is None else check_positive(
+            "coarse_lengthscale", self.coarse_lengthscale)
+        cpv = self.prior_var if self.coarse_prior_var is None else check_positive(
+            "coarse_prior_var", self.coarse_prior_var)
+        cg = float(lengthscale_to_gamma(cls))
+        if cutoff * cls / cs > 25:
+            raise ValidationError(
+                f"coarse_lengthscale={cls!r} is more than 25 coarse spacings wide at cutoff "
+                f"{cutoff}; allowed at most 25 (use a smaller coarse_lengthscale)")
+        return cs, cg, float(cpv)
 
     # ------------------------------------------------------------------ state
     def _check_fitted(self) -> None:
@@ -198,6 +270,23 @@ class BayesianHilbertMap(ParamsMixin):
             return np.diag(self._cov).copy()
         return 1.0 / self._prec
 
+    @property
+    def grids_(self) -> tuple[HingeGrid, ...]:
+        """The hinge lattices, fine first (a second, coarse one with ``coarse_spacing``)."""
+        self._check_fitted()
+        return (self.grid_,) if self._coarse is None else (self.grid_, self._coarse)
+
+    def _blocks(self) -> list[tuple[HingeGrid, int]]:
+        """``(grid, first weight index)`` of every lattice."""
+        out = [(self.grid_, 0)]
+        if self._coarse is not None:
+            out.append((self._coarse, self.grid_.n_hinges))
+        return out
+
+    @property
+    def _n_lattice(self) -> int:
+        return sum(g.n_hinges for g in self.grids_)
+
     def _init_state(self, X: np.ndarray, p: dict) -> None:
         area = self.area
         if area is None:
@@ -205,29 +294,41 @@ class BayesianHilbertMap(ParamsMixin):
             lo, hi = X.min(0) - pad, X.max(0) + pad
             area = (lo[0], lo[1], hi[0], hi[1])
         self.grid_ = HingeGrid.from_area(area, p["spacing"], p["gamma"], p["cutoff"])
-        m = self.grid_.n_hinges + int(bool(self.bias))
+        prior_prec = [np.full(self.grid_.n_hinges, 1.0 / p["prior_var"])]
+        self._coarse = None
+        if p["coarse"] is not None:
+            cs, cg, cpv = p["coarse"]
+            # the coarse lattice reaches as far beyond the fine one as its kernels are wide
+            # (and one spacing more, as the lattice stops at the last whole spacing)
+            r = p["cutoff"] / np.sqrt(2 * cg) + cs
+            a = np.asarray(area, dtype=np.float64)
+            self._coarse = HingeGrid.from_area((a[0] - r, a[1] - r, a[2] + r, a[3] + r), cs, cg,
+                                               p["cutoff"])
+            prior_prec.append(np.full(self._coarse.n_hinges, 1.0 / cpv))
+        if self.bias:
+            prior_prec.append(np.array([1.0 / p["prior_var"]]))
+        prec = np.concatenate(prior_prec)
+        m = prec.size
         if p["covariance"] == "full" and m > _MAX_FULL:
             raise ValidationError(
                 f"covariance='full' allows at most {_MAX_FULL} weights, this area needs {m}; "
                 "use covariance='diag', a larger hinge_spacing or a smaller area")
         self.mean_ = np.zeros(m)
-        self._prec = np.full(m, 1.0 / p["prior_var"])
-        self._cov = np.eye(m) * p["prior_var"] if p["covariance"] == "full" else None
-        self._full_prec = np.eye(m) / p["prior_var"] if p["covariance"] == "full" else None
+        self._prec = prec
+        self._cov = np.diag(1.0 / prec) if p["covariance"] == "full" else None
+        self._full_prec = np.diag(prec) if p["covariance"] == "full" else None
         self.n_scans_ = 0
 
-    def _grow(self, X: np.ndarray, p: dict) -> None:
-        """Enlarge the lattice (diagonal models only) so that it covers ``X``."""
-        g = self.grid_
+    @staticmethod
+    def _grown(g: HingeGrid, X: np.ndarray):
+        """The lattice enlarged to cover ``X`` and the ``(rows, cols)`` slice of the old one in
+        it, or None when ``g`` already covers ``X``."""
         r = g.radius
         lo_have = np.asarray(g.origin)
         hi_have = lo_have + (np.asarray(g.shape) - 1) * g.spacing
         lo_need, hi_need = X.min(0) - r, X.max(0) + r
         if (lo_need >= lo_have - 1e-9).all() and (hi_need <= hi_have + 1e-9).all():
-            return
-        if self._cov is not None:
-            raise ValidationError(
-                "data fall outside the area of a full-covariance map; give area= covering all data")
+            return None
         # grow by whole cells, with slack so that growth is rare
         slack = max(10.0 * g.spacing, 0.25 * float((hi_have - lo_have).max()))
         shift = np.ceil(np.maximum(lo_have - lo_need, 0) / g.spacing
@@ -238,22 +339,45 @@ class BayesianHilbertMap(ParamsMixin):
         if new_shape[0] * new_shape[1] > 50_000_000:
             raise ValidationError("the map would need more than 50,000,000 hinges; give area=")
         new_origin = (g.origin[0] - shift[0] * g.spacing, g.origin[1] - shift[1] * g.spacing)
-        ng = HingeGrid(new_origin, g.spacing, new_shape, g.gamma, g.cutoff)
-        nb = int(bool(self.bias))
-        mean = np.zeros(ng.n_hinges + nb)
-        prec = np.full(ng.n_hinges + nb, 1.0 / p["prior_var"])
-        old = self.mean_[: g.n_hinges].reshape(g.shape)
-        oldp = self._prec[: g.n_hinges].reshape(g.shape)
         sl = (slice(shift[0], shift[0] + g.shape[0]), slice(shift[1], shift[1] + g.shape[1]))
-        mean[: ng.n_hinges].reshape(new_shape)[sl] = old
-        prec[: ng.n_hinges].reshape(new_shape)[sl] = oldp
-        if nb:
-            mean[-1], prec[-1] = self.mean_[-1], self._prec[-1]
-        self.grid_, self.mean_, self._prec = ng, mean, prec
-        log.debug("hinge lattice grown to %s", new_shape)
+        return HingeGrid(new_origin, g.spacing, new_shape, g.gamma, g.cutoff), sl
+
+    def _grow(self, X: np.ndarray, p: dict) -> None:
+        """Enlarge the lattices (diagonal models only) so that they cover ``X``."""
+        grown = [self._grown(g, X) for g, _ in self._blocks()]
+        if all(gr is None for gr in grown):
+            return
+        if self._cov is not None:
+            raise ValidationError(
+                "data fall outside the area of a full-covariance map; give area= covering all data")
+        prior_vars = [p["prior_var"]] + ([p["coarse"][2]] if p["coarse"] is not None else [])
+        means, precs, grids = [], [], []
+        for (g, start), gr, pv in zip(self._blocks(), grown, prior_vars):
+            old_m = self.mean_[start:start + g.n_hinges]
+            old_p = self._prec[start:start + g.n_hinges]
+            if gr is None:
+                grids.append(g)
+                means.append(old_m)
+                precs.append(old_p)
+                continue
+            ng, sl = gr
+            mean = np.zeros(ng.shape)
+            prec = np.full(ng.shape, 1.0 / pv)
+            mean[sl] = old_m.reshape(g.shape)
+            prec[sl] = old_p.reshape(g.shape)
+            grids.append(ng)
+            means.append(mean.ravel())
+            precs.append(prec.ravel())
+            log.debug("hinge lattice (spacing %g) grown to %s", g.spacing, ng.shape)
+        if self.bias:
+            means.append(self.mean_[-1:])
+            precs.append(self._prec[-1:])
+        self.grid_ = grids[0]
+        self._coarse = grids[1] if len(grids) > 1 else None
+        self.mean_, self._prec = np.concatenate(means), np.concatenate(precs)
 
     def _design(self, X: np.ndarray) -> sp.csr_matrix:
-        F = self.grid_.features(X)
+        F = sp.hstack([g.features(X) for g in self.grids_], format="csr")
         if self.bias:
             F = sp.hstack([F, np.ones((X.shape[0], 1))], format="csr")
         return F
@@ -311,34 +435,43 @@ class BayesianHilbertMap(ParamsMixin):
     def _local_design(self, X: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix, sp.csr_matrix]:
         """Features restricted to the weights ``X`` touches: ``(active, F, F**2)``.
 
-        Built straight in CSR order from the lattice stencil (no sort, no column slicing).
+        Built straight in CSR order from each lattice's stencil (no sort, no column slicing);
+        the columns of a row are the fine lattice's, then the coarse one's, then the bias.
         """
-        flat, phi, valid = self.grid_.neighbours(X)
-        g = self.grid_
-        ny = g.shape[1]
-        fi, fj = flat[valid] // ny, flat[valid] % ny
-        i0, j0 = fi.min(), fj.min()
-        wj = int(fj.max() - j0 + 1)
-        local = (fi - i0) * wj + (fj - j0)
-        size = int(local.max()) + 1
-        present = np.bincount(local, minlength=size) > 0
-        lut = np.cumsum(present) - 1
-        cells = np.flatnonzero(present)
-        active = (cells // wj + i0) * ny + (cells % wj + j0)
-        cols = lut[local]
+        n = X.shape[0]
+        cols_l, vals_l, valid_l, active_l = [], [], [], []
+        n_cols = 0
+        for g, start in self._blocks():
+            flat, phi, valid = g.neighbours(X)
+            ny = g.shape[1]
+            fi, fj = flat[valid] // ny, flat[valid] % ny
+            i0, j0 = fi.min(), fj.min()
+            wj = int(fj.max() - j0 + 1)
+            local = (fi - i0) * wj + (fj - j0)
+            present = np.bincount(local, minlength=int(local.max()) + 1) > 0
+            lut = np.cumsum(present) - 1
+            cells = np.flatnonzero(present)
+            active_l.append(start + (cells // wj + i0) * ny + (cells % wj + j0))
+            cols = np.zeros(flat.shape, dtype=np.int64)
+            cols[valid] = lut[local] + n_cols
+            n_cols += cells.size
+            cols_l.append(cols)
+            vals_l.append(phi)
+            valid_l.append(valid)
+        if self.bias:
+            cols_l.append(np.full((n, 1), n_cols, dtype=np.int64))
+            vals_l.append(np.ones((n, 1)))
+            valid_l.append(np.ones((n, 1), dtype=bool))
+            active_l.append(np.array([self._n_lattice]))
+        if len(cols_l) == 1:
+            cols, phi, valid = cols_l[0], vals_l[0], valid_l[0]
+        else:
+            cols, phi, valid = np.hstack(cols_l), np.hstack(vals_l), np.hstack(valid_l)
+        active = np.concatenate(active_l)
         vals = phi[valid]
         indptr = np.concatenate([[0], np.cumsum(valid.sum(1))])
-        n = X.shape[0]
-        if self.bias:
-            # bias column last: insert one entry per row
-            nper = valid.sum(1)
-            cols_b = np.insert(cols, indptr[1:], active.size)
-            vals_b = np.insert(vals, indptr[1:], 1.0)
-            indptr = np.concatenate([[0], np.cumsum(nper + 1)])
-            cols, vals = cols_b, vals_b
-            active = np.append(active, g.n_hinges)
-        F = sp.csr_matrix((vals, cols, indptr), shape=(n, active.size))
-        F2 = sp.csr_matrix((vals * vals, cols, indptr), shape=(n, active.size))
+        F = sp.csr_matrix((vals, cols[valid], indptr), shape=(n, active.size))
+        F2 = sp.csr_matrix((vals * vals, cols[valid], indptr), shape=(n, active.size))
         return active, F, F2
 
     def _update_diag(self, X: np.ndarray, y: np.ndarray, p: dict, sequential: bool
@@ -365,6 +498,8 @@ class BayesianHilbertMap(ParamsMixin):
             if change <= p["tol"]:
                 converged = True
                 break
+        if sequential and p["discount"] != 1.0:
+            diag = p0 + (diag - p0) / p["discount"]
         if sequential and p["max_precision"] is not None:
             diag = np.minimum(diag, np.maximum(p["max_precision"], p0))
         self.mean_[active] = m
@@ -429,24 +564,24 @@ class BayesianHilbertMap(ParamsMixin):
         n = X.shape[0]
         mean = np.empty(n)
         var = np.empty(n)
-        nh = self.grid_.n_hinges
         if self._cov is not None:
             for s in range(0, n, batch_size):
                 F = self._design(X[s:s + batch_size]).toarray()
                 mean[s:s + batch_size] = F @ self.mean_
                 var[s:s + batch_size] = np.einsum("ij,jk,ik->i", F, self._cov, F)
             return mean, var
-        w = self.mean_[:nh]
-        v = 1.0 / self._prec[:nh]
-        for s in range(0, n, batch_size):
-            xs = X[s:s + batch_size]
-            mu = np.zeros(xs.shape[0])
-            va = np.zeros(xs.shape[0])
-            for flat, phi, _ in self.grid_.iter_offsets(xs):
-                mu += phi * w[flat]
-                va += phi * phi * v[flat]
-            mean[s:s + batch_size] = mu
-            var[s:s + batch_size] = va
+        mean[:] = 0.0
+        var[:] = 0.0
+        for g, start in self._blocks():
+            w = self.mean_[start:start + g.n_hinges]
+            v = 1.0 / self._prec[start:start + g.n_hinges]
+            for s in range(0, n, batch_size):
+                xs = X[s:s + batch_size]
+                mu = mean[s:s + batch_size]
+                va = var[s:s + batch_size]
+                for flat, phi, _ in g.iter_offsets(xs):
+                    mu += phi * w[flat]
+                    va += phi * phi * v[flat]
         if self.bias:
             mean += self.mean_[-1]
             var += 1.0 / self._prec[-1]
@@ -470,22 +605,33 @@ class BayesianHilbertMap(ParamsMixin):
     def to_kernel_map(self) -> KernelMap:
         """The fitted map as a :class:`KernelMap` (hinges with data only; same predictions)."""
         self._check_fitted()
-        nh = self.grid_.n_hinges
         var = self.var_
-        touched = (self.mean_[:nh] != 0) | (var[:nh] < self.prior_var * (1 - 1e-12))
+        H, G, M, V = [], [], [], []
+        for g, start in self._blocks():
+            sl = slice(start, start + g.n_hinges)
+            prior_var = 1.0 / self._prior_prec(g)
+            touched = (self.mean_[sl] != 0) | (var[sl] < prior_var * (1 - 1e-12))
+            H.append(g.hinges()[touched])
+            G.append(np.full(int(touched.sum()), g.gamma))
+            M.append(self.mean_[sl][touched])
+            V.append(var[sl][touched])
         bm, bv = (self.mean_[-1], var[-1]) if self.bias else (0.0, 0.0)
-        return KernelMap(self.grid_.hinges()[touched], np.full(int(touched.sum()), self.grid_.gamma),
-                         self.mean_[:nh][touched], var[:nh][touched], bm, bv, self.grid_.cutoff)
+        return KernelMap(np.concatenate(H), np.concatenate(G), np.concatenate(M),
+                         np.concatenate(V), bm, bv, self.grid_.cutoff)
+
+    def _prior_prec(self, g: HingeGrid) -> float:
+        if g is self.grid_ or self.coarse_prior_var is None:
+            return 1.0 / float(self.prior_var)
+        return 1.0 / float(self.coarse_prior_var)
 
     def save(self, path: str | Path) -> Path:
         """Write a versioned npz file atomically (loads without pickle)."""
         self._check_fitted()
-        g = self.grid_
         meta = {"params": {k: v for k, v in self.get_params().items() if k != "random_state"},
-                "grid": {"origin": [float(o) for o in g.origin], "spacing": float(g.spacing),
-                         "shape": [int(n) for n in g.shape],
-                         "gamma": g.gamma, "cutoff": g.cutoff},
+                "grid": _grid_meta(self.grid_),
                 "n_scans": int(getattr(self, "n_scans_", 0))}
+        if self._coarse is not None:
+            meta["coarse_grid"] = _grid_meta(self._coarse)
         if meta["params"]["area"] is not None:
             meta["params"]["area"] = [float(a) for a in meta["params"]["area"]]
         arrays = {"mean": self.mean_, "prec": self._prec}
@@ -497,12 +643,17 @@ class BayesianHilbertMap(ParamsMixin):
     @classmethod
     def load(cls, path: str | Path) -> BayesianHilbertMap:
         """Read a file written by :meth:`save`."""
-        meta, arr = load_npz(path, kind=_KIND, versions=(_VERSION,))
+        meta, arr = load_npz(path, kind=_KIND, versions=(1, _VERSION))
         try:
-            model = cls(**meta["params"])
+            # files from before the coarse lattice (version 1) hold a single-lattice model whose
+            # parameters did not exist yet: read them as that model
+            model = cls(**{"coarse_spacing": None, "precision_discount": 1.0, **meta["params"]})
             g = meta["grid"]
-            model.grid_ = HingeGrid(tuple(g["origin"]), g["spacing"], tuple(g["shape"]),
-                                    g["gamma"], g["cutoff"])
+            model.grid_ = _grid_from_meta(g)
+            model._coarse = (_grid_from_meta(meta["coarse_grid"]) if "coarse_grid" in meta
+                             else None)
+            if (model._coarse is None) != (model.coarse_spacing is None):
+                raise ValueError("coarse_grid does not match coarse_spacing")
             model.mean_ = np.asarray(arr["mean"], dtype=np.float64)
             model._prec = np.asarray(arr["prec"], dtype=np.float64)
             if "full_prec" in arr:
@@ -511,7 +662,7 @@ class BayesianHilbertMap(ParamsMixin):
             else:
                 model._full_prec = model._cov = None
             model.n_scans_ = int(meta.get("n_scans", 0))
-            expected = model.grid_.n_hinges + int(bool(model.bias))
+            expected = model._n_lattice + int(bool(model.bias))
         except (KeyError, TypeError, ValueError, AttributeError, IndexError,
                 OverflowError) as exc:  # ValidationError is a ValueError
             raise FileFormatError(f"{path}: bhm file is missing or has a bad entry {exc}") from None
@@ -522,3 +673,14 @@ class BayesianHilbertMap(ParamsMixin):
             raise FileFormatError(f"{path}: bhm full precision / covariance have the wrong shape "
                                   "for its grid")
         return model
+
+
+def _grid_meta(g: HingeGrid) -> dict:
+    return {"origin": [float(o) for o in g.origin], "spacing": float(g.spacing),
+            "shape": [int(n) for n in g.shape], "gamma": float(g.gamma),
+            "cutoff": float(g.cutoff)}
+
+
+def _grid_from_meta(g: dict) -> HingeGrid:
+    return HingeGrid(tuple(g["origin"]), g["spacing"], tuple(g["shape"]), g["gamma"],
+                     g["cutoff"])

@@ -531,10 +531,13 @@ def _source_model_factory(source_model: str, hinge_spacing: float, params: dict)
                                                  "hinge_spacing": hinge_spacing, **params})
 
             return "abhm", make_abhm
-    from ..models.bhm import BayesianHilbertMap
+    from ..models.bhm import SINGLE_SCALE, BayesianHilbertMap
 
     def make_bhm(area, seed):
-        return BayesianHilbertMap(hinge_spacing=hinge_spacing, area=area, **params)
+        # atoms carry the single fine lattice (no bias, no coarse kernels: a transported bias
+        # or 2 m kernel would speak for space the sector never saw) unless params say otherwise
+        return BayesianHilbertMap(**{**SINGLE_SCALE, "hinge_spacing": hinge_spacing,
+                                     "area": area, **params})
 
     return "bhm", make_bhm
 
