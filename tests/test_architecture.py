@@ -27,16 +27,8 @@ ig = _load_tool()
 
 #: cycles that are known and owned elsewhere; every other cycle fails the test. An entry may
 #: shrink (a cycle that is a subset of an entry passes) and should be deleted once it is gone.
-ALLOWED_MODULE_CYCLES: list[frozenset] = [
-    # issue 15: owned by io rework (io builds KernelMaps; it should return data only). The
-    # loaders' lazy foreign-file check (io.atomic -> io.detect_format) closes it at module level.
-    frozenset({"potmap.io", "potmap.io.atomic", "potmap.io.carla", "potmap.io.scanfile",
-               "potmap.models.kernel_map"}),
-]
-ALLOWED_PACKAGE_CYCLES = [
-    # issue 15: owned by io rework (io builds KernelMaps; it should return data only)
-    frozenset({"potmap.io", "potmap.models"}),
-]
+ALLOWED_MODULE_CYCLES: list[frozenset] = []
+ALLOWED_PACKAGE_CYCLES: list[frozenset] = []
 
 #: modules of potmap that cli.py may import besides potmap.api and potmap.errors (none)
 ALLOWED_CLI_IMPORTS: set[str] = set()
@@ -58,11 +50,7 @@ LAYERS = [
     {"potmap"},
 ]
 #: known upward imports (module -> module); every other one fails the test
-ALLOWED_UPWARD = {
-    # issue 15: owned by io rework (io builds KernelMaps; it should return data only)
-    ("potmap.io", "potmap.models.kernel_map"),
-    ("potmap.io.carla", "potmap.models.kernel_map"),
-}
+ALLOWED_UPWARD: set[tuple[str, str]] = set()
 
 MAX_LINES = 700
 #: files allowed over MAX_LINES (path relative to src/)

@@ -23,6 +23,7 @@ from hypothesis.extra import numpy as hnp
 from typer.testing import CliRunner
 
 from potmap.cli import app
+from potmap.data.kernels import KernelParams
 from potmap.data.points import LabelledPoints
 from potmap.data.scan import ScanSequence
 from potmap.errors import FileFormatError
@@ -151,7 +152,7 @@ def test_kitti_contract(arrays):
                                          "Y_test": np.ones(n)},
                            st.integers(0, 3), st.sampled_from([0.0, 1e300, -1e300, 0.5]))))
 def test_carla_contract(arrays):
-    _contract(load_carla, _npz(arrays), (KernelMap, LabelledPoints))
+    _contract(load_carla, _npz(arrays), (KernelParams, LabelledPoints))
 
 
 HEADERS = st.one_of(
@@ -169,7 +170,7 @@ HEADERS = st.one_of(
 def test_potmap_npz_contract(header, arrays):
     p = _npz({"__format__": np.array(header), **arrays})
     _contract(load_scans, p, ScanSequence)
-    _contract(load, p, (ScanSequence, KernelMap))
+    _contract(load, p, (ScanSequence, KernelParams))
     try:
         load_model(p)
     except FileFormatError:
@@ -181,7 +182,7 @@ def test_potmap_npz_contract(header, arrays):
                                                  "a.log", "a.txt", "a.log.gz"]))
 def test_dispatch_contract_on_junk_bytes(data, name):
     pytest.importorskip("rosbags")
-    _contract(load, _file(data, name), (ScanSequence, LabelledPoints, KernelMap))
+    _contract(load, _file(data, name), (ScanSequence, LabelledPoints, KernelParams))
 
 
 @CONTRACT

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy.stats import rankdata
 
+from potmap.data.kernels import KernelParams
 from potmap.data.points import LabelledPoints
 from potmap.data.scan import Scan, ScanSequence
 from potmap.errors import FileFormatError, ValidationError
@@ -434,21 +435,21 @@ class TestCarla:
         p = tmp_path / "params.npz"
         np.savez(p, **d)
         km = load_carla(p)
-        assert isinstance(km, KernelMap) and km.n_kernels == 5
+        assert isinstance(km, KernelParams) and km.n_kernels == 5 and km.cutoff is None
         assert km.bias_mean == 0.0 and km.bias_var == 0.0 and km.extra == {}
         np.testing.assert_allclose(km.hinges, d["qhinge_mean"])
         np.testing.assert_allclose(km.gammas, d["qgamma_mean_forward"].ravel())
         np.testing.assert_allclose(km.weight_var, d["qw_var"].ravel())
         assert detect_format(p) == "carla"
-        assert isinstance(load(p), KernelMap)
-        assert isinstance(load_carla_params(p), KernelMap)
+        assert isinstance(load(p), KernelParams)
+        assert isinstance(load_carla_params(p), KernelParams)
 
     def test_params_predict_matches_authors_rule(self, tmp_path):
         d = carla_params(m=3)
         d["qhinge_mean"] = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
         p = tmp_path / "params.npz"
         np.savez(p, **d)
-        km = load_carla(p)
+        km = KernelMap.from_params(load_carla(p))
         x = np.array([[0.3, 0.2]])
         g = d["qgamma_mean_forward"].ravel().astype(np.float64)
         phi = np.exp(-g * ((x - d["qhinge_mean"]) ** 2).sum(1))
@@ -456,6 +457,21 @@ class TestCarla:
         var = (phi**2) @ d["qw_var"].ravel()
         expected = 1 / (1 + np.exp(-mu / np.sqrt(1 + np.pi * var / 8)))
         assert km.predict_proba(x)[0, 1] == pytest.approx(expected, rel=1e-5)
+
+    def test_params_model_is_the_one_io_built_before(self, tmp_path):
+        # before io returned data, load_carla_params built this KernelMap itself
+        d = carla_params(transfer=True)
+        p = tmp_path / "params.npz"
+        np.savez(p, **d)
+        old = KernelMap(d["qhinge_mean"], d["qgamma_mean_forward"].reshape(-1),
+                        d["qw_mean"].reshape(-1), d["qw_var"].reshape(-1), 0.0, 0.0,
+                        extra={"time": d["t_transfer_idxs"]})
+        new = KernelMap.from_params(load_carla_params(p))
+        assert new.cutoff == old.cutoff
+        X = np.random.default_rng(1).uniform(-3, 3, (300, 2))
+        np.testing.assert_array_equal(new.predict_proba(X), old.predict_proba(X))
+        np.testing.assert_array_equal(new.predict_std(X)[1], old.predict_std(X)[1])
+        np.testing.assert_array_equal(new.extra["time"], old.extra["time"])
 
     def test_params_with_transfer_time(self, tmp_path):
         p = tmp_path / "sparse.npz"
@@ -539,7 +555,7 @@ class TestCarla:
         np.savez(p, **carla_params(), **carla_test_set())
         with pytest.raises(FileFormatError, match="kind="):
             load_carla(p)
-        assert isinstance(load_carla(p, kind="params"), KernelMap)
+        assert isinstance(load_carla(p, kind="params"), KernelParams)
         assert isinstance(load_carla(p, kind="test"), LabelledPoints)
         with pytest.raises(ValidationError, match="kind"):
             load_carla(p, kind="train")
@@ -584,7 +600,38 @@ class TestPotmapAndDispatch:
         p = km.save(tmp_path / "km.npz")
         assert detect_format(p) == "potmap"
         back = load(p)
-        assert isinstance(back, KernelMap) and back.n_kernels == 1
+        assert isinstance(back, KernelParams) and back.n_kernels == 1
+
+    def test_kernel_map_file_round_trip_is_exact(self, tmp_path):
+        # io returns the saved arrays as data; the model built from them predicts like the
+        # original, and like KernelMap.load (what io.load returned before it returned data)
+        rng = np.random.default_rng(0)
+        km = KernelMap(rng.uniform(-5, 5, (40, 2)), rng.uniform(0.5, 2, 40), rng.normal(size=40),
+                       rng.uniform(0.01, 1, 40), 0.3, 0.2, 2.5, {"time": np.arange(40)})
+        p = km.save(tmp_path / "km.npz")
+        params = load(p)
+        for name in ("hinges", "gammas", "weight_mean", "weight_var"):
+            np.testing.assert_array_equal(getattr(params, name), getattr(km, name))
+        assert (params.bias_mean, params.bias_var, params.cutoff) == (0.3, 0.2, 2.5)
+        np.testing.assert_array_equal(params.extra["time"], km.extra["time"])
+        X = rng.uniform(-6, 6, (500, 2))
+        expected = km.predict_proba(X)
+        np.testing.assert_array_equal(KernelMap.from_params(params).predict_proba(X), expected)
+        np.testing.assert_array_equal(KernelMap.load(p).predict_proba(X), expected)
+        from potmap.api import load_dataset
+
+        built = load_dataset(p)
+        assert isinstance(built, KernelMap)
+        np.testing.assert_array_equal(built.predict_proba(X), expected)
+
+    def test_kernel_params_say_how_to_predict(self):
+        params = KernelParams([[0.0, 0.0]], [1.0], [5.0], [0.1])
+        with pytest.raises(AttributeError, match=r"KernelMap\.from_params"):
+            params.predict_proba([[0.0, 0.0]])
+        with pytest.raises(ValidationError, match="gammas must be > 0"):
+            KernelParams([[0.0, 0.0]], [0.0], [5.0], [0.1])
+        with pytest.raises(ValidationError, match="params must be a KernelParams"):
+            KernelMap.from_params({"hinges": [[0.0, 0.0]]})
 
     def test_explicit_format_overrides_extension(self, tmp_path):
         p = write(tmp_path / "scans.txt", CARMEN_LOG)
@@ -701,7 +748,7 @@ class TestRealData:
 
     def test_carla_town1_params(self, shared_data):
         km = load(real(shared_data, f"{CARLA_DIR}/carla2d_full_auto.npz"))
-        assert isinstance(km, KernelMap) and km.n_kernels == 92372
+        assert isinstance(km, KernelParams) and km.n_kernels == 92372
         assert np.median(km.gammas) == pytest.approx(0.16, abs=0.02)
 
     def test_carla_test_sets(self, shared_data):
@@ -715,7 +762,7 @@ class TestRealData:
         ("carla2dtown1town2_full_auto_SPARSE3a.npz", "carla2dtown2fullauto_test2k.npz", 0.888),
     ])
     def test_carla_auc_anchor(self, shared_data, params, test, expected):
-        km = load_carla(real(shared_data, f"{CARLA_DIR}/{params}"))
+        km = KernelMap.from_params(load_carla(real(shared_data, f"{CARLA_DIR}/{params}")))
         pts = load_carla(real(shared_data, f"{CARLA_DIR}/{test}"))
         p_occ = km.predict_proba(pts.X)[:, 1]
         # KernelMap truncates features at 3.5 lengthscales, the reference code does not

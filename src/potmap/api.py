@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from .data.kernels import KernelParams
 from .data.points import LabelledPoints
 from .data.scan import ScanSequence
 from .data.splits import PROTOCOLS, check_protocol_options
@@ -248,7 +249,9 @@ def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
 def load_dataset(path: str | Path, format: str | None = None, *, scan_topic: str | None = None,
                  pose_topic: str | None = None, fixed_frame: str | None = None):
     """Read a dataset (what every command's ``DATA`` argument does): :func:`potmap.io.load`,
-    with the ROS bag options refused for anything that is not a bag."""
+    with the ROS bag options refused for anything that is not a bag, and kernel parameters
+    (CARLA parameter files, potmap kernel-map files) returned as a
+    :class:`~potmap.models.KernelMap`."""
     from .io import detect_format, load
 
     bag = {k: v for k, v in (("scan_topic", scan_topic), ("pose_topic", pose_topic),
@@ -256,7 +259,12 @@ def load_dataset(path: str | Path, format: str | None = None, *, scan_topic: str
     if bag and (format or detect_format(path)) != "rosbag":
         raise ValidationError(f"--scan-topic, --pose-topic and --fixed-frame apply to ROS bags "
                               f"only, and {path} is not one")
-    return load(path, format=format, **bag)
+    data = load(path, format=format, **bag)
+    if isinstance(data, KernelParams):  # io returns data; the model is built here
+        from .models.kernel_map import KernelMap
+
+        return KernelMap.from_params(data)
+    return data
 
 
 def load_atoms(path: str | Path):

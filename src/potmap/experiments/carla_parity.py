@@ -16,6 +16,7 @@ import numpy as np
 
 from ..evaluation.metrics import compute_metrics
 from ..io.carla import load_carla_params, load_carla_points
+from ..models.kernel_map import KernelMap
 from ..models.predictive import probit_probability
 from .common import ExperimentResult, shared_data_dir, write_outputs
 
@@ -47,7 +48,7 @@ def run(out: Path, *, tiny: bool = False, data_dir: Path | None = None, **_) -> 
         if not (pp.exists() and tp.exists()):
             skipped.append(f"{label}: {pp.name} or {tp.name} not found in {root}")
             continue
-        km = load_carla_params(pp)
+        km = KernelMap.from_params(load_carla_params(pp))
         pts = load_carla_points(tp)
         X, y = pts.X, pts.y
         if tiny:

@@ -100,7 +100,7 @@ def save_npz(path: str | os.PathLike, *, kind: str, version: int, meta: dict[str
 def _foreign(path: Path) -> str:
     """``" (it is a <format> file)"`` when ``path`` is a dataset potmap can read, else ``""``."""
     try:
-        from . import detect_format  # lazily: potmap.io imports this module
+        from .formats import detect_format  # lazily: formats imports the loaders
 
         fmt = detect_format(path)
     except Exception:  # noqa: BLE001 - any failure just means "not a known dataset"

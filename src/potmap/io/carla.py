@@ -5,9 +5,10 @@ Two kinds of npz file, told apart by their keys:
 * **Kernel parameter files** (``carla2d_full_auto.npz``, ``..._SPARSE3a.npz``): learned BHM
   kernels, ``qhinge_mean (M, 2)`` centres, ``qgamma_mean_forward (1, M)`` RBF precisions
   (``phi_m(x) = exp(-gamma_m |x - h_m|^2)``), ``qw_mean (M, 1)`` / ``qw_var (M, 1)`` weight
-  posterior, and optionally ``t_transfer_idxs (M,)``. They load as a
-  :class:`~potmap.models.kernel_map.KernelMap` with bias 0 (the authors' model has none) and
-  ``extra={"time": t_transfer_idxs}`` when present.
+  posterior, and optionally ``t_transfer_idxs (M,)``. They load as
+  :class:`~potmap.data.kernels.KernelParams` (plain data) with bias 0 (the authors' model has
+  none) and ``extra={"time": t_transfer_idxs}`` when present;
+  ``potmap.models.KernelMap.from_params(params)`` is the model that predicts with them.
 * **Test sets** (``carla2dtown*fullauto_test2k.npz``): ``X_test (n, 3)`` columns ``t, x, y`` and
   ``Y_test (n,)`` 0/1 labels. They load as :class:`~potmap.data.points.LabelledPoints`. These
   files also hold ``X_train``, ``Y_train``, ``train_poses``, ``test_poses`` as pickled ``None``
@@ -19,17 +20,14 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..data.kernels import KernelParams
 from ..data.points import LabelledPoints
 from ..errors import FileFormatError, ValidationError
 from .bhm_csv import _time_to_scan
 from .kitti import _npz_array, _numeric, _open_npz
-
-if TYPE_CHECKING:  # KernelMap imports scipy and potmap.io; import it lazily at run time
-    from ..models.kernel_map import KernelMap
 
 __all__ = ["load_carla", "load_carla_params", "load_carla_points"]
 
@@ -40,9 +38,7 @@ _WHAT_PARAMS = "a CARLA kernel parameter file (keys " + ", ".join(_PARAM_KEYS) +
 _WHAT_POINTS = "a CARLA test-set file (keys X_test, Y_test)"
 
 
-def _params_from(z: np.lib.npyio.NpzFile, path: Path) -> KernelMap:
-    from ..models.kernel_map import KernelMap
-
+def _params_from(z: np.lib.npyio.NpzFile, path: Path) -> KernelParams:
     arr = {k: _numeric(_npz_array(z, k, path, what=_WHAT_PARAMS), k, path) for k in _PARAM_KEYS}
     hinges = arr["qhinge_mean"]
     if hinges.ndim != 2 or hinges.shape[1] != 2:
@@ -65,8 +61,9 @@ def _params_from(z: np.lib.npyio.NpzFile, path: Path) -> KernelMap:
                                   f"{t.shape}")
         extra["time"] = t
     try:
-        km = KernelMap(hinges, arr["qgamma_mean_forward"].reshape(-1), arr["qw_mean"].reshape(-1),
-                       arr["qw_var"].reshape(-1), 0.0, 0.0, extra=extra)
+        km = KernelParams(hinges, arr["qgamma_mean_forward"].reshape(-1),
+                          arr["qw_mean"].reshape(-1), arr["qw_var"].reshape(-1), 0.0, 0.0,
+                          extra=extra)
     except ValidationError as exc:
         raise FileFormatError(f"{path}: invalid kernel parameters: {exc}") from None
     logger.info("%s: %d kernels", path, len(km))
@@ -106,8 +103,10 @@ def _points_from(z: np.lib.npyio.NpzFile, path: Path, split: str) -> LabelledPoi
     return pts
 
 
-def load_carla_params(path: str | Path) -> KernelMap:
-    """Read a CARLA kernel parameter file as a :class:`~potmap.models.kernel_map.KernelMap`.
+def load_carla_params(path: str | Path) -> KernelParams:
+    """Read a CARLA kernel parameter file as :class:`~potmap.data.kernels.KernelParams`.
+
+    The model that predicts with them is ``potmap.models.KernelMap.from_params(params)``.
 
     Parameters
     ----------
@@ -117,8 +116,8 @@ def load_carla_params(path: str | Path) -> KernelMap:
 
     Returns
     -------
-    KernelMap
-        Bias 0; ``extra["time"]`` = ``t_transfer_idxs`` when the file has it.
+    KernelParams
+        Bias 0, the model's default cutoff; ``extra["time"]`` = ``t_transfer_idxs`` when the file has it.
 
     Examples
     --------
@@ -165,7 +164,7 @@ def load_carla_points(path: str | Path, *, split: str = "test") -> LabelledPoint
         return _points_from(z, path, split)
 
 
-def load_carla(path: str | Path, *, kind: str | None = None) -> KernelMap | LabelledPoints:
+def load_carla(path: str | Path, *, kind: str | None = None) -> KernelParams | LabelledPoints:
     """Read a CARLA RSS 2020 file, telling parameter files and test sets apart by their keys.
 
     Parameters
@@ -178,7 +177,7 @@ def load_carla(path: str | Path, *, kind: str | None = None) -> KernelMap | Labe
 
     Returns
     -------
-    KernelMap or LabelledPoints
+    KernelParams or LabelledPoints
 
     Raises
     ------

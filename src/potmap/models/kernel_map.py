@@ -20,15 +20,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .._validation import check_points
+from ..data.kernels import KernelParams, check_kernel_arrays
 from ..errors import ValidationError
 from ..features import DEFAULT_CUTOFF, rbf_features
-from ..io.atomic import load_npz, save_npz
+from ..io.kernelfile import load_kernel_params, save_kernel_params
 from .predictive import proba_columns, probit_probability
 
 __all__ = ["KernelMap"]
-
-_KIND = "kernel-map"
-_VERSION = 1
 
 
 @dataclass(eq=False)
@@ -61,25 +59,10 @@ class KernelMap:
     extra: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.hinges = check_points("hinges", self.hinges)
-        m = self.hinges.shape[0]
-        for name in ("gammas", "weight_mean", "weight_var"):
-            a = np.asarray(getattr(self, name), dtype=np.float64).reshape(-1)
-            if a.shape != (m,):
-                raise ValidationError(f"{name} must have shape ({m},), got {a.shape}")
-            if not np.isfinite(a).all():
-                raise ValidationError(f"{name} must be finite")
-            setattr(self, name, a)
-        if (self.gammas <= 0).any():
-            raise ValidationError("gammas must be > 0")
-        if (self.weight_var < 0).any():
-            raise ValidationError("weight_var must be >= 0")
-        self.bias_mean = float(self.bias_mean)
-        self.bias_var = float(self.bias_var)
-        if not (np.isfinite(self.bias_mean) and np.isfinite(self.bias_var) and self.bias_var >= 0):
-            raise ValidationError("bias_mean must be finite and bias_var finite and >= 0")
-        self.extra = {k: np.asarray(v).reshape(m, *np.asarray(v).shape[1:])
-                      for k, v in self.extra.items()}
+        (self.hinges, self.gammas, self.weight_mean, self.weight_var, self.bias_mean,
+         self.bias_var, self.extra) = check_kernel_arrays(
+            self.hinges, self.gammas, self.weight_mean, self.weight_var, self.bias_mean,
+            self.bias_var, self.extra)
         self._tree: cKDTree | None = None
 
     def __len__(self) -> int:
@@ -165,27 +148,34 @@ class KernelMap:
                    parts[0].cutoff if cutoff is None else cutoff,
                    {k: np.concatenate([p.extra[k] for p in parts]) for k in keys})
 
-    # ------------------------------------------------------------------ files
+    # ------------------------------------------------------------------ data and files
+    @classmethod
+    def from_params(cls, params: KernelParams) -> KernelMap:
+        """The kernel map of ``params`` (what the loaders of :mod:`potmap.io` return).
+
+        Examples
+        --------
+        >>> p = KernelParams([[0.0, 0.0]], [1.0], [5.0], [0.1])
+        >>> KernelMap.from_params(p).cutoff == DEFAULT_CUTOFF
+        True
+        """
+        if not isinstance(params, KernelParams):
+            raise ValidationError(f"params must be a KernelParams, got {type(params).__name__}")
+        return cls(params.hinges, params.gammas, params.weight_mean, params.weight_var,
+                   params.bias_mean, params.bias_var,
+                   DEFAULT_CUTOFF if params.cutoff is None else params.cutoff,
+                   dict(params.extra))
+
+    def to_params(self) -> KernelParams:
+        """The arrays of this map as plain data (shared, not copied)."""
+        return KernelParams(self.hinges, self.gammas, self.weight_mean, self.weight_var,
+                            self.bias_mean, self.bias_var, self.cutoff, dict(self.extra))
+
     def save(self, path: str | Path) -> Path:
-        """Write a versioned npz file atomically (no pickle)."""
-        arrays = {"hinges": self.hinges, "gammas": self.gammas, "weight_mean": self.weight_mean,
-                  "weight_var": self.weight_var}
-        arrays.update({f"extra__{k}": v for k, v in self.extra.items()})
-        meta = {"bias_mean": self.bias_mean, "bias_var": self.bias_var, "cutoff": self.cutoff}
-        return save_npz(path, kind=_KIND, version=_VERSION, meta=meta, arrays=arrays)
+        """Write a versioned npz file atomically (no pickle; :mod:`potmap.io.kernelfile`)."""
+        return save_kernel_params(path, self.to_params())
 
     @classmethod
     def load(cls, path: str | Path) -> KernelMap:
-        meta, arr = load_npz(path, kind=_KIND, versions=(_VERSION,))
-        try:
-            return cls(arr["hinges"], arr["gammas"], arr["weight_mean"], arr["weight_var"],
-                       meta["bias_mean"], meta["bias_var"], meta["cutoff"],
-                       {k[7:]: v for k, v in arr.items() if k.startswith("extra__")})
-        except KeyError as exc:
-            from ..errors import FileFormatError
-
-            raise FileFormatError(f"{path}: kernel-map file lacks key {exc}") from None
-        except (ValueError, TypeError, AttributeError) as exc:  # ValidationError included
-            from ..errors import FileFormatError
-
-            raise FileFormatError(f"{path}: kernel-map file has a bad entry: {exc}") from None
+        """Read a file written by :meth:`save`."""
+        return cls.from_params(load_kernel_params(path))
