@@ -51,6 +51,7 @@ import torch  # noqa: E402
 from potmap._memory import peak_rss_mb  # noqa: E402
 from potmap.errors import ConvergenceWarning  # noqa: E402
 from potmap.evaluation import evaluate_transfer  # noqa: E402
+from potmap.models.pipeline import map_scans  # noqa: E402
 from potmap.transport import AtomDictionary, ParameterTransport, build_atoms  # noqa: E402
 
 DATA = Path(os.environ.get("POTMAP_SHARED_DATA",
@@ -125,9 +126,7 @@ AUTHORS = dict(rank_eps=5e-3, hq_eps=5e-4, tol=1e-7, hq_tol=1e-7, rank_max_iter=
 
 
 def _run(cls, atoms, scans, **kw):
-    pt = cls(atoms, **kw).prepare()
-    for i, s in enumerate(scans):
-        pt.partial_fit(s, i)
+    pt = map_scans(cls(atoms, **kw).prepare(), scans)
     n = len(scans)
     return pt, {
         "ms_per_scan": _median(pt.adapt_ms_per_scan_),
@@ -275,9 +274,7 @@ def memory_worker(n_scans: int, atoms_path: str) -> dict:
     target = simulate("town2", n_scans=n_scans, n_beams=360, seed=1)
     after_sim = peak_rss_mb()
     t0 = time.perf_counter()
-    pt = ParameterTransport(atoms).prepare()
-    for i, s in enumerate(target):
-        pt.partial_fit(s, i)
+    pt = map_scans(ParameterTransport(atoms).prepare(), target)
     km = pt.kernel_map_
     peak_py = tracemalloc.get_traced_memory()[1] / 2 ** 20 if trace else None
     return {"n_scans": n_scans, "n_kernels": len(km), "transfer_s": time.perf_counter() - t0,

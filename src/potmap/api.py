@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -45,8 +46,28 @@ log = logging.getLogger(__name__)
 def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
                 params: dict | None = None, free_density: float | None = None,
                 random_state: int | None = 0,
+                progress: Callable[[int, int], None] | None = None,
                 callback: Callable[[int, Any], None] | None = None):
     """Fit a model on a whole dataset, scan by scan (point data: grouped by scan id).
+
+    BHM goes through :func:`potmap.models.pipeline.map_scans`; ABHM is fitted by regions
+    (:func:`potmap.models.abhm.fit_abhm_scans`).
+
+    Parameters
+    ----------
+    data : ScanSequence or LabelledPoints
+    model : {"bhm", "abhm"}
+    params : dict, optional
+        The model's constructor parameters.
+    free_density : float, optional
+        Free points per metre of beam (scans only).
+    random_state : None or int, default 0
+        Seeds the beam sampling (and ABHM).
+    progress : callable, optional
+        ``progress(done, total)`` after each scan (BHM).
+    callback : callable, optional
+        Deprecated, use ``progress``: ``callback(i, scan)`` (``callback(i, scan_id)`` for
+        points) after each scan.
 
     Examples
     --------
@@ -56,7 +77,12 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
     5
     """
     from .evaluation.runner import make_model
+    from .models.pipeline import map_scans
 
+    if callback is not None:
+        warnings.warn("fit_dataset(callback=) is deprecated and will be removed in the next "
+                      "release; use progress=, called as progress(done, total)",
+                      DeprecationWarning, stacklevel=2)
     if model == "abhm":
         from .models.abhm import TiledABHM, fit_abhm_scans
 
@@ -75,24 +101,25 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
             raise ValidationError("the dataset has no scans")
         if est.area is None:
             est.area = data.bounds()
-        kw = {} if free_density is None else {"free_density": free_density}
-        est.fit_scans(data, random_state=random_state, callback=callback, **kw)
+        items = data
+        kw = {"free_density": free_density, "random_state": random_state}
     elif isinstance(data, LabelledPoints):
         if len(data) == 0:
             raise ValidationError("the dataset has no points")
         if est.area is None:
             est.area = (*data.X.min(0), *data.X.max(0))
-        order = np.argsort(data.scan, kind="stable")
-        ids, starts = np.unique(data.scan[order], return_index=True)
-        for k, (a, b) in enumerate(zip(starts, np.r_[starts[1:], order.size], strict=True)):
-            sel = order[a:b]
-            est.partial_fit(data.X[sel], data.y[sel])
-            if callback is not None:
-                callback(k, int(ids[k]))
+        items = np.unique(data.scan).tolist()
+        kw = {}
     else:
         raise ValidationError(
             f"data must be scans or labelled points, got {type(data).__name__}")
-    return est
+    report = progress
+    if callback is not None:
+        def report(done: int, total: int) -> None:
+            callback(done - 1, items[done - 1])
+            if progress is not None:
+                progress(done, total)
+    return map_scans(est, data, progress=report, **kw)
 
 
 def build_atom_dictionary(sources, *, maps=None, source_model: str = "abhm", n_atoms: int = 6,

@@ -125,7 +125,7 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
         params = _params(hinge_spacing, lengthscale, prior_var) if model == "bhm" else {}
         est = fit_dataset(ds, model, params=params,
                           free_density=free_density, random_state=seed,
-                          callback=lambda i, s: bar.update(1))
+                          progress=lambda done, total: bar.update(1))
         bar.close()
         path = est.save(out)
     except _ERRORS as exc:

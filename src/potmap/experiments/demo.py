@@ -87,6 +87,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     from ..data.splits import make_holdout
     from ..evaluation.metrics import compute_metrics
     from ..evaluation.runner import evaluate
+    from ..models.pipeline import map_scans
     from ..plotting import plot_map
     from ..sim import Lidar, plot_world, simulate
     from ..transport import ParameterTransport, RePOT, build_atoms
@@ -122,12 +123,8 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
 
     say("POT: transfer the atoms into every target scan")
     t0 = time.perf_counter()
-    pt = ParameterTransport(atoms, random_state=seed)
-    cb = bar("POT")
-    for i, s in enumerate(train_scans):
-        pt.partial_fit(s, scan_index=i)
-        if cb:
-            cb(i + 1, len(train_scans))
+    pt = map_scans(ParameterTransport(atoms, random_state=seed), train_scans,
+                   progress=bar("POT"))
     km_pot = pt.kernel_map_
     timings["pot_s"] = time.perf_counter() - t0
     adapt = float(np.median(pt.adapt_ms_per_scan_))
