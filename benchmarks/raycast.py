@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> dict:
     world = make_world(args.world, args.seed)
     lidar = Lidar(n_beams=args.beams, max_range=args.max_range)
     seg = world.static_segments(lidar.height)
-    route = make_route(world, args.scans, seed=args.seed + 1)
+    route = make_route(world, args.scans, random_state=args.seed + 1)
     ang = lidar.angles
     poses = route.poses
     origins = np.repeat(poses[:, :2], ang.size, axis=0)

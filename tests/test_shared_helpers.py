@@ -73,7 +73,7 @@ def test_figures_do_not_change_the_matplotlib_backend(tmp_path):
 
     before = matplotlib.get_backend()
     km = KernelMap([[1.0, 1.0]], [2.0], [6.0], [0.01])
-    out = plot_map(km, tmp_path / "m.png", bounds=(0, 0, 2, 2), resolution=0.1)
+    out = plot_map(km, tmp_path / "m.png", area=(0, 0, 2, 2), resolution=0.1)
     assert out.read_bytes()[:4] == b"\x89PNG"
     fig = new_figure(figsize=(2, 2))
     fig.subplots().plot([0, 1], [0, 1])

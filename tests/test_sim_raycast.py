@@ -145,7 +145,7 @@ def test_town_scale_equals_brute_force_and_has_enough_segments():
     w = make_world("town1", seed=0)
     seg = w.static_segments()
     assert seg.shape[0] >= 5000
-    route = make_route(w, 20, seed=4)
+    route = make_route(w, 20, random_state=4)
     ang = np.linspace(-np.pi, np.pi, 90, endpoint=False)
     o = np.repeat(route.poses[:, :2], ang.size, axis=0)
     a = (route.poses[:, 2:3] + ang).reshape(-1)

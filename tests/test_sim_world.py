@@ -132,7 +132,7 @@ def test_empty_and_bad_worlds_raise():
 # ----------------------------------------------------------------------------- routes
 def test_town_route_keeps_right_at_a_fixed_rate_and_turns():
     w = make_world("town1", seed=0)
-    r = make_route(w, 1500, seed=2)
+    r = make_route(w, 1500, random_state=2)
     assert r.poses.shape == (1500, 3)
     np.testing.assert_allclose(np.diff(r.times), 0.1)
     step = np.hypot(*np.diff(r.poses[:, :2], axis=0).T)
@@ -152,7 +152,7 @@ def test_town_route_keeps_right_at_a_fixed_rate_and_turns():
 
 def test_indoor_route_walks_corridors_and_visits_rooms():
     w = make_world("indoor", seed=1)
-    r = make_route(w, 1500, seed=0)
+    r = make_route(w, 1500, random_state=0)
     np.testing.assert_allclose(np.diff(r.times), 0.2)
     assert not w.occupied(r.poses[:, :2], height=0.0).any()
     corr = w.roads.centerline_segments(kinds=("corridor",))
@@ -163,7 +163,7 @@ def test_indoor_route_walks_corridors_and_visits_rooms():
 
 def test_route_determinism_and_errors():
     w = make_world("town2", seed=0)
-    a, b = make_route(w, 50, seed=3), make_route(w, 50, seed=3)
+    a, b = make_route(w, 50, random_state=3), make_route(w, 50, random_state=3)
     np.testing.assert_array_equal(a.poses, b.poses)
     with pytest.raises(ValidationError, match="n_poses"):
         make_route(w, 0)
@@ -204,7 +204,7 @@ def test_agent_is_where_it_should_be_at_time_t():
 
 def test_dynamic_scans_equal_brute_force_against_geometry_at_t():
     w = make_world("town1", seed=0, dynamic=120)
-    route = make_route(w, 60, seed=1)
+    route = make_route(w, 60, random_state=1)
     lidar = Lidar(n_beams=120, range_noise_std=0.0)
     seen = 0
     for pose, t in zip(route.poses[::6], route.times[::6], strict=True):

@@ -14,7 +14,7 @@ Two graphs are built:
   x`` (where ``x`` is not a submodule) is an edge to ``pkg``;
 * the **package graph**: every module is collapsed onto its top-level package
   (``potmap.transport.sinkhorn`` -> ``potmap.transport``,
-  ``potmap.models.abhm.tiles`` -> ``potmap.models``; top-level modules such as
+  ``potmap.models.abhm.regions`` -> ``potmap.models``; top-level modules such as
   ``potmap.api`` stay themselves), self-edges dropped.
 
 Cycles are the strongly connected components with more than one node.

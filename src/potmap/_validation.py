@@ -2,11 +2,46 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
 
 from .errors import ValidationError
+
+
+class _Unset:
+    """The default of a renamed keyword: tells "not given" from any value, None included."""
+
+    def __repr__(self) -> str:
+        return "<unset>"
+
+
+#: default of a deprecated keyword name (see :func:`renamed_keyword`)
+UNSET: Any = _Unset()
+
+
+def _is_default(value: Any, default: Any) -> bool:
+    return value is default or (isinstance(value, (bool, int, float, str))
+                                and type(value) is type(default) and value == default)
+
+
+def renamed_keyword(func: str, old: str, old_value: Any, new: str, new_value: Any,
+                    new_default: Any = None, *, stacklevel: int = 3) -> Any:
+    """The value of keyword ``new`` of ``func``, which used to be called ``old``.
+
+    ``old_value`` is what the caller passed as ``old`` (:data:`UNSET` when nothing): when it
+    was given it is used, with a :class:`DeprecationWarning` naming ``new``; giving both
+    names is a :class:`~potmap.errors.ValidationError`.
+    """
+    if old_value is UNSET:
+        return new_value
+    if not _is_default(new_value, new_default):
+        raise ValidationError(f"{func}: {old}= is the deprecated name of {new}=; give {new}= "
+                              f"only, got both {old}={old_value!r} and {new}={new_value!r}")
+    warnings.warn(f"{func}({old}=) is deprecated and will be removed in the next release; "
+                  f"use {new}=", DeprecationWarning, stacklevel=stacklevel)
+    return old_value
 
 
 def check_positive(name: str, value: Any, *, strict: bool = True, allow_inf: bool = False) -> float:

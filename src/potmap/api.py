@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from ._validation import UNSET, renamed_keyword
 from .data.kernels import KernelParams
 from .data.points import LabelledPoints
 from .data.scan import ScanSequence
@@ -308,12 +309,15 @@ def load_model_file(path: str | Path):
     return load_model(path)
 
 
-def plot_model_file(model_file: str | Path, out: str | Path, *, bounds=None,
-                    resolution: float | None = None, kernels: bool = False) -> Path:
-    """``potmap plot``: the probability and standard deviation maps of a model file."""
+def plot_model_file(model_file: str | Path, out: str | Path, *, area=None,
+                    resolution: float | None = None, kernels: bool = False,
+                    bounds=UNSET) -> Path:
+    """``potmap plot``: the probability and standard deviation maps of a model file over
+    ``area`` (``bounds=`` is its deprecated name)."""
     from .plotting import plot_map
 
-    return plot_map(load_model_file(model_file), out, bounds=bounds, resolution=resolution,
+    area = renamed_keyword("plot_model_file", "bounds", bounds, "area", area)
+    return plot_map(load_model_file(model_file), out, area=area, resolution=resolution,
                     kernels=kernels, title=str(Path(model_file).name))
 
 

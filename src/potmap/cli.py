@@ -200,9 +200,9 @@ def plot(model_file: Path = typer.Argument(..., help="model file"),
     from .api import plot_model_file
 
     try:
-        bounds = None if not area or area[0] is None else area
-        path = plot_model_file(model_file, out, bounds=bounds, resolution=resolution,
-                               kernels=kernels)
+        path = plot_model_file(model_file, out,
+                               area=None if not area or area[0] is None else area,
+                               resolution=resolution, kernels=kernels)
     except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {path}")

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ._validation import UNSET, renamed_keyword
 from .data.raster import default_resolution, model_bounds, raster
 from .io.atomic import atomic_write
 
@@ -56,21 +57,24 @@ def _savefig(fig, out: str | Path) -> Path:
                                                      bbox_inches="tight"))
 
 
-def plot_map(model, out: str | Path, *, bounds=None, resolution: float | None = None,
-             title: str = "", kernels: bool = False, points=None) -> Path:
+def plot_map(model, out: str | Path, *, area=None, resolution: float | None = None,
+             title: str = "", kernels: bool = False, points=None, bounds=UNSET) -> Path:
     """Write a PNG with the occupancy probability and its standard deviation side by side.
 
     Parameters
     ----------
     model : a fitted model with ``predict_proba`` (and ``predict_std`` for the second panel)
     out : path of the PNG
-    bounds : (xmin, ymin, xmax, ymax), default the model's own bounds
+    area : (xmin, ymin, xmax, ymax), default the model's own bounds
+        The rectangle to draw (``area``, as in ``rasterize`` and ``BayesianHilbertMap``).
     resolution : raster cell size in metres (default: fine enough, at most 1.5 M cells)
     kernels : draw kernel centres and widths (for kernel maps)
     points : optional (n, 2) array drawn as small dots (e.g. LIDAR hits)
+    bounds : deprecated name of ``area``
     """
     from matplotlib.collections import EllipseCollection
 
+    bounds = renamed_keyword("plot_map", "bounds", bounds, "area", area)
     if bounds is None:
         bounds = model_bounds(model)
     res = default_resolution(bounds) if resolution is None else float(resolution)

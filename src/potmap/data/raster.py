@@ -161,4 +161,4 @@ def model_bounds(model) -> tuple[float, float, float, float]:
         return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
     if hasattr(model, "bounds"):
         return model.bounds()
-    raise ValidationError("cannot tell this model's area; pass bounds=(xmin, ymin, xmax, ymax)")
+    raise ValidationError("cannot tell this model's area; pass area=(xmin, ymin, xmax, ymax)")

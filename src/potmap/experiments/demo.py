@@ -182,21 +182,21 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
                                                          minimum=1000))
     figs = {}
     figs["town"] = str(plot_world(target, out / "town2_world.png"))
-    figs["kernels"] = str(plot_map(km_pot, out / "pot_kernels.png", bounds=bounds,
+    figs["kernels"] = str(plot_map(km_pot, out / "pot_kernels.png", area=bounds,
                                    resolution=res, kernels=True,
                                    title="POT: transported kernels over town2"))
-    figs["pot"] = str(plot_map(km_pot, out / "pot_map.png", bounds=bounds, resolution=res,
+    figs["pot"] = str(plot_map(km_pot, out / "pot_map.png", area=bounds, resolution=res,
                                title="POT occupancy (no training on town2)"))
     figs["repot"] = str(plot_map(
-        km_repot, out / "repot_map.png", bounds=bounds, resolution=res,
+        km_repot, out / "repot_map.png", area=bounds, resolution=res,
         title="RePOT occupancy and uncertainty (its bias paints unobserved space free)"))
     figs["repot_fill"] = str(plot_map(
-        km_fill, out / "repot_fill_map.png", bounds=bounds, resolution=res,
+        km_fill, out / "repot_fill_map.png", area=bounds, resolution=res,
         title=f"RePOT + fill ({FILL_SPACING:g} m): occupancy and uncertainty"))
-    figs["bhm"] = str(plot_map(bhm, out / "bhm_map.png", bounds=bounds, resolution=res,
+    figs["bhm"] = str(plot_map(bhm, out / "bhm_map.png", area=bounds, resolution=res,
                                title="BHM trained on town2"))
     if abhm is not None:
-        figs["abhm"] = str(plot_map(abhm, out / "abhm_map.png", bounds=bounds,
+        figs["abhm"] = str(plot_map(abhm, out / "abhm_map.png", area=bounds,
                                     resolution=res, title="ABHM trained on town2"))
     figs["coupling"] = _coupling_figure(atoms, train_scans, pt, out / "coupling.png")
     timings["total_s"] = time.perf_counter() - t_all

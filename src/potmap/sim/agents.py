@@ -10,7 +10,7 @@ facing the direction of travel. A scan at time ``t`` and :meth:`World.occupied(p
 
 from __future__ import annotations
 
-from .._validation import check_int, check_positive, check_random_state
+from .._validation import UNSET, check_int, check_positive, check_random_state, renamed_keyword
 from ..errors import ValidationError
 from .route import walk_path
 from .world import Agent, World, car_footprint, pedestrian_footprint
@@ -18,8 +18,8 @@ from .world import Agent, World, car_footprint, pedestrian_footprint
 __all__ = ["Agent", "car_footprint", "pedestrian_footprint", "make_agents"]
 
 
-def make_agents(world: World, n: int, seed=0, *, horizon: float = 600.0,
-                car_fraction: float | None = None) -> list[Agent]:
+def make_agents(world: World, n: int, random_state=0, *, horizon: float = 600.0,
+                car_fraction: float | None = None, seed=UNSET) -> list[Agent]:
     """``n`` random agents for ``world``: cars in the lanes, pedestrians on the sidewalks.
 
     Indoors (corridor networks) every agent is a pedestrian walking the corridors, keeping
@@ -31,19 +31,21 @@ def make_agents(world: World, n: int, seed=0, *, horizon: float = 600.0,
         With a road network.
     n : int
         Number of agents, >= 0.
-    seed : None, int or Generator
+    random_state : None, int or Generator, default 0
     horizon : float
         Seconds of motion to plan for; after that an agent stops at the end of its path.
     car_fraction : float, optional
         Share of cars on streets (default 0.6); the rest are pedestrians.
+    seed : deprecated name of ``random_state``
     """
+    random_state = renamed_keyword("make_agents", "seed", seed, "random_state", random_state, 0)
     n = check_int("dynamic", n, minimum=0)
     horizon = check_positive("horizon", horizon)
     if n == 0:
         return []
     if world.roads is None or not world.roads.roads:
         raise ValidationError("dynamic agents need a world with a road network")
-    rng = check_random_state(seed)
+    rng = check_random_state(random_state)
     prm = world.params or {}
     streets = any(r.kind == "street" for r in world.roads.roads)
     frac = (0.6 if streets else 0.0) if car_fraction is None else float(car_fraction)

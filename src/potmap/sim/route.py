@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .._validation import check_int, check_positive, check_random_state
+from .._validation import UNSET, check_int, check_positive, check_random_state, renamed_keyword
 from ..errors import ValidationError
 from ._geometry import bezier2, cumlen, dedupe, offset, poses_along, sub_path
 from .world import RoadNetwork, World
@@ -201,8 +201,8 @@ def _route_defaults(world: World, dt, speed) -> tuple[float, float]:
 
 
 def make_route(world: World, n_poses: int, *, dt: float | None = None,
-               speed: float | None = None, seed=0, lane_offset: float | None = None,
-               room_visit_prob: float | None = None) -> Route:
+               speed: float | None = None, random_state=0, lane_offset: float | None = None,
+               room_visit_prob: float | None = None, seed=UNSET) -> Route:
     """A random route over the world's road network with ``n_poses`` poses ``dt`` apart.
 
     Parameters
@@ -215,12 +215,13 @@ def make_route(world: World, n_poses: int, *, dt: float | None = None,
         Seconds between poses (default: the preset's, 0.1 s in towns).
     speed : float, optional
         Metres per second (default: the preset's, 8 m/s in towns, 1 m/s indoors).
-    seed : None, int or Generator
+    random_state : None, int or Generator, default 0
     lane_offset : float, optional
         Sideways offset from the road centreline, positive to the left (default: right-hand
         lane centre in towns, the corridor centre indoors).
     room_visit_prob : float, optional
         Indoors, the weight of turning into a room at a doorway (default: the preset's).
+    seed : deprecated name of ``random_state``
 
     Returns
     -------
@@ -229,7 +230,7 @@ def make_route(world: World, n_poses: int, *, dt: float | None = None,
     Examples
     --------
     >>> from potmap.sim import make_world
-    >>> r = make_route(make_world("town1", seed=0), 50, seed=1)
+    >>> r = make_route(make_world("town1", seed=0), 50, random_state=1)
     >>> r.poses.shape, float(r.times[-1])
     ((50, 3), 4.9)
     """
@@ -239,7 +240,8 @@ def make_route(world: World, n_poses: int, *, dt: float | None = None,
     dt, speed = _route_defaults(world, dt, speed)
     if world.roads is None or not world.roads.roads:
         raise ValidationError("world has no road network: use route_from_waypoints instead")
-    rng = check_random_state(seed)
+    rng = check_random_state(renamed_keyword("make_route", "seed", seed, "random_state",
+                                             random_state, 0))
     prm = world.params or {}
     if lane_offset is None:
         lane_offset = -0.5 * float(prm.get("lane_width", 0.0))

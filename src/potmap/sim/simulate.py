@@ -108,7 +108,8 @@ def simulate(world: str | World = "town1", n_scans: int = 200, n_beams: int | No
         raise ValidationError(f"lidar must be a potmap.sim.Lidar, got {type(lidar).__name__}")
     if n_beams is not None:
         lidar = dataclasses.replace(lidar, n_beams=check_int("n_beams", n_beams, minimum=1))
-    route = make_route(w, n_scans, dt=dt, speed=speed, seed=np.random.default_rng([seed, 1]))
+    route = make_route(w, n_scans, dt=dt, speed=speed,
+                       random_state=np.random.default_rng([seed, 1]))
     noise = np.random.default_rng([seed, 3])
     scans = [lidar.scan(w, pose, float(t), noise) for pose, t in zip(route.poses, route.times,
                                                                      strict=True)]

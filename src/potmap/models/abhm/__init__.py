@@ -26,7 +26,7 @@ from .likelihood import BernoulliLogitLikelihood
 from .objective import ELBOTerms, VariationalELBO
 from .posterior import ABHMPrior, Positive, VariationalPosterior
 from .prediction import mc_predict
-from .tiles import TiledABHM, fit_abhm_scans
+from .regions import TiledABHM, fit_abhm_scans
 
 __all__ = ["AutomorphingHilbertMap", "TiledABHM", "fit_abhm_scans", "load", "initial_hinges",
            "hit_hinges", "mc_predict", "NeighbourList",

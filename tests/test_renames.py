@@ -1,0 +1,83 @@
+"""Renamed keywords and modules (issue 15) keep working for one release, with a
+DeprecationWarning that names the new name, and give the same results as the new names."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+from potmap.errors import ValidationError
+from potmap.models import KernelMap
+from potmap.sim import make_agents, make_route, make_world
+
+
+@pytest.fixture()
+def no_warnings():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        yield
+
+
+def test_make_route_seed_is_random_state():
+    w = make_world("town2", seed=0)
+    new = make_route(w, 40, random_state=5)
+    with pytest.warns(DeprecationWarning, match=r"make_route\(seed=\).*use random_state="):
+        old = make_route(w, 40, seed=5)
+    np.testing.assert_array_equal(old.poses, new.poses)
+    assert not np.array_equal(make_route(w, 40, random_state=6).poses, new.poses)
+    # a Generator is what the name random_state promises (simulate passes one)
+    g = make_route(w, 40, random_state=np.random.default_rng(5))
+    assert g.poses.shape == (40, 3)
+    with pytest.raises(ValidationError, match="give random_state= only"):
+        make_route(w, 40, seed=5, random_state=6)
+
+
+def test_make_agents_seed_is_random_state(no_warnings):
+    w = make_world("town1", seed=0)
+    new = make_agents(w, 3, random_state=2)
+    positional = make_agents(w, 3, 2)  # the third positional argument is unchanged
+    with pytest.warns(DeprecationWarning, match=r"make_agents\(seed=\).*use random_state="):
+        old = make_agents(w, 3, seed=2)
+    for a, b, c in zip(new, old, positional, strict=True):
+        np.testing.assert_array_equal(a.path, b.path)
+        np.testing.assert_array_equal(a.path, c.path)
+
+
+def test_plot_map_bounds_is_area(tmp_path):
+    from potmap.plotting import plot_map
+
+    km = KernelMap([[0.0, 0.0], [1.0, 1.0]], [1.0, 1.0], [3.0, -3.0], [0.1, 0.1])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        a = plot_map(km, tmp_path / "a.png", area=(0, 0, 2, 2), resolution=0.1)
+    with pytest.warns(DeprecationWarning, match=r"plot_map\(bounds=\).*use area="):
+        b = plot_map(km, tmp_path / "b.png", bounds=(0, 0, 2, 2), resolution=0.1)
+    assert a.read_bytes() == b.read_bytes()
+    c = plot_map(km, tmp_path / "c.png", area=(-3, -3, 2, 2), resolution=0.1)
+    assert c.read_bytes() != a.read_bytes()
+    with pytest.raises(ValidationError, match="give area= only"):
+        plot_map(km, tmp_path / "d.png", bounds=(0, 0, 2, 2), area=(0, 0, 1, 1))
+
+
+def test_plot_model_file_bounds_is_area(tmp_path):
+    from potmap.api import plot_model_file
+
+    p = KernelMap([[0.0, 0.0]], [1.0], [3.0], [0.1]).save(tmp_path / "km.npz")
+    with pytest.warns(DeprecationWarning, match=r"plot_model_file\(bounds=\).*use area="):
+        b = plot_model_file(p, tmp_path / "b.png", bounds=(-1, -1, 1, 1), resolution=0.1)
+    a = plot_model_file(p, tmp_path / "a.png", area=(-1, -1, 1, 1), resolution=0.1)
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_abhm_tiles_module_is_regions():
+    from potmap.models.abhm import TiledABHM, regions
+
+    sys.modules.pop("potmap.models.abhm.tiles", None)
+    with pytest.warns(DeprecationWarning, match=r"abhm\.tiles is deprecated.*abhm\.regions"):
+        old = importlib.import_module("potmap.models.abhm.tiles")
+    assert old.TiledABHM is TiledABHM is regions.TiledABHM
+    assert old.fit_abhm_scans is regions.fit_abhm_scans
