@@ -71,7 +71,7 @@ def _params(hinge_spacing, lengthscale, prior_var, resolution=None) -> dict:
 
 @app.command()
 def demo(out: Path = typer.Option(Path("potmap-demo"), help="output folder"),
-         quick: bool = typer.Option(False, help="a smaller run (about a minute) for a first look"),
+         quick: bool = typer.Option(False, help="a smaller run for a first look (fewer scans, BHM source, no ABHM)"),
          seed: int = typer.Option(0, help="random seed")) -> None:
     """Map simulated town2 from atoms of town1 (POT, RePOT) against BHM and ABHM."""
     from rich.console import Console

@@ -130,7 +130,7 @@ def rbf_features(X, hinges, gammas, *, cutoff: float = DEFAULT_CUTOFF, tree: cKD
         for start in range(0, n, _CHUNK_POINTS):
             Xc = X[start:start + _CHUNK_POINTS]
             # all (point, kernel) pairs within the search radius, found in C by a dual-tree
-            # search (a Python list per point costs 3x more)
+            # search (not a Python list per point)
             pairs = cKDTree(Xc).sparse_distance_matrix(t, r_search, output_type="ndarray")
             rows = pairs["i"].astype(np.int64) + start
             cols = pairs["j"].astype(np.int64)

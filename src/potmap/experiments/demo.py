@@ -79,7 +79,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     Parameters
     ----------
     out : output folder
-    quick : a smaller run (about a minute) for a first look
+    quick : a smaller run for a first look (fewer scans, a BHM source, no ABHM target)
     seed : seeds the towns, the split and every model
     stage : ``stage(name)`` at the start of each stage (the CLI logs it)
     progress : ``progress(stage, done, total)`` within long stages (the CLI draws bars)

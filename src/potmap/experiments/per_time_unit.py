@@ -28,8 +28,8 @@ Matching rule
       hardly changes with the spacing).
     * ABHM candidates: (hinge spacing, hit spacing, optimisation steps, weight start, tile
       size), from 4 m / 1 step from zero weights to potmap's defaults (1 m / 0.2 m / 500 steps
-      from the Jaakkola-Jordan warm start / 40 m tiles). The warm start alone costs about
-      100 ms per scan on 360-beam town scans, so the cheaper settings start from zero weights.
+      from the Jaakkola-Jordan warm start / 40 m tiles). The warm start has a cost of its own
+      per scan, so the cheaper settings start from zero weights.
 Models compared
     RePOT, RePOT + fill (``RePOT(fill_spacing=1.0)``: plain BHM kernels where the transport
     left gaps, beyond the 20 m sector radius), POT, ABHM (matched), BHM (matched), and BHM

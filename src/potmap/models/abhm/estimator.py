@@ -161,8 +161,8 @@ class AutomorphingHilbertMap(ParamsMixin):
         the KL are accumulated in float64 either way.
     n_threads : int or None, default 1
         Torch intra-op threads during ``fit`` (restored afterwards); None keeps torch's
-        setting. The per-step tensors are small, and on a 2-core machine shared with another
-        process 2 threads made a fit 14x slower than 1 (``docs/abhm.md``).
+        setting. The per-step tensors are small, so more threads mostly add contention
+        (``docs/abhm.md``).
     random_state : None or int
 
     Attributes
