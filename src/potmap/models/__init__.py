@@ -3,8 +3,9 @@
 from .bhm import BayesianHilbertMap, jj_lambda
 from .kernel_map import KernelMap
 from .octomap import OctoMapBaseline
+from .pipeline import map_scans
 
-__all__ = ["BayesianHilbertMap", "KernelMap", "OctoMapBaseline", "jj_lambda"]
+__all__ = ["BayesianHilbertMap", "KernelMap", "OctoMapBaseline", "jj_lambda", "map_scans"]
 
 
 def load_model(path):
