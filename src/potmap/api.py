@@ -21,12 +21,15 @@
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ._validation import UNSET, renamed_keyword
+from .data.kernels import KernelParams
 from .data.points import LabelledPoints
 from .data.scan import ScanSequence
 from .data.splits import PROTOCOLS, check_protocol_options
@@ -44,8 +47,28 @@ log = logging.getLogger(__name__)
 def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
                 params: dict | None = None, free_density: float | None = None,
                 random_state: int | None = 0,
+                progress: Callable[[int, int], None] | None = None,
                 callback: Callable[[int, Any], None] | None = None):
     """Fit a model on a whole dataset, scan by scan (point data: grouped by scan id).
+
+    BHM goes through :func:`potmap.models.pipeline.map_scans`; ABHM is fitted by regions
+    (:func:`potmap.models.abhm.fit_abhm_scans`).
+
+    Parameters
+    ----------
+    data : ScanSequence or LabelledPoints
+    model : {"bhm", "abhm"}
+    params : dict, optional
+        The model's constructor parameters.
+    free_density : float, optional
+        Free points per metre of beam (scans only).
+    random_state : None or int, default 0
+        Seeds the beam sampling (and ABHM).
+    progress : callable, optional
+        ``progress(done, total)`` after each scan (BHM).
+    callback : callable, optional
+        Deprecated, use ``progress``: ``callback(i, scan)`` (``callback(i, scan_id)`` for
+        points) after each scan.
 
     Examples
     --------
@@ -55,7 +78,12 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
     5
     """
     from .evaluation.runner import make_model
+    from .models.pipeline import map_scans
 
+    if callback is not None:
+        warnings.warn("fit_dataset(callback=) is deprecated and will be removed in the next "
+                      "release; use progress=, called as progress(done, total)",
+                      DeprecationWarning, stacklevel=2)
     if model == "abhm":
         from .models.abhm import TiledABHM, fit_abhm_scans
 
@@ -74,24 +102,25 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
             raise ValidationError("the dataset has no scans")
         if est.area is None:
             est.area = data.bounds()
-        kw = {} if free_density is None else {"free_density": free_density}
-        est.fit_scans(data, random_state=random_state, callback=callback, **kw)
+        items = data
+        kw = {"free_density": free_density, "random_state": random_state}
     elif isinstance(data, LabelledPoints):
         if len(data) == 0:
             raise ValidationError("the dataset has no points")
         if est.area is None:
             est.area = (*data.X.min(0), *data.X.max(0))
-        order = np.argsort(data.scan, kind="stable")
-        ids, starts = np.unique(data.scan[order], return_index=True)
-        for k, (a, b) in enumerate(zip(starts, np.r_[starts[1:], order.size], strict=True)):
-            sel = order[a:b]
-            est.partial_fit(data.X[sel], data.y[sel])
-            if callback is not None:
-                callback(k, int(ids[k]))
+        items = np.unique(data.scan).tolist()
+        kw = {}
     else:
         raise ValidationError(
             f"data must be scans or labelled points, got {type(data).__name__}")
-    return est
+    report = progress
+    if callback is not None:
+        def report(done: int, total: int) -> None:
+            callback(done - 1, items[done - 1])
+            if progress is not None:
+                progress(done, total)
+    return map_scans(est, data, progress=report, **kw)
 
 
 def build_atom_dictionary(sources, *, maps=None, source_model: str = "abhm", n_atoms: int = 6,
@@ -248,7 +277,9 @@ def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
 def load_dataset(path: str | Path, format: str | None = None, *, scan_topic: str | None = None,
                  pose_topic: str | None = None, fixed_frame: str | None = None):
     """Read a dataset (what every command's ``DATA`` argument does): :func:`potmap.io.load`,
-    with the ROS bag options refused for anything that is not a bag."""
+    with the ROS bag options refused for anything that is not a bag, and kernel parameters
+    (CARLA parameter files, potmap kernel-map files) returned as a
+    :class:`~potmap.models.KernelMap`."""
     from .io import detect_format, load
 
     bag = {k: v for k, v in (("scan_topic", scan_topic), ("pose_topic", pose_topic),
@@ -256,7 +287,12 @@ def load_dataset(path: str | Path, format: str | None = None, *, scan_topic: str
     if bag and (format or detect_format(path)) != "rosbag":
         raise ValidationError(f"--scan-topic, --pose-topic and --fixed-frame apply to ROS bags "
                               f"only, and {path} is not one")
-    return load(path, format=format, **bag)
+    data = load(path, format=format, **bag)
+    if isinstance(data, KernelParams):  # io returns data; the model is built here
+        from .models.kernel_map import KernelMap
+
+        return KernelMap.from_params(data)
+    return data
 
 
 def load_atoms(path: str | Path):
@@ -273,12 +309,15 @@ def load_model_file(path: str | Path):
     return load_model(path)
 
 
-def plot_model_file(model_file: str | Path, out: str | Path, *, bounds=None,
-                    resolution: float | None = None, kernels: bool = False) -> Path:
-    """``potmap plot``: the probability and standard deviation maps of a model file."""
+def plot_model_file(model_file: str | Path, out: str | Path, *, area=None,
+                    resolution: float | None = None, kernels: bool = False,
+                    bounds=UNSET) -> Path:
+    """``potmap plot``: the probability and standard deviation maps of a model file over
+    ``area`` (``bounds=`` is its deprecated name)."""
     from .plotting import plot_map
 
-    return plot_map(load_model_file(model_file), out, bounds=bounds, resolution=resolution,
+    area = renamed_keyword("plot_model_file", "bounds", bounds, "area", area)
+    return plot_map(load_model_file(model_file), out, area=area, resolution=resolution,
                     kernels=kernels, title=str(Path(model_file).name))
 
 

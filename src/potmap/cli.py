@@ -71,7 +71,7 @@ def _params(hinge_spacing, lengthscale, prior_var, resolution=None) -> dict:
 
 @app.command()
 def demo(out: Path = typer.Option(Path("potmap-demo"), help="output folder"),
-         quick: bool = typer.Option(False, help="a smaller run (about a minute) for a first look"),
+         quick: bool = typer.Option(False, help="a smaller run for a first look (fewer scans, BHM source, no ABHM)"),
          seed: int = typer.Option(0, help="random seed")) -> None:
     """Map simulated town2 from atoms of town1 (POT, RePOT) against BHM and ABHM."""
     from rich.console import Console
@@ -125,7 +125,7 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
         params = _params(hinge_spacing, lengthscale, prior_var) if model == "bhm" else {}
         est = fit_dataset(ds, model, params=params,
                           free_density=free_density, random_state=seed,
-                          callback=lambda i, s: bar.update(1))
+                          progress=lambda done, total: bar.update(1))
         bar.close()
         path = est.save(out)
     except _ERRORS as exc:
@@ -200,9 +200,9 @@ def plot(model_file: Path = typer.Argument(..., help="model file"),
     from .api import plot_model_file
 
     try:
-        bounds = None if not area or area[0] is None else area
-        path = plot_model_file(model_file, out, bounds=bounds, resolution=resolution,
-                               kernels=kernels)
+        path = plot_model_file(model_file, out,
+                               area=None if not area or area[0] is None else area,
+                               resolution=resolution, kernels=kernels)
     except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {path}")

@@ -79,7 +79,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     Parameters
     ----------
     out : output folder
-    quick : a smaller run (about a minute) for a first look
+    quick : a smaller run for a first look (fewer scans, a BHM source, no ABHM target)
     seed : seeds the towns, the split and every model
     stage : ``stage(name)`` at the start of each stage (the CLI logs it)
     progress : ``progress(stage, done, total)`` within long stages (the CLI draws bars)
@@ -87,6 +87,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     from ..data.splits import make_holdout
     from ..evaluation.metrics import compute_metrics
     from ..evaluation.runner import evaluate
+    from ..models.pipeline import map_scans
     from ..plotting import plot_map
     from ..sim import Lidar, plot_world, simulate
     from ..transport import ParameterTransport, RePOT, build_atoms
@@ -122,12 +123,8 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
 
     say("POT: transfer the atoms into every target scan")
     t0 = time.perf_counter()
-    pt = ParameterTransport(atoms, random_state=seed)
-    cb = bar("POT")
-    for i, s in enumerate(train_scans):
-        pt.partial_fit(s, scan_index=i)
-        if cb:
-            cb(i + 1, len(train_scans))
+    pt = map_scans(ParameterTransport(atoms, random_state=seed), train_scans,
+                   progress=bar("POT"))
     km_pot = pt.kernel_map_
     timings["pot_s"] = time.perf_counter() - t0
     adapt = float(np.median(pt.adapt_ms_per_scan_))
@@ -185,21 +182,21 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
                                                          minimum=1000))
     figs = {}
     figs["town"] = str(plot_world(target, out / "town2_world.png"))
-    figs["kernels"] = str(plot_map(km_pot, out / "pot_kernels.png", bounds=bounds,
+    figs["kernels"] = str(plot_map(km_pot, out / "pot_kernels.png", area=bounds,
                                    resolution=res, kernels=True,
                                    title="POT: transported kernels over town2"))
-    figs["pot"] = str(plot_map(km_pot, out / "pot_map.png", bounds=bounds, resolution=res,
+    figs["pot"] = str(plot_map(km_pot, out / "pot_map.png", area=bounds, resolution=res,
                                title="POT occupancy (no training on town2)"))
     figs["repot"] = str(plot_map(
-        km_repot, out / "repot_map.png", bounds=bounds, resolution=res,
+        km_repot, out / "repot_map.png", area=bounds, resolution=res,
         title="RePOT occupancy and uncertainty (its bias paints unobserved space free)"))
     figs["repot_fill"] = str(plot_map(
-        km_fill, out / "repot_fill_map.png", bounds=bounds, resolution=res,
+        km_fill, out / "repot_fill_map.png", area=bounds, resolution=res,
         title=f"RePOT + fill ({FILL_SPACING:g} m): occupancy and uncertainty"))
-    figs["bhm"] = str(plot_map(bhm, out / "bhm_map.png", bounds=bounds, resolution=res,
+    figs["bhm"] = str(plot_map(bhm, out / "bhm_map.png", area=bounds, resolution=res,
                                title="BHM trained on town2"))
     if abhm is not None:
-        figs["abhm"] = str(plot_map(abhm, out / "abhm_map.png", bounds=bounds,
+        figs["abhm"] = str(plot_map(abhm, out / "abhm_map.png", area=bounds,
                                     resolution=res, title="ABHM trained on town2"))
     figs["coupling"] = _coupling_figure(atoms, train_scans, pt, out / "coupling.png")
     timings["total_s"] = time.perf_counter() - t_all
