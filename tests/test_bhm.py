@@ -171,7 +171,7 @@ def test_grows_area_for_later_scans():
     before = model.predict_proba(Xa)[:, 1]
     shapes = [g.shape for g in model.grids_]
     model.partial_fit(Xb, yb)
-    assert all(g.shape[0] > s[0] for g, s in zip(model.grids_, shapes))  # both lattices grew
+    assert all(g.shape[0] > s[0] for g, s in zip(model.grids_, shapes, strict=True))  # both lattices grew
     after_a = model.predict_proba(Xa)[:, 1]
     np.testing.assert_allclose(before, after_a, atol=1e-9)  # old region untouched by the move
     pb = model.predict_proba(Xb)[:, 1]

@@ -352,7 +352,7 @@ class BayesianHilbertMap(ParamsMixin):
                 "data fall outside the area of a full-covariance map; give area= covering all data")
         prior_vars = [p["prior_var"]] + ([p["coarse"][2]] if p["coarse"] is not None else [])
         means, precs, grids = [], [], []
-        for (g, start), gr, pv in zip(self._blocks(), grown, prior_vars):
+        for (g, start), gr, pv in zip(self._blocks(), grown, prior_vars, strict=True):
             old_m = self.mean_[start:start + g.n_hinges]
             old_p = self._prec[start:start + g.n_hinges]
             if gr is None:
