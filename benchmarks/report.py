@@ -391,6 +391,30 @@ def render_pot_targets(figures: Path) -> list[str]:
     return out
 
 
+def render_bhm_basis(figures: Path, log: str, name: str = "bhm_basis_dev.json") -> list[str]:
+    """BHM's basis ablation on one log: AUC / NLL per variant and protocol, ▼ where the
+    variant does not beat the kNN floor (``benchmarks/bhm_basis.py``)."""
+    rows = [r for r in _load(figures, name)["rows"] if r["dataset"] == log]
+    protocols = [p for p in ("beams", "blocks", "sparse", "forward")
+                 if any(r["protocol"] == p for r in rows)]
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    cell = {(r["variant"], r["protocol"]): r for r in rows}
+    out = ["| variant | " + " | ".join(protocols) + " |", "|" + "---|" * (1 + len(protocols))]
+    for v in variants:
+        cells = []
+        for p in protocols:
+            r, f = cell.get((v, p)), cell.get(("knn floor", p))
+            if r is None:
+                cells.append("not run")
+                continue
+            txt = f"{_fmt(r['auc'])} / {_fmt(r['nll'], 3)}"
+            if v != "knn floor" and f is not None and not beats_floor(r, f):
+                txt += " ▼"
+            cells.append(txt)
+        out.append(f"| {v} | " + " | ".join(cells) + " |")
+    return out
+
+
 RENDERERS = {
     "record": render_record, "record-floor": render_floor, "record-time": render_record_time,
     "record-distance": render_distance, "bhm-octomap": render_bhm_octomap,
@@ -398,6 +422,7 @@ RENDERERS = {
     "pot-transfer": render_pot_transfer, "abhm-summary": render_abhm_summary,
     "abhm-per-seed": render_abhm_per_seed, "abhm-timing": render_abhm_timing,
     "pot-speed-authors": render_pot_speed_authors, "pot-targets": render_pot_targets,
+    "bhm-basis": render_bhm_basis,
 }
 
 

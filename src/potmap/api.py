@@ -149,6 +149,9 @@ def describe(model) -> dict:
         return {"kind": "bhm", "params": {k: v for k, v in model.get_params().items()},
                 "n_weights": int(model.n_weights_), "grid_shape": list(g.shape),
                 "hinge_spacing": g.spacing, "gamma": g.gamma, "lengthscale": g.lengthscale,
+                "coarse_grid": None if len(model.grids_) == 1 else {
+                    "shape": list(model.grids_[1].shape), "spacing": model.grids_[1].spacing,
+                    "lengthscale": model.grids_[1].lengthscale},
                 "bounds": list(model_bounds(model)), "n_scans": int(model.n_scans_)}
     if isinstance(model, KernelMap):
         return {"kind": "kernel-map", "n_kernels": len(model),
