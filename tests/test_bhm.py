@@ -341,3 +341,22 @@ def test_bad_multiscale_parameters(kw, match):
     X, y = wall_data(50)
     with pytest.raises(ValidationError, match=match):
         BayesianHilbertMap(hinge_spacing=0.5, **kw).fit(X, y)
+
+
+@pytest.mark.parametrize("protocol", ["beams", "sparse"])
+def test_defaults_beat_the_floor_and_the_single_lattice(protocol):
+    """On a simulated building (a dev seed), the default BHM (coarse lattice, bias, discount)
+    beats the kNN floor in AUC and NLL, and the single-lattice model's NLL by a margin."""
+    from potmap.evaluation.runner import evaluate
+    from potmap.models.bhm import SINGLE_SCALE
+    from potmap.sim import simulate
+
+    seq = simulate("indoor", n_scans=60, seed=1)
+    kw = dict(protocol=protocol, seed=0, measure_query=False)
+    floor = evaluate(seq, "knn", **kw)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        bhm = evaluate(seq, "bhm", **kw)
+        single = evaluate(seq, "bhm", params=SINGLE_SCALE, **kw)
+    assert bhm.auc >= floor.auc and bhm.nll <= floor.nll
+    assert bhm.nll < 0.8 * single.nll
