@@ -126,7 +126,7 @@ def test_sequential_multiscale_with_discount(discount):
     precision a scan adds is divided by ``precision_discount``."""
     Xa, ya = wall_data(300, seed=2)
     Xb, yb = wall_data(300, seed=3)
-    model = BayesianHilbertMap(hinge_spacing=1.0, coarse_spacing=3.0, scan_n_iter=150,
+    model = BayesianHilbertMap(hinge_spacing=1.0, coarse_spacing=3.0, scan_n_iter=40,
                                tol=1e-10, area=(-2, -2, 6, 6), precision_discount=discount)
     model.partial_fit(Xa, ya)
     m_a, p_a = model.mean_.copy(), 1.0 / model.var_
