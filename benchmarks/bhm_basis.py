@@ -30,11 +30,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from record import DEV, PROTOCOLS, load_log, log_path  # noqa: E402
-
 from potmap.evaluation.runner import evaluate  # noqa: E402
 from potmap.io.atomic import atomic_write  # noqa: E402
 from potmap.models.bhm import SINGLE_SCALE  # noqa: E402
+from record import DEV, PROTOCOLS, load_log, log_path  # noqa: E402
 
 #: the cumulative ablation, then single-change variants of the defaults ({} = the defaults)
 VARIANTS: dict[str, dict] = {
