@@ -1,7 +1,9 @@
 """BHM against OctoMap and the kNN floor on the shared CARMEN logs, side by side.
 
 Runs with no arguments on the defaults (freiburg-079, csail, freiburg-campus; seeds 0, 1, 2;
-protocol ``blocks``, or ``--protocol beams|sparse|forward``; models knn, bhm, octomap),
+protocol ``blocks``, or ``--protocol beams|sparse|forward``; models knn, bhm, octomap, and on
+request ``bhm-single``, BHM with the single lattice of before issue 13,
+``potmap.models.bhm.SINGLE_SCALE``),
 prints a table and, with ``--json PATH``, writes every figure. A dataset that is absent is skipped
 with a message. Both models see exactly the same split for each seed.
 
@@ -21,6 +23,7 @@ import numpy as np
 
 from potmap.evaluation.runner import evaluate
 from potmap.io import load_carmen
+from potmap.models.bhm import SINGLE_SCALE
 
 DEFAULT_DATASETS = ["freiburg-079", "csail", "freiburg-campus"]
 INDOOR = {"freiburg-079", "csail", "freiburg-101", "fhw", "belgioioso", "acapulco", "edmonton"}
@@ -39,6 +42,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--protocol", default="blocks", choices=["blocks", "beams", "sparse", "forward"])
     ap.add_argument("--models", nargs="+", default=["knn", "bhm", "octomap"])
+    ap.add_argument("--max-scans", type=int, default=None,
+                    help="map only the first N scans of each log")
     ap.add_argument("--json", type=Path, default=None, help="write all figures to this file")
     args = ap.parse_args(argv)
 
@@ -49,15 +54,22 @@ def main(argv=None) -> int:
             print(f"skip {name}: {path} not found", file=sys.stderr)
             continue
         scans = load_carmen(path)
+        if args.max_scans and len(scans) > args.max_scans:
+            scans = scans[:args.max_scans]
         for seed in args.seeds:
             for model in args.models:
                 try:
-                    r = evaluate(scans, model, protocol=args.protocol, seed=seed)
+                    if model == "bhm-single":
+                        r = evaluate(scans, "bhm", protocol=args.protocol, seed=seed,
+                                     params=SINGLE_SCALE)
+                    else:
+                        r = evaluate(scans, model, protocol=args.protocol, seed=seed)
                 except ImportError as exc:
                     print(f"skip {model}: {exc}", file=sys.stderr)
                     continue
                 d = r.as_dict()
                 d["dataset"] = name
+                d["model"] = model
                 rows.append(d)
                 print(f"{name:16s} seed {seed} {model:8s} AUC {r.auc:.4f} NLL {r.nll:.4f} "
                       f"ACC {r.acc:.4f} fit {r.fit_ms_per_scan_median:7.2f} ms/scan (median) "

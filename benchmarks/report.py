@@ -158,8 +158,8 @@ def render_distance(figures: Path) -> list[str]:
     return out
 
 
-def render_bhm_octomap(figures: Path) -> list[str]:
-    d = _load(figures, "bhm_vs_octomap.json")
+def render_bhm_octomap(figures: Path, name: str = "bhm_vs_octomap.json") -> list[str]:
+    d = _load(figures, name)
     out = ["| dataset | seed | model | AUC | NLL | ACC | fit ms/scan (median) | query µs/point "
            "| test points |", "|---|---|---|---|---|---|---|---|---|"]
     for r in d["rows"]:
