@@ -293,6 +293,47 @@ class BayesianHilbertMap(ParamsMixin):
         self.n_scans_ += 1
         return self
 
+    def set_prior(self, X, mean, var) -> int:
+        """Set the prior of the fine-lattice weights at ``X`` that are still at the prior.
+
+        Each point of ``X`` (n, 2) names its nearest hinge of the lattice (grown to cover ``X``;
+        an unfitted map is initialised on ``X``); that weight's prior becomes
+        ``N(mean, var)``, averaged over the points that name it, but only where the weight is
+        still exactly at the plain prior (mean 0, variance ``prior_var``): a weight that data
+        (``partial_fit``) or an earlier ``set_prior`` have touched is left as it is, so calling
+        this again with the same points changes nothing. Online RePOT
+        (:mod:`potmap.transport.repot_online`) uses it to put transported weights under the
+        sequential update. Diagonal covariance only. Returns the number of weights set.
+        """
+        X = check_points("X", X, allow_empty=True)
+        mean = np.asarray(mean, dtype=np.float64).reshape(-1)
+        var = np.asarray(var, dtype=np.float64).reshape(-1)
+        if mean.shape != (X.shape[0],) or var.shape != (X.shape[0],):
+            raise ValidationError(f"set_prior needs one mean and one var per point of X "
+                                  f"({X.shape[0]}), got {mean.shape[0]} and {var.shape[0]}")
+        if not (np.isfinite(mean).all() and np.isfinite(var).all() and (var > 0).all()):
+            raise ValidationError("set_prior: mean must be finite and var finite and > 0")
+        p = self._validated()
+        if p["covariance"] != "diag":
+            raise ValidationError(f"set_prior needs covariance='diag', got {self.covariance!r}")
+        if X.shape[0] == 0:
+            return 0
+        if not hasattr(self, "mean_"):
+            self._init_state(X, p)
+        self._grow(X, p)
+        g = self.grid_
+        nh = g.n_hinges
+        ij = np.rint((X - np.asarray(g.origin)) / g.spacing).astype(np.int64)
+        ij = np.clip(ij, 0, np.asarray(g.shape) - 1)
+        node, inv = np.unique(ij[:, 0] * g.shape[1] + ij[:, 1], return_inverse=True)
+        cnt = np.bincount(inv)
+        m = np.bincount(inv, mean) / cnt
+        v = np.bincount(inv, var) / cnt
+        free = (self.mean_[:nh][node] == 0.0) & (self._prec[:nh][node] == 1.0 / p["prior_var"])
+        self.mean_[:nh][node[free]] = m[free]
+        self._prec[:nh][node[free]] = 1.0 / v[free]
+        return int(free.sum())
+
     def _check_Xy(self, X, y, allow_empty: bool = False):
         X = check_points("X", X, allow_empty=allow_empty)
         y = check_labels("y", y, X.shape[0])
