@@ -349,7 +349,7 @@ def test_cli_transfer_refine_with_fill(atoms, target, tmp_path):
     apath = atoms.save(tmp_path / "atoms.npz")
     runner = CliRunner()
     maps = {}
-    for name, extra in (("plain", []), ("fill", ["--fill-spacing", "2.0"])):
+    for name, extra in (("plain", ["--batch"]), ("fill", ["--fill-spacing", "2.0"])):
         out = tmp_path / f"{name}.npz"
         r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
                                 "--refine", *extra])
@@ -367,3 +367,14 @@ def test_cli_transfer_refine_with_fill(atoms, target, tmp_path):
     r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
                             "--fill-spacing", "2.0"])
     assert r.exit_code == 2 and "--refine" in r.output
+    # --refine alone is online RePOT: a lattice map, the same serial and through Dask sync
+    online = {}
+    for name, extra in (("serial", []), ("sync", ["--scheduler", "sync"])):
+        out = tmp_path / f"online-{name}.npz"
+        r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
+                                "--refine", *extra])
+        assert r.exit_code == 0, r.output
+        online[name] = KernelMap.load(out)
+    assert len(online["serial"]) > 0 and np.isfinite(online["serial"].weight_mean).all()
+    assert "fill" not in online["serial"].extra
+    assert_same_map(online["sync"], online["serial"])

@@ -35,7 +35,7 @@ def test_repot_never_reads_a_test_beam(setup, monkeypatch):
         return real(X, *a, **k)
 
     monkeypatch.setattr(rp, "rbf_features", spy)
-    r = evaluate_transfer(tgt, atoms, "repot", "beams", seed=3, measure_query=False)
+    r = evaluate_transfer(tgt, atoms, "repot-batch", "beams", seed=3, measure_query=False)
     hold = make_holdout(tgt, "beams", 3)
     test = hold.test_points(tgt)
     fitted = np.concatenate(seen)

@@ -147,7 +147,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
 
 
 
-def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
+def transfer_dataset(target, atoms, *, refine: bool | str = False, scheduler="sync",
                      n_workers: int = 2, tiles=None, resume: bool = False,
                      rerun: str | Path | None = None, batch_size: int = 8,
                      tile_size: float | None = None, repot_params: dict | None = None,
@@ -160,8 +160,11 @@ def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
     ----------
     target : ScanSequence or path of a scan dataset (any format :func:`potmap.io.load` reads)
     atoms : AtomDictionary or path of a saved one
-    refine : bool
-        RePOT (weights refined on the target) after the transport.
+    refine : bool or {"online", "batch"}
+        RePOT: True or ``"online"``, the transported weights as the prior of a BHM updated
+        scan by scan (:class:`~potmap.transport.OnlineRePOT`); ``"batch"``, the batch
+        refinement of the whole transported map (``repot-batch``; the one ``fill_spacing``
+        belongs to).
     scheduler : {"sync", "local", "processes"}, "tcp://HOST:PORT" or distributed.Client
         See :mod:`potmap.mapping.distributed`; ``"sync"`` (default) needs no Dask and equals
         :func:`potmap.transport.transfer`.
@@ -178,7 +181,8 @@ def transfer_dataset(target, atoms, *, refine: bool = False, scheduler="sync",
     tile_size : float, optional
         Tile edge (m) of a new tile store (default 50).
     repot_params : dict, optional
-        Keyword parameters of :class:`~potmap.transport.RePOT` (e.g. ``fill_spacing``).
+        Keyword parameters of :class:`~potmap.transport.OnlineRePOT` (online) or
+        :class:`~potmap.transport.RePOT` (batch, e.g. ``fill_spacing``).
     batch_size, random_state, connect_timeout, progress, **params
         As for :func:`potmap.mapping.distributed.distributed_transfer`.
 

@@ -136,7 +136,8 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
 @app.command()
 def evaluate(data: Path = typer.Argument(..., help="dataset file"),
              model: str = typer.Option(
-                 "bhm", help="model: knn (the floor), bhm, octomap, abhm, pot or repot"),
+                 "bhm", help="model: knn (the floor), bhm, octomap, abhm, pot, repot (online) or "
+                 "repot-batch"),
              atoms: Path = typer.Option(None, help="atom dictionary file (pot, repot)"),
              protocol: str = typer.Option(
                  "beams", help="held-out protocol: beams, blocks, sparse or forward"),
@@ -330,10 +331,13 @@ def atoms_build(sources: list[Path] = typer.Argument(..., help="source scan data
 def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
              atoms: Path = typer.Option(..., "--atoms", help="atom dictionary file"),
              out: Path = typer.Option(..., "--out", help="kernel map file to write (.npz)"),
-             refine: bool = typer.Option(False, help="refine the weights on the target (RePOT)"),
+             refine: bool = typer.Option(False, help="RePOT: the transported weights as the "
+                                         "prior of a BHM updated online, scan by scan"),
+             batch: bool = typer.Option(False, "--batch", help="with --refine: the batch "
+                                        "RePOT of the whole transported map (repot-batch)"),
              fill_spacing: float = typer.Option(
-                 None, help="with --refine: add plain BHM kernels on a lattice of this spacing "
-                 "(m) where the transport left gaps, e.g. beyond the 20 m sector radius"),
+                 None, help="with --refine (batch): add plain BHM kernels on a lattice of this "
+                 "spacing (m) where the transport left gaps, e.g. beyond the 20 m sector radius"),
              fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
              seed: int = typer.Option(0, help="random seed"),
              scheduler: str = typer.Option(
@@ -355,9 +359,10 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
     """Map a target without training: move the atoms' kernels into every scan (POT/RePOT)."""
     from .api import load_atoms, transfer_dataset
 
-    if fill_spacing is not None and not refine:
-        _fail(PotmapError("--fill-spacing applies to the refinement: add --refine"))
+    if (fill_spacing is not None or batch) and not refine:
+        _fail(PotmapError("--fill-spacing and --batch apply to the refinement: add --refine"))
     repot_params = None if fill_spacing is None else {"fill_spacing": fill_spacing}
+    mode = ("batch" if batch or fill_spacing is not None else "online") if refine else False
     # one transfer path: serial is the synchronous scheduler (the same map, tested)
     plain = scheduler is None and tiles is None and rerun is None and not resume
 
@@ -371,7 +376,7 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
 
     try:
         ds = _load(target, fmt, scan_topic, pose_topic, fixed_frame)
-        res = transfer_dataset(ds, load_atoms(atoms), refine=refine,
+        res = transfer_dataset(ds, load_atoms(atoms), refine=mode,
                                scheduler="sync" if scheduler is None else scheduler,
                                n_workers=workers, batch_size=batch_size, tiles=tiles,
                                tile_size=tile_size,

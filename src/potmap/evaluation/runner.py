@@ -2,9 +2,9 @@
 
 :func:`evaluate` is the one-call Python equivalent of ``potmap evaluate``: every model sees
 exactly the same split for a given protocol and seed (:func:`potmap.data.splits.make_plan`).
-Sequential models (``knn``, ``bhm``, ``octomap``, ``pot``) absorb the training stream once, in
-order, and are scored at each checkpoint of the protocol; batch models (``abhm``, ``repot``)
-are fitted once per checkpoint, and their time is reported as it is.
+Sequential models (``knn``, ``bhm``, ``octomap``, ``pot``, ``repot``: online RePOT) absorb the
+training stream once, in order, and are scored at each checkpoint of the protocol; batch models
+(``abhm``, ``repot-batch``) are fitted once per checkpoint, and their time is reported as it is.
 """
 
 from __future__ import annotations
@@ -33,11 +33,11 @@ __all__ = ["EvaluationResult", "evaluate", "evaluate_transfer", "make_model", "M
 
 log = logging.getLogger(__name__)
 
-MODELS = ("knn", "bhm", "octomap", "abhm", "pot", "repot")
+MODELS = ("knn", "bhm", "octomap", "abhm", "pot", "repot", "repot-batch")
 TRANSFER = TRANSFER_MODELS
 #: models that absorb the training stream once, in order (the others are refitted per checkpoint)
-SEQUENTIAL = ("knn", "bhm", "octomap", "pot")
-_NEEDS_SCANS = ("octomap", "pot", "repot")
+SEQUENTIAL = ("knn", "bhm", "octomap", "pot", "repot")
+_NEEDS_SCANS = ("octomap", "pot", "repot", "repot-batch")
 
 
 @dataclass
@@ -76,6 +76,10 @@ class EvaluationResult:
     n_checkpoints: int = 1
     n_fits: int = 1
     refine_s: float | None = None
+    adapt_ms_per_scan_mean: float | None = None
+    n_transported_scans: int | None = None
+    n_primed: int | None = None
+    setup_s: float | None = None
     hq_converged_fraction: float | None = None
     n_atoms: int | None = None
     #: the fitted model that was scored (at the last checkpoint); not part of ``as_dict``
@@ -197,9 +201,10 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
     Parameters
     ----------
     data : ScanSequence or LabelledPoints
-    model : {"knn", "bhm", "octomap", "abhm", "pot", "repot"}
-        ``knn`` is the floor (a vote of the 5 nearest training points, no map); ``pot`` and
-        ``repot`` transfer ``atoms`` (an AtomDictionary or its file) into the training scans;
+    model : {"knn", "bhm", "octomap", "abhm", "pot", "repot", "repot-batch"}
+        ``knn`` is the floor (a vote of the 5 nearest training points, no map); ``pot``,
+        ``repot`` (online RePOT) and ``repot-batch`` (the batch refinement) transfer ``atoms``
+        (an AtomDictionary or its file) into the training scans;
         ``abhm`` fits the automorphing map by regions on the training points.
     protocol : {"beams", "blocks", "sparse", "forward"}
         See :mod:`potmap.data.splits`.

@@ -2,8 +2,11 @@
 
 The target is split by :func:`potmap.data.splits.make_plan` (same protocol, seed and test
 points as BHM and OctoMap), kernels are transported into the **training** beams of every scan
-in order (POT is sequential), and RePOT (batch: refitted at every checkpoint of the protocol)
-is fitted on the training beams' points only.
+in order (POT is sequential). ``repot`` is online RePOT
+(:class:`~potmap.transport.repot_online.OnlineRePOT`): each training scan transported, then
+its training points (exactly BHM's) absorbed by the sequential BHM update. ``repot-batch``
+(the batch RePOT, refitted at every checkpoint of the protocol) is fitted on the training
+beams' points only.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from .pipeline import Run, run_sequential
 
 __all__ = ["run_transfer", "TRANSFER_MODELS"]
 
-TRANSFER_MODELS = ("pot", "repot")
+TRANSFER_MODELS = ("pot", "repot", "repot-batch")
 
 
 def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: int,
@@ -34,6 +37,8 @@ def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: in
         atoms = AtomDictionary.load(atoms)
     params = dict(params)
     repot_params = params.pop("repot_params", None) or {}
+    if model == "repot":
+        return _run_online(plan, atoms, params, repot_params, seed, progress)
     params.setdefault("free_density", plan.free_density)
     params.setdefault("random_state", seed)
     scans, idx = plan.train_scans, plan.train_index
@@ -47,7 +52,7 @@ def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: in
 
     def predict(test):
         km = pt.kernel_map_
-        if model == "repot":
+        if model == "repot-batch":
             k = len(pt.adapt_ms_per_scan_)
             train = plan.train_points(k)
             t0 = time.perf_counter()
@@ -70,9 +75,51 @@ def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: in
         "adapt_ms_per_scan": adapt, "refine_s": float(state["refine_s"]),
         "n_kernels": len(km),
         "hq_converged_fraction": float(np.mean([c.hq_converged for c in ch])) if ch else 1.0,
-        "n_atoms": len(atoms), "n_fits": plan.n_checkpoints if model == "repot" else 1,
+        "n_atoms": len(atoms), "n_fits": plan.n_checkpoints if model == "repot-batch" else 1,
         "fit_ms_per_scan": float(fit_s * 1e3 / n_scans),
         "fit_ms_per_scan_median": adapt + state["refine_s"] * 1e3 / n_scans,
+        "adapt_ms_per_scan_mean": (float(np.mean(pt.adapt_ms_per_scan_))
+                                   if pt.adapt_ms_per_scan_ else 0.0),
+        "n_transported_scans": int(pt.n_transported_),
     }
-    n_train = state["n_train"] if model == "repot" else n_beams
+    n_train = state["n_train"] if model == "repot-batch" else n_beams
     return Run(p, np.asarray(pt.adapt_ms_per_scan_), fit_s, n_train, km, extra)
+
+
+def _run_online(plan: EvaluationPlan, atoms, params: dict, repot_params: dict, seed: int,
+                progress) -> Run:
+    """Online RePOT over ``plan``: the same training points as BHM, scan by scan."""
+    from ..transport.repot_online import OnlineRePOT
+
+    rp = dict(repot_params)
+    tp = dict(rp.pop("transport_params", None) or {}, **params)
+    rp.setdefault("area", plan.train_scans.bounds())  # as BHM gets in evaluate
+    rp.setdefault("random_state", seed)
+    rp.setdefault("free_density", plan.free_density)
+    t0 = time.perf_counter()
+    est = OnlineRePOT(atoms, transport_params=tp, **rp)
+    est._setup()
+    setup_s = time.perf_counter() - t0
+    scans, idx = plan.train_scans, plan.train_index
+    it = plan.iter_train_points()
+
+    def absorb(i: int) -> int:
+        pts = next(it)
+        est.partial_fit(scans[i], pts.X, pts.y, scan_index=int(idx[i]))
+        return len(pts)
+
+    def predict(test):
+        return est.predict_proba(test.X)[:, 1]
+
+    p, times, fit_s, n_train = run_sequential(plan, absorb, predict, progress)
+    pt = est.transport_
+    pt._warn()
+    ch = pt.choices_
+    adapt = np.asarray(pt.adapt_ms_per_scan_) if pt.adapt_ms_per_scan_ else np.zeros(1)
+    extra = {"adapt_ms_per_scan": float(np.median(adapt)),
+             "adapt_ms_per_scan_mean": float(adapt.mean()), "refine_s": 0.0,
+             "n_kernels": len(est.to_kernel_map()),
+             "hq_converged_fraction": float(np.mean([c.hq_converged for c in ch])) if ch else 1.0,
+             "n_atoms": len(atoms), "n_fits": 1, "setup_s": float(setup_s),
+             "n_transported_scans": int(est.n_transported_), "n_primed": int(est.n_primed_)}
+    return Run(p, times, fit_s, n_train, est, extra)

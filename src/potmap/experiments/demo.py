@@ -3,8 +3,9 @@
 1. simulate ``town1`` (source) and ``town2`` (target);
 2. fit the source map only where the atoms need it and build the dictionary of atoms;
 3. hold out 20% of the beams of every target scan (protocol ``beams``);
-4. transfer the atoms into every target training scan (POT) and refine the weights on the
-   training beams (RePOT);
+4. transfer the atoms into every target training scan (POT); RePOT: the transport as the
+   prior of a BHM updated online on the training beams, scan by scan; RePOT + fill: the
+   batch refinement of the POT map with plain kernels in its gaps;
 5. fit BHM and ABHM on the same target training beams for comparison;
 6. score all on the held-out beams; write ``report.md``, figures, ``metrics.json``, the kernel
    map and the dictionary.
@@ -89,7 +90,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     from ..evaluation.runner import evaluate
     from ..plotting import plot_map
     from ..sim import Lidar, plot_world, simulate
-    from ..transport import ParameterTransport, RePOT, build_atoms
+    from ..transport import OnlineRePOT, ParameterTransport, RePOT, build_atoms
     from .common import write_json
 
     cfg = config or (DemoConfig.quick() if quick else DemoConfig())
@@ -132,10 +133,10 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     timings["pot_s"] = time.perf_counter() - t0
     adapt = float(np.median(pt.adapt_ms_per_scan_))
 
-    say("RePOT: refine the transported weights on the training beams")
+    say("RePOT: the transport as the prior of a BHM updated scan by scan (online)")
     t0 = time.perf_counter()
-    repot = RePOT(km_pot).fit(train_pts)
-    km_repot = repot.kernel_map_
+    repot = OnlineRePOT(atoms, random_state=seed).fit(train_scans)
+    km_repot = repot.to_kernel_map()
     timings["repot_s"] = time.perf_counter() - t0
     map_path = km_repot.save(out / "kernel_map.npz")
     say("RePOT + fill: plain BHM kernels where the transport left gaps (beyond 20 m)")
@@ -146,7 +147,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
 
     results = {}
     for name, km, secs in (("POT", km_pot, timings["pot_s"]),
-                           ("RePOT", km_repot, timings["pot_s"] + timings["repot_s"]),
+                           ("RePOT", km_repot, timings["repot_s"]),   # its own transport
                            ("RePOT + fill", km_fill,
                             timings["pot_s"] + timings["repot_fill_s"])):
         m = compute_metrics(test.y, km.predict_proba(test.X)[:, 1])
@@ -281,7 +282,8 @@ def _report(out: Path, cfg, results, timings, figs, n_test, n_atoms) -> Path:
     pot = results["POT"]
     lines += ["", f"POT adaptation per scan (ranking + transport + aggregation): median "
               f"{pot['adapt_ms_per_scan_median']:.0f} ms. POT trains nothing on town2; RePOT "
-              "only updates the transported weights.", "",
+              "updates a BHM whose prior is the transport, scan by scan (it transports its "
+              "keyframes itself, in its own time).", "",
               "Stage times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), ""]
     for name, f in figs.items():
         lines += [f"## {name}", "", f"![{name}]({Path(f).name})", ""]

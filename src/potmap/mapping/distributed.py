@@ -196,6 +196,22 @@ def _check_target(target) -> ScanSequence:
     return check(target)
 
 
+def _refine_mode(refine, points, n_skipped: int) -> str | None:
+    """None, ``"online"`` or ``"batch"`` (see ``distributed_transfer``'s ``refine``)."""
+    if refine is False or refine is None:
+        return None
+    if refine is not True and refine not in ("online", "batch"):
+        raise ValidationError(f"refine must be True, False, 'online' or 'batch', got {refine!r}")
+    if refine == "batch" or points is not None:
+        return "batch"
+    if n_skipped:
+        log.warning("refine: %d scans were transferred by an earlier run and are not reduced "
+                    "again, so online RePOT cannot see them; refining the whole map in batch",
+                    n_skipped)
+        return "batch"
+    return "online"
+
+
 def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2,
                          threads_per_worker: int = 1, tiles: TileStore | str | Path | None = None,
                          tile_size: float | None = None, batch_size: int = 8,
@@ -226,8 +242,16 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         Tile edge of a new store (default :data:`~potmap.mapping.tiles.DEFAULT_TILE_SIZE`).
     batch_size : int, default 8
         Consecutive scans per task.
-    refine, points, repot_params
-        RePOT, as in :func:`potmap.transport.transfer` (only when the run completes).
+    refine : bool or {"online", "batch"}
+        RePOT (only when the run completes). True or ``"online"``: online RePOT
+        (:class:`~potmap.transport.repot_online.OnlineRePOT`, ``repot_params`` its
+        parameters), fed every reduced scan's kernels and its points in scan order; a resumed
+        run (whose earlier scans are not reduced again) falls back to the batch refinement,
+        with a logged warning. ``"batch"``: the batch RePOT of the whole map
+        (:func:`potmap.transport.repot.refine_map`, ``repot_params`` of
+        :class:`~potmap.transport.RePOT`), also whenever ``points`` are given.
+    points, repot_params
+        See ``refine``.
     random_state : int, Generator or None, default 0
         Resolved to one integer seed that every worker uses (scan ``i`` draws from
         ``(seed, i)``).
@@ -286,6 +310,10 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     connect_timeout = check_positive("connect_timeout", connect_timeout)
     if torch_threads is not None:
         torch_threads = check_int("torch_threads", torch_threads, minimum=1)
+    if params.get("keyframe_novelty") is not None:
+        raise ValidationError(
+            "keyframe_novelty makes whether a scan is transported depend on the scans before "
+            "it; allowed with distributed_transfer: keyframe_novelty=None")
     if params.get("warm_start"):
         raise ValidationError(
             "warm_start=True makes each scan start from the previous scan's potentials, so a "
@@ -316,6 +344,18 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     ms: list[float] = []
     stats = {"hq_unconverged": 0, "rank_unconverged": 0}
     state = {"done": n_skipped}
+    mode = _refine_mode(refine, points, n_skipped)
+    online = None
+    if mode == "online":
+        from ..data.sampling import scan_to_points
+        from ..transport.repot_online import OnlineRePOT
+
+        online = OnlineRePOT(None, random_state=seed, **(repot_params or {}))
+
+        def absorb(i: int, km: KernelMap) -> None:
+            pts = scan_to_points(target[i], free_density=ref._p["free_density"], scan_index=i,
+                                 random_state=np.random.default_rng([seed, 31, i]))
+            online.absorb(km, pts.X, pts.y)
 
     def commit(res: dict) -> None:
         scans = res["scans"]
@@ -326,6 +366,8 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
                 ref._agg.add(km, scan=i, time=target[i].time)
             if on_scan is not None:
                 on_scan(i, target[i], km)
+            if online is not None:
+                absorb(i, km)
             ids.append(i)
             ms.append(t)
         stats["hq_unconverged"] += res["hq_unconverged"]
@@ -366,9 +408,11 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     else:
         km = None
     refined = False
-    if refine and km is not None:
-        if complete:
-            from ..transport.transfer import refine_map
+    if online is not None and complete:
+        km, refined = online.to_kernel_map(), True
+    elif mode is not None and km is not None:
+        if complete and mode == "batch":
+            from ..transport.repot import refine_map
 
             km = refine_map(km, target, free_density=ref._p["free_density"], random_state=seed,
                             points=points, repot_params=repot_params)

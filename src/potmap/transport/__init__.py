@@ -9,9 +9,13 @@ target's training beams (RePOT).
   online/chunked, convergence report).
 * :mod:`~potmap.transport.mapping`: barycentric and out-of-sample maps, ``SinkhornTransport``.
 * :mod:`~potmap.transport.atoms`: ``Atom``, ``AtomDictionary``, ``build_atoms``.
-* :mod:`~potmap.transport.transfer`: ``ParameterTransport``, ``transfer``.
+* :mod:`~potmap.transport.transfer`: ``ParameterTransport``.
 * :mod:`~potmap.transport.aggregate`: ``KernelAggregator`` (fuse / concat, sliding window).
-* :mod:`~potmap.transport.repot`: ``RePOT``.
+* :mod:`~potmap.transport.calibrate`, :mod:`~potmap.transport.keyframes`: a sector's weights
+  shrunk by its match; which scans are transported.
+* :mod:`~potmap.transport.repot_online`: ``OnlineRePOT`` (RePOT: the transport as the prior of
+  the sequential BHM update) and ``transfer``.
+* :mod:`~potmap.transport.repot`: ``RePOT`` (the batch refinement, ``repot-batch``).
 
 Scoring them on held-out beams lives in :mod:`potmap.evaluation.transfer`.
 
@@ -33,14 +37,16 @@ from .mapping import (
     out_of_sample_map,
 )
 from .repot import RePOT
+from .repot_online import OnlineRePOT, transfer
 from .sinkhorn import SinkhornResult, sinkhorn_log, sinkhorn_points, sqeuclidean_cost
-from .transfer import ParameterTransport, SectorChoice, transfer
+from .transfer import ParameterTransport, SectorChoice
 
 __all__ = [
     "AGGREGATIONS",
     "Atom",
     "AtomDictionary",
     "KernelAggregator",
+    "OnlineRePOT",
     "ParameterTransport",
     "RePOT",
     "SectorChoice",

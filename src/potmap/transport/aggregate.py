@@ -55,13 +55,36 @@ import numpy as np
 from .._validation import check_in, check_int, check_positive
 from ..models.kernel_map import KernelMap
 
-__all__ = ["KernelAggregator", "AGGREGATIONS", "DEFAULT_DELTA", "MIN_VAR"]
+__all__ = ["KernelAggregator", "AGGREGATIONS", "DEFAULT_DELTA", "MIN_VAR", "default_delta"]
 
 AGGREGATIONS = ("fuse", "concat")
 #: default fusion cell size in metres (half the default source hinge spacing of 1 m)
 DEFAULT_DELTA = 0.5
 #: variances are floored here before taking precisions
 MIN_VAR = 1e-8
+
+
+def default_delta(hinges_per_source) -> float:
+    """The default fusion cell: the median distance from a source hinge to its nearest
+    neighbour in the same source map (metres; a BHM source's hinge spacing).
+
+    A cell of one hinge spacing merges the jittered copies of one source kernel that
+    overlapping scans transport (they land within a fraction of a spacing of each other)
+    while distinct source kernels, a spacing apart, keep cells of their own. At half a
+    spacing, one kernel's copies spread over up to four cells and their logits add up.
+    :data:`DEFAULT_DELTA` when no source has two hinges.
+    """
+    from scipy.spatial import cKDTree
+
+    d = []
+    for H in hinges_per_source:
+        H = np.asarray(H, dtype=np.float64)
+        if H.shape[0] >= 2:
+            dist, _ = cKDTree(H).query(H, k=2)
+            d.append(dist[:, 1])
+    d = np.concatenate(d) if d else np.zeros(0)
+    d = d[np.isfinite(d) & (d > 0)]
+    return float(np.median(d)) if d.size else DEFAULT_DELTA
 
 
 class KernelAggregator:

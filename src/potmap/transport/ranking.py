@@ -116,7 +116,7 @@ class _SectorRanking:
             c = H.mean(0) if H.shape[0] else F.mean(0)
             psi = secs.heading(k)
             Hn, Fn = _normalise(H, c, psi, ls), _normalise(F, c, psi, ls)
-            out.append(dict(k=k, c=c, psi=psi, hits=Hn, free=Fn,
+            out.append(dict(k=k, c=c, psi=psi, hits=Hn, free=Fn, world=(H, F),
                             rank_hits=_subsample(Hn, p["rank_hits"], rng),
                             coarse_hits=_subsample(_subsample(Hn, p["rank_hits"]),
                                                    p["rank_coarse_hits"]),

@@ -41,7 +41,7 @@ from ..models.jj import jj_system
 from ..models.jj import pcg as _pcg
 from ..models.kernel_map import KernelMap
 
-__all__ = ["RePOT", "point_ids"]
+__all__ = ["RePOT", "point_ids", "refine_map"]
 
 _ID_SHIFT = np.int64(1) << np.int64(32)
 
@@ -355,3 +355,19 @@ class RePOT:
     def predict_proba(self, X) -> np.ndarray:
         """``[P(free), P(occupied)]`` of the refined map."""
         return self.kernel_map_.predict_proba(X)
+
+
+def refine_map(km: KernelMap, target, *, free_density: float, random_state=0, points=None,
+               repot_params: dict | None = None) -> KernelMap:
+    """Batch RePOT of a transported map on the target's own beams (``repot-batch``; the
+    refinement of the distributed driver when the run was resumed).
+
+    ``points`` default to all target beams, sampled with a generator seeded from
+    ``random_state``.
+    """
+    from ..data.sampling import scans_to_points
+
+    if points is None:
+        points = scans_to_points(target, free_density=free_density,
+                                 random_state=np.random.default_rng([int(random_state), 31]))
+    return RePOT(km, **(repot_params or {})).fit(points).kernel_map_

@@ -45,6 +45,7 @@ Examples
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import math
 import time as _time
 import warnings
@@ -60,14 +61,16 @@ from .._validation import check_in, check_int, check_positive, check_random_stat
 from ..data.sampling import DEFAULT_FREE_DENSITY
 from ..data.scan import Scan, ScanSequence
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
-from ..features import DEFAULT_CUTOFF, gamma_to_lengthscale
+from ..features import DEFAULT_CUTOFF
 from ..models.kernel_map import KernelMap
-from .aggregate import AGGREGATIONS, DEFAULT_DELTA, KernelAggregator
+from .aggregate import AGGREGATIONS, KernelAggregator, default_delta
 from .atoms import AtomDictionary, _denormalise
+from .calibrate import CALIBRATIONS, shrink_factor, wall_support
+from .keyframes import Coverage
 from .mapping import OOS_MAPS, knn_displacement, nearest_displacement
 from .ranking import _COARSE_TOL, _Bank, _SectorRanking, _subsample, default_rotations
 
-__all__ = ["ParameterTransport", "SectorChoice", "transfer", "refine_map", "default_rotations"]
+__all__ = ["ParameterTransport", "SectorChoice", "default_rotations"]
 
 
 @dataclass(frozen=True)
@@ -155,9 +158,10 @@ class ParameterTransport(_SectorRanking):
         the maps of 1e-3 in fewer iterations, ``docs/architecture.md``).
     aggregation : {"fuse", "concat"}, default "fuse"
     delta : float, optional
-        Fusion cell size (m). Default: the median lengthscale of the dictionary's kernels
-        (for BHM sources, half their hinge spacing; learned ABHM kernels are narrower near
-        walls, so a fixed coarse cell loses detail, ``docs/architecture.md``), else 0.5 m.
+        Fusion cell size (m). Default: the median distance between neighbouring source hinges
+        (:func:`~potmap.transport.aggregate.default_delta`; a BHM source's hinge spacing), so
+        that overlapping scans' jittered copies of one source kernel share a cell (at half the
+        spacing, the old default, they added up; ``docs/transport.md``).
     window : int, optional
         Sliding window (scans) of the instantaneous map.
     free_density : float
@@ -175,11 +179,22 @@ class ParameterTransport(_SectorRanking):
     rank_dtype : torch dtype, default float32
         Precision of the ranking solves and of the free-point solves of ``oos_points="all"``
         (half the memory traffic; same decisions).
+    calibrate : {None, "walls", "self", "both"}, default None
+        Shrink transported weight means by how well they matched (:mod:`~potmap.transport.
+        calibrate`): ``"walls"`` per wall kernel, by its distance to the nearest target hit;
+        ``"self"`` per sector, by the factor that best fits the sector's own points. Off by
+        default: on csail (dev) both raised POT's AUC or NLL, not both (``docs/transport.md``).
+    keyframe_novelty : float in [0, 1] or None, default None
+        Transport only scans with at least this fraction of their hits (within ``radius``) in
+        ``keyframe_cell`` cells no transported scan covered (:mod:`~potmap.transport.
+        keyframes`); the others cost a lookup and add nothing. None: every scan.
+    keyframe_cell : float, default 1.0
     random_state : int, Generator or None, default 0
-        Seeds the atom bank (drawn once, at setup) and, together with the scan index, each
-        scan's own draws: scan ``i`` uses ``default_rng([seed, i])``, so its kernels depend
-        only on ``(random_state, i)``, never on which scans ran before it in this object
-        (what lets a distributed run, :mod:`potmap.mapping.distributed`, equal a serial one).
+        Seeds the atom bank (drawn once, at setup) and, together with a digest of the scan
+        (pose, beams, ranges), each scan's own draws, so its kernels depend only on
+        ``random_state`` and the scan itself, never on which scans ran before it in this object
+        (what lets a distributed run, :mod:`potmap.mapping.distributed`, equal a serial one)
+        nor on its index (identical scans give identical kernels).
         A Generator or None contributes one seed drawn from it (None: fresh entropy) at setup.
 
     Attributes
@@ -189,6 +204,8 @@ class ParameterTransport(_SectorRanking):
     adapt_ms_per_scan_ : list of float, adaptation time per scan (ranking + transport +
         aggregation, including sector extraction)
     n_scans_ : int
+    n_transported_ : int, scans actually transported (keyframes)
+    last_scan_map_ : KernelMap, the kernels of the last scan (empty if it was skipped)
 
     Examples
     --------
@@ -210,7 +227,9 @@ class ParameterTransport(_SectorRanking):
                  delta: float | None = None, precision: str = "average",
                  window: int | None = None, free_density: float = DEFAULT_FREE_DENSITY,
                  dtype=torch.float64, rank_dtype=torch.float32, n_jobs: int = 1,
-                 n_threads: int | None = 1, random_state=0) -> None:
+                 n_threads: int | None = 1, calibrate: str | None = None,
+                 keyframe_novelty: float | None = None, keyframe_cell: float = 1.0,
+                 random_state=0) -> None:
         self.atoms = atoms
         self.n_sectors = n_sectors
         self.radius = radius
@@ -243,6 +262,9 @@ class ParameterTransport(_SectorRanking):
         self.rank_dtype = rank_dtype
         self.n_jobs = n_jobs
         self.n_threads = n_threads
+        self.calibrate = calibrate
+        self.keyframe_novelty = keyframe_novelty
+        self.keyframe_cell = keyframe_cell
         self.random_state = random_state
 
     # ------------------------------------------------------------------ setup
@@ -254,6 +276,13 @@ class ParameterTransport(_SectorRanking):
         check_in("oos_map", self.oos_map, OOS_MAPS)
         check_in("oos_points", self.oos_points, ("hits", "all"))
         check_in("aggregation", self.aggregation, AGGREGATIONS)
+        check_in("calibrate", self.calibrate, CALIBRATIONS)
+        self._novelty = (None if self.keyframe_novelty is None else
+                         check_positive("keyframe_novelty", self.keyframe_novelty, strict=False))
+        if self._novelty is not None and self._novelty > 1:
+            raise ValidationError(f"keyframe_novelty must be None or in [0, 1], got "
+                                  f"{self.keyframe_novelty!r}")
+        self._coverage = Coverage(self.keyframe_cell)
         self._p = dict(
             n_sectors=check_int("n_sectors", self.n_sectors, minimum=1),
             radius=check_positive("radius", self.atoms.radius if self.radius is None
@@ -287,6 +316,7 @@ class ParameterTransport(_SectorRanking):
         self._seed = (int(self.random_state) if isinstance(self.random_state, (int, np.integer))
                       else int(self._rng.integers(2**63)))
         self._warm: dict = {}
+        self._tau_cache: dict[int, float] = {}
         n_jobs = check_int("n_jobs", self.n_jobs, minimum=1)
         self._threads = (None if self.n_threads is None
                          else check_int("n_threads", self.n_threads, minimum=1))
@@ -301,16 +331,16 @@ class ParameterTransport(_SectorRanking):
                            self._p["rank_coarse_hits"] if self._halving else None)
         delta = self.delta
         if delta is None:
-            # one fusion cell per kernel width: the median lengthscale of the dictionary's
-            # kernels (BHM sources: half their hinge spacing)
-            g = np.concatenate([np.asarray(a.gammas, dtype=np.float64) for a in self.atoms])
-            g = g[np.isfinite(g) & (g > 0)]
-            delta = float(np.median(gamma_to_lengthscale(g))) if g.size else DEFAULT_DELTA
+            # one fusion cell per source hinge spacing (aggregate.default_delta): jittered
+            # copies of one source kernel share a cell instead of adding up
+            delta = default_delta([a.hinges * a.length_scale for a in self.atoms])
         self._agg = KernelAggregator(self.aggregation, delta=delta,
                                      precision=self.precision, window=self.window)
         self.choices_: list[SectorChoice] = []
         self.adapt_ms_per_scan_: list[float] = []
         self.n_scans_ = 0
+        self.n_transported_ = 0
+        self.last_scan_map_ = _empty_scan_map()
         self._n_hq_unconverged = 0
         self._n_rank_unconverged = 0
         self.stage_ms_: dict[str, float] = {"sectors": 0.0, "rank": 0.0, "hq": 0.0,
@@ -368,6 +398,18 @@ class ParameterTransport(_SectorRanking):
         if not isinstance(scan, Scan):
             raise ValidationError(f"target scans must be Scan objects, got {type(scan).__name__}")
         t0 = _time.perf_counter()
+        if self._novelty is not None:
+            # keyframes: a scan whose hits lie in cells earlier transports covered, all but a
+            # fraction keyframe_novelty of them, is not transported (keyframes.py)
+            hits = scan.hits()
+            d = hits - scan.pose[:2]
+            hits = hits[(d * d).sum(1) <= self._p["radius"] ** 2]
+            if self.n_transported_ and self._coverage.novelty(hits) < self._novelty:
+                self.last_scan_map_ = _empty_scan_map()
+                self.adapt_ms_per_scan_.append((_time.perf_counter() - t0) * 1e3)
+                self.n_scans_ += 1
+                return
+            self._coverage.add(hits)
         km, choices = self._transfer_scan(scan, scan_index)
         t1 = _time.perf_counter()
         self._agg.add(km, scan=scan_index, time=scan.time)
@@ -375,6 +417,8 @@ class ParameterTransport(_SectorRanking):
         self.stage_ms_["aggregate"] += (t2 - t1) * 1e3
         self.adapt_ms_per_scan_.append((t2 - t0) * 1e3)
         self.choices_.extend(choices)
+        self.last_scan_map_ = km
+        self.n_transported_ += 1
         self.n_scans_ += 1
 
     def transfer_scan(self, scan: Scan, scan_index: int = 0) -> KernelMap:
@@ -428,7 +472,11 @@ class ParameterTransport(_SectorRanking):
         p = self._p
         bank = self._bank
         tick = _time.perf_counter()
-        rng = np.random.default_rng([self._seed, int(scan_index) % 2**64])
+        # the scan's draws depend on its content, not its index: identical scans give
+        # identical kernels (and the same map as one of them, aggregate.py)
+        rng = np.random.default_rng([self._seed, _digest(scan)])
+        if scan.n_beams == 0:
+            return _empty_scan_map(), []   # a scan without beams adds nothing
         secs, sectors = self._target_sectors(scan, rng)
         tick = self._tick("sectors", tick)
         if not sectors:
@@ -503,6 +551,7 @@ class ParameterTransport(_SectorRanking):
         tick = self._tick("hq", tick)
         ls = self.atoms.length_scale
         r2 = p["radius"] ** 2
+        scan_hits = scan.hits()
         parts: dict[str, list] = {k: [] for k in ("h", "g", "m", "v", "sec", "atom", "rot")}
         choices = []
         for j, (i, a, r, score, dh, dfr, used) in enumerate(plan_info):
@@ -525,9 +574,18 @@ class ParameterTransport(_SectorRanking):
             else:
                 Hw, keep = np.zeros((0, 2)), np.zeros(0, dtype=bool)
             nk = int(keep.sum())
+            wm = atom.weight_mean[keep]
+            if self.calibrate in ("walls", "both") and nk:
+                wm = wm * wall_support(Hw[keep], atom.gammas[keep], wm, scan_hits)
+            if self.calibrate in ("self", "both") and nk:
+                # a weight is as good as its sector's match (calibrate.py)
+                tau = shrink_factor(Hw[keep], atom.gammas[keep], wm, DEFAULT_CUTOFF,
+                                    hits=s["world"][0], free=s["world"][1],
+                                    variances=atom.weight_var[keep])
+                wm = wm * min(1.0, tau / self._tau_self(a))
             parts["h"].append(Hw[keep])
             parts["g"].append(atom.gammas[keep])
-            parts["m"].append(atom.weight_mean[keep])
+            parts["m"].append(wm)
             parts["v"].append(atom.weight_var[keep])
             parts["sec"].append(np.full(nk, s["k"]))
             parts["atom"].append(np.full(nk, a))
@@ -542,6 +600,17 @@ class ParameterTransport(_SectorRanking):
                               "rotation": cat["rot"]})
         self._tick("map", tick)
         return km, choices
+
+    def _tau_self(self, a: int) -> float:
+        """The shrink factor of atom ``a`` on its own source points (calibrate.py): how well
+        a perfect match can do with these kernels; a target sector is judged against it."""
+        if a not in self._tau_cache:
+            at = self.atoms[a]
+            ls = at.length_scale
+            t = shrink_factor(at.hinges * ls, at.gammas, at.weight_mean, DEFAULT_CUTOFF,
+                              hits=at.hits * ls, free=at.free * ls, variances=at.weight_var)
+            self._tau_cache[a] = max(t, 0.1)
+        return self._tau_cache[a]
 
     def _debiased(self, kind: str, X: np.ndarray, T: np.ndarray, atom: int, rot: int
                   ) -> np.ndarray:
@@ -578,6 +647,14 @@ class ParameterTransport(_SectorRanking):
         return now
 
 
+def _digest(scan: Scan) -> int:
+    """A 63-bit digest of a scan's pose, beams and ranges (seeds its draws)."""
+    h = hashlib.blake2b(digest_size=8)
+    for a in (scan.pose, scan.angles, scan.ranges):
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    return int.from_bytes(h.digest(), "little") >> 1
+
+
 def _empty_scan_map() -> KernelMap:
     z = np.zeros(0)
     return KernelMap(np.zeros((0, 2)), z, z, z, extra={
@@ -597,64 +674,3 @@ def _check_target(target) -> ScanSequence:
     if len(target) == 0:
         raise ValidationError("the target has no scans")
     return target
-
-
-def transfer(target, atoms: AtomDictionary, refine: bool = False, *, points=None,
-             repot_params: dict | None = None, random_state=0, progress=None,
-             **params) -> KernelMap:
-    """Map a target without training: POT (``refine=False``) or RePOT (``refine=True``).
-
-    Parameters
-    ----------
-    target : ScanSequence (or a list of Scan)
-    atoms : AtomDictionary
-    refine : bool
-        Refine the transported weights on the target's scans (RePOT).
-    points : LabelledPoints, optional
-        Training points for the refinement (default: sampled from all target beams).
-    repot_params : dict, optional
-        Keyword parameters of :class:`~potmap.transport.repot.RePOT`.
-    progress : callable, optional
-        ``progress(done, total)`` after each transferred scan.
-    **params
-        Keyword parameters of :class:`ParameterTransport`.
-
-    Returns
-    -------
-    KernelMap
-        ``extra["time"]`` and ``extra["scan"]`` per kernel.
-
-    Examples
-    --------
-    >>> km = transfer(simulate("town2", n_scans=50), atoms)   # doctest: +SKIP
-    """
-    target = _check_target(target)
-    pt = ParameterTransport(atoms, random_state=random_state, **params).prepare()
-    for i, s in enumerate(target):
-        pt.partial_fit(s, i)
-        if progress is not None:
-            progress(i + 1, len(target))
-    pt._warn()
-    km = pt.kernel_map_
-    if not refine:
-        return km
-    return refine_map(km, target, free_density=pt._p["free_density"],
-                      random_state=random_state, points=points, repot_params=repot_params)
-
-
-def refine_map(km: KernelMap, target, *, free_density: float, random_state=0, points=None,
-               repot_params: dict | None = None) -> KernelMap:
-    """RePOT of a transported map on the target's own beams: the one refinement step of every
-    transfer path (serial :func:`transfer` and the Dask driver).
-
-    ``points`` default to all target beams, sampled with a generator seeded from
-    ``random_state``.
-    """
-    from ..data.sampling import scans_to_points
-    from .repot import RePOT
-
-    if points is None:
-        points = scans_to_points(target, free_density=free_density,
-                                 random_state=np.random.default_rng([int(random_state), 31]))
-    return RePOT(km, **(repot_params or {})).fit(points).kernel_map_
-

@@ -1,0 +1,392 @@
+"""Online RePOT: transported weights as the prior of a sequentially updated BHM.
+
+RePOT, as the paper defines it, uses the transported parameters as the prior of a Bayesian
+Hilbert map whose weights are then updated with the sequential variational (Jaakkola-Jordan)
+update. :class:`OnlineRePOT` does exactly that, one scan at a time, with no batch refit:
+
+1. **Transport.** The scan is transported by :class:`~potmap.transport.transfer.
+   ParameterTransport` (POT, calibrated by its sector's match, ``calibrate="self"``); scans
+   that see only space earlier transports covered are not transported (keyframes,
+   ``keyframe_novelty``, :mod:`potmap.transport.keyframes`).
+2. **Projection onto the lattice.** The scan's transported kernels are projected onto the
+   hinge lattice of a :class:`~potmap.models.bhm.BayesianHilbertMap` (one lattice node holds
+   one weight): ``projection="snap"`` adds each kernel's weight, scaled by ``gamma_lattice /
+   gamma_kernel`` (the same mass), to its nearest node; ``"sample"`` sets each node near a
+   transported kernel to the transported logit there divided by the lattice's sum of kernel
+   values (a quasi-interpolant). The prior variance of a node is ``var_scale`` times the
+   transported variance, clipped to ``[min_var, prior_var]``. Only nodes that are still at the
+   plain BHM prior get this prior (:meth:`BayesianHilbertMap.set_prior`): neither data nor an
+   earlier transport is ever overwritten, so overlapping scans do not stack their copies of
+   one source kernel. Wherever no transported kernel reaches, a node keeps the plain BHM prior
+   ``N(0, prior_var)``.
+3. **Update.** The scan's training points are absorbed by ``BayesianHilbertMap.partial_fit``
+   (the posterior after scan ``t`` is the prior of scan ``t + 1``).
+
+Its time per scan is the transport (keyframes only) plus BHM's own update.
+
+Examples
+--------
+>>> from potmap.sim import simulate                                           # doctest: +SKIP
+>>> rep = OnlineRePOT(atoms).fit(simulate("town2", n_scans=50))               # doctest: +SKIP
+>>> rep.predict_proba([[10.0, 100.0]])                                        # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time as _time
+from pathlib import Path
+
+import numpy as np
+
+from .._base import ParamsMixin
+from .._validation import check_in, check_labels, check_points, check_positive
+from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, scan_to_points
+from ..data.scan import Scan
+from ..errors import FileFormatError, NotFittedError, ValidationError
+from ..features import gamma_to_lengthscale, rbf_features
+from ..io.atomic import load_npz, save_npz
+from ..models.bhm import BayesianHilbertMap
+from ..models.kernel_map import KernelMap
+from .atoms import AtomDictionary
+from .transfer import ParameterTransport, _check_target
+
+__all__ = ["OnlineRePOT", "PROJECTIONS", "transfer"]
+
+_KIND = "online-repot"
+_VERSION = 1
+PROJECTIONS = ("snap", "sample")
+
+
+class OnlineRePOT(ParamsMixin):
+    """Online RePOT (see the module docstring), scikit-learn conventions.
+
+    Parameters
+    ----------
+    atoms : AtomDictionary
+        The source dictionary (may be None for a model loaded only to predict).
+    hinge_spacing, lengthscale, prior_var, scan_n_iter, area
+        Of the :class:`~potmap.models.bhm.BayesianHilbertMap` (its defaults: 0.25 m, half the
+        spacing, 10, 3 EM iterations per scan, grown from the data).
+    bias : bool, default True
+        BHM's bias weight (BHM's default is none): unobserved space then predicts what the
+        data say there mostly is (free). On csail (dev, 100 scans, ``beams``) it took NLL from
+        0.28 to 0.10 (``docs/transport.md``).
+    var_scale : float, default 100
+        Multiplies the transported variances in the prior (a source posterior is certain
+        about the source, not about this place; the batch RePOT's value).
+    min_var : float, default 0.01
+        Floor of the projected prior variances (a transported weight is never certain).
+    projection : {"sample", "snap"}, default "sample"
+        ``"snap"`` is exact only for kernels as wide as the lattice's: a source kernel four
+        times wider put into one node is a spike (town1 -> town2, 1 m sources on the 0.25 m
+        lattice, ``sparse``: AUC 0.958 against 0.990 with ``"sample"``, a one-off run).
+    min_coverage : float, default 0.1
+        ``"sample"``: nodes where the transported kernels' values sum below this get no prior.
+    keyframe_novelty : float or None, default 0.5
+        Transport only scans with at least this fraction of their hits (within the sector
+        radius) in 1 m cells no earlier transport covered (None: every scan).
+    transport_params : dict, optional
+        More keyword parameters of :class:`~potmap.transport.transfer.ParameterTransport`.
+        Defaults that differ from its own: ``hq_samples=400``, ``rank_keep=4`` (a prior
+        needs less precision than a map; on csail, dev, these and ``keyframe_novelty=0.5``
+        gave the AUC and NLL of every-scan, full-size transport to 3 decimals, in about
+        half the time).
+    free_density, margin : float
+        Beam sampling of :meth:`partial_fit` when no points are given.
+    random_state : int, default 0
+
+    Attributes
+    ----------
+    bhm_ : BayesianHilbertMap, the map
+    transport_ : ParameterTransport (None after :meth:`load` without atoms)
+    n_scans_, n_transported_ : int
+    n_primed_ : int, lattice weights that got a transported prior
+    fit_ms_per_scan_ : list of float, transport + update per scan
+    """
+
+    def __init__(self, atoms: AtomDictionary | None = None, *, hinge_spacing: float = 0.25,
+                 lengthscale: float | None = None, prior_var: float = 10.0, bias: bool = True,
+                 scan_n_iter: int = 3, area=None, var_scale: float = 100.0,
+                 min_var: float = 1e-2, projection: str = "sample", min_coverage: float = 0.1,
+                 keyframe_novelty: float | None = 0.5, transport_params: dict | None = None,
+                 free_density: float = DEFAULT_FREE_DENSITY, margin: float = DEFAULT_MARGIN,
+                 random_state=0) -> None:
+        self.atoms = atoms
+        self.hinge_spacing = hinge_spacing
+        self.lengthscale = lengthscale
+        self.prior_var = prior_var
+        self.bias = bias
+        self.scan_n_iter = scan_n_iter
+        self.area = area
+        self.var_scale = var_scale
+        self.min_var = min_var
+        self.projection = projection
+        self.min_coverage = min_coverage
+        self.keyframe_novelty = keyframe_novelty
+        self.transport_params = transport_params
+        self.free_density = free_density
+        self.margin = margin
+        self.random_state = random_state
+
+    # ------------------------------------------------------------------ setup
+    def _bhm_params(self) -> dict:
+        return dict(hinge_spacing=self.hinge_spacing, lengthscale=self.lengthscale,
+                    prior_var=self.prior_var, bias=self.bias, scan_n_iter=self.scan_n_iter,
+                    area=self.area)
+
+    def _setup(self) -> None:
+        check_in("projection", self.projection, PROJECTIONS)
+        self._vs = check_positive("var_scale", self.var_scale)
+        self._mv = check_positive("min_var", self.min_var)
+        self._cov_min = check_positive("min_coverage", self.min_coverage, strict=False)
+        pv = check_positive("prior_var", self.prior_var)
+        if self._mv > pv:
+            raise ValidationError(f"min_var must be <= prior_var ({pv:g}), got {self.min_var!r}")
+        bhm = BayesianHilbertMap(**self._bhm_params())
+        bhm._validated()  # every BHM parameter checked now, not at the first scan
+        self.bhm_ = bhm
+        self.transport_ = None
+        if self.atoms is not None:
+            if not isinstance(self.atoms, AtomDictionary):
+                raise ValidationError(f"atoms must be an AtomDictionary, got "
+                                      f"{type(self.atoms).__name__}")
+            tp = dict(self.transport_params or {})
+            tp.setdefault("free_density", self.free_density)
+            tp.setdefault("random_state", self.random_state)
+            tp.setdefault("keyframe_novelty", self.keyframe_novelty)
+            tp.setdefault("hq_samples", 400)
+            tp.setdefault("rank_keep", 4)
+            self.transport_ = ParameterTransport(self.atoms, **tp).prepare()
+        self._rng = np.random.default_rng([int(self.random_state or 0), 53])
+        self.n_scans_ = 0
+        self.n_transported_ = 0
+        self.n_primed_ = 0
+        self.fit_ms_per_scan_: list[float] = []
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, scans, points=None) -> OnlineRePOT:
+        """Reset, then :meth:`partial_fit` every scan in order (``points``: optional list of
+        ``LabelledPoints``, one per scan; default: sampled from each scan's beams)."""
+        scans = _check_target(scans)
+        if points is not None and len(points) != len(scans):
+            raise ValidationError(f"points must have one entry per scan ({len(scans)}), got "
+                                  f"{len(points)}")
+        self._setup()
+        for i, s in enumerate(scans):
+            if points is None:
+                self.partial_fit(s, scan_index=i)
+            else:
+                self.partial_fit(s, points[i].X, points[i].y, scan_index=i)
+        return self
+
+    def partial_fit(self, scan: Scan, X=None, y=None, *, scan_index: int | None = None
+                    ) -> OnlineRePOT:
+        """Transport one scan and absorb its training points ``X, y`` (default: sampled from
+        the scan's beams): transport, projection, one sequential BHM update."""
+        if not hasattr(self, "bhm_"):
+            self._setup()
+        if not isinstance(scan, Scan):
+            raise ValidationError(f"partial_fit needs a Scan, got {type(scan).__name__}")
+        if self.transport_ is None:
+            raise ValidationError("this OnlineRePOT has no atoms (loaded without atoms=); "
+                                  "pass atoms= to load, or use absorb(kernels, X, y)")
+        t0 = _time.perf_counter()
+        idx = self.n_scans_ if scan_index is None else int(scan_index)
+        if X is None:
+            pts = scan_to_points(scan, free_density=self.free_density, margin=self.margin,
+                                 scan_index=idx, random_state=self._rng)
+            X, y = pts.X, pts.y
+        self.transport_.partial_fit(scan, idx)
+        self.n_transported_ = self.transport_.n_transported_
+        self._absorb(self.transport_.last_scan_map_, X, y)
+        self.fit_ms_per_scan_.append((_time.perf_counter() - t0) * 1e3)
+        return self
+
+    def absorb(self, kernels: KernelMap, X, y) -> OnlineRePOT:
+        """Absorb one scan whose transported kernels were computed elsewhere (e.g. on a Dask
+        worker, :mod:`potmap.mapping.distributed`): projection, then the sequential update."""
+        if not hasattr(self, "bhm_"):
+            self._setup()
+        if not isinstance(kernels, KernelMap):
+            raise ValidationError(f"kernels must be a KernelMap, got {type(kernels).__name__}")
+        t0 = _time.perf_counter()
+        self._absorb(kernels, X, y)
+        self.fit_ms_per_scan_.append((_time.perf_counter() - t0) * 1e3)
+        return self
+
+    def _absorb(self, km: KernelMap, X, y) -> None:
+        X = check_points("X", X, allow_empty=True)
+        y = check_labels("y", y, X.shape[0])
+        self.n_primed_ += self._prime(km, X)
+        if X.shape[0]:
+            self.bhm_.partial_fit(X, y)
+        self.n_scans_ += 1
+
+    def _prime(self, km: KernelMap, X: np.ndarray) -> int:
+        """Project one scan's transported kernels onto the lattice as prior (see module)."""
+        if len(km) == 0:
+            return 0
+        bhm = self.bhm_
+        if not hasattr(bhm, "grid_"):
+            # initialise the lattice on this scan's data and kernels (a plain-prior node:
+            # set_prior leaves it at the prior, so it stays free for the projection below)
+            P = np.vstack([km.hinges, X]) if X.shape[0] else km.hinges
+            bhm.set_prior(P[:1], [0.0], [self.prior_var])
+        g = bhm.grid_
+        s, o = g.spacing, np.asarray(g.origin)
+        ij = np.rint((km.hinges - o) / s).astype(np.int64)
+        if self.projection == "snap":
+            node, inv = np.unique(ij, axis=0, return_inverse=True)
+            inv = inv.reshape(-1)
+            mass = km.weight_mean * (g.gamma / km.gammas)
+            mean = np.bincount(inv, mass, minlength=len(node))
+            var = np.bincount(inv, km.weight_var, minlength=len(node)) / np.bincount(inv)
+        else:
+            r = int(np.clip(np.ceil(2.0 * np.median(gamma_to_lengthscale(km.gammas)) / s), 1, 3))
+            off = np.array([(a, b) for a in range(-r, r + 1) for b in range(-r, r + 1)])
+            node = np.unique((ij[:, None, :] + off[None]).reshape(-1, 2), axis=0)
+            F = rbf_features(o + node * s, km.hinges, km.gammas, cutoff=km.cutoff,
+                             tree=km._get_tree())
+            cover = np.asarray(F.sum(1)).reshape(-1)
+            keep = cover >= max(self._cov_min, 1e-12)
+            node, F, cover = node[keep], F[keep], cover[keep]
+            k1 = np.exp(-g.gamma * s * s * np.arange(-4, 5) ** 2).sum()
+            mean = (F @ km.weight_mean) / (k1 * k1)
+            var = (F @ km.weight_var) / cover
+        var = np.clip(self._vs * var, self._mv, self.prior_var)
+        return bhm.set_prior(o + node * s, mean, var)
+
+    # ------------------------------------------------------------------ prediction
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "bhm_"):
+            raise NotFittedError("this OnlineRePOT is not fitted yet; call fit or partial_fit")
+
+    def predict_logit(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance of the occupancy logit at ``X`` (0 and 0: P = 0.5, where the
+        map has absorbed nothing yet)."""
+        self._check_fitted()
+        X = check_points("X", X)
+        if not hasattr(self.bhm_, "mean_"):
+            return np.zeros(X.shape[0]), np.zeros(X.shape[0])
+        return self.bhm_.predict_logit(X)
+
+    def predict_proba(self, X) -> np.ndarray:
+        """``(n, 2)`` array ``[P(free), P(occupied)]``."""
+        from ..models.predictive import proba_columns, probit_probability
+
+        return proba_columns(probit_probability(*self.predict_logit(X)))
+
+    def predict(self, X) -> np.ndarray:
+        return (self.predict_proba(X)[:, 1] > 0.5).astype(np.int8)
+
+    def predict_std(self, X) -> tuple[np.ndarray, np.ndarray]:
+        from ..models.predictive import probability_mean_std
+
+        return probability_mean_std(*self.predict_logit(X))
+
+    def to_kernel_map(self) -> KernelMap:
+        """The map as a :class:`KernelMap` (the lattice weights with data or a prior)."""
+        self._check_fitted()
+        if not hasattr(self.bhm_, "mean_"):
+            z = np.zeros(0)
+            return KernelMap(np.zeros((0, 2)), z, z, z)
+        return self.bhm_.to_kernel_map()
+
+    @property
+    def kernel_map_(self) -> KernelMap:
+        return self.to_kernel_map()
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | Path) -> Path:
+        """Write a versioned npz (no pickle): the parameters (without the atoms) and the
+        BHM's own file, embedded. The atoms are not saved: give them to :meth:`load`."""
+        self._check_fitted()
+        if not hasattr(self.bhm_, "mean_"):
+            raise NotFittedError("this OnlineRePOT has absorbed no data yet; nothing to save")
+        params = {k: v for k, v in self.get_params().items()
+                  if k not in ("atoms", "transport_params")}
+        if params["area"] is not None:
+            params["area"] = [float(a) for a in params["area"]]
+        tp = self.transport_params or {}
+        try:
+            json.dumps(tp)
+        except TypeError:
+            raise ValidationError("save needs JSON-able transport_params (no torch dtypes)") \
+                from None
+        with tempfile.TemporaryDirectory() as d:
+            blob = np.frombuffer(self.bhm_.save(Path(d) / "bhm.npz").read_bytes(), np.uint8)
+        meta = {"params": params, "transport_params": tp, "n_scans": int(self.n_scans_),
+                "n_transported": int(self.n_transported_), "n_primed": int(self.n_primed_)}
+        return save_npz(path, kind=_KIND, version=_VERSION, meta=meta, arrays={"bhm": blob})
+
+    @classmethod
+    def load(cls, path: str | Path, atoms: AtomDictionary | None = None) -> OnlineRePOT:
+        """Read a file written by :meth:`save`; with ``atoms`` it can go on transporting
+        (its keyframe coverage starts afresh)."""
+        meta, arr = load_npz(path, kind=_KIND, versions=(_VERSION,))
+        try:
+            params = dict(meta["params"])
+            model = cls(atoms, transport_params=meta["transport_params"] or None, **params)
+            with tempfile.TemporaryDirectory() as d:
+                p = Path(d) / "bhm.npz"
+                p.write_bytes(np.asarray(arr["bhm"], dtype=np.uint8).tobytes())
+                bhm = BayesianHilbertMap.load(p)
+            counts = (int(meta["n_scans"]), int(meta["n_transported"]), int(meta["n_primed"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise FileFormatError(f"{path}: online-repot file has a bad entry {exc}") from None
+        model._setup()
+        model.bhm_ = bhm
+        model.n_scans_, model.n_transported_, model.n_primed_ = counts
+        return model
+
+
+def transfer(target, atoms: AtomDictionary, refine: bool = False, *, points=None,
+             repot_params: dict | None = None, random_state=0, progress=None,
+             **params) -> KernelMap:
+    """Map a target without training: POT (``refine=False``) or online RePOT (``refine=True``).
+
+    Parameters
+    ----------
+    target : ScanSequence (or a list of Scan)
+    atoms : AtomDictionary
+    refine : bool
+        Online RePOT (:class:`OnlineRePOT`): every scan transported, then absorbed by the
+        sequential BHM update.
+    points : list of LabelledPoints, optional
+        RePOT's training points, one per scan (default: sampled from every target beam).
+    repot_params : dict, optional
+        Keyword parameters of :class:`OnlineRePOT`.
+    progress : callable, optional
+        ``progress(done, total)`` after each scan.
+    **params
+        Keyword parameters of :class:`~potmap.transport.transfer.ParameterTransport`.
+
+    Returns
+    -------
+    KernelMap
+        POT: ``extra["time"]`` and ``extra["scan"]`` per kernel; RePOT: the lattice weights.
+    """
+    target = _check_target(target)
+    if refine:
+        rp = dict(repot_params or {})
+        rp.setdefault("transport_params", params)
+        rep = OnlineRePOT(atoms, random_state=random_state, **rp)
+        rep._setup()
+        for i, s in enumerate(target):
+            if points is None:
+                rep.partial_fit(s, scan_index=i)
+            else:
+                rep.partial_fit(s, points[i].X, points[i].y, scan_index=i)
+            if progress is not None:
+                progress(i + 1, len(target))
+        rep.transport_._warn()
+        return rep.to_kernel_map()
+    pt = ParameterTransport(atoms, random_state=random_state, **params).prepare()
+    for i, s in enumerate(target):
+        pt.partial_fit(s, i)
+        if progress is not None:
+            progress(i + 1, len(target))
+    pt._warn()
+    return pt.kernel_map_
