@@ -29,6 +29,16 @@ Quality
 Memory
     Peak resident memory (``ru_maxrss``) of a 2,000-scan simulated target transfer, in a fresh
     subprocess (``POTMAP_TRACEMALLOC=1`` adds peak Python allocations, 4x slower).
+Online RePOT (``--online``, issue 14)
+    Atoms from freiburg-079 (BHM sources, 0.25 m; cached in ``--atom-cache``) into the first
+    ``--online-scans`` scans of csail (dev) and freiburg-101 (test, report only), protocols
+    ``beams``, ``sparse`` and ``forward``: every model of a (log, protocol) side by side in one
+    process (``knn``, ``bhm``, ``bhm`` with a bias: online RePOT without its transport, ``pot``,
+    ``repot``; on ``beams`` also ``abhm`` and ``repot-batch``); on csail also the fusion cell of
+    before (half the source spacing), the calibrations and online RePOT transporting every
+    scan at full size. Plus the fusion toy: one simulated town2 scan and 30 copies with
+    jittered poses (sd 0.1 m), town1 atoms (1 m sources): the median |logit| of 30 scans over
+    that of one, at the scan's hits (walls) and at free points, per fusion cell.
 """
 
 from __future__ import annotations
@@ -263,6 +273,96 @@ def real(seed, log, max_scans):
     return out
 
 
+ONLINE_FIELDS = ("auc", "nll", "acc", "fit_ms_per_scan", "fit_ms_per_scan_median",
+                 "adapt_ms_per_scan", "adapt_ms_per_scan_mean", "n_transported_scans",
+                 "n_train", "n_test", "n_kernels", "nll_balanced")
+
+
+def _online_models(log_name: str, protocol: str) -> list[tuple[str, str, dict]]:
+    """(row name, model, params) run side by side on one (log, protocol)."""
+    rows = [("knn", "knn", {}), ("bhm", "bhm", {}), ("bhm_bias", "bhm", {"bias": True}),
+            ("pot", "pot", {}), ("repot", "repot", {})]
+    if protocol == "beams":
+        rows += [("abhm", "abhm", {}), ("repot_batch", "repot-batch", {})]
+    if log_name == "csail" and protocol in ("beams", "sparse"):
+        rows += [("pot_half_cell", "pot", {"delta": 0.125}),
+                 ("pot_cal_walls", "pot", {"calibrate": "walls"}),
+                 ("pot_cal_self", "pot", {"calibrate": "self"}),
+                 ("pot_keyframes", "pot", {"keyframe_novelty": 0.5}),
+                 ("repot_every_scan", "repot", {"repot_params": {
+                     "keyframe_novelty": None,
+                     "transport_params": {"hq_samples": 1500, "rank_keep": 8}}})]
+    return rows
+
+
+def online(log, max_scans: int, cache: Path) -> dict:
+    from potmap.evaluation.runner import evaluate
+    from potmap.io import load_carmen
+
+    src_path = CARMEN / "freiburg-079-corrected.log.gz"
+    if not src_path.exists():
+        return {"skipped": f"{src_path} not found"}
+    apath = cache / "atoms-freiburg-079-bhm-0.25.npz"
+    if apath.exists():
+        atoms = AtomDictionary.load(apath)
+    else:
+        atoms = build_atoms([load_carmen(src_path)], n_atoms=6, source_model="bhm",
+                            hinge_spacing=0.25, random_state=0)
+        cache.mkdir(parents=True, exist_ok=True)
+        atoms.save(apath)
+    out = {"atoms": "freiburg-079, 6 atoms, BHM sources at 0.25 m", "n_scans": max_scans,
+           "split": {"csail": "dev", "freiburg-101": "test"}}
+    for name in ("csail", "freiburg-101"):
+        path = CARMEN / f"{name}-corrected.log.gz"
+        if not path.exists():
+            out[name] = {"skipped": f"{path} not found"}
+            continue
+        tgt = load_carmen(path)[:max_scans]
+        out[name] = {}
+        for protocol in ("beams", "sparse", "forward"):
+            res = {}
+            for row, model, params in _online_models(name, protocol):
+                kw = {"keep_every": 8} if protocol == "sparse" else {}
+                t0 = time.perf_counter()
+                r = evaluate(tgt, model, protocol=protocol, seed=0, params=dict(params),
+                             atoms=atoms if model in ("pot", "repot", "repot-batch") else None,
+                             measure_query=False, **kw).as_dict()
+                res[row] = {k: r.get(k) for k in ONLINE_FIELDS}
+                res[row]["wall_s"] = time.perf_counter() - t0
+                log(f"  {name} {protocol} {row}: AUC {r['auc']:.4f} NLL {r['nll']:.4f} "
+                    f"{r['fit_ms_per_scan']:.1f} ms/scan")
+            out[name][protocol] = res
+    return out
+
+
+def fusion_toy(atoms, target, log) -> dict:
+    """Median |logit| of 30 overlapping (jittered) scans over that of one scan, per cell."""
+    from potmap.data import Scan
+    from potmap.data.sampling import scan_to_points
+    from potmap.transport.aggregate import default_delta
+
+    base = target[len(target) // 2]
+    rng = np.random.default_rng(0)
+    scans = [base] + [Scan(base.pose + [*rng.normal(0, 0.1, 2), 0.0], base.angles, base.ranges,
+                           base.max_range) for _ in range(29)]
+    pts = scan_to_points(base, random_state=np.random.default_rng(1))
+    walls, free = pts.X[pts.y == 1], pts.X[pts.y == 0]
+    spacing = default_delta([a.hinges * a.length_scale for a in atoms])
+    out = {"source_spacing_m": spacing, "n_scans": len(scans), "pose_jitter_sd_m": 0.1}
+    for label, delta in (("half_spacing", spacing / 2), ("spacing", spacing)):
+        one = ParameterTransport(atoms, delta=delta).fit(scans[:1]).kernel_map_
+        many = ParameterTransport(atoms, delta=delta).fit(scans).kernel_map_
+        r = {"delta_m": delta, "n_kernels_one": len(one), "n_kernels_many": len(many)}
+        for name, Q in (("wall", walls), ("free", free)):
+            a, b = np.abs(one.predict_logit(Q)[0]), np.abs(many.predict_logit(Q)[0])
+            ok = a > 1e-9
+            r[f"{name}_logit_ratio"] = float(np.median(b[ok]) / np.median(a[ok]))
+        out[label] = r
+        log(f"  fusion cell {delta:.2f} m: wall x{r['wall_logit_ratio']:.2f}, free "
+            f"x{r['free_logit_ratio']:.2f}")
+    return out
+
+
 def memory_worker(n_scans: int, atoms_path: str) -> dict:
     import tracemalloc
 
@@ -298,6 +398,38 @@ def memory(atoms, n_scans, log):
     return out
 
 
+def online_rows(results: dict) -> list[tuple[str, str, str]]:
+    """The issue-14 targets, judged on ``results["online"]`` and ``results["fusion"]``."""
+    rows = []
+    fu = results.get("fusion")
+    if fu:
+        for k in ("half_spacing", "spacing"):
+            rows.append((f"fusion cell {fu[k]['delta_m']:.2f} m: wall / free logit x 30 scans",
+                         f"{fu[k]['wall_logit_ratio']:.2f} / {fu[k]['free_logit_ratio']:.2f}",
+                         "1.0"))
+    on = results.get("online", {})
+    for name in ("csail", "freiburg-101"):
+        r = on.get(name)
+        if not r or "skipped" in r:
+            continue
+        b = r["beams"]
+        rows.append((f"{name} beams: pot adapt / bhm fit ms per scan",
+                     f"{b['pot']['adapt_ms_per_scan']:.1f} / {b['bhm']['fit_ms_per_scan']:.1f}",
+                     "<= 5x"))
+        rows.append((f"{name} beams: repot / bhm fit ms per scan",
+                     f"{b['repot']['fit_ms_per_scan']:.1f} / {b['bhm']['fit_ms_per_scan']:.1f}",
+                     "<= 5x"))
+        for proto in ("beams", "sparse", "forward"):
+            q = r[proto]
+            rows.append((f"{name} {proto}: AUC repot / bhm / knn",
+                         f"{q['repot']['auc']:.4f} / {q['bhm']['auc']:.4f} / "
+                         f"{q['knn']['auc']:.4f}", "repot >="))
+            rows.append((f"{name} {proto}: NLL repot / bhm / knn",
+                         f"{q['repot']['nll']:.4f} / {q['bhm']['nll']:.4f} / "
+                         f"{q['knn']['nll']:.4f}", "repot <="))
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, help="write the results here")
@@ -314,6 +446,10 @@ def main(argv=None) -> int:
     ap.add_argument("--memory", action="store_true", help="run the 2,000-scan memory test")
     ap.add_argument("--memory-scans", type=int, default=2000)
     ap.add_argument("--_memory-worker", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--online", action="store_true",
+                    help="issue 14: online RePOT on csail / freiburg-101 and the fusion toy")
+    ap.add_argument("--online-scans", type=int, default=100)
+    ap.add_argument("--atom-cache", type=Path, default=Path("results/atoms"))
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore", ConvergenceWarning)
@@ -345,6 +481,11 @@ def main(argv=None) -> int:
     if args.memory:
         log("memory")
         results["memory"] = memory(atoms, args.memory_scans, log)
+    if args.online:
+        log("fusion toy (town1 atoms, 30 jittered copies of one town2 scan)")
+        results["fusion"] = fusion_toy(atoms, tgt, log)
+        log("online RePOT (freiburg-079 -> csail, freiburg-101)")
+        results["online"] = online(log, args.online_scans, args.atom_cache)
     results["total_s"] = time.perf_counter() - t0
 
     rows = []
@@ -387,7 +528,8 @@ def main(argv=None) -> int:
         m = results["memory"]
         rows.append((f"peak RSS, {m['n_scans']}-scan transfer", f"{m['peak_rss_mb']:.0f} MB",
                      "< 2048 MB"))
-    w = max(len(r[0]) for r in rows)
+    rows += online_rows(results)
+    w = max(len(r[0]) for r in rows) if rows else 0
     print(f"{'metric':{w}s}  {'value':>16s}  target")
     for name, val, target in rows:
         print(f"{name:{w}s}  {val:>16s}  {target}")

@@ -391,6 +391,85 @@ def render_pot_targets(figures: Path) -> list[str]:
     return out
 
 
+ONLINE_LABELS = {
+    "knn": "kNN floor", "bhm": "BHM (defaults)", "bhm_bias": "BHM + bias (RePOT without transport)",
+    "pot": "POT", "repot": "RePOT (online)", "abhm": "ABHM", "repot_batch": "RePOT batch",
+    "pot_half_cell": "POT, fusion cell half the spacing (before)",
+    "pot_cal_walls": "POT, `calibrate=\"walls\"`", "pot_cal_self": "POT, `calibrate=\"self\"`",
+    "repot_every_scan": "RePOT (online), every scan at full size",
+    "pot_keyframes": "POT, `keyframe_novelty=0.5`"}
+
+
+def render_pot_online(figures: Path, log: str) -> list[str]:
+    """AUC / NLL per protocol and time per scan of every model on one log (``pot_online.json``)."""
+    d = _load(figures, "pot_online.json")["online"][log]
+    rows = list(dict.fromkeys(k for proto in d.values() for k in proto))
+    out = ["| model | beams AUC / NLL | sparse AUC / NLL | forward AUC / NLL | "
+           "beams fit ms/scan (mean) | beams adaptation ms/scan (median / mean) | "
+           "scans transported |", "|---|---|---|---|---|---|---|"]
+    for row in rows:
+        cells = []
+        for proto in ("beams", "sparse", "forward"):
+            r = d[proto].get(row)
+            cells.append(f"{_fmt(r['auc'])} / {_fmt(r['nll'])}" if r else "not run")
+        b = d["beams"].get(row) or d["sparse"].get(row)
+        adapt = ("n/a" if b.get("adapt_ms_per_scan") is None else
+                 f"{_fmt(b['adapt_ms_per_scan'], 1)} / {_fmt(b['adapt_ms_per_scan_mean'], 1)}")
+        ntr = "" if b.get("n_transported_scans") is None else str(b["n_transported_scans"])
+        out.append(f"| {ONLINE_LABELS.get(row, row)} | {' | '.join(cells)} | "
+                   f"{_fmt(b['fit_ms_per_scan'], 1)} | {adapt} | {ntr} |")
+    return out
+
+
+def render_pot_fusion(figures: Path) -> list[str]:
+    """The fusion toy: 30 jittered copies of one scan against one, per fusion cell."""
+    f = _load(figures, "pot_online.json")["fusion"]
+    out = ["| fusion cell | wall logit, 30 scans / 1 | free logit, 30 scans / 1 | kernels, 1 scan "
+           "| kernels, 30 scans |", "|---|---|---|---|---|"]
+    for k, label in (("half_spacing", "half the source spacing (before)"),
+                     ("spacing", "the source spacing (now)")):
+        r = f[k]
+        out.append(f"| {r['delta_m']:.2f} m, {label} | {r['wall_logit_ratio']:.2f} | "
+                   f"{r['free_logit_ratio']:.2f} | {r['n_kernels_one']} | {r['n_kernels_many']} |")
+    return out
+
+
+def render_pot_online_targets(figures: Path) -> list[str]:
+    """Issue 14's targets, judged on ``pot_online.json`` (side by side in one run)."""
+    on = _load(figures, "pot_online.json")["online"]
+
+    def met(ok: bool) -> str:
+        return "met" if ok else "**not met**"
+
+    out = ["| log (split) | figure | value | target | |", "|---|---|---|---|---|"]
+    for log in ("csail", "freiburg-101"):
+        d = on.get(log)
+        if not d or "skipped" in d:
+            continue
+        lab = f"{log} ({on['split'][log]})"
+        b = d["beams"]
+        bh = b["bhm"]["fit_ms_per_scan"]
+        for row, key, what in (("pot", "adapt_ms_per_scan_mean", "POT adaptation (mean)"),
+                               ("pot", "adapt_ms_per_scan", "POT adaptation (median)"),
+                               ("repot", "fit_ms_per_scan", "online RePOT, transport + update")):
+            v = b[row][key]
+            out.append(f"| {lab} | {what} / BHM fit, ms per scan | {_fmt(v, 1)} / {_fmt(bh, 1)}"
+                       f" = {v / bh:.1f}x | <= 5x | {met(v <= 5 * bh)} |")
+        for proto in ("beams", "sparse", "forward"):
+            q = d[proto]
+            rivals = ["bhm", "knn"] + (["abhm"] if proto == "beams" else [])
+            for metric, better in (("auc", lambda a, b: a >= b), ("nll", lambda a, b: a <= b)):
+                vals = " / ".join(_fmt(q[k][metric]) for k in ["repot", *rivals])
+                ok = all(better(q["repot"][metric], q[k][metric]) for k in rivals)
+                sign = ">=" if metric == "auc" else "<="
+                out.append(f"| {lab} | {proto} {metric.upper()}: RePOT / {' / '.join(rivals)} | "
+                           f"{vals} | RePOT {sign} all | {met(ok)} |")
+        p = b["pot"]
+        out.append(f"| {lab} | beams: POT NLL / BHM NLL | {_fmt(p['nll'])} / "
+                   f"{_fmt(b['bhm']['nll'])} | POT <= BHM | {met(p['nll'] <= b['bhm']['nll'])} |")
+    return out
+
+
 RENDERERS = {
     "record": render_record, "record-floor": render_floor, "record-time": render_record_time,
     "record-distance": render_distance, "bhm-octomap": render_bhm_octomap,
@@ -398,6 +477,8 @@ RENDERERS = {
     "pot-transfer": render_pot_transfer, "abhm-summary": render_abhm_summary,
     "abhm-per-seed": render_abhm_per_seed, "abhm-timing": render_abhm_timing,
     "pot-speed-authors": render_pot_speed_authors, "pot-targets": render_pot_targets,
+    "pot-online": render_pot_online, "pot-fusion": render_pot_fusion,
+    "pot-online-targets": render_pot_online_targets,
 }
 
 

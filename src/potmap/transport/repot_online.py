@@ -71,8 +71,8 @@ class OnlineRePOT(ParamsMixin):
         spacing, 10, 3 EM iterations per scan, grown from the data).
     bias : bool, default True
         BHM's bias weight (BHM's default is none): unobserved space then predicts what the
-        data say there mostly is (free). On csail (dev, 100 scans, ``beams``) it took NLL from
-        0.28 to 0.10 (``docs/transport.md``).
+        data say there mostly is (free); chosen on csail (dev), where it mattered more than
+        anything else for NLL (the ``BHM + bias`` rows of ``docs/transport.md``).
     var_scale : float, default 100
         Multiplies the transported variances in the prior (a source posterior is certain
         about the source, not about this place; the batch RePOT's value).
@@ -80,8 +80,9 @@ class OnlineRePOT(ParamsMixin):
         Floor of the projected prior variances (a transported weight is never certain).
     projection : {"sample", "snap"}, default "sample"
         ``"snap"`` is exact only for kernels as wide as the lattice's: a source kernel four
-        times wider put into one node is a spike (town1 -> town2, 1 m sources on the 0.25 m
-        lattice, ``sparse``: AUC 0.958 against 0.990 with ``"sample"``, a one-off run).
+        times wider put into one node is a spike (simulated town1 -> town2, 1 m sources on the
+        0.25 m lattice, ``sparse``: clearly lower AUC than ``"sample"`` in a one-off run; on
+        csail both gave the same).
     min_coverage : float, default 0.1
         ``"sample"``: nodes where the transported kernels' values sum below this get no prior.
     keyframe_novelty : float or None, default 0.5
@@ -91,8 +92,8 @@ class OnlineRePOT(ParamsMixin):
         More keyword parameters of :class:`~potmap.transport.transfer.ParameterTransport`.
         Defaults that differ from its own: ``hq_samples=400``, ``rank_keep=4`` (a prior
         needs less precision than a map; on csail, dev, these and ``keyframe_novelty=0.5``
-        gave the AUC and NLL of every-scan, full-size transport to 3 decimals, in about
-        half the time).
+        cost nothing against every scan at full size: the ``every scan at full size`` row
+        of ``docs/transport.md``).
     free_density, margin : float
         Beam sampling of :meth:`partial_fit` when no points are given.
     random_state : int, default 0
