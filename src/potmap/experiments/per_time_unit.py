@@ -265,7 +265,7 @@ def run(out: Path, *, tiny: bool = False, seeds=None, config: PerTimeUnitConfig 
         fill = {"repot_params": {"fill_spacing": cfg.fill_spacing}}
         for seed in cfg.seeds:
             for name, m, kw in (("POT", "pot", {}), ("RePOT", "repot", {}),
-                                ("RePOT + fill", "repot", {"params": fill})):
+                                ("RePOT + fill", "repot-batch", {"params": fill})):
                 res[name].append(_evaluate(target, m, seed, counts, atoms=atoms, **kw))
         budget = float(np.median([r.adapt_ms_per_scan for r in res["POT"]]))
         # 2. calibration sweeps (seed 0 split; the whole target unless calib_scans is set)
@@ -285,7 +285,7 @@ def run(out: Path, *, tiny: bool = False, seeds=None, config: PerTimeUnitConfig 
         else:
             ref_cal = {}
             for name, m, kw in (("POT", "pot", {}), ("RePOT", "repot", {}),
-                                ("RePOT + fill", "repot", {"params": fill})):
+                                ("RePOT + fill", "repot-batch", {"params": fill})):
                 r = _evaluate(cal, m, 0, counts, atoms=atoms, **kw)
                 ref_cal[name] = (r.fit_ms_per_scan_median, r.auc)
         # 3. the matched models on the full target, every seed

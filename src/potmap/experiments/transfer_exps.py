@@ -87,7 +87,8 @@ def _compare(target, atoms, seeds, baselines, raw, setting, fill: float | None =
             kw = ({"params": {"repot_params": {"fill_spacing": fill}}}
                   if m == "repot + fill" else {})
             try:
-                r = evaluate(target, m.split()[0], protocol="beams", seed=seed, atoms=atoms,
+                model = "repot-batch" if m == "repot + fill" else m   # fill is batch-only
+                r = evaluate(target, model, protocol="beams", seed=seed, atoms=atoms,
                              measure_query=False, **kw)
             except ImportError:
                 continue

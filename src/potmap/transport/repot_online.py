@@ -93,7 +93,8 @@ class OnlineRePOT(ParamsMixin):
         Defaults that differ from its own: ``hq_samples=400``, ``rank_keep=4`` (a prior
         needs less precision than a map; on csail, dev, these and ``keyframe_novelty=0.5``
         cost nothing against every scan at full size: the ``every scan at full size`` row
-        of ``docs/transport.md``).
+        of ``docs/transport.md``) and ``calibrate="self"`` (on csail ``forward`` the
+        uncalibrated prior cost AUC; a one-off run).
     free_density, margin : float
         Beam sampling of :meth:`partial_fit` when no points are given.
     random_state : int, default 0
@@ -159,6 +160,7 @@ class OnlineRePOT(ParamsMixin):
             tp.setdefault("keyframe_novelty", self.keyframe_novelty)
             tp.setdefault("hq_samples", 400)
             tp.setdefault("rank_keep", 4)
+            tp.setdefault("calibrate", "self")
             self.transport_ = ParameterTransport(self.atoms, **tp).prepare()
         self._rng = np.random.default_rng([int(self.random_state or 0), 53])
         self.n_scans_ = 0
