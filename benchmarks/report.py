@@ -467,6 +467,10 @@ def render_pot_online_targets(figures: Path) -> list[str]:
         p = b["pot"]
         out.append(f"| {lab} | beams: POT NLL / BHM NLL | {_fmt(p['nll'])} / "
                    f"{_fmt(b['bhm']['nll'])} | POT <= BHM | {met(p['nll'] <= b['bhm']['nll'])} |")
+        if "pot_half_cell" in b:
+            old = b["pot_half_cell"]["auc"]
+            out.append(f"| {lab} | beams: POT AUC now / before (half-spacing fusion cell) | "
+                       f"{_fmt(p['auc'])} / {_fmt(old)} | not lower | {met(p['auc'] >= old)} |")
     return out
 
 
