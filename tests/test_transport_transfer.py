@@ -247,9 +247,14 @@ def test_transfer_function_and_transform(source):
     out = transfer(seq[9:12], atoms)
     assert isinstance(out, KernelMap) and len(out) > 0
     assert set(out.extra) >= {"time", "scan"}
+    # refine=True is online RePOT: the map of OnlineRePOT's BHM lattice, not POT's kernels
+    from potmap.transport import OnlineRePOT
+
     refined = transfer(seq[9:12], atoms, refine=True)
-    np.testing.assert_array_equal(refined.hinges, out.hinges)
-    assert not np.array_equal(refined.weight_mean, out.weight_mean)
+    direct = OnlineRePOT(atoms).fit(seq[9:12]).to_kernel_map()
+    np.testing.assert_array_equal(refined.hinges, direct.hinges)
+    np.testing.assert_array_equal(refined.weight_mean, direct.weight_mean)
+    assert len(refined) != len(out) and np.isfinite(refined.weight_mean).all()
     pt = ParameterTransport(atoms)
     both = pt.transform(seq[9:11])
     assert set(np.unique(both.extra["scan"]).tolist()) == {0, 1}
