@@ -7,9 +7,10 @@ Modes
     kernels, their logits *add up*: after ``n`` overlapping scans a wall's logit is about ``n``
     times that of one scan, so probabilities saturate and the variance is understated.
 ``"fuse"`` (default)
-    Kernels are binned on a lattice of cell size ``delta`` (default 0.5 m, half the default
-    source hinge spacing of 1 m; give ``delta`` = half your source spacing). All kernels that
-    land in one cell become one kernel with
+    Kernels are binned on a lattice of cell size ``delta`` (:class:`KernelAggregator`: 0.5 m;
+    :class:`~potmap.transport.transfer.ParameterTransport`: the source hinge spacing,
+    :func:`default_delta`, so that the jittered copies of one source kernel share a cell).
+    All kernels that land in one cell become one kernel with
 
     * hinge and gamma: the count-weighted mean of the contributions;
     * weight mean: the precision-weighted mean ``sum(mu_i / v_i) / sum(1 / v_i)``;
@@ -58,7 +59,7 @@ from ..models.kernel_map import KernelMap
 __all__ = ["KernelAggregator", "AGGREGATIONS", "DEFAULT_DELTA", "MIN_VAR", "default_delta"]
 
 AGGREGATIONS = ("fuse", "concat")
-#: default fusion cell size in metres (half the default source hinge spacing of 1 m)
+#: fusion cell size in metres when nothing better is known (no source has two hinges)
 DEFAULT_DELTA = 0.5
 #: variances are floored here before taking precisions
 MIN_VAR = 1e-8
