@@ -3,8 +3,9 @@
 1. simulate ``town1`` (source) and ``town2`` (target);
 2. fit the source map only where the atoms need it and build the dictionary of atoms;
 3. hold out 20% of the beams of every target scan (protocol ``beams``);
-4. transfer the atoms into every target training scan (POT) and refine the weights on the
-   training beams (RePOT);
+4. transfer the atoms into every target training scan (POT); RePOT: the transport as the
+   prior of a BHM updated online on the training beams, scan by scan; RePOT + fill: the
+   batch refinement of the POT map with plain kernels in its gaps;
 5. fit BHM and ABHM on the same target training beams for comparison;
 6. score all on the held-out beams; write ``report.md``, figures, ``metrics.json``, the kernel
    map and the dictionary.
@@ -90,7 +91,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     from ..models.pipeline import map_scans
     from ..plotting import plot_map
     from ..sim import Lidar, plot_world, simulate
-    from ..transport import ParameterTransport, RePOT, build_atoms
+    from ..transport import OnlineRePOT, ParameterTransport, RePOT, build_atoms
     from .common import write_json
 
     cfg = config or (DemoConfig.quick() if quick else DemoConfig())
@@ -129,21 +130,22 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     timings["pot_s"] = time.perf_counter() - t0
     adapt = float(np.median(pt.adapt_ms_per_scan_))
 
-    say("RePOT: refine the transported weights on the training beams")
+    say("RePOT: the transport as the prior of a BHM updated scan by scan (online)")
     t0 = time.perf_counter()
-    repot = RePOT(km_pot).fit(train_pts)
-    km_repot = repot.kernel_map_
+    repot = OnlineRePOT(atoms, random_state=seed).fit(train_scans)
+    km_repot = repot.to_kernel_map()
     timings["repot_s"] = time.perf_counter() - t0
     map_path = km_repot.save(out / "kernel_map.npz")
     say("RePOT + fill: plain BHM kernels where the transport left gaps (beyond 20 m)")
     t0 = time.perf_counter()
-    km_fill = RePOT(km_pot, fill_spacing=FILL_SPACING).fit(train_pts).kernel_map_
+    # the batch EM needs 18 iterations here (its default cap of 10 warned, issue 14)
+    km_fill = RePOT(km_pot, fill_spacing=FILL_SPACING, n_iter=20).fit(train_pts).kernel_map_
     timings["repot_fill_s"] = time.perf_counter() - t0
     km_fill.save(out / "kernel_map_fill.npz")
 
     results = {}
     for name, km, secs in (("POT", km_pot, timings["pot_s"]),
-                           ("RePOT", km_repot, timings["pot_s"] + timings["repot_s"]),
+                           ("RePOT", km_repot, timings["repot_s"]),   # its own transport
                            ("RePOT + fill", km_fill,
                             timings["pot_s"] + timings["repot_fill_s"])):
         m = compute_metrics(test.y, km.predict_proba(test.X)[:, 1])
@@ -278,7 +280,8 @@ def _report(out: Path, cfg, results, timings, figs, n_test, n_atoms) -> Path:
     pot = results["POT"]
     lines += ["", f"POT adaptation per scan (ranking + transport + aggregation): median "
               f"{pot['adapt_ms_per_scan_median']:.0f} ms. POT trains nothing on town2; RePOT "
-              "only updates the transported weights.", "",
+              "updates a BHM whose prior is the transport, scan by scan (it transports its "
+              "keyframes itself, in its own time).", "",
               "Stage times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), ""]
     for name, f in figs.items():
         lines += [f"## {name}", "", f"![{name}]({Path(f).name})", ""]
