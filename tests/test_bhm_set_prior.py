@@ -17,7 +17,7 @@ def _weight_at(m: BayesianHilbertMap, x) -> tuple[float, float]:
 
 
 def test_set_prior_sets_unseen_weights_once_and_never_overwrites_data():
-    m = BayesianHilbertMap(hinge_spacing=0.5, area=(0, 0, 10, 10))
+    m = BayesianHilbertMap(hinge_spacing=0.5, area=(0, 0, 10, 10), coarse_spacing=None, bias=False)
     # an unfitted map is initialised by set_prior; the node nearest each point gets the prior
     assert m.set_prior([[2.0, 2.0], [2.1, 1.9]], [3.0, 5.0], [0.5, 1.5]) == 1
     mean, var = _weight_at(m, (2.0, 2.0))

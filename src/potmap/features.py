@@ -203,6 +203,30 @@ class HingeGrid:
         return np.column_stack([self.origin[0] + i.ravel() * self.spacing,
                                 self.origin[1] + j.ravel() * self.spacing])
 
+    def grown_to_cover(self, X: np.ndarray):
+        """The lattice enlarged (by whole spacings, with slack so that growth is rare) to
+        cover ``X`` with its kernel radius, and the ``(rows, cols)`` slice of this lattice in
+        it; None when this lattice already covers ``X``."""
+        g = self
+        r = g.radius
+        lo_have = np.asarray(g.origin)
+        hi_have = lo_have + (np.asarray(g.shape) - 1) * g.spacing
+        lo_need, hi_need = X.min(0) - r, X.max(0) + r
+        if (lo_need >= lo_have - 1e-9).all() and (hi_need <= hi_have + 1e-9).all():
+            return None
+        # grow by whole cells, with slack so that growth is rare
+        slack = max(10.0 * g.spacing, 0.25 * float((hi_have - lo_have).max()))
+        shift = np.ceil(np.maximum(lo_have - lo_need, 0) / g.spacing
+                        + (lo_need < lo_have - 1e-9) * slack / g.spacing).astype(int)
+        extra = np.ceil(np.maximum(hi_need - hi_have, 0) / g.spacing
+                        + (hi_need > hi_have + 1e-9) * slack / g.spacing).astype(int)
+        new_shape = (g.shape[0] + shift[0] + extra[0], g.shape[1] + shift[1] + extra[1])
+        if new_shape[0] * new_shape[1] > 50_000_000:
+            raise ValidationError("the map would need more than 50,000,000 hinges; give area=")
+        new_origin = (g.origin[0] - shift[0] * g.spacing, g.origin[1] - shift[1] * g.spacing)
+        sl = (slice(shift[0], shift[0] + g.shape[0]), slice(shift[1], shift[1] + g.shape[1]))
+        return HingeGrid(new_origin, g.spacing, new_shape, g.gamma, g.cutoff), sl
+
     def stencil(self) -> np.ndarray:
         """Integer offsets ``(k, 2)`` of every lattice node that can lie within the radius."""
         r = int(np.ceil(self.radius / self.spacing)) + 1

@@ -45,9 +45,9 @@ import scipy.sparse as sp
 
 from .._base import ParamsMixin
 from .._validation import check_in, check_int, check_labels, check_points, check_positive
-from ..errors import ConvergenceWarning, FileFormatError, NotFittedError, ValidationError
+from ..errors import ConvergenceWarning, NotFittedError, ValidationError
 from ..features import DEFAULT_CUTOFF, HingeGrid, lengthscale_to_gamma
-from ..io.atomic import load_npz, save_npz
+from .bhm_files import load_bhm, save_bhm
 from .jj import jj_lambda, jj_system
 from .jj import pcg as _pcg
 from .kernel_map import KernelMap
@@ -57,8 +57,6 @@ __all__ = ["BayesianHilbertMap", "jj_lambda", "FitInfo", "SINGLE_SCALE", "COARSE
 
 log = logging.getLogger(__name__)
 
-_KIND = "bhm"
-_VERSION = 2  # 2: optional coarse lattice (version-1 files load unchanged)
 _MAX_FULL = 6000
 #: ``coarse_spacing="auto"`` is this many fine hinge spacings (2 m at the default 0.25 m)
 COARSE_FACTOR = 8.0
@@ -319,32 +317,9 @@ class BayesianHilbertMap(ParamsMixin):
         self._full_prec = np.diag(prec) if p["covariance"] == "full" else None
         self.n_scans_ = 0
 
-    @staticmethod
-    def _grown(g: HingeGrid, X: np.ndarray):
-        """The lattice enlarged to cover ``X`` and the ``(rows, cols)`` slice of the old one in
-        it, or None when ``g`` already covers ``X``."""
-        r = g.radius
-        lo_have = np.asarray(g.origin)
-        hi_have = lo_have + (np.asarray(g.shape) - 1) * g.spacing
-        lo_need, hi_need = X.min(0) - r, X.max(0) + r
-        if (lo_need >= lo_have - 1e-9).all() and (hi_need <= hi_have + 1e-9).all():
-            return None
-        # grow by whole cells, with slack so that growth is rare
-        slack = max(10.0 * g.spacing, 0.25 * float((hi_have - lo_have).max()))
-        shift = np.ceil(np.maximum(lo_have - lo_need, 0) / g.spacing
-                        + (lo_need < lo_have - 1e-9) * slack / g.spacing).astype(int)
-        extra = np.ceil(np.maximum(hi_need - hi_have, 0) / g.spacing
-                        + (hi_need > hi_have + 1e-9) * slack / g.spacing).astype(int)
-        new_shape = (g.shape[0] + shift[0] + extra[0], g.shape[1] + shift[1] + extra[1])
-        if new_shape[0] * new_shape[1] > 50_000_000:
-            raise ValidationError("the map would need more than 50,000,000 hinges; give area=")
-        new_origin = (g.origin[0] - shift[0] * g.spacing, g.origin[1] - shift[1] * g.spacing)
-        sl = (slice(shift[0], shift[0] + g.shape[0]), slice(shift[1], shift[1] + g.shape[1]))
-        return HingeGrid(new_origin, g.spacing, new_shape, g.gamma, g.cutoff), sl
-
     def _grow(self, X: np.ndarray, p: dict) -> None:
         """Enlarge the lattices (diagonal models only) so that they cover ``X``."""
-        grown = [self._grown(g, X) for g, _ in self._blocks()]
+        grown = [g.grown_to_cover(X) for g, _ in self._blocks()]
         if all(gr is None for gr in grown):
             return
         if self._cov is not None:
@@ -668,60 +643,9 @@ class BayesianHilbertMap(ParamsMixin):
     def save(self, path: str | Path) -> Path:
         """Write a versioned npz file atomically (loads without pickle)."""
         self._check_fitted()
-        meta = {"params": {k: v for k, v in self.get_params().items() if k != "random_state"},
-                "grid": _grid_meta(self.grid_),
-                "n_scans": int(getattr(self, "n_scans_", 0))}
-        if self._coarse is not None:
-            meta["coarse_grid"] = _grid_meta(self._coarse)
-        if meta["params"]["area"] is not None:
-            meta["params"]["area"] = [float(a) for a in meta["params"]["area"]]
-        arrays = {"mean": self.mean_, "prec": self._prec}
-        if self._cov is not None:
-            arrays["full_prec"] = self._full_prec
-            arrays["cov"] = self._cov
-        return save_npz(path, kind=_KIND, version=_VERSION, meta=meta, arrays=arrays)
+        return save_bhm(self, path)
 
     @classmethod
     def load(cls, path: str | Path) -> BayesianHilbertMap:
-        """Read a file written by :meth:`save`."""
-        meta, arr = load_npz(path, kind=_KIND, versions=(1, _VERSION))
-        try:
-            # files from before the coarse lattice (version 1) hold a single-lattice model whose
-            # parameters did not exist yet: read them as that model
-            model = cls(**{"coarse_spacing": None, "precision_discount": 1.0, **meta["params"]})
-            g = meta["grid"]
-            model.grid_ = _grid_from_meta(g)
-            model._coarse = (_grid_from_meta(meta["coarse_grid"]) if "coarse_grid" in meta
-                             else None)
-            if (model._coarse is None) != (model.coarse_spacing is None):
-                raise ValueError("coarse_grid does not match coarse_spacing")
-            model.mean_ = np.asarray(arr["mean"], dtype=np.float64)
-            model._prec = np.asarray(arr["prec"], dtype=np.float64)
-            if "full_prec" in arr:
-                model._full_prec = np.asarray(arr["full_prec"], dtype=np.float64)
-                model._cov = np.asarray(arr["cov"], dtype=np.float64)
-            else:
-                model._full_prec = model._cov = None
-            model.n_scans_ = int(meta.get("n_scans", 0))
-            expected = model._n_lattice + int(bool(model.bias))
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
-                OverflowError) as exc:  # ValidationError is a ValueError
-            raise FileFormatError(f"{path}: bhm file is missing or has a bad entry {exc}") from None
-        if model.mean_.shape != (expected,) or model._prec.shape != (expected,):
-            raise FileFormatError(f"{path}: bhm weights have the wrong shape for its grid")
-        if model._full_prec is not None and (model._full_prec.shape != (expected, expected)
-                                             or model._cov.shape != (expected, expected)):
-            raise FileFormatError(f"{path}: bhm full precision / covariance have the wrong shape "
-                                  "for its grid")
-        return model
-
-
-def _grid_meta(g: HingeGrid) -> dict:
-    return {"origin": [float(o) for o in g.origin], "spacing": float(g.spacing),
-            "shape": [int(n) for n in g.shape], "gamma": float(g.gamma),
-            "cutoff": float(g.cutoff)}
-
-
-def _grid_from_meta(g: dict) -> HingeGrid:
-    return HingeGrid(tuple(g["origin"]), g["spacing"], tuple(g["shape"]), g["gamma"],
-                     g["cutoff"])
+        """Read a file written by :meth:`save` (any version this potmap knows)."""
+        return load_bhm(cls, path)
