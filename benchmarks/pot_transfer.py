@@ -279,7 +279,7 @@ ONLINE_FIELDS = ("auc", "nll", "acc", "fit_ms_per_scan", "fit_ms_per_scan_median
 
 def _online_models(log_name: str, protocol: str) -> list[tuple[str, str, dict]]:
     """(row name, model, params) run side by side on one (log, protocol)."""
-    rows = [("knn", "knn", {}), ("bhm", "bhm", {}), ("bhm_bias", "bhm", {"bias": True}),
+    rows = [("knn", "knn", {}), ("bhm", "bhm", {}), ("bhm_bias", "bhm", {"prior_var": 10.0}),
             ("pot", "pot", {}), ("repot", "repot", {})]
     if protocol == "beams":
         rows += [("abhm", "abhm", {}), ("repot_batch", "repot-batch", {})]

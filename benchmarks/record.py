@@ -1,6 +1,7 @@
 """The table of record: every model x every protocol on the dev and the test logs.
 
-Runs with no arguments on the defaults: models knn (the floor), octomap, bhm, abhm, pot, repot;
+Runs with no arguments on the defaults: models knn (the floor), octomap, bhm, abhm, pot, repot
+(online) and repot-batch;
 protocols beams, blocks, sparse (keep every 8th beam) and forward (horizon 10, 10
 checkpoints); the first ``--max-scans`` (default 100) scans of every shared CARMEN log and of
 KITTI 0013, seed 0. Each row is labelled ``dev`` (freiburg-079, csail, freiburg-campus: defaults
@@ -112,7 +113,7 @@ def main(argv=None) -> int:
                     continue
                 seq = seq if seq is not None else load_log(name, args.max_scans)
                 kw = {}
-                if model in ("pot", "repot"):
+                if model in ("pot", "repot", "repot-batch"):
                     kw["atoms_source"], kw["atoms"] = atoms_for(name, args.atom_cache)
                 t0 = time.perf_counter()
                 with warnings.catch_warnings(record=True) as caught:

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-MODELS = ["knn", "octomap", "bhm", "abhm", "pot", "repot"]
+MODELS = ["knn", "octomap", "bhm", "abhm", "pot", "repot-batch", "repot"]
 MARK = re.compile(r"^<!-- table: (?P<spec>[^>]*?) -->\s*$")
 END = "<!-- /table -->"
 STATIC = "<!-- static table -->"
@@ -416,7 +416,7 @@ def render_bhm_basis(figures: Path, log: str, name: str = "bhm_basis_dev.json") 
 
 
 ONLINE_LABELS = {
-    "knn": "kNN floor", "bhm": "BHM (defaults)", "bhm_bias": "BHM + bias (RePOT without transport)",
+    "knn": "kNN floor", "bhm": "BHM (defaults)", "bhm_bias": "BHM at RePOT's `prior_var=10` (RePOT without transport)",
     "pot": "POT", "repot": "RePOT (online)", "abhm": "ABHM", "repot_batch": "RePOT batch",
     "pot_half_cell": "POT, fusion cell half the spacing (before)",
     "pot_cal_walls": "POT, `calibrate=\"walls\"`", "pot_cal_self": "POT, `calibrate=\"self\"`",
