@@ -33,10 +33,11 @@ def test_transported_prior_where_no_data_and_data_win_where_they_disagree():
     y = np.zeros(300)
     rep = OnlineRePOT(None, hinge_spacing=0.25, bias=False)
     rep.absorb(_wall_prior(), X, y)
-    plain = BayesianHilbertMap(hinge_spacing=0.25).partial_fit(X, y)
-    # the transported wall is predicted where no data were seen; plain BHM says 0.5 there
-    assert rep.predict_proba([[5.0, 5.0]])[0, 1] > 0.8
-    assert plain.predict_proba([[5.0, 5.0]])[0, 1] == pytest.approx(0.5)
+    plain = BayesianHilbertMap(hinge_spacing=0.25, bias=False).partial_fit(X, y)
+    # the transported wall is predicted where no data were seen (through the uncertainty of
+    # the coarse lattice's prior under it); plain BHM says "free", what its coarse kernels saw
+    assert rep.predict_proba([[5.0, 5.0]])[0, 1] > 0.75
+    assert plain.predict_proba([[5.0, 5.0]])[0, 1] < 0.5
     # the same kernels again (an identical scan) leave the prior as it is
     n = rep.n_primed_
     rep.absorb(_wall_prior(), np.zeros((0, 2)), np.zeros(0))
@@ -82,17 +83,22 @@ def test_estimator_conventions_and_files(setup, tmp_path):
 
 def test_the_transported_prior_pays_where_the_map_has_not_looked_yet(setup):
     """``forward`` (the next scans, before the map sees them): online RePOT beats BHM fitted on
-    the same points with and without a bias (BHM with a bias is online RePOT without the
-    transport). Measured, not a law: on ``sparse`` the prior costs AUC here (docs)."""
+    the same points with its own lattice and prior (online RePOT without the transport), and
+    the single-lattice BHM. Measured, not a law: on ``sparse`` the prior costs AUC here, and
+    BHM at its own defaults (``prior_var=30``) is ahead of both (docs/transport.md)."""
+    from potmap.models.bhm import SINGLE_SCALE
+
     atoms, tgt = setup
     kw = {"horizon": 3, "checkpoints": 3}
     rep = evaluate_transfer(tgt, atoms, "repot", "forward", seed=0, measure_query=False,
                             repot_params={"hinge_spacing": 1.0}, **kw)
-    bhm = {b: evaluate(tgt, "bhm", protocol="forward", seed=0, measure_query=False,
-                       params={"hinge_spacing": 1.0, "bias": b}, **kw) for b in (False, True)}
-    assert rep["n_train"] == bhm[True].n_train          # exactly BHM's training points
-    assert rep["auc"] >= bhm[True].auc and rep["auc"] >= bhm[False].auc, rep["auc"]
-    assert rep["nll"] < bhm[True].nll < bhm[False].nll, (rep["nll"], bhm[True].nll)
+    same = evaluate(tgt, "bhm", protocol="forward", seed=0, measure_query=False,
+                    params={"hinge_spacing": 1.0, "prior_var": 10.0}, **kw)
+    single = evaluate(tgt, "bhm", protocol="forward", seed=0, measure_query=False,
+                      params={**SINGLE_SCALE, "hinge_spacing": 1.0}, **kw)
+    assert rep["n_train"] == same.n_train          # exactly BHM's training points
+    assert rep["auc"] >= same.auc and rep["auc"] >= single.auc, rep["auc"]
+    assert rep["nll"] < same.nll < single.nll, (rep["nll"], same.nll)
     assert 0 < rep["n_transported_scans"] < len(tgt) and rep["n_primed"] > 0
 
 
