@@ -19,7 +19,7 @@ Examples
 >>> H = np.array([[0.0, 0.0]]); g = np.array([2.0]); m = np.array([5.0])
 >>> bool(shrink_factor(H, g, m, 3.5, hits=H, free=np.zeros((0, 2))) == 1.0)
 True
->>> float(shrink_factor(H, g, m, 3.5, hits=np.zeros((0, 2)), free=H + 0.1))
+>>> float(shrink_factor(H, g, m, 3.5, hits=np.zeros((0, 2)), free=H + 0.1, min_points=1))
 0.0
 """
 
