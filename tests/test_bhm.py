@@ -360,3 +360,14 @@ def test_defaults_beat_the_floor_and_the_single_lattice(protocol):
         single = evaluate(seq, "bhm", params=SINGLE_SCALE, **kw)
     assert bhm.auc >= floor.auc and bhm.nll <= floor.nll
     assert bhm.nll < 0.8 * single.nll
+
+
+def test_fit_scans_reports_each_scan_to_its_callback():
+    from potmap.sim import simulate
+
+    scans = simulate("indoor", n_scans=4, seed=3)
+    seen = []
+    m = BayesianHilbertMap(area=scans.bounds()).fit_scans(
+        iter(scans), callback=lambda i, s: seen.append((i, s)), random_state=0)
+    assert [i for i, _ in seen] == [0, 1, 2, 3] and seen[2][1] is scans[2]
+    assert m.n_scans_ == 4

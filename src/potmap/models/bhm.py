@@ -555,22 +555,19 @@ class BayesianHilbertMap(ParamsMixin):
 
     def fit_scans(self, scans, *, free_density: float | None = None, margin: float | None = None,
                   random_state=None, callback=None) -> BayesianHilbertMap:
-        """Sequentially map a scan sequence: sample each scan's labelled points, ``partial_fit``.
+        """Sequentially map a scan sequence: sample each scan's labelled points, ``partial_fit``
+        (:func:`potmap.models.pipeline.map_scans`).
 
         ``callback(i, scan)`` (optional) is called after each scan, e.g. for a progress bar.
         """
-        from .._validation import check_random_state
-        from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, scan_to_points
+        from .pipeline import map_scans
 
-        rng = check_random_state(self.random_state if random_state is None else random_state)
-        fd = DEFAULT_FREE_DENSITY if free_density is None else free_density
-        mg = DEFAULT_MARGIN if margin is None else margin
-        for i, s in enumerate(scans):
-            pts = scan_to_points(s, free_density=fd, margin=mg, scan_index=i, random_state=rng)
-            self.partial_fit(pts.X, pts.y)
-            if callback is not None:
-                callback(i, s)
-        return self
+        seq = scans if hasattr(scans, "__getitem__") else list(scans)
+        progress = None if callback is None else (
+            lambda done, total: callback(done - 1, seq[done - 1]))
+        return map_scans(self, seq, free_density=free_density, margin=margin,
+                         random_state=self.random_state if random_state is None
+                         else random_state, progress=progress)
 
     # ------------------------------------------------------------------ prediction
     def predict_logit(self, X, *, batch_size: int = 65536) -> tuple[np.ndarray, np.ndarray]:
