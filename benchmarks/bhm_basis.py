@@ -92,7 +92,7 @@ def main(argv=None) -> int:
                        if k in ("auc", "nll", "acc", "fit_ms_per_scan",
                                 "fit_ms_per_scan_median", "n_test", "n_train_scans")}
                 row.update(dataset=name, protocol=protocol, variant=variant, seed=args.seed,
-                           params={k: v for k, v in params.items()},
+                           params=dict(params),
                            wall_s=time.perf_counter() - t0,
                            warnings=sorted({type(w.message).__name__ for w in caught}))
                 doc["rows"].append(row)

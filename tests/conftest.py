@@ -45,3 +45,15 @@ def shared_data() -> Path:
     if not root.is_dir():
         pytest.skip(f"shared data folder not found at {root} (set POTMAP_SHARED_DATA)")
     return root
+
+
+@pytest.fixture(scope="session")
+def town_transfer():
+    """6 BHM atoms from 40 simulated town1 scans, and a 14-scan town2 target (180 beams)."""
+    from potmap.sim import simulate
+    from potmap.transport import build_atoms
+
+    src = simulate("town1", n_scans=40, n_beams=180, seed=0)
+    tgt = simulate("town2", n_scans=14, n_beams=180, seed=1)
+    atoms = build_atoms([src], n_atoms=6, source_model="bhm", hinge_spacing=1.0)
+    return atoms, tgt

@@ -81,7 +81,14 @@ def test_demo_smoke(tmp_path):
         m = metrics["models"][model]
         assert 0.5 < m["auc"] <= 1.0 and 0 < m["nll"] < 1.0 and 0.5 < m["acc"] <= 1.0, model
     assert metrics["models"]["RePOT"]["auc"] >= metrics["models"]["POT"]["auc"] - 0.02
-    assert "| RePOT |" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "| RePOT |" in report
+    # the report names every model that does not beat the floor, and only those
+    floor = metrics["models"]["kNN floor"]
+    below = [k for k, m in metrics["models"].items() if k != "kNN floor"
+             and not (m["auc"] >= floor["auc"] and m["nll"] <= floor["nll"])]
+    line = next(x for x in report.splitlines() if x.startswith("Below the kNN floor"))
+    assert line.endswith((", ".join(below) if below else "none") + ".")
     km = load_model(out / "kernel_map.npz")
     assert np.isfinite(km.predict_proba(np.array([[0.0, 0.0]]))).all()
     assert res.report.endswith("report.md")

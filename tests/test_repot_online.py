@@ -12,16 +12,7 @@ from potmap.evaluation import evaluate_transfer
 from potmap.evaluation.runner import evaluate
 from potmap.models.bhm import BayesianHilbertMap
 from potmap.models.kernel_map import KernelMap
-from potmap.sim import simulate
-from potmap.transport import OnlineRePOT, build_atoms, transfer
-
-
-@pytest.fixture(scope="module")
-def setup():
-    src = simulate("town1", n_scans=40, n_beams=180, seed=0)
-    tgt = simulate("town2", n_scans=14, n_beams=180, seed=1)
-    atoms = build_atoms([src], n_atoms=6, source_model="bhm", hinge_spacing=1.0)
-    return atoms, tgt
+from potmap.transport import OnlineRePOT, transfer
 
 
 def _wall_prior():
@@ -53,8 +44,8 @@ def test_transported_prior_where_no_data_and_data_win_where_they_disagree():
         assert r.predict_proba([[5.0, 5.0]])[0, 1] > 0.7
 
 
-def test_estimator_conventions_and_files(setup, tmp_path):
-    atoms, tgt = setup
+def test_estimator_conventions_and_files(town_transfer, tmp_path):
+    atoms, tgt = town_transfer
     rep = OnlineRePOT(atoms, bias=True)
     with pytest.raises(NotFittedError):
         rep.predict_proba([[0.0, 0.0]])
@@ -81,14 +72,14 @@ def test_estimator_conventions_and_files(setup, tmp_path):
         OnlineRePOT("atoms.npz").fit(tgt[:2])
 
 
-def test_the_transported_prior_pays_where_the_map_has_not_looked_yet(setup):
+def test_the_transported_prior_pays_where_the_map_has_not_looked_yet(town_transfer):
     """``forward`` (the next scans, before the map sees them): online RePOT beats BHM fitted on
     the same points with its own lattice and prior (online RePOT without the transport), and
     the single-lattice BHM. Measured, not a law: on ``sparse`` the prior costs AUC here, and
     BHM at its own defaults (``prior_var=30``) is ahead of both (docs/transport.md)."""
     from potmap.models.bhm import SINGLE_SCALE
 
-    atoms, tgt = setup
+    atoms, tgt = town_transfer
     kw = {"horizon": 3, "checkpoints": 3}
     rep = evaluate_transfer(tgt, atoms, "repot", "forward", seed=0, measure_query=False,
                             repot_params={"hinge_spacing": 1.0}, **kw)
@@ -102,8 +93,8 @@ def test_the_transported_prior_pays_where_the_map_has_not_looked_yet(setup):
     assert 0 < rep["n_transported_scans"] < len(tgt) and rep["n_primed"] > 0
 
 
-def test_online_repot_never_sees_a_test_beam(setup, monkeypatch):
-    atoms, tgt = setup
+def test_online_repot_never_sees_a_test_beam(town_transfer, monkeypatch):
+    atoms, tgt = town_transfer
     seen = []
     real = BayesianHilbertMap.partial_fit
 
@@ -121,8 +112,8 @@ def test_online_repot_never_sees_a_test_beam(setup, monkeypatch):
     assert r["n_train"] == fitted.shape[0]
 
 
-def test_transfer_refine_is_online_and_bad_scans_never_give_nan(setup):
-    atoms, tgt = setup
+def test_transfer_refine_is_online_and_bad_scans_never_give_nan(town_transfer):
+    atoms, tgt = town_transfer
     km = transfer(tgt[:4], atoms, refine=True)
     assert len(km) > 0 and np.isfinite(km.weight_mean).all()
     # a target of one scan, and a scan with no return at all: a map, never NaN

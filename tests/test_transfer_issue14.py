@@ -10,22 +10,13 @@ from potmap.data import Scan
 from potmap.errors import FileFormatError, ValidationError
 from potmap.evaluation import evaluate_transfer
 from potmap.io.atomic import load_npz, save_npz
-from potmap.sim import simulate
-from potmap.transport import AtomDictionary, OnlineRePOT, ParameterTransport, build_atoms
+from potmap.transport import AtomDictionary, OnlineRePOT, ParameterTransport
 from potmap.transport.aggregate import default_delta
 from potmap.transport.calibrate import shrink_factor
 
 
-@pytest.fixture(scope="module")
-def setup():
-    src = simulate("town1", n_scans=40, n_beams=180, seed=0)
-    tgt = simulate("town2", n_scans=14, n_beams=180, seed=1)
-    atoms = build_atoms([src], n_atoms=6, source_model="bhm", hinge_spacing=1.0)
-    return atoms, tgt
-
-
-def test_the_map_of_n_identical_scans_is_the_map_of_one(setup):
-    atoms, tgt = setup
+def test_the_map_of_n_identical_scans_is_the_map_of_one(town_transfer):
+    atoms, tgt = town_transfer
     scan = tgt[5]
     Q = np.vstack([scan.hits()[::3], scan.endpoints(4.0)[::3]])
     one = ParameterTransport(atoms).fit([scan]).kernel_map_
@@ -40,10 +31,10 @@ def test_the_map_of_n_identical_scans_is_the_map_of_one(setup):
                                rtol=1e-9, atol=1e-9)
 
 
-def test_overlapping_scans_fuse_at_the_source_spacing(setup):
+def test_overlapping_scans_fuse_at_the_source_spacing(town_transfer):
     """Jittered copies of one source kernel share a cell of one hinge spacing (the new default);
     at half a spacing (the old default) they spread over cells and their logits add up."""
-    atoms, tgt = setup
+    atoms, tgt = town_transfer
     assert default_delta([a.hinges * a.length_scale for a in atoms]) == pytest.approx(1.0)
     base = tgt[5]
     rng = np.random.default_rng(0)
@@ -69,10 +60,10 @@ def test_a_badly_matched_sector_predicts_near_one_half():
     assert shrink_factor(H[:0], g[:0], m[:0], 3.5, hits=H, free=H) == 1.0
 
 
-def test_calibration_turns_a_wrong_wall_into_one_half(setup):
+def test_calibration_turns_a_wrong_wall_into_one_half(town_transfer):
     """Walls transported into a view with no return at all (free space to the range limit):
     uncalibrated they are confident walls in free space; ``calibrate="walls"`` removes them."""
-    atoms, tgt = setup
+    atoms, tgt = town_transfer
     s = tgt[5]
     blind = Scan(s.pose, s.angles, np.full(s.n_beams, s.max_range), s.max_range)
     raw = ParameterTransport(atoms).fit([blind]).kernel_map_
@@ -86,8 +77,8 @@ def test_calibration_turns_a_wrong_wall_into_one_half(setup):
         np.quantile(p_raw, 0.95), p_cal.max())
 
 
-def test_keyframes_skip_a_view_already_transported(setup):
-    atoms, tgt = setup
+def test_keyframes_skip_a_view_already_transported(town_transfer):
+    atoms, tgt = town_transfer
     pt = ParameterTransport(atoms, keyframe_novelty=0.1).fit([tgt[5]] * 4 + [tgt[0]])
     assert pt.n_scans_ == 5 and pt.n_transported_ == 2     # the repeats are skipped
     assert len(pt.adapt_ms_per_scan_) == 5
@@ -101,8 +92,8 @@ def test_keyframes_skip_a_view_already_transported(setup):
         ParameterTransport(atoms, calibrate="platt").fit([tgt[0]])
 
 
-def test_bad_input_is_an_error_or_a_map_never_nan(setup, tmp_path):
-    atoms, tgt = setup
+def test_bad_input_is_an_error_or_a_map_never_nan(town_transfer, tmp_path):
+    atoms, tgt = town_transfer
     # an atom dictionary from another version: a clear error naming the version
     path = atoms.save(tmp_path / "atoms.npz")
     meta, arr = load_npz(path, kind="atom-dictionary", versions=(1,))

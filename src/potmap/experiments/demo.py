@@ -277,6 +277,12 @@ def _report(out: Path, cfg, results, timings, figs, n_test, n_atoms) -> Path:
         lines.append(f"| {k} | {v['auc']:.4f} | {v['nll']:.4f} | {v['acc']:.4f} | "
                      f"{v['nll_balanced']:.4f} | "
                      f"{v['train_s']:.1f} | {v['ms_per_scan']:.1f} | {v.get('n_kernels', '')} |")
+    floor = results.get("kNN floor")
+    if floor is not None:
+        below = [k for k, v in results.items() if k != "kNN floor"
+                 and not (v["auc"] >= floor["auc"] and v["nll"] <= floor["nll"])]
+        lines += ["", "Below the kNN floor (AUC lower or NLL higher): "
+                  + (", ".join(below) if below else "none") + "."]
     pot = results["POT"]
     lines += ["", f"POT adaptation per scan (ranking + transport + aggregation): median "
               f"{pot['adapt_ms_per_scan_median']:.0f} ms. POT trains nothing on town2; RePOT "

@@ -55,7 +55,7 @@ from ..errors import FileFormatError, PotmapError, ValidationError
 from ..features import DEFAULT_CUTOFF, gamma_to_lengthscale
 from ..io.atomic import atomic_write, load_npz, remove_quietly, save_npz
 from ..models.kernel_map import KernelMap
-from ..models.predictive import proba_columns, probability_mean_std, probit_probability
+from ..models.predictive import ProbitPredictions
 
 __all__ = ["TileStore", "TileInfo", "DEFAULT_TILE_SIZE", "MANIFEST"]
 
@@ -217,7 +217,7 @@ def _reach(radius: float) -> float:
     return radius * (1.0 + 1e-9) + 1e-12
 
 
-class TileStore:
+class TileStore(ProbitPredictions):
     """A kernel map on disk, stored, written and queried by square tiles.
 
     Parameters
@@ -616,17 +616,6 @@ class TileStore:
             var[rows] += v
         return mean, var
 
-    def predict_proba(self, X) -> np.ndarray:
-        """``(n, 2)`` array of ``[P(free), P(occupied)]`` (probit-moderated)."""
-        return proba_columns(probit_probability(*self.predict_logit(X)))
-
-    def predict_std(self, X) -> tuple[np.ndarray, np.ndarray]:
-        """Occupancy probability and its standard deviation at ``X``."""
-        return probability_mean_std(*self.predict_logit(X))
-
-    def predict(self, X) -> np.ndarray:
-        """Occupied (1) where ``P(occupied) > 0.5``, else 0."""
-        return (self.predict_proba(X)[:, 1] > 0.5).astype(np.int8)
 
     def to_kernel_map(self, area=None) -> KernelMap:
         """The store as one :class:`KernelMap`.

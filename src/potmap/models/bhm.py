@@ -51,7 +51,7 @@ from .bhm_files import load_bhm, save_bhm
 from .jj import jj_lambda, jj_system
 from .jj import pcg as _pcg
 from .kernel_map import KernelMap
-from .predictive import proba_columns, probit_probability
+from .predictive import ProbitPredictions
 
 __all__ = ["BayesianHilbertMap", "jj_lambda", "FitInfo", "SINGLE_SCALE", "COARSE_FACTOR"]
 
@@ -78,7 +78,7 @@ class FitInfo:
     n_active: int
 
 
-class BayesianHilbertMap(ParamsMixin):
+class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
     """Bayesian Hilbert Map on a regular hinge lattice (scikit-learn conventions).
 
     Parameters
@@ -599,20 +599,6 @@ class BayesianHilbertMap(ParamsMixin):
             mean += self.mean_[-1]
             var += 1.0 / self._prec[-1]
         return mean, var
-
-    def predict_proba(self, X) -> np.ndarray:
-        """``(n, 2)`` array ``[P(free), P(occupied)]`` by the probit-moderated predictive."""
-        return proba_columns(probit_probability(*self.predict_logit(X)))
-
-    def predict(self, X) -> np.ndarray:
-        """Occupied (1) where ``P(occupied) > 0.5``, else 0."""
-        return (self.predict_proba(X)[:, 1] > 0.5).astype(np.int8)
-
-    def predict_std(self, X) -> tuple[np.ndarray, np.ndarray]:
-        """Occupancy probability and its standard deviation under ``q(w)`` at ``X``."""
-        from .predictive import probability_mean_std
-
-        return probability_mean_std(*self.predict_logit(X))
 
     # ------------------------------------------------------------------ export & files
     def to_kernel_map(self) -> KernelMap:

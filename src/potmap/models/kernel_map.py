@@ -24,13 +24,13 @@ from ..data.kernels import KernelParams, check_kernel_arrays
 from ..errors import ValidationError
 from ..features import DEFAULT_CUTOFF, rbf_features
 from ..io.kernelfile import load_kernel_params, save_kernel_params
-from .predictive import proba_columns, probit_probability
+from .predictive import ProbitPredictions
 
 __all__ = ["KernelMap"]
 
 
 @dataclass(eq=False)
-class KernelMap:
+class KernelMap(ProbitPredictions):
     """RBF kernels with Gaussian weights; predicts occupancy anywhere.
 
     Parameters
@@ -92,16 +92,6 @@ class KernelMap:
             F.data **= 2
             var[s:s + batch_size] += F @ self.weight_var
         return mean, var
-
-    def predict_proba(self, X) -> np.ndarray:
-        """``(n, 2)`` array of ``[P(free), P(occupied)]``."""
-        return proba_columns(probit_probability(*self.predict_logit(X)))
-
-    def predict_std(self, X) -> tuple[np.ndarray, np.ndarray]:
-        """Occupancy probability and its standard deviation under the weight distribution."""
-        from .predictive import probability_mean_std
-
-        return probability_mean_std(*self.predict_logit(X))
 
     def bounds(self) -> tuple[float, float, float, float]:
         if len(self) == 0:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["probit_probability", "sigmoid", "proba_columns"]
+__all__ = ["probit_probability", "sigmoid", "proba_columns", "probability_mean_std",
+           "ProbitPredictions"]
 
 
 def sigmoid(a: np.ndarray) -> np.ndarray:
@@ -55,3 +56,20 @@ def probability_mean_std(mean: np.ndarray, var: np.ndarray, *, chunk: int = 6553
         m2 = (sg * sg) @ _GH_W
         std[s:s + chunk] = np.sqrt(np.maximum(m2 - m1 * m1, 0.0))
     return p, std
+
+
+class ProbitPredictions:
+    """``predict_proba``, ``predict`` and ``predict_std`` from a model's ``predict_logit(X)``
+    (the mean and variance of the occupancy logit), by the probit-moderated predictive."""
+
+    def predict_proba(self, X) -> np.ndarray:
+        """``(n, 2)`` array ``[P(free), P(occupied)]`` by the probit-moderated predictive."""
+        return proba_columns(probit_probability(*self.predict_logit(X)))
+
+    def predict(self, X) -> np.ndarray:
+        """Occupied (1) where ``P(occupied) > 0.5``, else 0."""
+        return (self.predict_proba(X)[:, 1] > 0.5).astype(np.int8)
+
+    def predict_std(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """Occupancy probability and its standard deviation under the weight distribution."""
+        return probability_mean_std(*self.predict_logit(X))

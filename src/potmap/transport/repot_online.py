@@ -49,6 +49,7 @@ from ..features import gamma_to_lengthscale, rbf_features
 from ..io.atomic import load_npz, save_npz
 from ..models.bhm import BayesianHilbertMap
 from ..models.kernel_map import KernelMap
+from ..models.predictive import ProbitPredictions
 from .atoms import AtomDictionary
 from .transfer import ParameterTransport, _check_target
 
@@ -59,7 +60,7 @@ _VERSION = 1
 PROJECTIONS = ("snap", "sample")
 
 
-class OnlineRePOT(ParamsMixin):
+class OnlineRePOT(ProbitPredictions, ParamsMixin):
     """Online RePOT (see the module docstring), scikit-learn conventions.
 
     Parameters
@@ -169,9 +170,10 @@ class OnlineRePOT(ParamsMixin):
         self.fit_ms_per_scan_: list[float] = []
 
     # ------------------------------------------------------------------ fitting
-    def fit(self, scans, points=None) -> OnlineRePOT:
+    def fit(self, scans, points=None, *, progress=None) -> OnlineRePOT:
         """Reset, then :meth:`partial_fit` every scan in order (``points``: optional list of
-        ``LabelledPoints``, one per scan; default: sampled from each scan's beams)."""
+        ``LabelledPoints``, one per scan; default: sampled from each scan's beams;
+        ``progress(done, total)`` after each scan)."""
         scans = _check_target(scans)
         if points is not None and len(points) != len(scans):
             raise ValidationError(f"points must have one entry per scan ({len(scans)}), got "
@@ -182,6 +184,8 @@ class OnlineRePOT(ParamsMixin):
                 self.partial_fit(s, scan_index=i)
             else:
                 self.partial_fit(s, points[i].X, points[i].y, scan_index=i)
+            if progress is not None:
+                progress(i + 1, len(scans))
         return self
 
     def partial_fit(self, scan: Scan, X=None, y=None, *, scan_index: int | None = None
@@ -275,20 +279,6 @@ class OnlineRePOT(ParamsMixin):
             return np.zeros(X.shape[0]), np.zeros(X.shape[0])
         return self.bhm_.predict_logit(X)
 
-    def predict_proba(self, X) -> np.ndarray:
-        """``(n, 2)`` array ``[P(free), P(occupied)]``."""
-        from ..models.predictive import proba_columns, probit_probability
-
-        return proba_columns(probit_probability(*self.predict_logit(X)))
-
-    def predict(self, X) -> np.ndarray:
-        return (self.predict_proba(X)[:, 1] > 0.5).astype(np.int8)
-
-    def predict_std(self, X) -> tuple[np.ndarray, np.ndarray]:
-        from ..models.predictive import probability_mean_std
-
-        return probability_mean_std(*self.predict_logit(X))
-
     def to_kernel_map(self) -> KernelMap:
         """The map as a :class:`KernelMap` (the lattice weights with data or a prior)."""
         self._check_fitted()
@@ -375,15 +365,8 @@ def transfer(target, atoms: AtomDictionary, refine: bool = False, *, points=None
     if refine:
         rp = dict(repot_params or {})
         rp.setdefault("transport_params", params)
-        rep = OnlineRePOT(atoms, random_state=random_state, **rp)
-        rep._setup()
-        for i, s in enumerate(target):
-            if points is None:
-                rep.partial_fit(s, scan_index=i)
-            else:
-                rep.partial_fit(s, points[i].X, points[i].y, scan_index=i)
-            if progress is not None:
-                progress(i + 1, len(target))
+        rep = OnlineRePOT(atoms, random_state=random_state, **rp).fit(target, points,
+                                                                       progress=progress)
         rep.transport_._warn()
         return rep.to_kernel_map()
     pt = ParameterTransport(atoms, random_state=random_state, **params).prepare()
