@@ -58,10 +58,39 @@ def test_grid_features_equal_kdtree_features():
     A = g.features(X).toarray()
     B = rbf_features(X, g.hinges(), g.gamma, cutoff=g.cutoff).toarray()
     np.testing.assert_allclose(A, B, atol=1e-14)
-    flat, phi, valid = g.neighbours(X)
+    # the window numbering (used by BHM's per-scan design), points partly outside the lattice
+    nodes, cols, q, valid = g.window(X)
+    assert np.all(np.diff(nodes) > 0) and nodes.min() >= 0 and nodes.max() < g.n_hinges
     dense = np.zeros_like(A)
-    np.add.at(dense, (np.repeat(np.arange(500), flat.shape[1]), flat.ravel()), phi.ravel())
+    rows = np.repeat(np.arange(500), cols.shape[1]).reshape(cols.shape)
+    np.add.at(dense, (rows[valid], nodes[cols[valid]]), np.exp(-q[valid]))
     np.testing.assert_allclose(dense, A, atol=1e-14)
+    # every node some point reaches is numbered, and only those
+    np.testing.assert_array_equal(nodes, np.flatnonzero(A.any(0) | (B > 0).any(0)))
+    # the per-offset iteration of the queries: outside (bounds-checked) and inside (fast) paths
+    for pts in (X, np.random.default_rng(2).uniform(1.5, 4.5, (300, 2))):
+        acc = np.zeros((pts.shape[0], g.n_hinges))
+        for flat, phi, ok in g.iter_offsets(pts):
+            assert (phi[~ok] == 0).all()
+            np.add.at(acc, (np.arange(pts.shape[0])[ok], flat[ok]), phi[ok])
+        np.testing.assert_allclose(acc, g.features(pts).toarray(), atol=1e-14)
+
+
+@pytest.mark.parametrize("reach", [0.4, 1.0, 1.75, 2.5, 3.2])
+def test_grid_stencil_holds_every_reachable_node(reach):
+    """A brute-force check: every node within ``reach`` spacings of a point of the base cell
+    is in the (one-sided) stencil, and every stencil offset is reachable."""
+    g = HingeGrid((0.0, 0.0), 1.0, (1, 1), lengthscale_to_gamma(reach / 3.5), 3.5)
+    st = {tuple(o) for o in g.stencil().tolist()}
+    f = np.random.default_rng(0).uniform(0, 1, (40000, 2))
+    f = np.vstack([f, [[0, 0], [0, 0.999999], [0.999999, 0], [0.999999, 0.999999]]])
+    hit = set()
+    for di in range(-5, 7):
+        for dj in range(-5, 7):
+            if (((f - [di, dj]) ** 2).sum(1) <= reach ** 2).any():
+                hit.add((di, dj))
+    assert hit <= st
+    assert len(st - hit) <= 4 * int(np.ceil(reach)) + 4  # only boundary cases unreached
 
 
 @settings(max_examples=30, deadline=None)

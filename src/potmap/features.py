@@ -18,6 +18,7 @@ Two builders share that definition:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -146,6 +147,21 @@ def rbf_features(X, hinges, gammas, *, cutoff: float = DEFAULT_CUTOFF, tree: cKD
                          shape=(n, m))
 
 
+@lru_cache(maxsize=64)
+def _stencil(reach: float) -> np.ndarray:
+    # A point sits at base + f, 0 <= f < 1 per axis, so node base + d is at least -d (d <= 0)
+    # or d - 1 (d >= 1) away along that axis; keep the offsets whose nearest possible point is
+    # within ``reach`` spacings.
+    lo, hi = -int(np.floor(reach)), int(np.floor(reach)) + 1
+    d = np.arange(lo, hi + 1)
+    di, dj = np.meshgrid(d, d, indexing="ij")
+    off = np.column_stack([di.ravel(), dj.ravel()])
+    near = np.where(off <= 0, -off, off - 1).astype(np.float64)
+    out = off[(near ** 2).sum(1) <= reach ** 2 + 1e-12]
+    out.setflags(write=False)
+    return out
+
+
 @dataclass(frozen=True)
 class HingeGrid:
     """A regular lattice of hinges with one gamma, and its fixed neighbour stencil.
@@ -228,13 +244,9 @@ class HingeGrid:
         return HingeGrid(new_origin, g.spacing, new_shape, g.gamma, g.cutoff), sl
 
     def stencil(self) -> np.ndarray:
-        """Integer offsets ``(k, 2)`` of every lattice node that can lie within the radius."""
-        r = int(np.ceil(self.radius / self.spacing)) + 1
-        di, dj = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
-        off = np.column_stack([di.ravel(), dj.ravel()])
-        # keep offsets whose node can be within radius of some point in the base cell
-        lo = np.maximum(np.abs(off) - 1, 0) * self.spacing
-        return off[(lo ** 2).sum(1) <= self.radius ** 2]
+        """Integer offsets ``(k, 2)``, from a point's base node ``floor((x - origin) /
+        spacing)``, of every lattice node that can lie within the kernel radius."""
+        return _stencil(self.radius / self.spacing).copy()
 
     def iter_offsets(self, X: np.ndarray):
         """Yield ``(flat_index, phi, valid)`` per stencil offset for points ``X`` (n, 2).
@@ -242,38 +254,85 @@ class HingeGrid:
         ``flat_index`` is clipped to the grid where ``valid`` is False (then ``phi`` is 0), so
         callers can gather without bounds checks.
         """
-        u = (X - np.asarray(self.origin)) / self.spacing
-        base = np.floor(u).astype(np.int64)
+        u = (np.asarray(X, dtype=np.float64) - np.asarray(self.origin)) / self.spacing
+        fl = np.floor(u)
+        fx, fy = u[:, 0] - fl[:, 0], u[:, 1] - fl[:, 1]
+        base = fl.astype(np.int64)
         r2max = (self.radius / self.spacing) ** 2
         gs = self.gamma * self.spacing ** 2
         nx, ny = self.shape
-        for di, dj in self.stencil():
-            i = base[:, 0] + di
-            j = base[:, 1] + dj
-            d2 = (u[:, 0] - i) ** 2 + (u[:, 1] - j) ** 2
-            valid = (d2 <= r2max) & (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
-            phi = np.where(valid, np.exp(-gs * d2), 0.0)
-            flat = np.clip(i, 0, nx - 1) * ny + np.clip(j, 0, ny - 1)
+        st = _stencil(self.radius / self.spacing)
+        # every neighbour of every point inside the lattice: no bounds checks needed
+        inside = base.shape[0] == 0 or bool(
+            base[:, 0].min() + st[:, 0].min() >= 0 and base[:, 0].max() + st[:, 0].max() < nx
+            and base[:, 1].min() + st[:, 1].min() >= 0
+            and base[:, 1].max() + st[:, 1].max() < ny)
+        bflat = base[:, 0] * ny + base[:, 1]
+        for di, dj in st.tolist():
+            ex, ey = fx - di, fy - dj
+            d2 = ex * ex
+            d2 += ey * ey
+            valid = d2 <= r2max
+            if inside:
+                flat = bflat + (di * ny + dj)
+            else:
+                i, j = base[:, 0] + di, base[:, 1] + dj
+                valid &= (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+                flat = np.clip(i, 0, nx - 1) * ny + np.clip(j, 0, ny - 1)
+            d2 *= -gs
+            phi = np.exp(d2, out=d2)
+            phi *= valid
             yield flat, phi, valid
 
-    def neighbours(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """All stencil neighbours of ``X`` at once: ``(flat (n, k), phi (n, k), valid (n, k))``.
+    def window(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The stencil neighbours of ``X`` (n, 2), numbered among the nodes they reach.
 
-        ``flat`` is clipped to the grid where ``valid`` is False (there ``phi`` is 0).
+        Returns ``(nodes, cols, q, valid)``: ``nodes`` (c,) are the flat indices of the lattice
+        nodes within the kernel radius of some point, in increasing order; ``cols`` (n, k)
+        indexes ``nodes`` (arbitrary where ``valid`` is False); ``q`` (n, k) is the exponent
+        ``gamma * |x - h|**2``, so the feature is ``exp(-q)`` where ``valid``. Nodes outside
+        the lattice are not valid.
+
+        Examples
+        --------
+        >>> g = HingeGrid.from_area((0, 0, 4, 4), spacing=1.0, gamma=2.0)
+        >>> nodes, cols, q, valid = g.window(np.array([[2.0, 2.0]]))
+        >>> bool(np.allclose(g.features([[2.0, 2.0]]).toarray()[0, nodes],
+        ...                  np.exp(-q[valid])[np.argsort(cols[valid])]))
+        True
         """
         X = np.asarray(X, dtype=np.float64)
-        st = self.stencil()
+        st = _stencil(self.radius / self.spacing)
         u = (X - np.asarray(self.origin)) / self.spacing
-        base = np.floor(u).astype(np.int64)
-        i = base[:, 0:1] + st[None, :, 0]
-        j = base[:, 1:2] + st[None, :, 1]
-        d2 = (u[:, 0:1] - i) ** 2 + (u[:, 1:2] - j) ** 2
+        fl = np.floor(u)
+        frac = u - fl
+        base = fl.astype(np.int64)
+        s0, s1 = int(st[:, 0].min()), int(st[:, 1].min())
+        lo0, lo1 = int(base[:, 0].min()) + s0, int(base[:, 1].min()) + s1
+        wi = int(base[:, 0].max()) + int(st[:, 0].max()) - lo0 + 1
+        wj = int(base[:, 1].max()) + int(st[:, 1].max()) - lo1 + 1
+        local = (((base[:, 0] - lo0) * wj + (base[:, 1] - lo1))[:, None]
+                 + (st[:, 0] * wj + st[:, 1])[None, :])
+        dx = frac[:, 0:1] - st[None, :, 0]
+        dy = frac[:, 1:2] - st[None, :, 1]
+        d2 = dx * dx + dy * dy
+        valid = d2 <= (self.radius / self.spacing) ** 2
+        present = np.zeros(wi * wj, dtype=bool)
+        present[local[valid]] = True
+        cells = np.flatnonzero(present)
+        ci, cj = cells // wj + lo0, cells % wj + lo1
         nx, ny = self.shape
-        valid = (d2 <= (self.radius / self.spacing) ** 2) & (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
-        phi = np.exp(-(self.gamma * self.spacing ** 2) * d2)
-        phi[~valid] = 0.0
-        flat = np.clip(i, 0, nx - 1) * ny + np.clip(j, 0, ny - 1)
-        return flat, phi, valid
+        inside = (ci >= 0) & (ci < nx) & (cj >= 0) & (cj < ny)
+        # only the cells some valid neighbour reaches are read back where valid is True
+        lut = np.empty(wi * wj, dtype=np.int64)
+        lut[cells[inside]] = np.arange(int(inside.sum()))
+        if not inside.all():
+            lut[cells[~inside]] = -1
+        cols = lut[local]
+        if not inside.all():
+            valid &= cols >= 0
+        nodes = ci[inside] * ny + cj[inside]
+        return nodes, cols, (self.gamma * self.spacing ** 2) * d2, valid
 
     def features(self, X) -> sp.csr_matrix:
         """Sparse features ``(n, n_hinges)`` of points ``X`` (equal to :func:`rbf_features`)."""

@@ -48,7 +48,7 @@ from .._validation import check_in, check_int, check_labels, check_points, check
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
 from ..features import DEFAULT_CUTOFF, HingeGrid, lengthscale_to_gamma
 from .bhm_files import load_bhm, save_bhm
-from .jj import jj_lambda, jj_system
+from .jj import jj_lambda, jj_system, spmv
 from .jj import pcg as _pcg
 from .kernel_map import KernelMap
 from .predictive import ProbitPredictions
@@ -451,43 +451,38 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
     def _local_design(self, X: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix, sp.csr_matrix]:
         """Features restricted to the weights ``X`` touches: ``(active, F, F**2)``.
 
-        Built straight in CSR order from each lattice's stencil (no sort, no column slicing);
-        the columns of a row are the fine lattice's, then the coarse one's, then the bias.
+        Built straight in CSR order from each lattice's window (:meth:`HingeGrid.window`: no
+        sort, no column slicing); the columns of a row are the fine lattice's, then the coarse
+        one's, then the bias.
         """
         n = X.shape[0]
-        cols_l, vals_l, valid_l, active_l = [], [], [], []
+        cols_l, q_l, valid_l, active_l = [], [], [], []
         n_cols = 0
         for g, start in self._blocks():
-            flat, phi, valid = g.neighbours(X)
-            ny = g.shape[1]
-            fi, fj = flat[valid] // ny, flat[valid] % ny
-            i0, j0 = fi.min(), fj.min()
-            wj = int(fj.max() - j0 + 1)
-            local = (fi - i0) * wj + (fj - j0)
-            present = np.bincount(local, minlength=int(local.max()) + 1) > 0
-            lut = np.cumsum(present) - 1
-            cells = np.flatnonzero(present)
-            active_l.append(start + (cells // wj + i0) * ny + (cells % wj + j0))
-            cols = np.zeros(flat.shape, dtype=np.int64)
-            cols[valid] = lut[local] + n_cols
-            n_cols += cells.size
-            cols_l.append(cols)
-            vals_l.append(phi)
+            nodes, cols, q, valid = g.window(X)
+            active_l.append(start + nodes)
+            cols_l.append(cols + n_cols if n_cols else cols)
+            q_l.append(q)
             valid_l.append(valid)
+            n_cols += nodes.size
         if self.bias:
             cols_l.append(np.full((n, 1), n_cols, dtype=np.int64))
-            vals_l.append(np.ones((n, 1)))
+            q_l.append(np.zeros((n, 1)))
             valid_l.append(np.ones((n, 1), dtype=bool))
             active_l.append(np.array([self._n_lattice]))
         if len(cols_l) == 1:
-            cols, phi, valid = cols_l[0], vals_l[0], valid_l[0]
+            cols, q, valid = cols_l[0], q_l[0], valid_l[0]
         else:
-            cols, phi, valid = np.hstack(cols_l), np.hstack(vals_l), np.hstack(valid_l)
+            cols, q, valid = np.hstack(cols_l), np.hstack(q_l), np.hstack(valid_l)
         active = np.concatenate(active_l)
-        vals = phi[valid]
-        indptr = np.concatenate([[0], np.cumsum(valid.sum(1))])
-        F = sp.csr_matrix((vals, cols[valid], indptr), shape=(n, active.size))
-        F2 = sp.csr_matrix((vals * vals, cols[valid], indptr), shape=(n, active.size))
+        vals = np.exp(-q[valid])
+        # int32 indices where they fit, as scipy would convert them
+        itype = np.int32 if max(vals.size, active.size) < 2 ** 31 - 1 else np.int64
+        indices = cols[valid].astype(itype, copy=False)
+        indptr = np.zeros(n + 1, dtype=itype)
+        np.cumsum(valid.sum(1), out=indptr[1:])
+        F = sp.csr_matrix((vals, indices, indptr), shape=(n, active.size))
+        F2 = sp.csr_matrix((vals * vals, indices, indptr), shape=(n, active.size))
         return active, F, F2
 
     def _update_diag(self, X: np.ndarray, y: np.ndarray, p: dict, sequential: bool
@@ -497,9 +492,9 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         FaT, Fa2T = Fa.T, Fa2.T
         m0 = self.mean_[active]
         p0 = self._prec[active]
-        b = p0 * m0 + FaT @ (y - 0.5)
+        b = p0 * m0 + spmv(FaT, y - 0.5)
         # xi from the prior predictive
-        xi = np.sqrt((Fa @ m0) ** 2 + Fa2 @ (1.0 / p0))
+        xi = np.sqrt(spmv(Fa, m0) ** 2 + spmv(Fa2, 1.0 / p0))
         m = m0.copy()
         converged, change, it = False, np.inf, 0
         for it in range(1, p["n_iter"] + 1):
@@ -508,7 +503,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
             m, _, _ = _pcg(matvec, b, diag, m, rtol=_PCG_RTOL if sequential else 1e-10,
                            maxiter=200 if sequential else 2000)
             # M-step
-            xi_new = np.sqrt((Fa @ m) ** 2 + Fa2 @ (1.0 / diag))
+            xi_new = np.sqrt(spmv(Fa, m) ** 2 + spmv(Fa2, 1.0 / diag))
             change = float(np.max(np.abs(xi_new - xi) / (1.0 + xi_new))) if xi.size else 0.0
             xi = xi_new
             if change <= p["tol"]:
