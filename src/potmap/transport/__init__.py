@@ -36,6 +36,7 @@ from .mapping import (
     nearest_displacement,
     out_of_sample_map,
 )
+from .ranking import RankReuse
 from .repot import RePOT
 from .repot_online import OnlineRePOT, transfer
 from .sinkhorn import SinkhornResult, sinkhorn_log, sinkhorn_points, sqeuclidean_cost
@@ -48,6 +49,7 @@ __all__ = [
     "KernelAggregator",
     "OnlineRePOT",
     "ParameterTransport",
+    "RankReuse",
     "RePOT",
     "SectorChoice",
     "SinkhornResult",

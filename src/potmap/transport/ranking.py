@@ -10,17 +10,66 @@ the fixed, rotated subsamples of every atom. The pipeline is described in
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from .._validation import check_int
+from .._validation import check_int, check_positive
 from ..data.scan import Scan
+from ..errors import ValidationError
 from .atoms import AtomDictionary, _normalise, rotation_matrix, scan_sectors
 from .sinkhorn import sinkhorn_points
 
 #: L1 marginal error of the first (screening) round of successive halving
 _COARSE_TOL = 1e-2
+
+
+@dataclass(frozen=True)
+class RankReuse:
+    """Incremental ranking: re-score each sector's previous best candidates only.
+
+    Consecutive scans overlap, so a sector's best atom x rotation rarely changes. With this
+    setting, a scan whose every sector was fully ranked before is scored on the
+    ``candidates`` best candidates of that sector's last full ranking (with the same cost
+    divisors, so the scores mean what they meant then); the full ranking runs again every
+    ``refresh`` scans, for a scan with a sector seen for the first time, and when a sector's
+    best re-scored score exceeds its last full best by more than the factor ``degrade``.
+    ``ParameterTransport.ranking_stats_`` counts the rankings run in full (``full``) and
+    re-scored (``reused``), and the fallbacks to the full ranking on degradation
+    (``degraded``) and for a sector without a previous full ranking (``new_sector``, the
+    first scan's included).
+
+    Parameters
+    ----------
+    candidates : int, default 3
+        Candidates re-scored per sector (at least 1).
+    refresh : int, default 10
+        A full ranking at least every ``refresh`` scans (1: always the full ranking).
+    degrade : float, default 2.0
+        A re-scored best score above ``degrade`` x the last full best triggers the full ranking
+        (at least 1).
+
+    Examples
+    --------
+    >>> RankReuse(candidates=2).refresh
+    10
+    """
+
+    candidates: int = 3
+    refresh: int = 10
+    degrade: float = 2.0
+
+    def validated(self) -> RankReuse:
+        """This setting, checked (clear errors naming the field)."""
+        c = check_int("rank_reuse.candidates", self.candidates, minimum=1)
+        r = check_int("rank_reuse.refresh", self.refresh, minimum=1)
+        d = check_positive("rank_reuse.degrade", self.degrade)
+        if d < 1.0:
+            raise ValidationError(
+                f"rank_reuse.degrade must be >= 1 (a factor on the last full best score), got "
+                f"{self.degrade!r}")
+        return RankReuse(c, r, float(d))
 
 
 def default_rotations(n: int = 9) -> np.ndarray:
@@ -181,25 +230,81 @@ class _SectorRanking:
         return out.reshape(S, A, R), conv, n_iter
 
     @staticmethod
-    def _scores(d_hit: np.ndarray, d_free: np.ndarray, hit_scale: np.ndarray | None = None
-                ) -> np.ndarray:
-        """Each class's cost divided by its largest finite value over the sector's candidates
-        (``hit_scale`` overrides that divisor for the hits), summed."""
+    def _divisors(d_hit: np.ndarray, d_free: np.ndarray, hit_scale: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """Each class's divisor per sector: its largest finite cost over the sector's
+        candidates (``hit_scale`` overrides it for the hits); 1 where that is not > 0."""
         S = d_hit.shape[0]
-        scores = np.zeros_like(d_hit)
+        out = []
         for D, given in ((d_hit, hit_scale), (d_free, None)):
             if given is None:
-                fin = np.where(np.isfinite(D), D, -np.inf)
-                mx = fin.reshape(S, -1).max(1)
+                mx = np.where(np.isfinite(D), D, -np.inf).reshape(S, -1).max(1)
             else:
-                mx = given
-            mx = np.where(mx > 0, mx, 1.0)
-            scores += D / mx[:, None, None]
-        return scores
+                mx = np.asarray(given, dtype=np.float64)
+            out.append(np.where(mx > 0, mx, 1.0))
+        return out[0], out[1]
+
+    @staticmethod
+    def _scores(d_hit: np.ndarray, d_free: np.ndarray, divisors: tuple[np.ndarray, np.ndarray]
+                ) -> np.ndarray:
+        """Each class's cost divided by its divisor (:meth:`_divisors`), summed."""
+        hs, fs = divisors
+        return d_hit / hs[:, None, None] + d_free / fs[:, None, None]
 
     def _rank(self, sectors) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Scores, hit costs and free costs ``(S, A, R)`` of every candidate (+inf for
-        candidates that successive halving dropped)."""
+        candidates that successive halving or incremental ranking did not score)."""
+        reuse = self._p["rank_reuse"]
+        if reuse is not None:
+            out = self._rank_reused(sectors, reuse)
+            if out is not None:
+                self.ranking_stats_["reused"] += 1
+                return out
+        scores, d_hit, d_free, div = self._rank_full(sectors)
+        self.ranking_stats_["full"] += 1
+        if reuse is not None:
+            self._since_full = 0
+            S = len(sectors)
+            flat = np.where(np.isfinite(scores), scores, np.inf).reshape(S, -1)
+            k = min(reuse.candidates, flat.shape[1])
+            order = np.argsort(flat, axis=1, kind="stable")[:, :k]
+            for i, s in enumerate(sectors):
+                best = flat[i, order[i, 0]]
+                if np.isfinite(best):
+                    self._reuse_state[s["k"]] = (order[i], div[0][i], div[1][i], float(best))
+                else:
+                    self._reuse_state.pop(s["k"], None)
+        return scores, d_hit, d_free
+
+    def _rank_reused(self, sectors, reuse: RankReuse):
+        """The incremental ranking (:class:`RankReuse`), or None where the full one is due."""
+        self._since_full += 1
+        if self._since_full >= reuse.refresh:
+            return None
+        states = [self._reuse_state.get(s["k"]) for s in sectors]
+        if any(st is None for st in states):
+            self.ranking_stats_["new_sector"] += 1
+            return None
+        cand = np.stack([st[0] for st in states])
+        (d_hit, c_h, it_h), (d_free, c_f, it_f) = self._both(
+            lambda: self._rank_costs(sectors, "hits", cand),
+            lambda: self._rank_costs(sectors, "free", cand))
+        self._n_rank_unconverged += int(not c_h) + int(not c_f)
+        self.stage_iters_["rank_hits"] += it_h
+        self.stage_iters_["rank_free"] += it_f
+        div = (np.array([st[1] for st in states]), np.array([st[2] for st in states]))
+        scores = self._scores(d_hit, d_free, div)
+        S = len(sectors)
+        best = np.where(np.isfinite(scores), scores, np.inf).reshape(S, -1).min(1)
+        prev = np.array([st[3] for st in states])
+        if not np.all(best <= reuse.degrade * np.maximum(prev, 1e-12)):
+            self.ranking_stats_["degraded"] += 1
+            return None
+        return scores, d_hit, d_free
+
+    def _rank_full(self, sectors):
+        """Every candidate ranked (successive halving where set): scores, hit costs, free costs
+        ``(S, A, R)`` and the two classes' divisors per sector."""
         if not self._halving:
             (d_hit, c_h, it_h), (d_free, c_f, it_f) = self._both(
                 lambda: self._rank_costs(sectors, "hits"),
@@ -207,12 +312,13 @@ class _SectorRanking:
             self._n_rank_unconverged += int(not c_h) + int(not c_f)
             self.stage_iters_["rank_hits"] += it_h
             self.stage_iters_["rank_free"] += it_f
-            return self._scores(d_hit, d_free), d_hit, d_free
+            div = self._divisors(d_hit, d_free)
+            return self._scores(d_hit, d_free, div), d_hit, d_free, div
         (d_c, c_c, it_c), (d_free, c_f, it_f) = self._both(
             lambda: self._rank_costs(sectors, "coarse_hits"),
             lambda: self._rank_costs(sectors, "free"))
         S = len(sectors)
-        coarse = self._scores(d_c, d_free).reshape(S, -1)
+        coarse = self._scores(d_c, d_free, self._divisors(d_c, d_free)).reshape(S, -1)
         keep = min(self._p["rank_keep"], coarse.shape[1])
         # +inf (impossible) candidates sort last; they stay +inf in the second round. A
         # sector without any finite score (e.g. no atom with hits has free points) is
@@ -236,7 +342,8 @@ class _SectorRanking:
         both = np.isfinite(d_hit) & np.isfinite(d_c) & (d_c > 0)
         ratio = np.array([np.median(d_hit[i][both[i]] / d_c[i][both[i]]) if both[i].any()
                           else 1.0 for i in range(S)])
-        return self._scores(d_hit, d_free, hit_scale=fin_c * ratio), d_hit, d_free
+        div = self._divisors(d_hit, d_free, hit_scale=fin_c * ratio)
+        return self._scores(d_hit, d_free, div), d_hit, d_free, div
 
     # ------------------------------------------------------------------ solver hooks
     def _solve_rank(self, X: torch.Tensor, Y: torch.Tensor, a: torch.Tensor, b: torch.Tensor,

@@ -68,7 +68,7 @@ from .atoms import AtomDictionary, _denormalise
 from .calibrate import CALIBRATIONS, shrink_factor, wall_support
 from .keyframes import Coverage
 from .mapping import OOS_MAPS, knn_displacement, nearest_displacement
-from .ranking import _COARSE_TOL, _Bank, _SectorRanking, _subsample, default_rotations
+from .ranking import _COARSE_TOL, RankReuse, _Bank, _SectorRanking, _subsample, default_rotations
 
 __all__ = ["ParameterTransport", "SectorChoice", "default_rotations"]
 
@@ -189,6 +189,12 @@ class ParameterTransport(_SectorRanking):
         ``keyframe_cell`` cells no transported scan covered (:mod:`~potmap.transport.
         keyframes`); the others cost a lookup and add nothing. None: every scan.
     keyframe_cell : float, default 1.0
+    rank_reuse : RankReuse or None, default None
+        Incremental ranking (:class:`~potmap.transport.ranking.RankReuse`): re-score each
+        sector's previous best candidates instead of every atom x rotation, with a full ranking
+        every ``refresh`` scans or when the score degrades. It makes a scan's choice depend on
+        the scans before it (so a distributed run no longer equals a serial one); None ranks
+        every scan in full. ``docs/transport.md`` reports its agreement with the full ranking.
     random_state : int, Generator or None, default 0
         Seeds the atom bank (drawn once, at setup) and, together with a digest of the scan
         (pose, beams, ranges), each scan's own draws, so its kernels depend only on
@@ -229,7 +235,7 @@ class ParameterTransport(_SectorRanking):
                  dtype=torch.float64, rank_dtype=torch.float32, n_jobs: int = 1,
                  n_threads: int | None = 1, calibrate: str | None = None,
                  keyframe_novelty: float | None = None, keyframe_cell: float = 1.0,
-                 random_state=0) -> None:
+                 rank_reuse: RankReuse | None = None, random_state=0) -> None:
         self.atoms = atoms
         self.n_sectors = n_sectors
         self.radius = radius
@@ -265,6 +271,7 @@ class ParameterTransport(_SectorRanking):
         self.calibrate = calibrate
         self.keyframe_novelty = keyframe_novelty
         self.keyframe_cell = keyframe_cell
+        self.rank_reuse = rank_reuse
         self.random_state = random_state
 
     # ------------------------------------------------------------------ setup
@@ -302,6 +309,7 @@ class ParameterTransport(_SectorRanking):
             rank_max_iter=check_int("rank_max_iter", self.rank_max_iter, minimum=1),
             hq_max_iter=check_int("hq_max_iter", self.hq_max_iter, minimum=1),
             free_density=check_positive("free_density", self.free_density),
+            rank_reuse=_check_reuse(self.rank_reuse),
         )
         for name in ("rank_eps", "hq_eps", "hq_free_eps"):
             v = self._p[name]
@@ -316,6 +324,9 @@ class ParameterTransport(_SectorRanking):
         self._seed = (int(self.random_state) if isinstance(self.random_state, (int, np.integer))
                       else int(self._rng.integers(2**63)))
         self._warm: dict = {}
+        self._reuse_state: dict = {}
+        self._since_full = 0
+        self.ranking_stats_ = {"full": 0, "reused": 0, "degraded": 0, "new_sector": 0}
         self._tau_cache: dict[int, float] = {}
         n_jobs = check_int("n_jobs", self.n_jobs, minimum=1)
         self._threads = (None if self.n_threads is None
@@ -645,6 +656,16 @@ class ParameterTransport(_SectorRanking):
         now = _time.perf_counter()
         self.stage_ms_[stage] += (now - since) * 1e3
         return now
+
+
+def _check_reuse(value) -> RankReuse | None:
+    if value is None:
+        return None
+    if not isinstance(value, RankReuse):
+        raise ValidationError(
+            f"rank_reuse must be None or a RankReuse(candidates=, refresh=, degrade=), got "
+            f"{value!r}")
+    return value.validated()
 
 
 def _digest(scan: Scan) -> int:
