@@ -62,7 +62,16 @@ from potmap._memory import peak_rss_mb  # noqa: E402
 from potmap.errors import ConvergenceWarning  # noqa: E402
 from potmap.evaluation import evaluate_transfer  # noqa: E402
 from potmap.models.pipeline import map_scans  # noqa: E402
-from potmap.transport import AtomDictionary, ParameterTransport, build_atoms  # noqa: E402
+from potmap.transport import (  # noqa: E402
+    AggregatorConfig,
+    AtomDictionary,
+    CouplingConfig,
+    KeyframeConfig,
+    ParameterTransport,
+    RankingConfig,
+    build_atoms,
+)
+from potmap.transport.config import fold_flat  # noqa: E402
 
 DATA = Path(os.environ.get("POTMAP_SHARED_DATA",
                            Path(__file__).resolve().parents[1].parent / "shared" / "data"))
@@ -130,9 +139,11 @@ def _median(x):
 
 #: the authors' pipeline: their eps, tolerance and iteration limits, hinges moved by the hit
 #: plan only, no anchor filter and no debiasing (f64 ranking: f32 cannot reach 1e-7)
-AUTHORS = dict(rank_eps=5e-3, hq_eps=5e-4, tol=1e-7, hq_tol=1e-7, rank_max_iter=1000,
-               hq_max_iter=2000, oos_points="hits", anchor_radius=None, debias=False,
-               rank_dtype=torch.float64)
+#: (by field name, as the results record them; AUTHORS: the same as ParameterTransport configs)
+AUTHORS_SETTINGS = dict(rank_eps=5e-3, hq_eps=5e-4, tol=1e-7, hq_tol=1e-7, rank_max_iter=1000,
+                        hq_max_iter=2000, oos_points="hits", anchor_radius=None, debias=False,
+                        rank_dtype=torch.float64)
+AUTHORS = fold_flat("AUTHORS", {}, AUTHORS_SETTINGS, warn=False)
 
 
 def _run(cls, atoms, scans, **kw):
@@ -163,7 +174,8 @@ def speed(atoms, target, n_scans, n_pot_scans, log):
         log(f"  potmap defaults, n_jobs={n_jobs}: "
             f"{out[f'potmap_n_jobs{n_jobs}']['ms_per_scan']:.1f} ms/scan")
     # the authors' full ranking (every atom x rotation at full size) beside successive halving
-    full, out["potmap_full_ranking"] = _run(ParameterTransport, atoms, scans, rank_keep=None)
+    full, out["potmap_full_ranking"] = _run(ParameterTransport, atoms, scans,
+                                           ranking=RankingConfig(rank_keep=None))
     out["potmap_full_ranking"]["same_choices_as_halving"] = _agree(full, pt)
     log(f"  potmap, full ranking (rank_keep=None): "
         f"{out['potmap_full_ranking']['ms_per_scan']:.1f} ms/scan, same choices as halving on "
@@ -183,7 +195,7 @@ def speed(atoms, target, n_scans, n_pot_scans, log):
                         **AUTHORS)
     auth_log["same_choices_as_potmap"] = _agree(pc, pa)
     out["authors_settings"] = {"settings": {k: (str(v) if isinstance(v, torch.dtype) else v)
-                                            for k, v in AUTHORS.items()},
+                                            for k, v in AUTHORS_SETTINGS.items()},
                                "potmap": auth, "pot_library": auth_lib,
                                "pot_library_sinkhorn_log": auth_log,
                                "speedup_vs_pot_library":
@@ -201,7 +213,7 @@ def speed(atoms, target, n_scans, n_pot_scans, log):
                                          "hq_free_tol", "rank_max_iter", "hq_max_iter",
                                          "rank_hits", "rank_free", "hq_samples",
                                          "hq_free_samples", "n_sectors", "radius")}
-    out["settings"].update(n_atoms=len(atoms), n_rotations=pt.n_rotations,
+    out["settings"].update(n_atoms=len(atoms), n_rotations=pt.ranking.n_rotations,
                            n_beams=int(scans[0].n_beams), torch_threads=torch.get_num_threads(),
                            cpu_count=os.cpu_count(),
                            omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"))
@@ -284,13 +296,15 @@ def _online_models(log_name: str, protocol: str) -> list[tuple[str, str, dict]]:
     if protocol == "beams":
         rows += [("abhm", "abhm", {}), ("repot_batch", "repot-batch", {})]
     if log_name == "csail" and protocol in ("beams", "sparse"):
-        rows += [("pot_half_cell", "pot", {"delta": 0.125}),
+        rows += [("pot_half_cell", "pot", {"aggregator": AggregatorConfig(delta=0.125)}),
                  ("pot_cal_walls", "pot", {"calibrate": "walls"}),
                  ("pot_cal_self", "pot", {"calibrate": "self"}),
-                 ("pot_keyframes", "pot", {"keyframe_novelty": 0.5}),
+                 ("pot_keyframes", "pot",
+                  {"keyframes": KeyframeConfig(keyframe_novelty=0.5)}),
                  ("repot_every_scan", "repot", {"repot_params": {
                      "keyframe_novelty": None,
-                     "transport_params": {"hq_samples": 1500, "rank_keep": 8}}})]
+                     "transport_params": {"coupling": CouplingConfig(hq_samples=1500),
+                                          "ranking": RankingConfig(rank_keep=8)}}})]
     return rows
 
 
@@ -346,11 +360,12 @@ def fusion_toy(atoms, target, log) -> dict:
                            base.max_range) for _ in range(29)]
     pts = scan_to_points(base, random_state=np.random.default_rng(1))
     walls, free = pts.X[pts.y == 1], pts.X[pts.y == 0]
-    spacing = default_delta([a.hinges * a.length_scale for a in atoms])
+    spacing = default_delta([a.hinges * a.scale_m for a in atoms])
     out = {"source_spacing_m": spacing, "n_scans": len(scans), "pose_jitter_sd_m": 0.1}
     for label, delta in (("half_spacing", spacing / 2), ("spacing", spacing)):
-        one = ParameterTransport(atoms, delta=delta).fit(scans[:1]).kernel_map_
-        many = ParameterTransport(atoms, delta=delta).fit(scans).kernel_map_
+        agg = AggregatorConfig(delta=delta)
+        one = ParameterTransport(atoms, aggregate=agg).fit(scans[:1]).kernel_map_
+        many = ParameterTransport(atoms, aggregate=agg).fit(scans).kernel_map_
         r = {"delta_m": delta, "n_kernels_one": len(one), "n_kernels_many": len(many)}
         for name, Q in (("wall", walls), ("free", free)):
             a, b = np.abs(one.predict_logit(Q)[0]), np.abs(many.predict_logit(Q)[0])

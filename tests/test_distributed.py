@@ -21,11 +21,20 @@ from potmap.mapping import distributed as dist
 from potmap.mapping.distributed import aggregate_store, distributed_transfer
 from potmap.models import KernelMap
 from potmap.sim import simulate
-from potmap.transport import ParameterTransport, build_atoms, transfer
+from potmap.transport import (
+    AggregatorConfig,
+    CouplingConfig,
+    HingeMapConfig,
+    ParameterTransport,
+    RankingConfig,
+    build_atoms,
+    transfer,
+)
 
 # cheap transport settings (about 4x faster than the defaults; the code paths are the same)
-CHEAP = dict(n_rotations=3, hq_samples=200, hq_tol=1e-3, rank_hits=50, rank_free=20,
-             oos_points="hits", n_sectors=3)
+CHEAP = dict(ranking=RankingConfig(n_rotations=3, rank_hits=50, rank_free=20),
+             coupling=CouplingConfig(hq_samples=200, hq_tol=1e-3),
+             hinge_map=HingeMapConfig(oos_points="hits"), n_sectors=3)
 N_SCANS = 10
 
 
@@ -188,7 +197,7 @@ def test_resume_refuses_another_target_or_parameters(atoms, target, tmp_path):
                              scheduler="sync", tiles=path, **CHEAP)
     with pytest.raises(ValidationError, match="another transport parameters"):
         distributed_transfer(target[:4], atoms, scheduler="sync", tiles=path,
-                             **{**CHEAP, "hq_samples": 300})
+                             **{**CHEAP, "coupling": CouplingConfig(hq_samples=300, hq_tol=1e-3)})
     with pytest.raises(ValidationError, match="another random_state"):
         distributed_transfer(target[:4], atoms, scheduler="sync", tiles=path, random_state=1,
                              **CHEAP)
@@ -283,9 +292,9 @@ def test_bad_arguments_are_validation_errors(atoms, target, tmp_path):
     for kw, name in ((dict(n_workers=0), "n_workers"), (dict(batch_size=0), "batch_size"),
                      (dict(max_batches=0), "max_batches"), (dict(max_retries=-1), "max_retries"),
                      (dict(connect_timeout=0), "connect_timeout"),
-                     (dict(warm_start=True), "warm_start"), (dict(tiles=5), "tiles"),
-                     (dict(random_state="x"), "random_state"), (dict(hq_eps=0.0), "hq_eps"),
-                     (dict(aggregation="mean"), "aggregation")):
+                     (dict(ranking=RankingConfig(warm_start=True)), "warm_start"), (dict(tiles=5), "tiles"),
+                     (dict(random_state="x"), "random_state"), (dict(coupling=CouplingConfig(hq_eps=0.0)), "coupling.hq_eps"),
+                     (dict(aggregator=AggregatorConfig(aggregation="mean")), "aggregator.aggregation")):
         with pytest.raises(ValidationError, match=name):
             distributed_transfer(target[:2], atoms, scheduler="sync", **kw)
     with pytest.raises(ValidationError, match="no scans"):

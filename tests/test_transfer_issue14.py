@@ -10,7 +10,13 @@ from potmap.data import Scan
 from potmap.errors import FileFormatError, ValidationError
 from potmap.evaluation import evaluate_transfer
 from potmap.io.atomic import load_npz, save_npz
-from potmap.transport import AtomDictionary, OnlineRePOT, ParameterTransport
+from potmap.transport import (
+    AggregatorConfig,
+    AtomDictionary,
+    KeyframeConfig,
+    OnlineRePOT,
+    ParameterTransport,
+)
 from potmap.transport.aggregate import default_delta
 from potmap.transport.calibrate import shrink_factor
 
@@ -25,8 +31,8 @@ def test_the_map_of_n_identical_scans_is_the_map_of_one(town_transfer):
     for a, b in zip(one.predict_logit(Q), many.predict_logit(Q), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12)
     # the authors' concatenation does inflate: six copies, six times the logit
-    cat1 = ParameterTransport(atoms, aggregation="concat").fit([scan]).kernel_map_
-    cat6 = ParameterTransport(atoms, aggregation="concat").fit([scan] * 6).kernel_map_
+    cat1 = ParameterTransport(atoms, aggregator=AggregatorConfig(aggregation="concat")).fit([scan]).kernel_map_
+    cat6 = ParameterTransport(atoms, aggregator=AggregatorConfig(aggregation="concat")).fit([scan] * 6).kernel_map_
     np.testing.assert_allclose(cat6.predict_logit(Q)[0], 6 * cat1.predict_logit(Q)[0],
                                rtol=1e-9, atol=1e-9)
 
@@ -35,7 +41,7 @@ def test_overlapping_scans_fuse_at_the_source_spacing(town_transfer):
     """Jittered copies of one source kernel share a cell of one hinge spacing (the new default);
     at half a spacing (the old default) they spread over cells and their logits add up."""
     atoms, tgt = town_transfer
-    assert default_delta([a.hinges * a.length_scale for a in atoms]) == pytest.approx(1.0)
+    assert default_delta([a.hinges * a.scale_m for a in atoms]) == pytest.approx(1.0)
     base = tgt[5]
     rng = np.random.default_rng(0)
     scans = [Scan(base.pose + [*rng.normal(0, 0.1, 2), 0.0], base.angles, base.ranges,
@@ -43,8 +49,8 @@ def test_overlapping_scans_fuse_at_the_source_spacing(town_transfer):
     Q = base.hits()[::3]
     ratio = {}
     for delta in (None, 0.5):
-        one = ParameterTransport(atoms, delta=delta).fit(scans[:1]).kernel_map_
-        many = ParameterTransport(atoms, delta=delta).fit(scans).kernel_map_
+        one = ParameterTransport(atoms, aggregator=AggregatorConfig(delta=delta)).fit(scans[:1]).kernel_map_
+        many = ParameterTransport(atoms, aggregator=AggregatorConfig(delta=delta)).fit(scans).kernel_map_
         ratio[delta] = (np.median(np.abs(many.predict_logit(Q)[0]))
                         / np.median(np.abs(one.predict_logit(Q)[0])))
     assert ratio[None] < 1.5 and ratio[None] < ratio[0.5], ratio
@@ -79,7 +85,8 @@ def test_calibration_turns_a_wrong_wall_into_one_half(town_transfer):
 
 def test_keyframes_skip_a_view_already_transported(town_transfer):
     atoms, tgt = town_transfer
-    pt = ParameterTransport(atoms, keyframe_novelty=0.1).fit([tgt[5]] * 4 + [tgt[0]])
+    pt = ParameterTransport(atoms, keyframes=KeyframeConfig(keyframe_novelty=0.1))
+    pt.fit([tgt[5]] * 4 + [tgt[0]])
     assert pt.n_scans_ == 5 and pt.n_transported_ == 2     # the repeats are skipped
     assert len(pt.adapt_ms_per_scan_) == 5
     one = ParameterTransport(atoms).fit([tgt[5], tgt[0]]).kernel_map_
@@ -87,7 +94,8 @@ def test_keyframes_skip_a_view_already_transported(town_transfer):
                                one.predict_logit(tgt[5].hits())[0], rtol=1e-9, atol=1e-12)
     for bad in (-0.1, 1.5, "x"):
         with pytest.raises(ValidationError, match="keyframe_novelty"):
-            ParameterTransport(atoms, keyframe_novelty=bad).fit([tgt[0]])
+            ParameterTransport(atoms, keyframes=KeyframeConfig(keyframe_novelty=bad)).fit(
+                [tgt[0]])
     with pytest.raises(ValidationError, match="calibrate"):
         ParameterTransport(atoms, calibrate="platt").fit([tgt[0]])
 

@@ -75,7 +75,7 @@ def test_atom_normalisation_round_trip():
     # normalised hits are centred on their centroid and scaled by 1/50
     np.testing.assert_allclose(atom.hits.mean(0), 0.0, atol=1e-12)
     assert np.abs(atom.hits).max() <= 2 * 20.0 / 50.0
-    assert atom.length_scale == 50.0 and atom.scan == -1 and atom.sector == 2
+    assert atom.scale_m == 50.0 and atom.scan == -1 and atom.sector == 2
 
 
 def test_dictionary_round_trip(tmp_path, town):
@@ -89,8 +89,8 @@ def test_dictionary_round_trip(tmp_path, town):
         for name in ("hits", "free", "hinges", "gammas", "weight_mean", "weight_var", "center",
                      "pose"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-        assert (a.heading, a.length_scale, a.radius, a.bearing, a.source, a.scan, a.sector) == (
-            b.heading, b.length_scale, b.radius, b.bearing, b.source, b.scan, b.sector)
+        assert (a.heading, a.scale_m, a.radius, a.bearing, a.source, a.scan, a.sector) == (
+            b.heading, b.scale_m, b.radius, b.bearing, b.source, b.scan, b.sector)
     # atomic write: no temporary files left behind
     assert [q.name for q in tmp_path.iterdir()] == ["atoms.npz"]
 

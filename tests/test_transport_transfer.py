@@ -13,9 +13,13 @@ from potmap.models import BayesianHilbertMap
 from potmap.models.kernel_map import KernelMap
 from potmap.sim import simulate
 from potmap.transport import (
+    AggregatorConfig,
     AtomDictionary,
+    CouplingConfig,
+    HingeMapConfig,
     KernelAggregator,
     ParameterTransport,
+    RankingConfig,
     build_atoms,
     transfer,
 )
@@ -51,7 +55,7 @@ def test_identity_transfer_leaves_hinges_in_place(source):
     seq, km = source
     scan = seq[10]
     atoms = _own_atoms(scan, km)
-    pt = ParameterTransport(atoms, anchor_radius=None)
+    pt = ParameterTransport(atoms, hinge_map=HingeMapConfig(anchor_radius=None))
     moved = pt.transfer_scan(scan)
     # every sector chose its own atom, unrotated
     pt.fit([scan])
@@ -97,19 +101,19 @@ def test_ranking_picks_the_right_atom_among_decoys(source):
     assert picked == {k: len(decoys) + k for k in range(5)}
     # successive halving (the default) and the full ranking make the same choices here, and
     # only the kept candidates get a full-size hit cost
-    full = ParameterTransport(atoms, random_state=1, rank_keep=None).fit([jitter])
+    full = ParameterTransport(atoms, random_state=1, ranking=RankingConfig(rank_keep=None)).fit([jitter])
     assert [(c.atom, c.rotation) for c in full.choices_] == \
         [(c.atom, c.rotation) for c in pt.choices_]
     assert pt.stage_iters_["rank_hits_coarse"] > 0 and full.stage_iters_["rank_hits_coarse"] == 0
     sectors = pt._target_sectors(jitter, np.random.default_rng(0))[1]
     scores, d_hit, _ = pt._rank(sectors)
     kept = np.isfinite(d_hit).reshape(len(sectors), -1).sum(1)
-    assert (kept <= pt.rank_keep).all() and (kept > 0).all()
+    assert (kept <= pt.ranking.rank_keep).all() and (kept > 0).all()
     _, d_full, _ = full._rank(sectors)
     ok = np.isfinite(d_hit)
     np.testing.assert_allclose(d_hit[ok], d_full[ok], rtol=1e-2)  # both solved to tol 1e-3
     with pytest.raises(ValidationError, match="rank_keep"):
-        ParameterTransport(atoms, rank_keep=0).fit([jitter])
+        ParameterTransport(atoms, ranking=RankingConfig(rank_keep=0)).fit([jitter])
 
 
 def test_halving_without_free_points_in_the_atoms(source):
@@ -126,7 +130,7 @@ def test_halving_without_free_points_in_the_atoms(source):
                             for a in decoys + own if a.hits.shape[0]])
     picks = {}
     for keep in (8, None):
-        pt = ParameterTransport(atoms, rank_keep=keep, random_state=1).fit([scan])
+        pt = ParameterTransport(atoms, ranking=RankingConfig(rank_keep=keep), random_state=1).fit([scan])
         picks[keep] = [(c.sector, c.atom, c.rotation) for c in pt.choices_]
     assert picks[8] == picks[None]
     assert all(atoms[a].source == "self" for _, a, _ in picks[8])
@@ -142,8 +146,8 @@ def test_fusion_keeps_probabilities_bounded_where_scans_overlap(source):
     Q = base.hits()[::4]
     logits = {}
     for mode in ("fuse", "concat"):
-        one = ParameterTransport(atoms, aggregation=mode).fit(overlapping[:1]).kernel_map_
-        many = ParameterTransport(atoms, aggregation=mode).fit(overlapping).kernel_map_
+        one = ParameterTransport(atoms, aggregator=AggregatorConfig(aggregation=mode)).fit(overlapping[:1]).kernel_map_
+        many = ParameterTransport(atoms, aggregator=AggregatorConfig(aggregation=mode)).fit(overlapping).kernel_map_
         logits[mode] = (np.abs(one.predict_logit(Q)[0]).max(),
                         np.abs(many.predict_logit(Q)[0]).max(), one, many)
     f1, f8, one, many = logits["fuse"]
@@ -184,7 +188,7 @@ def test_precision_average_vs_sum_and_window():
 def test_sliding_window_map_of_a_drive(source):
     seq, km = source
     atoms = _own_atoms(seq[10], km)
-    pt = ParameterTransport(atoms, window=3).fit(seq[5:11])
+    pt = ParameterTransport(atoms, aggregator=AggregatorConfig(window=3)).fit(seq[5:11])
     scans = pt.kernel_map_.extra["scan"]
     assert len(scans) and scans.min() >= 3 and pt.n_scans_ == 6
     assert len(pt.adapt_ms_per_scan_) == 6 and pt.adapt_ms_per_scan_median_ > 0
@@ -218,9 +222,11 @@ def test_bad_input_errors_and_fallbacks(source):
     with pytest.raises(ValidationError, match="Scan"):
         ParameterTransport(atoms).fit([scan, "not a scan"])
     # epsilon <= 0
-    for name in ("rank_eps", "hq_eps", "hq_free_eps"):
-        with pytest.raises(ValidationError, match=name):
-            ParameterTransport(atoms, **{name: 0.0}).fit([scan])
+    for cfg in (RankingConfig(rank_eps=0.0), CouplingConfig(hq_eps=0.0),
+                CouplingConfig(hq_free_eps=0.0)):
+        name = next(k for k, v in cfg.to_dict().items() if v == 0.0)
+        with pytest.raises(ValidationError, match=rf"{cfg.group}\.{name} must be > 0, got 0\.0"):
+            ParameterTransport(atoms, **{cfg.group: cfg}).fit([scan])
     with pytest.raises(ValidationError, match="n_threads"):
         ParameterTransport(atoms, n_threads=0).fit([scan])
     # the scans run with one torch thread, and torch's setting is restored afterwards

@@ -124,3 +124,32 @@ def check_random_state(seed: Any) -> np.random.Generator:
     if seed is None or isinstance(seed, (int, np.integer)):
         return np.random.default_rng(seed)
     raise ValidationError(f"random_state must be None, an int or a numpy Generator, got {seed!r}")
+
+
+def check_optional(check, name: str, value: Any, **kwargs) -> Any:
+    """``None`` if ``value`` is None, else ``check(name, value, **kwargs)`` (for parameters
+    where None means "not set" or "off")."""
+    return None if value is None else check(name, value, **kwargs)
+
+
+def check_fraction(name: str, value: Any) -> float:
+    """Return ``value`` as float if it is a number in ``[0, 1]``."""
+    v = check_positive(name, value, strict=False)
+    if v > 1:
+        raise ValidationError(f"{name} must be in [0, 1], got {value!r}")
+    return v
+
+
+def check_instance(name: str, value: Any, cls: type, what: str | None = None) -> Any:
+    """Return ``value`` if it is an instance of ``cls`` (``what``: how to name the class)."""
+    if not isinstance(value, cls):
+        raise ValidationError(f"{name} must be {what or 'a ' + cls.__name__}, got "
+                              f"{type(value).__name__}")
+    return value
+
+
+def check_at_most(name: str, value: float, limit_name: str, limit: float) -> float:
+    """Return ``value`` if it is at most ``limit`` (the checked value of ``limit_name``)."""
+    if value > limit:
+        raise ValidationError(f"{name} must be <= {limit_name} ({limit:g}), got {value!r}")
+    return value

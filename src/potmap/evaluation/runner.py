@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
 import numpy as np
@@ -251,6 +251,17 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
     return _result(plan, model, run, data, params, measure_query)
 
 
+def _recorded_params(params: dict) -> dict:
+    """The scalar parameters of a result; a transport's configs give the fields that differ
+    from their defaults, by their flat names (``{"delta": 0.125}``, as before the configs)."""
+    if any(is_dataclass(v) for v in params.values()):
+        from ..transport.config import changed_settings
+
+        params = changed_settings(params, {})
+    return {k: v for k, v in params.items() if isinstance(v, (int, float, str, bool,
+                                                               type(None)))}
+
+
 def _result(plan: EvaluationPlan, model: str, run: Run, data, params: dict,
             measure_query: bool) -> EvaluationResult:
     y = np.concatenate([t.y for t in plan.tests])
@@ -273,8 +284,7 @@ def _result(plan: EvaluationPlan, model: str, run: Run, data, params: dict,
                                                                 times.mean())),
         fit_ms_per_scan_median=float(median), query_us_per_point=float(q_us),
         dataset=getattr(data, "source", ""),
-        params={k: v for k, v in params.items() if isinstance(v, (int, float, str, bool,
-                                                                   type(None)))},
+        params=_recorded_params(params),
         acc_balanced=m.acc_balanced, nll_balanced=m.nll_balanced, n_test_occupied=m.n_occupied,
         n_test_free=m.n_free, test_train_distance_median_m=float(np.median(dist)),
         protocol_options=dict(plan.options), n_checkpoints=plan.n_checkpoints,

@@ -241,12 +241,12 @@ def _coupling_figure(atoms, scans, pt, path: Path) -> str:
         atom = atoms[choice.atom]
         c, s = np.cos(choice.rotation), np.sin(choice.rotation)
         R = np.array([[c, -s], [s, c]])
-        src = atom.hits @ R.T * atom.length_scale
+        src = atom.hits @ R.T * atom.scale_m
         tgt = hits - hits.mean(0)
         rng = np.random.default_rng(0)
         src = src[rng.choice(len(src), min(300, len(src)), replace=False)]
         tgt = tgt[rng.choice(len(tgt), min(300, len(tgt)), replace=False)]
-        ot = SinkhornTransport(reg_e=5e-3).fit(src / atom.length_scale, tgt / atom.length_scale)
+        ot = SinkhornTransport(reg_e=5e-3).fit(src / atom.scale_m, tgt / atom.scale_m)
         P = ot.coupling_
         mapped = (P / P.sum(1, keepdims=True)) @ tgt
         for a, b in zip(src[::3], mapped[::3], strict=False):

@@ -24,7 +24,8 @@ Maps, at every ``eval_stride``-th scan ``t >= W - 1``
     * **POT (window W)**: the kernels transported into each training scan
       (:meth:`ParameterTransport.transfer_scan`) are fused by a
       :class:`~potmap.transport.KernelAggregator` with ``window=W`` (the scans leaving the
-      window are subtracted exactly), the same aggregation as ``ParameterTransport(window=W)``;
+      window are subtracted exactly), the same aggregation as
+      ``ParameterTransport(aggregator=AggregatorConfig(window=W))``;
     * **RePOT (window W)**: that map refined by :class:`~potmap.transport.RePOT` on the
       training points of the ``W`` window scans only (never on a test beam: checked with
       ``assert_not_fitted_on``);

@@ -298,6 +298,7 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     >>> res = distributed_transfer(target, atoms, scheduler="processes", n_workers=2)  # doctest: +SKIP
     >>> res.kernel_map, res.scans_per_s                                                 # doctest: +SKIP
     """
+    from ..transport.config import changed_settings
     from ..transport.transfer import ParameterTransport
 
     sched = _check_scheduler(scheduler)
@@ -310,28 +311,36 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     connect_timeout = check_positive("connect_timeout", connect_timeout)
     if torch_threads is not None:
         torch_threads = check_int("torch_threads", torch_threads, minimum=1)
-    if params.get("keyframe_novelty") is not None:
+    # the client's transport: validates every parameter before any cluster starts, and holds
+    # the aggregator (same delta, precision and window as a serial run)
+    ref = ParameterTransport(atoms, random_state=0, **params)
+    if ref.keyframes.keyframe_novelty is not None:
         raise ValidationError(
-            "keyframe_novelty makes whether a scan is transported depend on the scans before "
-            "it; allowed with distributed_transfer: keyframe_novelty=None")
-    if params.get("warm_start"):
+            "keyframes.keyframe_novelty makes whether a scan is transported depend on the scans "
+            "before it; allowed with distributed_transfer: keyframe_novelty=None")
+    if ref.ranking.warm_start:
         raise ValidationError(
-            "warm_start=True makes each scan start from the previous scan's potentials, so a "
-            "scan's result depends on the order scans run in; allowed with distributed_transfer: "
-            "warm_start=False")
+            "ranking.warm_start=True makes each scan start from the previous scan's potentials, "
+            "so a scan's result depends on the order scans run in; allowed with "
+            "distributed_transfer: warm_start=False")
+    # the workers get the configs (flat keywords of earlier releases warn once, here)
+    params = {k: v for k, v in ref.get_params(deep=False).items()
+              if k not in ("atoms", "random_state")}
     target = _check_target(target)
     for i, s in enumerate(target):
         if not isinstance(s, Scan):
             raise ValidationError(f"target scans must be Scan objects, got {type(s).__name__} "
                                   f"at index {i}")
     seed = _check_seed(random_state)
-    # the client's transport: validates every parameter before any cluster starts, and holds
-    # the aggregator (same delta, precision and window as a serial run)
-    ref = ParameterTransport(atoms, random_state=seed, **params)
+    ref.set_params(random_state=seed)
     ref._setup()
     store = None if tiles is None else _open_store(tiles, tile_size)
     if store is not None:
-        _check_run_record(store, _run_record(target, atoms, seed, params))
+        # the record names the settings that differ from the defaults (flat names, as the
+        # records of earlier releases did), so either spelling resumes the same run
+        defaults = ParameterTransport(None).get_params(deep=False)
+        _check_run_record(store, _run_record(target, atoms, seed,
+                                             changed_settings(params, defaults)))
     done0 = set() if store is None else {s for s in store.done_scans() if isinstance(s, int)}
     pending = [i for i in range(len(target)) if i not in done0]
     n_skipped = len(target) - len(pending)
@@ -403,8 +412,8 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     if store is None:
         km = ref.kernel_map_
     elif aggregate:
-        km = aggregate_store(store, aggregation=ref.aggregation, delta=ref._agg.delta,
-                             precision=ref.precision, window=ref.window)
+        km = aggregate_store(store, aggregation=ref._p["aggregation"], delta=ref._agg.delta,
+                             precision=ref._p["precision"], window=ref._p["window"])
     else:
         km = None
     refined = False

@@ -61,7 +61,7 @@ def _fingerprint_atoms(atoms) -> str:
     for a in atoms:
         for name in ("hits", "free", "hinges", "gammas", "weight_mean", "weight_var", "center"):
             h.update(np.ascontiguousarray(getattr(a, name), dtype=np.float64).tobytes())
-        h.update(np.array([a.heading, a.length_scale, a.radius], dtype=np.float64).tobytes())
+        h.update(np.array([a.heading, a.scale_m, a.radius], dtype=np.float64).tobytes())
     h.update(json.dumps(atoms.params, sort_keys=True, default=repr).encode())
     return h.hexdigest()
 

@@ -9,7 +9,9 @@ target's training beams (RePOT).
   online/chunked, convergence report).
 * :mod:`~potmap.transport.mapping`: barycentric and out-of-sample maps, ``SinkhornTransport``.
 * :mod:`~potmap.transport.atoms`: ``Atom``, ``AtomDictionary``, ``build_atoms``.
-* :mod:`~potmap.transport.transfer`: ``ParameterTransport``.
+* :mod:`~potmap.transport.transfer`: ``ParameterTransport``; its settings, one frozen
+  dataclass per step, in :mod:`~potmap.transport.config` (``RankingConfig``,
+  ``CouplingConfig``, ``HingeMapConfig``, ``AggregatorConfig``, ``KeyframeConfig``).
 * :mod:`~potmap.transport.aggregate`: ``KernelAggregator`` (fuse / concat, sliding window).
 * :mod:`~potmap.transport.calibrate`, :mod:`~potmap.transport.keyframes`: a sector's weights
   shrunk by its match; which scans are transported.
@@ -29,6 +31,13 @@ Examples
 
 from .aggregate import AGGREGATIONS, KernelAggregator
 from .atoms import Atom, AtomDictionary, build_atoms, scan_sectors, select_sectors
+from .config import (
+    AggregatorConfig,
+    CouplingConfig,
+    HingeMapConfig,
+    KeyframeConfig,
+    RankingConfig,
+)
 from .mapping import (
     SinkhornTransport,
     barycentric_map,
@@ -43,11 +52,16 @@ from .transfer import ParameterTransport, SectorChoice
 
 __all__ = [
     "AGGREGATIONS",
+    "AggregatorConfig",
     "Atom",
     "AtomDictionary",
+    "CouplingConfig",
+    "HingeMapConfig",
+    "KeyframeConfig",
     "KernelAggregator",
     "OnlineRePOT",
     "ParameterTransport",
+    "RankingConfig",
     "RePOT",
     "SectorChoice",
     "SinkhornResult",

@@ -14,10 +14,11 @@ identical scans give identical point clouds and an identity transfer is exact.
 
 Normalisation (for both atoms and target sectors)
 -------------------------------------------------
-``x_n = R(-psi) (x - c) / length_scale`` with ``c`` the hit centroid (the free-point centroid
+``x_n = R(-psi) (x - c) / scale_m`` with ``c`` the hit centroid (the free-point centroid
 when the sector has no hits), ``psi`` the world bearing of the sector's middle (so every
-sector "looks" along +x, with the sensor behind it) and ``length_scale = 50`` m, the authors'
-``scale_factor = 1/50``: their Sinkhorn regularisations (0.005 for ranking, 0.0005 for the
+sector "looks" along +x, with the sensor behind it) and ``scale_m = 50``, the metres per
+normalised unit (the authors' ``scale_factor = 1/50``; called ``length_scale`` before, a name
+too close to a kernel's ``lengthscale``, which is another thing): their Sinkhorn regularisations (0.005 for ranking, 0.0005 for the
 high-quality solve on a max-normalised cost) are meant for these units, so they carry over
 unchanged. (The authors rotate atoms by the scan bearing and do not rotate target sectors; with
 both rotated to their own middle bearing, rotation 0 is the natural alignment and the 9
@@ -46,13 +47,21 @@ Examples
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .._validation import check_in, check_int, check_positive, check_random_state
+from .._validation import (
+    UNSET,
+    check_in,
+    check_int,
+    check_positive,
+    check_random_state,
+    renamed_keyword,
+)
 from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, scan_to_points
 from ..data.scan import Scan, ScanSequence
 from ..errors import FileFormatError, ValidationError
@@ -70,7 +79,7 @@ __all__ = [
     "rotation_matrix",
     "DEFAULT_RADIUS",
     "DEFAULT_N_SECTORS",
-    "DEFAULT_LENGTH_SCALE",
+    "DEFAULT_SCALE_M",
     "SOURCE_MODELS",
 ]
 
@@ -81,8 +90,20 @@ _VERSION = 1
 DEFAULT_RADIUS = 20.0
 #: sectors per 360 degrees (authors: 5 x 72 deg)
 DEFAULT_N_SECTORS = 5
-#: normalisation length in metres (authors: ``scale_factor = 1/50``)
-DEFAULT_LENGTH_SCALE = 50.0
+#: metres per normalised unit of atoms and sectors (authors: ``scale_factor = 1/50``)
+DEFAULT_SCALE_M = 50.0
+
+
+def _warn_length_scale(owner: str, old: str = "length_scale", new: str = "scale_m") -> None:
+    warnings.warn(f"{owner}.{old} is deprecated and will be removed in the next release; use "
+                  f"{new} (metres per normalised unit)", DeprecationWarning, stacklevel=3)
+
+
+def __getattr__(name: str):
+    if name != "DEFAULT_LENGTH_SCALE":  # the name of earlier releases
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    _warn_length_scale("potmap.transport.atoms", "DEFAULT_LENGTH_SCALE", "DEFAULT_SCALE_M")
+    return DEFAULT_SCALE_M
 SOURCE_MODELS = ("auto", "bhm", "abhm")
 
 
@@ -92,12 +113,12 @@ def rotation_matrix(theta: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-def _normalise(P: np.ndarray, c: np.ndarray, psi: float, length_scale: float) -> np.ndarray:
-    return ((P - c) @ rotation_matrix(-psi).T) / length_scale
+def _normalise(P: np.ndarray, c: np.ndarray, psi: float, scale_m: float) -> np.ndarray:
+    return ((P - c) @ rotation_matrix(-psi).T) / scale_m
 
 
-def _denormalise(P: np.ndarray, c: np.ndarray, psi: float, length_scale: float) -> np.ndarray:
-    return (P * length_scale) @ rotation_matrix(psi).T + c
+def _denormalise(P: np.ndarray, c: np.ndarray, psi: float, scale_m: float) -> np.ndarray:
+    return (P * scale_m) @ rotation_matrix(psi).T + c
 
 
 # ---------------------------------------------------------------------------- sectors
@@ -319,7 +340,8 @@ class Atom:
     hits, free : (n, 2) / (m, 2) normalised points
     hinges : (k, 2) normalised hinges; gammas, weight_mean, weight_var : (k,) (gamma in world units)
     center : (2,) world hit centroid; heading : world bearing of the sector middle (rad)
-    length_scale : metres per normalised unit
+    scale_m : metres per normalised unit (the normaliser, 50 m; ``length_scale`` before,
+        still readable with a DeprecationWarning)
     radius : sector radius (m); bearing : (start, width) in the sensor frame (rad)
     pose : (3,) the source scan's sensor pose
     source : str, source dataset; scan, sector : int, provenance
@@ -333,7 +355,7 @@ class Atom:
     weight_var: np.ndarray
     center: np.ndarray
     heading: float
-    length_scale: float
+    scale_m: float
     radius: float
     bearing: tuple[float, float]
     pose: np.ndarray
@@ -362,7 +384,7 @@ class Atom:
         self.pose = np.asarray(self.pose, dtype=np.float64).reshape(3)
         self.bearing = (float(self.bearing[0]), float(self.bearing[1]))
         self.heading = float(self.heading)
-        self.length_scale = float(self.length_scale)
+        self.scale_m = float(self.scale_m)
         self.radius = float(self.radius)
 
     @property
@@ -371,15 +393,24 @@ class Atom:
 
     def world_hinges(self) -> np.ndarray:
         """The atom's hinges back in the source's world coordinates."""
-        return _denormalise(self.hinges, self.center, self.heading, self.length_scale)
+        return _denormalise(self.hinges, self.center, self.heading, self.scale_m)
+
+    @property
+    def length_scale(self) -> float:
+        """Deprecated name of :attr:`scale_m`."""
+        _warn_length_scale("Atom")
+        return self.scale_m
 
     @classmethod
     def from_scan(cls, scan: Scan, sector: int, kernel_map: KernelMap | None, *,
                   n_sectors: int = DEFAULT_N_SECTORS, radius: float = DEFAULT_RADIUS,
-                  length_scale: float = DEFAULT_LENGTH_SCALE,
+                  scale_m: float = DEFAULT_SCALE_M,
                   free_density: float = DEFAULT_FREE_DENSITY, source: str = "",
-                  scan_index: int = -1, random_state=None) -> Atom:
-        """Cut sector ``sector`` out of ``scan`` and take ``kernel_map``'s kernels inside it."""
+                  scan_index: int = -1, random_state=None, length_scale=UNSET) -> Atom:
+        """Cut sector ``sector`` out of ``scan`` and take ``kernel_map``'s kernels inside it
+        (``length_scale=`` is the deprecated name of ``scale_m=``)."""
+        scale_m = renamed_keyword("Atom.from_scan", "length_scale", length_scale, "scale_m",
+                                  scale_m, DEFAULT_SCALE_M)
         secs = scan_sectors(scan, n_sectors=n_sectors, radius=radius, free_density=free_density,
                             random_state=random_state)
         if not 0 <= sector < secs.n_sectors:
@@ -398,9 +429,9 @@ class Atom:
             km = kernel_map.select(m)
         else:
             km = KernelMap(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0))
-        return cls(_normalise(H, c, psi, length_scale), _normalise(F, c, psi, length_scale),
-                   _normalise(km.hinges, c, psi, length_scale), km.gammas, km.weight_mean,
-                   km.weight_var, c, psi, length_scale, radius,
+        return cls(_normalise(H, c, psi, scale_m), _normalise(F, c, psi, scale_m),
+                   _normalise(km.hinges, c, psi, scale_m), km.gammas, km.weight_mean,
+                   km.weight_var, c, psi, scale_m, radius,
                    (float(secs.starts[sector]), float(secs.width)), scan.pose, source,
                    int(scan_index), int(sector))
 
@@ -422,9 +453,9 @@ class AtomDictionary(Sequence):
         for i, a in enumerate(self.atoms):
             if not isinstance(a, Atom):
                 raise ValidationError(f"atoms[{i}] must be an Atom, got {type(a).__name__}")
-        ls = {a.length_scale for a in self.atoms}
+        ls = {a.scale_m for a in self.atoms}
         if len(ls) > 1:
-            raise ValidationError(f"all atoms must share one length_scale, got {sorted(ls)}")
+            raise ValidationError(f"all atoms must share one scale_m, got {sorted(ls)}")
         self.params = dict(params or {})
 
     def __len__(self) -> int:
@@ -441,8 +472,15 @@ class AtomDictionary(Sequence):
         return sum(a.n_kernels for a in self.atoms)
 
     @property
+    def scale_m(self) -> float:
+        """Metres per normalised unit, shared by every atom (:data:`DEFAULT_SCALE_M`)."""
+        return self.atoms[0].scale_m if self.atoms else DEFAULT_SCALE_M
+
+    @property
     def length_scale(self) -> float:
-        return self.atoms[0].length_scale if self.atoms else DEFAULT_LENGTH_SCALE
+        """Deprecated name of :attr:`scale_m`."""
+        _warn_length_scale("AtomDictionary")
+        return self.scale_m
 
     @property
     def radius(self) -> float:
@@ -467,7 +505,7 @@ class AtomDictionary(Sequence):
             arrays[name] = np.concatenate(parts) if parts else np.zeros(0)
         arrays["center"] = np.array([a.center for a in self.atoms]).reshape(-1, 2)
         arrays["pose"] = np.array([a.pose for a in self.atoms]).reshape(-1, 3)
-        arrays["scalars"] = np.array([[a.heading, a.length_scale, a.radius, a.bearing[0],
+        arrays["scalars"] = np.array([[a.heading, a.scale_m, a.radius, a.bearing[0],
                                        a.bearing[1]] for a in self.atoms]).reshape(-1, 5)
         arrays["index"] = np.array([[a.scan, a.sector] for a in self.atoms],
                                    dtype=np.int64).reshape(-1, 2)
@@ -574,11 +612,11 @@ def _fit_region(seq: ScanSequence, t: int, factory, kind: str, radius: float, wi
 def build_atoms(sources: Sequence[ScanSequence], kernel_maps: Sequence[KernelMap] | None = None, *,
                 n_atoms: int = 6, selection: str = "kmedoids", sectors=None,
                 n_sectors: int = DEFAULT_N_SECTORS, radius: float = DEFAULT_RADIUS,
-                length_scale: float = DEFAULT_LENGTH_SCALE,
+                scale_m: float = DEFAULT_SCALE_M,
                 free_density: float = DEFAULT_FREE_DENSITY, source_model: str = "auto",
                 hinge_spacing: float = 1.0, source_params: dict | None = None,
                 fit_window: int = 15, scan_stride: int | None = None, min_hits: int = 10,
-                random_state=0) -> AtomDictionary:
+                random_state=0, length_scale=UNSET) -> AtomDictionary:
     """Build an atom dictionary from source scans and (optionally) their fitted kernel maps.
 
     Parameters
@@ -617,6 +655,8 @@ def build_atoms(sources: Sequence[ScanSequence], kernel_maps: Sequence[KernelMap
     >>> from potmap.sim import simulate                                  # doctest: +SKIP
     >>> atoms = build_atoms([simulate("town1", n_scans=40)], source_model="bhm")  # doctest: +SKIP
     """
+    scale_m = renamed_keyword("build_atoms", "length_scale", length_scale, "scale_m", scale_m,
+                              DEFAULT_SCALE_M)
     sources = list(sources)
     if not sources:
         raise ValidationError("build_atoms needs at least one source ScanSequence")
@@ -651,9 +691,9 @@ def build_atoms(sources: Sequence[ScanSequence], kernel_maps: Sequence[KernelMap
                                               free_density, rng)
             km = fitted[(si, t)]
         atoms.append(Atom.from_scan(seq[t], k, km, n_sectors=n_sectors, radius=radius,
-                                    length_scale=length_scale, free_density=free_density,
+                                    scale_m=scale_m, free_density=free_density,
                                     source=seq.source, scan_index=t, random_state=rng))
-    params = {"n_sectors": n_sectors, "radius": radius, "length_scale": length_scale,
+    params = {"n_sectors": n_sectors, "radius": radius, "scale_m": scale_m,
               "free_density": free_density, "selection": selection if sectors is None else "explicit",
               "source_model": kind or "given", "hinge_spacing": hinge_spacing}
     return AtomDictionary(atoms, params=params)

@@ -107,7 +107,7 @@ class _SectorRanking:
         p = self._p
         secs = scan_sectors(scan, n_sectors=p["n_sectors"], radius=p["radius"],
                             free_density=p["free_density"], random_state=rng)
-        ls = self.atoms.length_scale
+        ls = self.atoms.scale_m
         out = []
         for k in range(secs.n_sectors):
             H, F = secs.sector(k)
@@ -158,14 +158,14 @@ class _SectorRanking:
         X, a = Xa[flat], wa[flat]
         Yt, wt = _pad([sectors[i][key] for i in with_pts])
         rep = torch.as_tensor(counts)
-        Y = torch.as_tensor(Yt, dtype=self.rank_dtype).repeat_interleave(rep, dim=0)
-        b = torch.as_tensor(wt, dtype=self.rank_dtype).repeat_interleave(rep, dim=0)
+        Y = torch.as_tensor(Yt, dtype=self._p["rank_dtype"]).repeat_interleave(rep, dim=0)
+        b = torch.as_tensor(wt, dtype=self._p["rank_dtype"]).repeat_interleave(rep, dim=0)
         init = None
-        warm = self.warm_start and cand is None
+        warm = self._p["warm_start"] and cand is None
         if warm:
             rows = [self._warm.get((kind, sectors[i]["k"])) for i in with_pts]
             if any(r is not None for r in rows):
-                init = torch.cat([torch.zeros(c, X.shape[1], dtype=self.rank_dtype)
+                init = torch.cat([torch.zeros(c, X.shape[1], dtype=self._p["rank_dtype"])
                                   if r is None else r for r, c in zip(rows, counts, strict=True)])
         if kind == "coarse_hits":
             # a screen: its costs only decide which candidates the full solve sees
@@ -247,7 +247,7 @@ class _SectorRanking:
         res = sinkhorn_points(X, Y, a, b, eps=self._p["rank_eps"], cost_norm=None,
                               max_iter=self._p["rank_max_iter"],
                               tol=self._p["tol"] if tol is None else tol,
-                              eps_scaling=False, dtype=self.rank_dtype, init=init, warn=False)
+                              eps_scaling=False, dtype=self._p["rank_dtype"], init=init, warn=False)
         return res.cost.double().numpy(), res.all_converged, res.n_iter, res.f
 
     def _solve_hq(self, src: list[np.ndarray], tgt: list[np.ndarray], eps: float, tol: float,
@@ -259,7 +259,7 @@ class _SectorRanking:
         res = sinkhorn_points(Xp, Yp, wx, wy, eps=eps, cost_norm="max",
                               max_iter=self._p["hq_max_iter"], tol=tol,
                               eps_scaling=True, eps_decay=0.25, iters_per_level=30,
-                              level_tol=1e-2, dtype=self.dtype if dtype is None else dtype,
+                              level_tol=1e-2, dtype=self._p["dtype"] if dtype is None else dtype,
                               warn=False)
         T = res.barycentric_map().double().numpy()
         return ([T[j, : src[j].shape[0]] for j in range(len(src))], res.converged.numpy(),

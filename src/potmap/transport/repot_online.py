@@ -33,7 +33,6 @@ Examples
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time as _time
 from pathlib import Path
@@ -41,7 +40,14 @@ from pathlib import Path
 import numpy as np
 
 from .._base import ParamsMixin
-from .._validation import check_in, check_labels, check_points, check_positive
+from .._validation import (
+    check_at_most,
+    check_in,
+    check_instance,
+    check_labels,
+    check_points,
+    check_positive,
+)
 from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, scan_to_points
 from ..data.scan import Scan
 from ..errors import FileFormatError, NotFittedError, ValidationError
@@ -51,6 +57,15 @@ from ..models.bhm import BayesianHilbertMap
 from ..models.kernel_map import KernelMap
 from ..models.predictive import ProbitPredictions
 from .atoms import AtomDictionary
+from .config import (
+    FLAT,
+    CouplingConfig,
+    KeyframeConfig,
+    RankingConfig,
+    fold_flat,
+    settings_from_json,
+    settings_to_json,
+)
 from .transfer import ParameterTransport, _check_target
 
 __all__ = ["OnlineRePOT", "PROJECTIONS", "transfer"]
@@ -90,8 +105,11 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         Transport only scans with at least this fraction of their hits (within the sector
         radius) in 1 m cells no earlier transport covered (None: every scan).
     transport_params : dict, optional
-        More keyword parameters of :class:`~potmap.transport.transfer.ParameterTransport`.
-        Defaults that differ from its own: ``hq_samples=400``, ``rank_keep=4`` (a prior
+        More keyword parameters of :class:`~potmap.transport.transfer.ParameterTransport`
+        (e.g. ``{"coupling": CouplingConfig(hq_samples=1500)}``; a config given here replaces
+        this model's default config whole; saved with the model, so its values must be what
+        JSON holds, configs included). Defaults that differ from the transport's own:
+        ``coupling=CouplingConfig(hq_samples=400)``, ``ranking=RankingConfig(rank_keep=4)`` (a prior
         needs less precision than a map; on csail, dev, these and ``keyframe_novelty=0.5``
         cost nothing against every scan at full size: the ``every scan at full size`` row
         of ``docs/transport.md``) and ``calibrate="self"`` (on csail ``forward`` the
@@ -139,30 +157,35 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
                     prior_var=self.prior_var, bias=self.bias, scan_n_iter=self.scan_n_iter,
                     area=self.area)
 
+    def _transport_params(self) -> dict:
+        """``transport_params`` over this model's defaults for the transport (a config given
+        there replaces the default config whole; flat keywords of earlier releases replace
+        one field of it, with their warning)."""
+        tp = dict(self.transport_params or {})
+        flat = {k: tp.pop(k) for k in list(tp) if k in FLAT}
+        tp.setdefault("free_density", self.free_density)
+        tp.setdefault("random_state", self.random_state)
+        tp.setdefault("calibrate", "self")
+        own = {"keyframes": KeyframeConfig(keyframe_novelty=self.keyframe_novelty),
+               "coupling": CouplingConfig(hq_samples=400), "ranking": RankingConfig(rank_keep=4)}
+        tp = fold_flat("OnlineRePOT(transport_params)", tp, flat, base=own, stacklevel=5)
+        return {**own, **tp}
+
     def _setup(self) -> None:
         check_in("projection", self.projection, PROJECTIONS)
         self._vs = check_positive("var_scale", self.var_scale)
-        self._mv = check_positive("min_var", self.min_var)
         self._cov_min = check_positive("min_coverage", self.min_coverage, strict=False)
         pv = check_positive("prior_var", self.prior_var)
-        if self._mv > pv:
-            raise ValidationError(f"min_var must be <= prior_var ({pv:g}), got {self.min_var!r}")
+        self._mv = check_at_most("min_var", check_positive("min_var", self.min_var),
+                                 "prior_var", pv)
         bhm = BayesianHilbertMap(**self._bhm_params())
         bhm._validated()  # every BHM parameter checked now, not at the first scan
         self.bhm_ = bhm
         self.transport_ = None
         if self.atoms is not None:
-            if not isinstance(self.atoms, AtomDictionary):
-                raise ValidationError(f"atoms must be an AtomDictionary, got "
-                                      f"{type(self.atoms).__name__}")
-            tp = dict(self.transport_params or {})
-            tp.setdefault("free_density", self.free_density)
-            tp.setdefault("random_state", self.random_state)
-            tp.setdefault("keyframe_novelty", self.keyframe_novelty)
-            tp.setdefault("hq_samples", 400)
-            tp.setdefault("rank_keep", 4)
-            tp.setdefault("calibrate", "self")
-            self.transport_ = ParameterTransport(self.atoms, **tp).prepare()
+            check_instance("atoms", self.atoms, AtomDictionary)
+            self.transport_ = ParameterTransport(self.atoms, **self._transport_params()
+                                                 ).prepare()
         self._rng = np.random.default_rng([int(self.random_state or 0), 53])
         self.n_scans_ = 0
         self.n_transported_ = 0
@@ -302,12 +325,7 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
                   if k not in ("atoms", "transport_params")}
         if params["area"] is not None:
             params["area"] = [float(a) for a in params["area"]]
-        tp = self.transport_params or {}
-        try:
-            json.dumps(tp)
-        except TypeError:
-            raise ValidationError("save needs JSON-able transport_params (no torch dtypes)") \
-                from None
+        tp = settings_to_json(self.transport_params or {})
         with tempfile.TemporaryDirectory() as d:
             blob = np.frombuffer(self.bhm_.save(Path(d) / "bhm.npz").read_bytes(), np.uint8)
         meta = {"params": params, "transport_params": tp, "n_scans": int(self.n_scans_),
@@ -321,7 +339,8 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         meta, arr = load_npz(path, kind=_KIND, versions=(_VERSION,))
         try:
             params = dict(meta["params"])
-            model = cls(atoms, transport_params=meta["transport_params"] or None, **params)
+            tp = settings_from_json(meta["transport_params"] or {})
+            model = cls(atoms, transport_params=tp or None, **params)
             with tempfile.TemporaryDirectory() as d:
                 p = Path(d) / "bhm.npz"
                 p.write_bytes(np.asarray(arr["bhm"], dtype=np.uint8).tobytes())

@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import math
 import time as _time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -56,18 +55,36 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from .._base import ParamsMixin
 from .._threads import set_torch_threads, torch_threads
-from .._validation import check_in, check_int, check_positive, check_random_state
+from .._validation import (
+    check_in,
+    check_instance,
+    check_int,
+    check_optional,
+    check_positive,
+    check_random_state,
+)
 from ..data.sampling import DEFAULT_FREE_DENSITY
 from ..data.scan import Scan, ScanSequence
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
 from ..features import DEFAULT_CUTOFF
 from ..models.kernel_map import KernelMap
-from .aggregate import AGGREGATIONS, KernelAggregator, default_delta
+from .aggregate import KernelAggregator, default_delta
 from .atoms import AtomDictionary, _denormalise
 from .calibrate import CALIBRATIONS, shrink_factor, wall_support
+from .config import (
+    CONFIGS,
+    FLAT,
+    AggregatorConfig,
+    CouplingConfig,
+    HingeMapConfig,
+    KeyframeConfig,
+    RankingConfig,
+    fold_flat,
+)
 from .keyframes import Coverage
-from .mapping import OOS_MAPS, knn_displacement, nearest_displacement
+from .mapping import knn_displacement, nearest_displacement
 from .ranking import _COARSE_TOL, _Bank, _SectorRanking, _subsample, default_rotations
 
 __all__ = ["ParameterTransport", "SectorChoice", "default_rotations"]
@@ -91,83 +108,38 @@ class SectorChoice:
 
 
 
-class ParameterTransport(_SectorRanking):
+class ParameterTransport(_SectorRanking, ParamsMixin):
     """Transfer a dictionary of source kernels into target scans (POT), ``ot.da`` style.
 
     Parameters
     ----------
     atoms : AtomDictionary
+    ranking : RankingConfig, optional
+        Step 2, which atom x rotation serves a sector (:class:`~potmap.transport.config.
+        RankingConfig`: rotations, subsample sizes, successive halving, eps, tolerance,
+        precision, warm start).
+    coupling : CouplingConfig, optional
+        Step 3, the high-quality transport (:class:`~potmap.transport.config.CouplingConfig`:
+        sizes, eps, tolerances and precision of the hit and free-point solves, debiasing).
+    hinge_map : HingeMapConfig, optional
+        Step 4, how the transport moves the hinges (:class:`~potmap.transport.config.
+        HingeMapConfig`: out-of-sample map, which samples, anchor radius).
+    aggregator : AggregatorConfig, optional
+        Step 5, the scans' kernels into one map (:class:`~potmap.transport.config.
+        AggregatorConfig`: fuse or concat, fusion cell, precision, window).
+    keyframes : KeyframeConfig, optional
+        Which scans are transported (:class:`~potmap.transport.config.KeyframeConfig`;
+        default: every scan).
     n_sectors : int, default 5
     radius : float, optional
         Sector radius and hinge-keeping radius (default: the atoms' radius, 20 m).
-    n_rotations : int, default 9
-    rank_hits, rank_free : int, default 200 and 50
-        Subsample sizes of the ranking solves (the authors').
-    hq_samples : int, default 1500
-        Subsample size of the high-quality solve (the authors').
-    rank_keep : int or None, default 8
-        Successive halving of the ranking: every atom x rotation is first scored with the hit
-        subsamples cut to ``rank_coarse_hits`` points (free points at full size), and only the
-        ``rank_keep`` best candidates per sector are solved again with the full hit
-        subsamples. None (or at least the number of candidates) solves every candidate at full
-        size (the authors' ranking). See ``docs/transport.md`` for its agreement with the full
-        ranking and the time it saves.
-    rank_coarse_hits : int, default 24
-        Hit points per side in the first round (a nested, fixed subsample of the full one).
-    rank_eps : float, default 0.005
-        Ranking regularisation (normalised units, no cost normalisation).
-    hq_eps : float, default 2e-3
-        High-quality regularisation, on the max-normalised cost (the authors use 5e-4; 2e-3
-        gives the same AUC and converges, see ``docs/transport.md``).
-    tol : float, default 1e-3
-        L1 marginal error of the ranking solves (their decisions are identical to those at
-        1e-9 on town1 -> town2, costs within 3e-4 relative; see ``docs/transport.md``).
-    hq_tol : float, default 1e-7
-        L1 marginal error of the high-quality solves (the authors' tolerance; reached by
-        Sinkhorn followed by Sinkhorn-Newton polishing, see :mod:`~potmap.transport.sinkhorn`).
-    rank_max_iter, hq_max_iter : int, default 1000 and 2000
-        Iterations at the final eps (eps-scaling levels come on top).
-    oos_map : {"ferradans", "knn"}, default "ferradans"
-    oos_points : {"all", "hits"}, default "all"
-        Which transported samples move the hinges: ``"hits"`` (the authors: every hinge takes
-        the displacement of its nearest source hit) or ``"all"`` (free points are transported
-        too, by a second batched solve, and each hinge follows its nearest source sample of
-        either class; better maps, see ``docs/architecture.md``).
-    hq_free_samples : int, default 200
-        Free points per side of that second solve.
-    hq_free_eps : float, optional
-        Its regularisation (default ``hq_eps``).
-    anchor_radius : float or None, default 1.0
-        Keep only hinges within this many metres of a transported source sample: a hinge that
-        no sample of the atom's own scan constrains (e.g. behind a wall, seen only from other
-        source scans) moves arbitrarily. None keeps all (the authors; measurements in
-        ``docs/architecture.md``).
-    warm_start : bool, default False
-        Start each ranking solve from the previous scan's atom-side potentials of the same
-        (sector, atom, rotation): consecutive scans see similar sectors and the atom samples
-        are fixed, so about 20 % fewer iterations reach the same fixed point (but the extra
-        half-step costs about as much on 360-beam scans, hence off by default).
-    debias : bool, default True
-        Move hinges by ``T_st(x) - T_ss(x)`` instead of ``T_st(x) - x``: the entropic
-        barycentric map of a cloud onto itself is not the identity (it pulls points towards
-        their local mean by about the blur ``sqrt(eps)``); subtracting each atom's self-map
-        (computed once per dictionary) removes that bias, so an identical target leaves the
-        hinges exactly in place.
-    hq_free_tol : float, default 1e-2
-        Its L1 marginal error (these problems are too large for Newton polishing; 1e-2 gives
-        the maps of 1e-3 in fewer iterations, ``docs/architecture.md``).
-    aggregation : {"fuse", "concat"}, default "fuse"
-    delta : float, optional
-        Fusion cell size (m). Default: the median distance between neighbouring source hinges
-        (:func:`~potmap.transport.aggregate.default_delta`; a BHM source's hinge spacing), so
-        that overlapping scans' jittered copies of one source kernel share a cell (at half the
-        spacing, the old default, they added up; ``docs/transport.md``).
-    window : int, optional
-        Sliding window (scans) of the instantaneous map.
     free_density : float
         Free points per metre sampled along target beams.
-    dtype : torch dtype, default float64
-        Precision of the high-quality solves.
+    calibrate : {None, "walls", "self", "both"}, default None
+        Shrink transported weight means by how well they matched (:mod:`~potmap.transport.
+        calibrate`): ``"walls"`` per wall kernel, by its distance to the nearest target hit;
+        ``"self"`` per sector, by the factor that best fits the sector's own points. Off by
+        default: on csail (dev) both raised POT's AUC or NLL, not both (``docs/transport.md``).
     n_jobs : int, default 1
         2 runs the independent hit and free-point solves of each stage in two threads (two
         cores; best with ``torch.set_num_threads(1)``: at these sizes torch's own intra-op
@@ -176,19 +148,6 @@ class ParameterTransport(_SectorRanking):
         Torch intra-op threads while a scan is transferred (restored afterwards); None keeps
         torch's setting. The solves are thousands of tiny operations, where more intra-op
         threads cost more than they give (measurements: ``docs/architecture.md``).
-    rank_dtype : torch dtype, default float32
-        Precision of the ranking solves and of the free-point solves of ``oos_points="all"``
-        (half the memory traffic; same decisions).
-    calibrate : {None, "walls", "self", "both"}, default None
-        Shrink transported weight means by how well they matched (:mod:`~potmap.transport.
-        calibrate`): ``"walls"`` per wall kernel, by its distance to the nearest target hit;
-        ``"self"`` per sector, by the factor that best fits the sector's own points. Off by
-        default: on csail (dev) both raised POT's AUC or NLL, not both (``docs/transport.md``).
-    keyframe_novelty : float in [0, 1] or None, default None
-        Transport only scans with at least this fraction of their hits (within ``radius``) in
-        ``keyframe_cell`` cells no transported scan covered (:mod:`~potmap.transport.
-        keyframes`); the others cost a lookup and add nothing. None: every scan.
-    keyframe_cell : float, default 1.0
     random_state : int, Generator or None, default 0
         Seeds the atom bank (drawn once, at setup) and, together with a digest of the scan
         (pose, beams, ranges), each scan's own draws, so its kernels depend only on
@@ -196,6 +155,10 @@ class ParameterTransport(_SectorRanking):
         (what lets a distributed run, :mod:`potmap.mapping.distributed`, equal a serial one)
         nor on its index (identical scans give identical kernels).
         A Generator or None contributes one seed drawn from it (None: fresh entropy) at setup.
+    **deprecated
+        The flat keywords of earlier releases (``rank_eps=``, ``hq_samples=``, ``delta=``, ...;
+        each is the field of that name of one config): they still work for this release, with
+        a ``DeprecationWarning`` naming the new spelling, and give the same maps.
 
     Attributes
     ----------
@@ -209,108 +172,68 @@ class ParameterTransport(_SectorRanking):
 
     Examples
     --------
+    >>> pt = ParameterTransport(None, ranking=RankingConfig(rank_keep=4))
+    >>> pt.get_params()["ranking"].rank_keep
+    4
+    >>> pt.set_params(ranking__rank_eps=1e-2).ranking.rank_eps
+    0.01
     >>> pt = ParameterTransport(atoms).fit(target_scans)   # doctest: +SKIP
     >>> pt.kernel_map_, np.median(pt.adapt_ms_per_scan_)    # doctest: +SKIP
     """
 
-    def __init__(self, atoms: AtomDictionary, *, n_sectors: int = 5, radius: float | None = None,
-                 n_rotations: int = 9, rank_hits: int = 200, rank_free: int = 50,
-                 rank_keep: int | None = 8, rank_coarse_hits: int = 24,
-                 hq_samples: int = 1500, rank_eps: float = 5e-3, hq_eps: float = 2e-3,
-                 tol: float = 1e-3, hq_tol: float = 1e-7, rank_max_iter: int = 1000,
-                 hq_max_iter: int = 2000,
-                 oos_map: str = "ferradans", oos_points: str = "all",
-                 hq_free_samples: int = 200, hq_free_eps: float | None = None,
-                 hq_free_tol: float = 1e-2, debias: bool = True, warm_start: bool = False,
-                 anchor_radius: float | None = 1.0,
-                 aggregation: str = "fuse",
-                 delta: float | None = None, precision: str = "average",
-                 window: int | None = None, free_density: float = DEFAULT_FREE_DENSITY,
-                 dtype=torch.float64, rank_dtype=torch.float32, n_jobs: int = 1,
-                 n_threads: int | None = 1, calibrate: str | None = None,
-                 keyframe_novelty: float | None = None, keyframe_cell: float = 1.0,
-                 random_state=0) -> None:
+    def __init__(self, atoms: AtomDictionary, *, ranking: RankingConfig = RankingConfig(),
+                 coupling: CouplingConfig = CouplingConfig(),
+                 hinge_map: HingeMapConfig = HingeMapConfig(),
+                 aggregator: AggregatorConfig = AggregatorConfig(),
+                 keyframes: KeyframeConfig = KeyframeConfig(), n_sectors: int = 5,
+                 radius: float | None = None, free_density: float = DEFAULT_FREE_DENSITY,
+                 calibrate: str | None = None, n_jobs: int = 1, n_threads: int | None = 1,
+                 random_state=0, **deprecated) -> None:
+        configs = dict(ranking=ranking, coupling=coupling, hinge_map=hinge_map,
+                       aggregator=aggregator, keyframes=keyframes)
+        if deprecated:  # the flat keywords of earlier releases, put into their configs
+            configs = fold_flat("ParameterTransport", configs, deprecated)
         self.atoms = atoms
+        self.ranking = configs["ranking"]
+        self.coupling = configs["coupling"]
+        self.hinge_map = configs["hinge_map"]
+        self.aggregator = configs["aggregator"]
+        self.keyframes = configs["keyframes"]
         self.n_sectors = n_sectors
         self.radius = radius
-        self.n_rotations = n_rotations
-        self.rank_hits = rank_hits
-        self.rank_free = rank_free
-        self.rank_keep = rank_keep
-        self.rank_coarse_hits = rank_coarse_hits
-        self.hq_samples = hq_samples
-        self.rank_eps = rank_eps
-        self.hq_eps = hq_eps
-        self.tol = tol
-        self.hq_tol = hq_tol
-        self.rank_max_iter = rank_max_iter
-        self.hq_max_iter = hq_max_iter
-        self.oos_map = oos_map
-        self.oos_points = oos_points
-        self.hq_free_samples = hq_free_samples
-        self.hq_free_eps = hq_free_eps
-        self.hq_free_tol = hq_free_tol
-        self.debias = debias
-        self.warm_start = warm_start
-        self.anchor_radius = anchor_radius
-        self.aggregation = aggregation
-        self.delta = delta
-        self.precision = precision
-        self.window = window
         self.free_density = free_density
-        self.dtype = dtype
-        self.rank_dtype = rank_dtype
+        self.calibrate = calibrate
         self.n_jobs = n_jobs
         self.n_threads = n_threads
-        self.calibrate = calibrate
-        self.keyframe_novelty = keyframe_novelty
-        self.keyframe_cell = keyframe_cell
         self.random_state = random_state
+
+    def __getattr__(self, name: str):
+        # the flat attributes of earlier releases (pt.rank_keep is pt.ranking.rank_keep)
+        group = FLAT.get(name)
+        if group is None or group not in self.__dict__:
+            # not one of them: the error of the normal lookup (a property's NotFittedError)
+            return object.__getattribute__(self, name)
+        warnings.warn(f"ParameterTransport.{name} is deprecated and will be removed in the next "
+                      f"release; use .{group}.{name}", DeprecationWarning, stacklevel=2)
+        return getattr(self.__dict__[group], name)
 
     # ------------------------------------------------------------------ setup
     def _setup(self) -> None:
-        if not isinstance(self.atoms, AtomDictionary):
-            raise ValidationError(
-                f"atoms must be an AtomDictionary, got {type(self.atoms).__name__}")
+        check_instance("atoms", self.atoms, AtomDictionary)
         self.atoms.check_nonempty()
-        check_in("oos_map", self.oos_map, OOS_MAPS)
-        check_in("oos_points", self.oos_points, ("hits", "all"))
-        check_in("aggregation", self.aggregation, AGGREGATIONS)
-        check_in("calibrate", self.calibrate, CALIBRATIONS)
-        self._novelty = (None if self.keyframe_novelty is None else
-                         check_positive("keyframe_novelty", self.keyframe_novelty, strict=False))
-        if self._novelty is not None and self._novelty > 1:
-            raise ValidationError(f"keyframe_novelty must be None or in [0, 1], got "
-                                  f"{self.keyframe_novelty!r}")
-        self._coverage = Coverage(self.keyframe_cell)
-        self._p = dict(
+        p: dict = {}
+        for group in CONFIGS:
+            p.update(check_instance(group, getattr(self, group), CONFIGS[group]).check())
+        p.update(
             n_sectors=check_int("n_sectors", self.n_sectors, minimum=1),
             radius=check_positive("radius", self.atoms.radius if self.radius is None
                                   else self.radius),
-            rank_hits=check_int("rank_hits", self.rank_hits, minimum=1),
-            rank_free=check_int("rank_free", self.rank_free, minimum=1),
-            rank_keep=(None if self.rank_keep is None
-                       else check_int("rank_keep", self.rank_keep, minimum=1)),
-            rank_coarse_hits=check_int("rank_coarse_hits", self.rank_coarse_hits, minimum=1),
-            hq_samples=check_int("hq_samples", self.hq_samples, minimum=1),
-            hq_free_samples=check_int("hq_free_samples", self.hq_free_samples, minimum=1),
-            rank_eps=self.rank_eps, hq_eps=self.hq_eps,
-            hq_free_eps=self.hq_eps if self.hq_free_eps is None else self.hq_free_eps,
-            tol=check_positive("tol", self.tol),
-            hq_tol=check_positive("hq_tol", self.hq_tol),
-            hq_free_tol=check_positive("hq_free_tol", self.hq_free_tol),
-            rank_max_iter=check_int("rank_max_iter", self.rank_max_iter, minimum=1),
-            hq_max_iter=check_int("hq_max_iter", self.hq_max_iter, minimum=1),
             free_density=check_positive("free_density", self.free_density),
+            calibrate=check_in("calibrate", self.calibrate, CALIBRATIONS),
         )
-        for name in ("rank_eps", "hq_eps", "hq_free_eps"):
-            v = self._p[name]
-            try:
-                ok = float(v) > 0 and math.isfinite(float(v))
-            except (TypeError, ValueError):
-                ok = False
-            if not ok:
-                raise ValidationError(f"{name} (a Sinkhorn regularisation) must be > 0, got {v!r}")
+        self._p = p
+        self._novelty = p["keyframe_novelty"]
+        self._coverage = Coverage(p["keyframe_cell"])
         self._rng = check_random_state(self.random_state)
         # per-scan draws: default_rng([seed, scan_index]), independent of the scan order
         self._seed = (int(self.random_state) if isinstance(self.random_state, (int, np.integer))
@@ -318,24 +241,22 @@ class ParameterTransport(_SectorRanking):
         self._warm: dict = {}
         self._tau_cache: dict[int, float] = {}
         n_jobs = check_int("n_jobs", self.n_jobs, minimum=1)
-        self._threads = (None if self.n_threads is None
-                         else check_int("n_threads", self.n_threads, minimum=1))
+        self._threads = check_optional(check_int, "n_threads", self.n_threads, minimum=1)
         self._pool = ThreadPoolExecutor(max_workers=1) if n_jobs >= 2 else None
-        self._rot = default_rotations(self.n_rotations)
+        self._rot = default_rotations(p["n_rotations"])
         keep = self._p["rank_keep"]
         self._halving = (keep is not None and keep < len(self.atoms) * len(self._rot)
                          and self._p["rank_coarse_hits"] < self._p["rank_hits"])
         self._bank = _Bank(self.atoms, self._rot, self._p["rank_hits"], self._p["rank_free"],
                            self._p["hq_samples"], self._p["hq_free_samples"], self._rng,
-                           self.rank_dtype,
-                           self._p["rank_coarse_hits"] if self._halving else None)
-        delta = self.delta
+                           p["rank_dtype"], p["rank_coarse_hits"] if self._halving else None)
+        delta = p["delta"]
         if delta is None:
             # one fusion cell per source hinge spacing (aggregate.default_delta): jittered
             # copies of one source kernel share a cell instead of adding up
-            delta = default_delta([a.hinges * a.length_scale for a in self.atoms])
-        self._agg = KernelAggregator(self.aggregation, delta=delta,
-                                     precision=self.precision, window=self.window)
+            delta = default_delta([a.hinges * a.scale_m for a in self.atoms])
+        self._agg = KernelAggregator(p["aggregation"], delta=delta,
+                                     precision=p["precision"], window=p["window"])
         self.choices_: list[SectorChoice] = []
         self.adapt_ms_per_scan_: list[float] = []
         self.n_scans_ = 0
@@ -352,14 +273,14 @@ class ParameterTransport(_SectorRanking):
         """Reset, build the atom bank and every atom's self-map now (otherwise the self-maps
         are computed on first use, inside the first scans' timings)."""
         self._setup()
-        if self.debias:
-            p = self._p
+        p = self._p
+        if p["debias"]:
             with self._torch_scope():
                 for a in range(len(self.atoms)):
                     self._bank.self_map("hits", a, self._solve_hq, p["hq_eps"], p["hq_tol"])
                     # free-point self-maps: used by oos_points="all" and by free-only sectors
                     self._bank.self_map("free_small", a, self._solve_hq, p["hq_free_eps"],
-                                        p["hq_free_tol"], self.rank_dtype)
+                                        p["hq_free_tol"], p["rank_dtype"])
         return self
 
     # ------------------------------------------------------------------ fitting
@@ -383,15 +304,16 @@ class ParameterTransport(_SectorRanking):
         if self._n_hq_unconverged:
             warnings.warn(
                 f"{self._n_hq_unconverged} high-quality Sinkhorn solves did not converge to "
-                f"hq_tol={self._p['hq_tol']:g} (free-point solves: hq_free_tol="
-                f"{self._p['hq_free_tol']:g}) in hq_max_iter={self._p['hq_max_iter']}; "
+                f"coupling.hq_tol={self._p['hq_tol']:g} (free-point solves: coupling.hq_free_tol="
+                f"{self._p['hq_free_tol']:g}) in coupling.hq_max_iter={self._p['hq_max_iter']}; "
                 "increase hq_max_iter or hq_eps, or raise hq_tol", ConvergenceWarning,
                 stacklevel=3)
         if self._n_rank_unconverged:
             warnings.warn(
                 f"{self._n_rank_unconverged} ranking Sinkhorn batches did not converge to "
-                f"tol={self._p['tol']:g} (screening round: {_COARSE_TOL:g}) in rank_max_iter="
-                f"{self._p['rank_max_iter']}; increase rank_max_iter or rank_eps, or raise tol",
+                f"ranking.tol={self._p['tol']:g} (screening round: {_COARSE_TOL:g}) in "
+                f"ranking.rank_max_iter={self._p['rank_max_iter']}; increase rank_max_iter or "
+                "rank_eps, or raise tol",
                 ConvergenceWarning, stacklevel=3)
 
     def _partial(self, scan: Scan, scan_index: int) -> None:
@@ -512,7 +434,7 @@ class ParameterTransport(_SectorRanking):
         # free-point problems: the free-only sectors, and (oos_points="all") the free points
         # of the hit sectors, whose hinges then follow their nearest sample of either class
         free_jobs = [j for j, info in enumerate(plan_info) if info[6] == "free"]
-        if self.oos_points == "all":
+        if p["oos_points"] == "all":
             free_jobs += [j for j in hit_jobs if sectors[plan_info[j][0]]["free"].shape[0]
                           and bank.has_free[plan_info[j][1]]]
         fs = [bank.rotate(bank.hq_free_small[plan_info[j][1]], plan_info[j][2])
@@ -523,7 +445,7 @@ class ParameterTransport(_SectorRanking):
             (lambda: self._solve_hq(src, tgt, p["hq_eps"], p["hq_tol"])) if hit_jobs
             else (lambda: None),
             (lambda: self._solve_hq(fs, ft, p["hq_free_eps"], p["hq_free_tol"],
-                                    self.rank_dtype)) if free_jobs else (lambda: None))
+                                    p["rank_dtype"])) if free_jobs else (lambda: None))
         conv = np.ones(len(plan_info), dtype=bool)
         merr = np.zeros(len(plan_info))
         anchors: list = [None] * len(plan_info)
@@ -549,7 +471,7 @@ class ParameterTransport(_SectorRanking):
                     Xs0, T0 = anchors[j]
                     anchors[j] = (np.vstack([Xs0, fs[q]]), np.vstack([T0, Tq]))
         tick = self._tick("hq", tick)
-        ls = self.atoms.length_scale
+        ls = self.atoms.scale_m
         r2 = p["radius"] ** 2
         scan_hits = scan.hits()
         parts: dict[str, list] = {k: [] for k in ("h", "g", "m", "v", "sec", "atom", "rot")}
@@ -561,23 +483,23 @@ class ParameterTransport(_SectorRanking):
             if H.shape[0]:
                 Xs, Ts = anchors[j]
                 tree = cKDTree(Xs)
-                if self.oos_map == "ferradans":
+                if p["oos_map"] == "ferradans":
                     Hm = nearest_displacement(H, Xs, Ts, tree=tree)
                 else:
                     Hm = knn_displacement(H, Xs, Ts, tree=tree)
                 Hw = _denormalise(Hm, s["c"], s["psi"], ls)
                 d = Hw - scan.pose[:2]
                 keep = (d * d).sum(1) <= r2
-                if self.anchor_radius is not None:
+                if p["anchor_radius"] is not None:
                     dist, _ = tree.query(H, k=1)
-                    keep &= dist * ls <= self.anchor_radius
+                    keep &= dist * ls <= p["anchor_radius"]
             else:
                 Hw, keep = np.zeros((0, 2)), np.zeros(0, dtype=bool)
             nk = int(keep.sum())
             wm = atom.weight_mean[keep]
-            if self.calibrate in ("walls", "both") and nk:
+            if p["calibrate"] in ("walls", "both") and nk:
                 wm = wm * wall_support(Hw[keep], atom.gammas[keep], wm, scan_hits)
-            if self.calibrate in ("self", "both") and nk:
+            if p["calibrate"] in ("self", "both") and nk:
                 # a weight is as good as its sector's match (calibrate.py)
                 tau = shrink_factor(Hw[keep], atom.gammas[keep], wm, DEFAULT_CUTOFF,
                                     hits=s["world"][0], free=s["world"][1],
@@ -606,7 +528,7 @@ class ParameterTransport(_SectorRanking):
         a perfect match can do with these kernels; a target sector is judged against it."""
         if a not in self._tau_cache:
             at = self.atoms[a]
-            ls = at.length_scale
+            ls = at.scale_m
             t = shrink_factor(at.hinges * ls, at.gammas, at.weight_mean, DEFAULT_CUTOFF,
                               hits=at.hits * ls, free=at.free * ls, variances=at.weight_var)
             self._tau_cache[a] = max(t, 0.1)
@@ -616,11 +538,11 @@ class ParameterTransport(_SectorRanking):
                   ) -> np.ndarray:
         """The barycentric images ``T`` of the rotated atom samples ``X``, debiased (when
         ``debias``) to ``X + T_st(X) - T_ss(X)``: an identical target moves nothing."""
-        if not self.debias:
-            return T
         p = self._p
+        if not p["debias"]:
+            return T
         eps, tol, dt = ((p["hq_eps"], p["hq_tol"], None) if kind == "hits" else
-                        (p["hq_free_eps"], p["hq_free_tol"], self.rank_dtype))
+                        (p["hq_free_eps"], p["hq_free_tol"], p["rank_dtype"]))
         own = self._bank.self_map(kind, atom, self._solve_hq, eps, tol, dt)
         return X + T - self._bank.rotate(own, rot)
 

@@ -1,0 +1,424 @@
+"""The settings of :class:`~potmap.transport.transfer.ParameterTransport`, one object per step.
+
+Each step of a transfer (module docstring of :mod:`potmap.transport.transfer`) has its own small
+frozen dataclass; ``ParameterTransport`` keeps only the settings of the whole run (sectors,
+threads, seed, calibration) as keywords of its own:
+
+============================  ==========================  =====================================
+keyword of ParameterTransport class                       step
+============================  ==========================  =====================================
+``ranking``                   :class:`RankingConfig`      2, which atom x rotation serves a sector
+``coupling``                  :class:`CouplingConfig`     3, the high-quality transport
+``hinge_map``                 :class:`HingeMapConfig`     4, how the transport moves the hinges
+``aggregator``                :class:`AggregatorConfig`   5, the scans' kernels into one map
+``keyframes``                 :class:`KeyframeConfig`     which scans are transported at all
+============================  ==========================  =====================================
+
+Every field keeps the name of the flat keyword it replaces (``rank_eps`` is
+``RankingConfig.rank_eps``), so the deprecated flat spelling ``ParameterTransport(atoms,
+rank_eps=1e-2)`` maps onto exactly one field (:func:`fold_flat`). The configs are checked once,
+when the transport is set up (:meth:`check`), with the field named as ``ranking.rank_eps``; they
+turn into JSON and back (:meth:`to_dict`, :meth:`from_dict`, torch dtypes as their names).
+
+Examples
+--------
+>>> r = RankingConfig(rank_keep=4)
+>>> r.rank_keep, r.rank_hits
+(4, 200)
+>>> RankingConfig.from_dict(r.to_dict()) == r
+True
+>>> r.to_dict()["rank_dtype"]
+'float32'
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, fields, replace
+from typing import Any, ClassVar
+
+import torch
+
+from .._validation import (
+    check_fraction,
+    check_in,
+    check_int,
+    check_optional,
+    check_positive,
+)
+from ..errors import ValidationError
+from .aggregate import AGGREGATIONS
+from .mapping import OOS_MAPS
+
+__all__ = ["AggregatorConfig", "CouplingConfig", "HingeMapConfig", "KeyframeConfig",
+           "RankingConfig", "CONFIGS", "fold_flat", "settings_from_json", "settings_to_json"]
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+class _Config:
+    """What every config has: a name (the keyword of ParameterTransport), JSON, checks."""
+
+    group: ClassVar[str] = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as a JSON-able dict (torch dtypes as ``"float32"`` / ``"float64"``)."""
+        out = {}
+        for f in fields(self):  # type: ignore[arg-type]
+            v = getattr(self, f.name)
+            out[f.name] = str(v).removeprefix("torch.") if isinstance(v, torch.dtype) else v
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]):
+        """The config of :meth:`to_dict`'s dict (unknown names raise ``ValidationError``)."""
+        names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValidationError(f"unknown {cls.group} settings {unknown}; allowed: "
+                                  f"{sorted(names)}")
+        return cls(**{k: (_DTYPES.get(v, v) if k.endswith("dtype") and isinstance(v, str)
+                          else v) for k, v in d.items()})
+
+    def _name(self, field: str) -> str:
+        return f"{self.group}.{field}"
+
+    def _dtype(self, field: str) -> torch.dtype:
+        v = getattr(self, field)
+        v = _DTYPES.get(v, v) if isinstance(v, str) else v
+        if v not in _DTYPES.values():
+            raise ValidationError(f"{self._name(field)} must be one of torch.float32, "
+                                  f"torch.float64 (or their names), got {getattr(self, field)!r}")
+        return v
+
+    def check(self) -> dict[str, Any]:
+        """The checked values (by field name); a bad one raises naming ``group.field``."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class RankingConfig(_Config):
+    """Step 2: score every atom x rotation against a sector and keep the best.
+
+    Parameters
+    ----------
+    n_rotations : int, default 9
+        Rotations tried per atom (40 deg apart, about its hit centroid).
+    rank_hits, rank_free : int, default 200 and 50
+        Subsample sizes of the ranking solves (the authors').
+    rank_keep : int or None, default 8
+        Successive halving: every candidate is first scored with the hit subsamples cut to
+        ``rank_coarse_hits`` points (free points at full size), and only the ``rank_keep``
+        best per sector are solved again at full size. None (or at least the number of
+        candidates) solves every candidate at full size (the authors' ranking); see
+        ``docs/transport.md`` for its agreement with the full ranking and the time it saves.
+    rank_coarse_hits : int, default 24
+        Hit points per side in the first round (a nested, fixed subsample of the full one).
+    rank_eps : float, default 0.005
+        Ranking regularisation (normalised units, no cost normalisation).
+    tol : float, default 1e-3
+        L1 marginal error of the ranking solves (their decisions are identical to those at
+        1e-9 on town1 -> town2, costs within 3e-4 relative; ``docs/transport.md``).
+    rank_max_iter : int, default 1000
+        Iterations of a ranking solve.
+    rank_dtype : torch dtype, default float32
+        Precision of the ranking solves and of the free-point solves of ``oos_points="all"``
+        (half the memory traffic; same decisions).
+    warm_start : bool, default False
+        Start each ranking solve from the previous scan's atom-side potentials of the same
+        (sector, atom, rotation): about 20 % fewer iterations, but the extra half-step costs
+        about as much on 360-beam scans, hence off. It makes a scan depend on the previous one
+        (refused by :func:`~potmap.mapping.distributed.distributed_transfer`).
+
+    Examples
+    --------
+    >>> RankingConfig(rank_keep=None).check()["rank_keep"] is None
+    True
+    """
+
+    group: ClassVar[str] = "ranking"
+
+    n_rotations: int = 9
+    rank_hits: int = 200
+    rank_free: int = 50
+    rank_keep: int | None = 8
+    rank_coarse_hits: int = 24
+    rank_eps: float = 5e-3
+    tol: float = 1e-3
+    rank_max_iter: int = 1000
+    rank_dtype: torch.dtype = torch.float32
+    warm_start: bool = False
+
+    def check(self) -> dict[str, Any]:
+        n = self._name
+        return dict(
+            n_rotations=check_int(n("n_rotations"), self.n_rotations, minimum=1),
+            rank_hits=check_int(n("rank_hits"), self.rank_hits, minimum=1),
+            rank_free=check_int(n("rank_free"), self.rank_free, minimum=1),
+            rank_keep=check_optional(check_int, n("rank_keep"), self.rank_keep, minimum=1),
+            rank_coarse_hits=check_int(n("rank_coarse_hits"), self.rank_coarse_hits, minimum=1),
+            rank_eps=check_positive(n("rank_eps"), self.rank_eps),
+            tol=check_positive(n("tol"), self.tol),
+            rank_max_iter=check_int(n("rank_max_iter"), self.rank_max_iter, minimum=1),
+            rank_dtype=self._dtype("rank_dtype"),
+            warm_start=bool(self.warm_start),
+        )
+
+
+@dataclass(frozen=True)
+class CouplingConfig(_Config):
+    """Step 3: the high-quality transport of the chosen atom onto its sector.
+
+    Parameters
+    ----------
+    hq_samples : int, default 1500
+        Hit points per side (the authors').
+    hq_eps : float, default 2e-3
+        Regularisation on the max-normalised cost (the authors use 5e-4; 2e-3 gives the same
+        AUC and converges, ``docs/transport.md``).
+    hq_tol : float, default 1e-7
+        L1 marginal error (the authors' tolerance; reached by Sinkhorn followed by
+        Sinkhorn-Newton polishing, :mod:`~potmap.transport.sinkhorn`).
+    hq_max_iter : int, default 2000
+        Iterations at the final eps (eps-scaling levels come on top).
+    hq_free_samples : int, default 200
+        Free points per side of the free-point solves (free-only sectors, and the free points
+        of ``oos_points="all"``), solved in their own batch.
+    hq_free_eps : float, optional
+        Their regularisation (default ``hq_eps``).
+    hq_free_tol : float, default 1e-2
+        Their L1 marginal error (too large for Newton polishing; 1e-2 gives the maps of 1e-3
+        in fewer iterations, ``docs/architecture.md``).
+    dtype : torch dtype, default float64
+        Precision of the hit solves.
+    debias : bool, default True
+        Move hinges by ``T_st(x) - T_ss(x)`` instead of ``T_st(x) - x``: the entropic
+        barycentric map of a cloud onto itself pulls points towards their local mean by about
+        ``sqrt(eps)``; subtracting each atom's self-map (computed once per dictionary) leaves
+        the hinges exactly in place for an identical target.
+
+    Examples
+    --------
+    >>> c = CouplingConfig(hq_samples=400).check()
+    >>> c["hq_samples"], c["hq_free_eps"] == c["hq_eps"]
+    (400, True)
+    """
+
+    group: ClassVar[str] = "coupling"
+
+    hq_samples: int = 1500
+    hq_eps: float = 2e-3
+    hq_tol: float = 1e-7
+    hq_max_iter: int = 2000
+    hq_free_samples: int = 200
+    hq_free_eps: float | None = None
+    hq_free_tol: float = 1e-2
+    dtype: torch.dtype = torch.float64
+    debias: bool = True
+
+    def check(self) -> dict[str, Any]:
+        n = self._name
+        eps = check_positive(n("hq_eps"), self.hq_eps)
+        return dict(
+            hq_samples=check_int(n("hq_samples"), self.hq_samples, minimum=1),
+            hq_eps=eps,
+            hq_tol=check_positive(n("hq_tol"), self.hq_tol),
+            hq_max_iter=check_int(n("hq_max_iter"), self.hq_max_iter, minimum=1),
+            hq_free_samples=check_int(n("hq_free_samples"), self.hq_free_samples, minimum=1),
+            hq_free_eps=(eps if self.hq_free_eps is None
+                         else check_positive(n("hq_free_eps"), self.hq_free_eps)),
+            hq_free_tol=check_positive(n("hq_free_tol"), self.hq_free_tol),
+            dtype=self._dtype("dtype"),
+            debias=bool(self.debias),
+        )
+
+
+@dataclass(frozen=True)
+class HingeMapConfig(_Config):
+    """Step 4: how the transported samples move the atom's hinges.
+
+    Parameters
+    ----------
+    oos_map : {"ferradans", "knn"}, default "ferradans"
+        Out-of-sample map of the barycentric displacements: a hinge takes its nearest source
+        sample's displacement (the authors' choice), or a k-nearest-neighbour average.
+    oos_points : {"all", "hits"}, default "all"
+        Which samples move the hinges: ``"hits"`` (the authors) or ``"all"`` (free points are
+        transported too, by a second batched solve, and each hinge follows its nearest sample
+        of either class; better maps, ``docs/architecture.md``).
+    anchor_radius : float or None, default 1.0
+        Keep only hinges within this many metres of a transported source sample (a hinge no
+        sample constrains moves arbitrarily). None keeps all (the authors).
+
+    Examples
+    --------
+    >>> HingeMapConfig(anchor_radius=None).check()["anchor_radius"] is None
+    True
+    """
+
+    group: ClassVar[str] = "hinge_map"
+
+    oos_map: str = "ferradans"
+    oos_points: str = "all"
+    anchor_radius: float | None = 1.0
+
+    def check(self) -> dict[str, Any]:
+        n = self._name
+        return dict(oos_map=check_in(n("oos_map"), self.oos_map, OOS_MAPS),
+                    oos_points=check_in(n("oos_points"), self.oos_points, ("hits", "all")),
+                    anchor_radius=check_optional(check_positive, n("anchor_radius"),
+                                                 self.anchor_radius, strict=False))
+
+
+@dataclass(frozen=True)
+class AggregatorConfig(_Config):
+    """Step 5: every scan's transported kernels into one map
+    (:class:`~potmap.transport.aggregate.KernelAggregator`).
+
+    Parameters
+    ----------
+    aggregation : {"fuse", "concat"}, default "fuse"
+        Fuse the kernels that share a cell, or keep every one (parity with the authors).
+    delta : float, optional
+        Fusion cell size (m). Default: the median distance between neighbouring source hinges
+        (:func:`~potmap.transport.aggregate.default_delta`), so that overlapping scans'
+        jittered copies of one source kernel share a cell (``docs/transport.md``).
+    precision : {"average", "sum"}, default "average"
+        How fused weight variances combine.
+    window : int, optional
+        Sliding window (scans) of the instantaneous map.
+
+    Examples
+    --------
+    >>> AggregatorConfig(window=3).check()["window"]
+    3
+    """
+
+    group: ClassVar[str] = "aggregator"
+
+    aggregation: str = "fuse"
+    delta: float | None = None
+    precision: str = "average"
+    window: int | None = None
+
+    def check(self) -> dict[str, Any]:
+        n = self._name
+        return dict(aggregation=check_in(n("aggregation"), self.aggregation, AGGREGATIONS),
+                    delta=check_optional(check_positive, n("delta"), self.delta),
+                    precision=check_in(n("precision"), self.precision, ("average", "sum")),
+                    window=check_optional(check_int, n("window"), self.window, minimum=1))
+
+
+@dataclass(frozen=True)
+class KeyframeConfig(_Config):
+    """Which scans are transported (:mod:`~potmap.transport.keyframes`).
+
+    Parameters
+    ----------
+    keyframe_novelty : float in [0, 1] or None, default None
+        Transport only scans with at least this fraction of their hits (within the sector
+        radius) in ``keyframe_cell`` cells no transported scan covered; the others cost a
+        lookup and add nothing. None: every scan. It makes a scan depend on the ones before it
+        (refused by :func:`~potmap.mapping.distributed.distributed_transfer`).
+    keyframe_cell : float, default 1.0
+        Cell size (m) of the coverage grid.
+
+    Examples
+    --------
+    >>> KeyframeConfig(keyframe_novelty=0.5).check()
+    {'keyframe_novelty': 0.5, 'keyframe_cell': 1.0}
+    """
+
+    group: ClassVar[str] = "keyframes"
+
+    keyframe_novelty: float | None = None
+    keyframe_cell: float = 1.0
+
+    def check(self) -> dict[str, Any]:
+        n = self._name
+        return dict(keyframe_novelty=check_optional(check_fraction, n("keyframe_novelty"),
+                                                    self.keyframe_novelty),
+                    keyframe_cell=check_positive(n("keyframe_cell"), self.keyframe_cell))
+
+
+#: ParameterTransport's keyword -> its config class
+CONFIGS: dict[str, type] = {c.group: c for c in (RankingConfig, CouplingConfig, HingeMapConfig,
+                                                 AggregatorConfig, KeyframeConfig)}
+#: deprecated flat keyword -> the config keyword it belongs to
+FLAT: dict[str, str] = {f.name: g for g, c in CONFIGS.items() for f in fields(c)}
+
+
+def fold_flat(func: str, configs: dict[str, Any], flat: dict[str, Any], *, warn: bool = True,
+              base: dict[str, Any] | None = None, stacklevel: int = 3) -> dict[str, Any]:
+    """``configs`` (keyword -> config) with the deprecated flat keywords ``flat`` put into them.
+
+    Each flat keyword replaces its field (with a :class:`DeprecationWarning` that names the
+    new spelling, unless ``warn=False``) of the config given in ``configs``, or, where none is,
+    of ``base``'s (a caller's own defaults) or the class default. An unknown name raises
+    ``TypeError`` (as Python does for an unexpected keyword); a field given both ways, and
+    differently, raises ``ValidationError``.
+    """
+    unknown = sorted(set(flat) - set(FLAT))
+    if unknown:
+        raise TypeError(f"{func}() got an unexpected keyword argument {unknown[0]!r}")
+    out = dict(configs)
+    moves: dict[str, dict[str, Any]] = {}
+    for k, v in flat.items():
+        moves.setdefault(FLAT[k], {})[k] = v
+    for group, kw in moves.items():
+        cfg = out.get(group)
+        given = cfg is not None
+        if not given:
+            cfg = (base or {}).get(group) or CONFIGS[group]()
+        default = CONFIGS[group]()
+        for k, v in kw.items():
+            have = getattr(cfg, k)
+            if given and have != getattr(default, k) and have != v:
+                raise ValidationError(f"{func}: {k}= is the deprecated spelling of "
+                                      f"{group}.{k}; give it once, got {k}={v!r} and "
+                                      f"{group}={cfg!r}")
+        out[group] = replace(cfg, **kw)
+    if warn and flat:
+        new = ", ".join(f"{FLAT[k]}={CONFIGS[FLAT[k]].__name__}({k}=...)" for k in flat)
+        warnings.warn(f"{func}({', '.join(f'{k}=' for k in flat)}) is deprecated and will be "
+                      f"removed in the next release; use {new}", DeprecationWarning,
+                      stacklevel=stacklevel)
+    return out
+
+
+def settings_to_json(params: dict[str, Any]) -> dict[str, Any]:
+    """Keyword parameters of ParameterTransport as JSON: configs as ``{group: dict}``; a torch
+    dtype or another value JSON cannot hold raises ``ValidationError``."""
+    out = {}
+    for k, v in params.items():
+        if isinstance(v, _Config):
+            out[k] = v.to_dict()
+        elif v is None or isinstance(v, (bool, int, float, str)):
+            out[k] = v
+        else:
+            raise ValidationError(f"transport setting {k}={v!r} cannot be saved as JSON")
+    return out
+
+
+def settings_from_json(d: dict[str, Any]) -> dict[str, Any]:
+    """The inverse of :func:`settings_to_json`; flat keywords of files written before the
+    configs existed are put into their configs (no warning: the caller did not write them)."""
+    configs = {k: CONFIGS[k].from_dict(v) for k, v in d.items() if k in CONFIGS}
+    flat = {k: v for k, v in d.items() if k in FLAT}
+    rest = {k: v for k, v in d.items() if k not in CONFIGS and k not in FLAT}
+    return {**rest, **fold_flat("settings_from_json", configs, flat, warn=False)}
+
+
+def changed_settings(params: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """The settings of ``params`` (ParameterTransport keywords, configs included) that differ
+    from ``defaults``, by their flat names (``rank_keep``, not ``ranking``): what a record of a
+    run names, the same for both spellings of one transfer."""
+    out: dict[str, Any] = {}
+    for k, v in params.items():
+        if isinstance(v, _Config):
+            base = CONFIGS[k]()
+            out.update({f.name: getattr(v, f.name) for f in fields(v)  # type: ignore[arg-type]
+                        if getattr(v, f.name) != getattr(base, f.name)})
+        elif k not in defaults or v is not defaults[k] and v != defaults[k]:
+            out[k] = v
+    return out
