@@ -73,15 +73,26 @@ def check_kernel_arrays(hinges: Any, gammas: Any, weight_mean: Any, weight_var: 
 class KernelParams:
     """The parameters of ``M`` RBF kernels with Gaussian weights, as read from a file.
 
+    The one description of these arrays (:class:`potmap.models.KernelMap` holds the same, and
+    refers here); :func:`check_kernel_arrays` checks them for both.
+
     Parameters
     ----------
     hinges : (M, 2) array
-    gammas : (M,) array, kernel precisions (``lengthscale = 1/sqrt(2 gamma)``)
+        Kernel centres, in metres (world coordinates).
+    gammas : (M,) array
+        Kernel precisions, > 0: ``phi_m(x) = exp(-gamma_m |x - h_m|^2)``, so
+        ``lengthscale = 1/sqrt(2 gamma)``.
     weight_mean, weight_var : (M,) arrays
+        The Gaussian distribution of each kernel's weight, ``w_m ~ N(mean_m, var_m)``
+        (``var_m >= 0``).
     bias_mean, bias_var : float, default 0
+        The same for the bias weight (no bias: both 0).
     cutoff : float or None, default None
         Truncation radius in lengthscales; None: the model's default.
-    extra : dict of (M, ...) arrays, optional per-kernel metadata (e.g. ``"time"``)
+    extra : dict of (M, ...) arrays, optional
+        Per-kernel metadata carried along by selections and concatenations (e.g. ``"time"``,
+        ``"scan"``, ``"source"``).
 
     Examples
     --------

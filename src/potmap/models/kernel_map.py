@@ -35,12 +35,12 @@ class KernelMap(ProbitPredictions):
 
     Parameters
     ----------
-    hinges : (M, 2) array
-    gammas : (M,) array, kernel precisions (``lengthscale = 1/sqrt(2 gamma)``)
-    weight_mean, weight_var : (M,) arrays
-    bias_mean, bias_var : float
-    cutoff : float, truncation radius in lengthscales
-    extra : dict of (M,) arrays, optional per-kernel metadata (e.g. ``"time"``, ``"source"``)
+    hinges, gammas, weight_mean, weight_var, bias_mean, bias_var, extra
+        The arrays of :class:`~potmap.data.kernels.KernelParams` (described there, checked
+        by the same :func:`~potmap.data.kernels.check_kernel_arrays`);
+        ``KernelMap.from_params(params)`` is the model of a ``KernelParams``.
+    cutoff : float, default :data:`~potmap.features.DEFAULT_CUTOFF`
+        Truncation radius in lengthscales.
 
     Examples
     --------
