@@ -79,3 +79,34 @@ def test_figures_do_not_change_the_matplotlib_backend(tmp_path):
     fig.subplots().plot([0, 1], [0, 1])
     fig.savefig(tmp_path / "f.png")
     assert matplotlib.get_backend() == before
+
+
+def test_validation_helpers_read_name_must_be_got_value():
+    from potmap._validation import check_at_most, check_fraction, check_instance, check_optional
+    from potmap.transport import OnlineRePOT, RePOT
+
+    assert check_optional(check_fraction, "f", None) is None
+    assert check_optional(check_fraction, "f", 0.25) == 0.25
+    with pytest.raises(ValidationError, match=r"^f must be in \[0, 1\], got 1\.5$"):
+        check_optional(check_fraction, "f", 1.5)
+    with pytest.raises(ValidationError, match=r"^f must be >= 0, got -0\.1$"):
+        check_fraction("f", -0.1)
+    with pytest.raises(ValidationError, match=r"^prior must be a KernelMap, got list$"):
+        check_instance("prior", [], KernelMap)
+    with pytest.raises(ValidationError, match=r"^min_var must be <= prior_var \(1\), got 2$"):
+        check_at_most("min_var", 2, "prior_var", 1.0)
+    # the estimators use them: one message shape, each parameter checked when a fit starts
+    km = KernelMap([[0.0, 0.0]], [1.0], [1.0], [1.0])
+    X, y = np.zeros((4, 2)), np.array([0, 1, 0, 1])
+    for kw, msg in ((dict(pcg_rtol=0.0), r"pcg_rtol must be > 0, got 0\.0"),
+                    (dict(fill_spacing="x"), r"fill_spacing must be a positive number, 'auto' "
+                                             r"or None, got 'x'"),
+                    (dict(fill_spacing=1.0, fill_lengthscale=-1), r"fill_lengthscale must be > 0"),
+                    (dict(n_iter=0), r"n_iter must be >= 1, got 0")):
+        with pytest.raises(ValidationError, match=msg):
+            RePOT(km, **kw).fit(X, y)
+    with pytest.raises(ValidationError, match=r"prior must be a KernelMap \(the transported "
+                                              r"map\), got str"):
+        RePOT("km").fit(X, y)
+    with pytest.raises(ValidationError, match=r"min_var must be <= prior_var \(10\), got 20"):
+        OnlineRePOT(min_var=20).absorb(km, X, y)

@@ -53,7 +53,7 @@ from collections import deque
 
 import numpy as np
 
-from .._validation import check_in, check_int, check_positive
+from .._validation import check_in, check_int, check_optional, check_positive
 from ..models.kernel_map import KernelMap
 
 __all__ = ["KernelAggregator", "AGGREGATIONS", "DEFAULT_DELTA", "MIN_VAR", "default_delta"]
@@ -107,7 +107,7 @@ class KernelAggregator:
         self.mode = check_in("aggregation", mode, AGGREGATIONS)
         self.delta = check_positive("delta", delta)
         self.precision = check_in("precision", precision, ("average", "sum"))
-        self.window = None if window is None else check_int("window", window, minimum=1)
+        self.window = check_optional(check_int, "window", window, minimum=1)
         self._cap = 0
         self._n = 0
         self._cells: dict[int, int] = {}

@@ -33,7 +33,14 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .._validation import check_int, check_labels, check_points, check_positive
+from .._validation import (
+    check_instance,
+    check_int,
+    check_labels,
+    check_optional,
+    check_points,
+    check_positive,
+)
 from ..data.points import LabelledPoints
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
 from ..features import gamma_to_lengthscale, lengthscale_to_gamma, rbf_features
@@ -139,32 +146,37 @@ class RePOT:
         self.fill_lengthscale = fill_lengthscale
         self.fill_prior_var = fill_prior_var
 
-    def _check_prior(self) -> KernelMap:
-        if not isinstance(self.prior, KernelMap):
-            raise ValidationError(
-                f"prior must be a KernelMap (the transported map), got {type(self.prior).__name__}")
+    def _validated(self) -> dict:
+        """Every parameter, checked once (when a fit starts from the prior)."""
+        check_instance("prior", self.prior, KernelMap, "a KernelMap (the transported map)")
         if len(self.prior) == 0:
             raise ValidationError("the transported prior has no kernels; nothing to refine")
-        return self.prior
+        fs = self.fill_spacing
+        if isinstance(fs, (bool, str)) and fs != "auto":
+            raise ValidationError(f"fill_spacing must be a positive number, 'auto' or None, "
+                                  f"got {fs!r}")
+        return dict(
+            n_iter=check_int("n_iter", self.n_iter, minimum=1),
+            tol=check_positive("tol", self.tol),
+            var_scale=check_positive("var_scale", self.var_scale),
+            min_var=check_positive("min_var", self.min_var),
+            bias_prior_var=check_positive("bias_prior_var", self.bias_prior_var),
+            pcg_rtol=check_positive("pcg_rtol", self.pcg_rtol),
+            fill_spacing=fs if fs in (None, "auto") else check_positive("fill_spacing", fs),
+            fill_lengthscale=check_optional(check_positive, "fill_lengthscale",
+                                            self.fill_lengthscale),
+            fill_prior_var=check_positive("fill_prior_var", self.fill_prior_var),
+        )
 
     def _fill(self, km: KernelMap, X: np.ndarray) -> KernelMap:
         """The prior plus lattice kernels in the transport's gaps (see ``fill_spacing``)."""
-        if isinstance(self.fill_spacing, bool):
-            raise ValidationError(
-                f"fill_spacing must be a positive number, 'auto' or None, got "
-                f"{self.fill_spacing!r}")
-        if isinstance(self.fill_spacing, str):
-            if self.fill_spacing != "auto":
-                raise ValidationError(
-                    f"fill_spacing must be a positive number, 'auto' or None, got "
-                    f"{self.fill_spacing!r}")
+        p = self._p
+        s = p["fill_spacing"]
+        if s == "auto":
             s = 2.0 * float(np.median(gamma_to_lengthscale(km.gammas)))
-        else:
-            s = check_positive("fill_spacing", self.fill_spacing)
         self.fill_spacing_ = s
-        ls = s / 2.0 if self.fill_lengthscale is None else check_positive(
-            "fill_lengthscale", self.fill_lengthscale)
-        pv = check_positive("fill_prior_var", self.fill_prior_var)
+        ls = s / 2.0 if p["fill_lengthscale"] is None else p["fill_lengthscale"]
+        pv = p["fill_prior_var"]
         origin = X.min(0)
         cells = np.unique(np.round((X - origin) / s).astype(np.int64), axis=0)
         # the lattice nodes next to the data: each data cell and its 8 neighbours
@@ -187,14 +199,12 @@ class RePOT:
         return KernelMap(np.vstack([km.hinges, H]),
                          np.r_[km.gammas, np.full(n, lengthscale_to_gamma(ls))],
                          np.r_[km.weight_mean, np.zeros(n)],
-                         np.r_[km.weight_var, np.full(n, pv / check_positive(
-                             "var_scale", self.var_scale))],
+                         np.r_[km.weight_var, np.full(n, pv / p["var_scale"])],
                          km.bias_mean, km.bias_var, km.cutoff, extra)
 
     def _init(self, X: np.ndarray | None = None) -> None:
-        km = self._check_prior()
-        vs = check_positive("var_scale", self.var_scale)
-        mv = check_positive("min_var", self.min_var)
+        self._p = p = self._validated()
+        km, vs, mv = self.prior, p["var_scale"], p["min_var"]
         self.n_fill_ = 0
         self._bias = (self.fill_spacing is None) if self.bias is None else bool(self.bias)
         if self.fill_spacing is not None and X is not None:
@@ -203,7 +213,7 @@ class RePOT:
         self.mean_ = km.weight_mean.copy()
         self._prec = 1.0 / np.maximum(km.weight_var * vs, mv)
         if self._bias:
-            bv = check_positive("bias_prior_var", self.bias_prior_var)
+            bv = p["bias_prior_var"]
             # the bias weight is stored last: prior N(prior's bias mean, bias_prior_var)
             self.mean_ = np.append(self.mean_, km.bias_mean)
             self._prec = np.append(self._prec, 1.0 / bv)
@@ -257,8 +267,7 @@ class RePOT:
         return self._fit(X, y, ids)
 
     def _fit(self, X: np.ndarray, y: np.ndarray, ids: np.ndarray) -> RePOT:
-        n_iter = check_int("n_iter", self.n_iter, minimum=1)
-        tol = check_positive("tol", self.tol)
+        n_iter, tol = self._p["n_iter"], self._p["tol"]
         km = self._basis
         M = len(km)
         F = rbf_features(X, km.hinges, km.gammas, cutoff=km.cutoff, tree=self._tree).tocsc()
@@ -295,10 +304,10 @@ class RePOT:
                 c = FaT @ lam2
                 d = pb0 + float(lam2.sum())
                 mb = (bb - float(c @ m)) / d
-                m, _, _ = _pcg(matvec, bw - c * mb, diag, m, rtol=self.pcg_rtol, maxiter=2000)
+                m, _, _ = _pcg(matvec, bw - c * mb, diag, m, rtol=self._p["pcg_rtol"], maxiter=2000)
                 vb = 1.0 / d
             else:
-                m, _, _ = _pcg(matvec, bw, diag, m, rtol=self.pcg_rtol, maxiter=2000)
+                m, _, _ = _pcg(matvec, bw, diag, m, rtol=self._p["pcg_rtol"], maxiter=2000)
             xi_new = np.sqrt((Fa @ m + mb) ** 2 + Fa2 @ (1.0 / diag) + vb)
             rel = np.abs(xi_new - xi) / (1.0 + xi_new)
             change = float(np.quantile(rel, 0.99)) if rel.size else 0.0

@@ -31,6 +31,7 @@ from ..._validation import (
     check_in,
     check_int,
     check_labels,
+    check_optional,
     check_points,
     check_positive,
     check_random_state,
@@ -244,17 +245,14 @@ class AutomorphingHilbertMap(ParamsMixin):
         if isinstance(dtype, torch.dtype):
             dtype = {v: k for k, v in _DTYPES.items()}.get(dtype, str(dtype))
         check_in("dtype", dtype, tuple(_DTYPES))
-        ls = None if self.lengthscale is None else check_positive("lengthscale",
-                                                                   self.lengthscale)
+        ls = check_optional(check_positive, "lengthscale", self.lengthscale)
         return dict(
             spacing=spacing,
-            n_hinges=None if self.n_hinges is None else check_int("n_hinges", self.n_hinges,
-                                                                    minimum=1),
+            n_hinges=check_optional(check_int, "n_hinges", self.n_hinges, minimum=1),
             init=check_in("init", self.init, ("hits", "halton", "grid")),
             hit_spacing=check_positive("hit_spacing", self.hit_spacing),
             lengthscale=ls,
-            hinge_std=None if self.prior_hinge_std is None else check_positive(
-                "prior_hinge_std", self.prior_hinge_std),
+            hinge_std=check_optional(check_positive, "prior_hinge_std", self.prior_hinge_std),
             gamma_shape=check_positive("prior_gamma_shape", self.prior_gamma_shape),
             gamma_rate=check_positive("prior_gamma_rate", self.prior_gamma_rate),
             weight_std=check_positive("prior_weight_std", self.prior_weight_std),
@@ -267,14 +265,12 @@ class AutomorphingHilbertMap(ParamsMixin):
             n_steps=check_int("n_steps", self.n_steps, minimum=1),
             lr=check_positive("lr", self.lr),
             batch_size=check_int("batch_size", self.batch_size, minimum=1),
-            tol=None if self.tol is None else check_positive("tol", self.tol),
-            margin=None if self.refresh_margin is None else check_positive(
-                "refresh_margin", self.refresh_margin),
+            tol=check_optional(check_positive, "tol", self.tol),
+            margin=check_optional(check_positive, "refresh_margin", self.refresh_margin),
             cutoff=check_positive("cutoff", self.cutoff),
             device=torch.device(self.device),
             dtype=_DTYPES[dtype],
-            n_threads=None if self.n_threads is None else check_int("n_threads", self.n_threads,
-                                                                    minimum=1),
+            n_threads=check_optional(check_int, "n_threads", self.n_threads, minimum=1),
         )
 
     # ------------------------------------------------------------------ fitting
