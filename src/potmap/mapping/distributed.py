@@ -277,8 +277,10 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         ``on_scan(index, scan, kernels)`` for every scan reduced by this call, in scan order,
         with its transported kernels (e.g. :class:`potmap.rerun_log.RerunLog`).
     **params
-        Keyword parameters of :class:`~potmap.transport.ParameterTransport`
-        (``warm_start=True`` is refused: it makes a scan depend on the previous one).
+        Keyword parameters of :class:`~potmap.transport.ParameterTransport` (its configs,
+        ``ranking=RankingConfig(...)`` etc.; ``RankingConfig(warm_start=True)`` and a
+        ``KeyframeConfig(keyframe_novelty=...)`` are refused: they make a scan depend on the
+        scans before it).
 
     Returns
     -------
