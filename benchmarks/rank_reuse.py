@@ -36,15 +36,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from potmap.errors import ConvergenceWarning  # noqa: E402
 from potmap.evaluation.runner import evaluate  # noqa: E402
 from potmap.io.atomic import atomic_write  # noqa: E402
-from potmap.transport import ParameterTransport, RankReuse  # noqa: E402
+from potmap.transport import ParameterTransport, RankingConfig, RankReuse  # noqa: E402
 from record import DEV, atoms_for, load_log, log_path  # noqa: E402
+
+
+def _reuse(**kw) -> RankingConfig:
+    """The default ranking with incremental ranking ``RankReuse(**kw)``."""
+    return RankingConfig(rank_reuse=RankReuse(**kw))
+
 
 #: ranking variants: name -> ParameterTransport keyword arguments
 VARIANTS: dict[str, dict] = {
     "full ranking": {},
-    "reuse (defaults: 3 candidates, refresh 10, degrade 2)": {"rank_reuse": RankReuse()},
-    "reuse, degrade 1.25": {"rank_reuse": RankReuse(degrade=1.25)},
-    "reuse, no fallback on degrade": {"rank_reuse": RankReuse(degrade=1e9)},
+    "reuse (defaults: 3 candidates, refresh 10, degrade 2)": {"ranking": _reuse()},
+    "reuse, degrade 1.25": {"ranking": _reuse(degrade=1.25)},
+    "reuse, no fallback on degrade": {"ranking": _reuse(degrade=1e9)},
 }
 
 

@@ -498,6 +498,22 @@ def render_pot_online_targets(figures: Path) -> list[str]:
     return out
 
 
+def render_rank_reuse(figures: Path) -> list[str]:
+    """Incremental ranking against the full ranking (``rank_reuse.json``)."""
+    d = _load(figures, "rank_reuse.json")
+    out = ["| log (split) | ranking | AUC / NLL | ranking ms/scan | adaptation ms/scan (median) "
+           "| choices equal to the full ranking's | kept from the previous scan "
+           "| full / re-scored / fell back on degradation |", "|---|---|---|---|---|---|---|---|"]
+    for log, r in d["logs"].items():
+        for name, v in r["variants"].items():
+            st = v["ranking_stats"]
+            out.append(f"| {log} ({r['split']}) | {name} | {_fmt(v['auc'])} / {_fmt(v['nll'])} | "
+                       f"{_fmt(v['rank_ms_per_scan'], 1)} | {_fmt(v['adapt_ms_per_scan'], 1)} | "
+                       f"{100 * v['agreement_with_full']:.1f}% | {100 * v['persistence']:.1f}% | "
+                       f"{st['full']} / {st['reused']} / {st['degraded']} |")
+    return out
+
+
 RENDERERS = {
     "record": render_record, "record-floor": render_floor, "record-time": render_record_time,
     "record-distance": render_distance, "bhm-octomap": render_bhm_octomap,
@@ -507,7 +523,7 @@ RENDERERS = {
     "pot-speed-authors": render_pot_speed_authors, "pot-targets": render_pot_targets,
     "bhm-basis": render_bhm_basis,
     "pot-online": render_pot_online, "pot-fusion": render_pot_fusion,
-    "pot-online-targets": render_pot_online_targets,
+    "pot-online-targets": render_pot_online_targets, "rank-reuse": render_rank_reuse,
 }
 
 

@@ -10,66 +10,17 @@ the fixed, rotated subsamples of every atom. The pipeline is described in
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from .._validation import check_int, check_positive
+from .._validation import check_int
 from ..data.scan import Scan
-from ..errors import ValidationError
 from .atoms import AtomDictionary, _normalise, rotation_matrix, scan_sectors
 from .sinkhorn import sinkhorn_points
 
 #: L1 marginal error of the first (screening) round of successive halving
 _COARSE_TOL = 1e-2
-
-
-@dataclass(frozen=True)
-class RankReuse:
-    """Incremental ranking: re-score each sector's previous best candidates only.
-
-    Consecutive scans overlap, so a sector's best atom x rotation rarely changes. With this
-    setting, a scan whose every sector was fully ranked before is scored on the
-    ``candidates`` best candidates of that sector's last full ranking (with the same cost
-    divisors, so the scores mean what they meant then); the full ranking runs again every
-    ``refresh`` scans, for a scan with a sector seen for the first time, and when a sector's
-    best re-scored score exceeds its last full best by more than the factor ``degrade``.
-    ``ParameterTransport.ranking_stats_`` counts the rankings run in full (``full``) and
-    re-scored (``reused``), and the fallbacks to the full ranking on degradation
-    (``degraded``) and for a sector without a previous full ranking (``new_sector``, the
-    first scan's included).
-
-    Parameters
-    ----------
-    candidates : int, default 3
-        Candidates re-scored per sector (at least 1).
-    refresh : int, default 10
-        A full ranking at least every ``refresh`` scans (1: always the full ranking).
-    degrade : float, default 2.0
-        A re-scored best score above ``degrade`` x the last full best triggers the full ranking
-        (at least 1).
-
-    Examples
-    --------
-    >>> RankReuse(candidates=2).refresh
-    10
-    """
-
-    candidates: int = 3
-    refresh: int = 10
-    degrade: float = 2.0
-
-    def validated(self) -> RankReuse:
-        """This setting, checked (clear errors naming the field)."""
-        c = check_int("rank_reuse.candidates", self.candidates, minimum=1)
-        r = check_int("rank_reuse.refresh", self.refresh, minimum=1)
-        d = check_positive("rank_reuse.degrade", self.degrade)
-        if d < 1.0:
-            raise ValidationError(
-                f"rank_reuse.degrade must be >= 1 (a factor on the last full best score), got "
-                f"{self.degrade!r}")
-        return RankReuse(c, r, float(d))
 
 
 def default_rotations(n: int = 9) -> np.ndarray:
@@ -156,7 +107,7 @@ class _SectorRanking:
         p = self._p
         secs = scan_sectors(scan, n_sectors=p["n_sectors"], radius=p["radius"],
                             free_density=p["free_density"], random_state=rng)
-        ls = self.atoms.length_scale
+        ls = self.atoms.scale_m
         out = []
         for k in range(secs.n_sectors):
             H, F = secs.sector(k)
@@ -207,14 +158,14 @@ class _SectorRanking:
         X, a = Xa[flat], wa[flat]
         Yt, wt = _pad([sectors[i][key] for i in with_pts])
         rep = torch.as_tensor(counts)
-        Y = torch.as_tensor(Yt, dtype=self.rank_dtype).repeat_interleave(rep, dim=0)
-        b = torch.as_tensor(wt, dtype=self.rank_dtype).repeat_interleave(rep, dim=0)
+        Y = torch.as_tensor(Yt, dtype=self._p["rank_dtype"]).repeat_interleave(rep, dim=0)
+        b = torch.as_tensor(wt, dtype=self._p["rank_dtype"]).repeat_interleave(rep, dim=0)
         init = None
-        warm = self.warm_start and cand is None
+        warm = self._p["warm_start"] and cand is None
         if warm:
             rows = [self._warm.get((kind, sectors[i]["k"])) for i in with_pts]
             if any(r is not None for r in rows):
-                init = torch.cat([torch.zeros(c, X.shape[1], dtype=self.rank_dtype)
+                init = torch.cat([torch.zeros(c, X.shape[1], dtype=self._p["rank_dtype"])
                                   if r is None else r for r, c in zip(rows, counts, strict=True)])
         if kind == "coarse_hits":
             # a screen: its costs only decide which candidates the full solve sees
@@ -276,7 +227,7 @@ class _SectorRanking:
                     self._reuse_state.pop(s["k"], None)
         return scores, d_hit, d_free
 
-    def _rank_reused(self, sectors, reuse: RankReuse):
+    def _rank_reused(self, sectors, reuse):
         """The incremental ranking (:class:`RankReuse`), or None where the full one is due."""
         self._since_full += 1
         if self._since_full >= reuse.refresh:
@@ -354,7 +305,7 @@ class _SectorRanking:
         res = sinkhorn_points(X, Y, a, b, eps=self._p["rank_eps"], cost_norm=None,
                               max_iter=self._p["rank_max_iter"],
                               tol=self._p["tol"] if tol is None else tol,
-                              eps_scaling=False, dtype=self.rank_dtype, init=init, warn=False)
+                              eps_scaling=False, dtype=self._p["rank_dtype"], init=init, warn=False)
         return res.cost.double().numpy(), res.all_converged, res.n_iter, res.f
 
     def _solve_hq(self, src: list[np.ndarray], tgt: list[np.ndarray], eps: float, tol: float,
@@ -366,7 +317,7 @@ class _SectorRanking:
         res = sinkhorn_points(Xp, Yp, wx, wy, eps=eps, cost_norm="max",
                               max_iter=self._p["hq_max_iter"], tol=tol,
                               eps_scaling=True, eps_decay=0.25, iters_per_level=30,
-                              level_tol=1e-2, dtype=self.dtype if dtype is None else dtype,
+                              level_tol=1e-2, dtype=self._p["dtype"] if dtype is None else dtype,
                               warn=False)
         T = res.barycentric_map().double().numpy()
         return ([T[j, : src[j].shape[0]] for j in range(len(src))], res.converged.numpy(),
