@@ -59,12 +59,25 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
 
+    return ablate(args, {"knn floor": ("knn", {}),
+                         **{v: ("bhm", VARIANTS[v]) for v in args.variants}},
+                  "python benchmarks/bhm_basis.py " + " ".join(
+                      argv if argv is not None else sys.argv[1:]))
+
+
+def ablate(args, variants: dict[str, tuple[str, dict]], command: str,
+           evaluate_kw: dict | None = None) -> int:
+    """Score every ``variant -> (model, params)`` on ``args.logs`` x ``args.protocols``.
+
+    Rows go to ``args.json`` as they are measured (a rerun skips the rows the file holds); the
+    table printed at the end says whether each row beats the kNN floor (the ``"knn floor"``
+    variant). ``evaluate_kw`` are extra keyword arguments of ``evaluate`` (protocol options).
+    """
     doc = {"rows": []}
     if args.json is not None and args.json.exists():
         doc = json.loads(args.json.read_text())
     doc.update(machine=f"{platform.node()} {platform.processor() or platform.machine()}",
-               max_scans=args.max_scans, command="python benchmarks/bhm_basis.py "
-               + " ".join(argv if argv is not None else sys.argv[1:]))
+               max_scans=args.max_scans, command=command)
     have = {(r["dataset"], r["protocol"], r["variant"]) for r in doc["rows"]}
 
     def save():
@@ -78,36 +91,36 @@ def main(argv=None) -> int:
             continue
         seq = load_log(name, args.max_scans)
         for protocol in args.protocols:
-            for variant in ["knn floor", *args.variants]:
+            for variant, (model, params) in variants.items():
                 if (name, protocol, variant) in have:
                     continue
-                model = "knn" if variant == "knn floor" else "bhm"
-                params = {} if model == "knn" else VARIANTS[variant]
                 t0 = time.perf_counter()
                 with warnings.catch_warnings(record=True) as caught:
                     warnings.simplefilter("always")
                     r = evaluate(seq, model, protocol=protocol, seed=args.seed, params=params,
-                                 measure_query=False)
+                                 measure_query=False, **(evaluate_kw or {}).get(protocol, {}))
                 row = {k: v for k, v in r.as_dict().items()
                        if k in ("auc", "nll", "acc", "fit_ms_per_scan",
-                                "fit_ms_per_scan_median", "n_test", "n_train_scans")}
+                                "fit_ms_per_scan_median", "n_test", "n_train_scans",
+                                "n_kernels", "n_checkpoints")}
                 row.update(dataset=name, protocol=protocol, variant=variant, seed=args.seed,
-                           params=dict(params),
+                           model=model, params=dict(params),
                            wall_s=time.perf_counter() - t0,
                            warnings=sorted({type(w.message).__name__ for w in caught}))
                 doc["rows"].append(row)
                 save()
                 print(f"{name:16s} {protocol:8s} {variant:28s} AUC {r.auc:.4f} NLL {r.nll:.4f} "
-                      f"{r.fit_ms_per_scan_median:7.2f} ms/scan", file=sys.stderr, flush=True)
+                      f"{r.fit_ms_per_scan:9.2f} ms/scan", file=sys.stderr, flush=True)
     save()
-    print(f"\n{'log':16s} {'protocol':8s} {'variant':28s} {'AUC':>7s} {'NLL':>7s} beats floor")
+    print(f"\n{'log':16s} {'protocol':8s} {'variant':28s} {'AUC':>7s} {'NLL':>7s} "
+          f"{'ms/scan':>9s} beats floor")
     floors = {(r["dataset"], r["protocol"]): r for r in doc["rows"] if r["variant"] == "knn floor"}
     for r in doc["rows"]:
         f = floors.get((r["dataset"], r["protocol"]))
         verdict = "" if f is None or r is f else (
             "yes" if r["auc"] >= f["auc"] and r["nll"] <= f["nll"] else "no")
         print(f"{r['dataset']:16s} {r['protocol']:8s} {r['variant']:28s} {r['auc']:7.4f} "
-              f"{r['nll']:7.4f} {verdict}")
+              f"{r['nll']:7.4f} {r['fit_ms_per_scan']:9.2f} {verdict}")
     return 0
 
 

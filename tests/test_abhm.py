@@ -30,7 +30,9 @@ from potmap.models.abhm.features import dense_logit_moments, sparse_logit_moment
 # short fits on purpose: their ConvergenceWarnings are expected (one test checks the warning)
 pytestmark = pytest.mark.filterwarnings("ignore::potmap.errors.ConvergenceWarning")
 
-FAST = dict(random_state=0)
+# the automorphing kernels alone: these tests check their mechanics on toy scenes, without the
+# BHM background of the defaults (tests/test_abhm_background.py covers it)
+FAST = dict(random_state=0, background=None)
 
 
 def wall_scene(n=1500, seed=0, size=(4.0, 4.0), wall_x=2.0, thickness=0.15):
@@ -176,7 +178,7 @@ def test_hinges_move_onto_a_wall():
 def test_fit_predicts_the_scene_and_exports_a_kernel_map():
     X, y = wall_scene(1500)
     # 300 steps: with the tight bias prior, free space is carried by kernels and takes longer
-    m = AutomorphingHilbertMap(n_steps=300, **FAST).fit(X, y)
+    m = AutomorphingHilbertMap(n_steps=300, tol=0.01, **FAST).fit(X, y)
     assert m.n_kernels_ == len(m.hinges_) == len(m.gammas_) == len(m.weights_var_)
     Xq = np.array([[2.0, 2.0], [0.5, 2.0], [3.5, 1.0]])
     p = m.predict_proba(Xq)
@@ -237,7 +239,7 @@ def test_same_seed_same_fit_in_separate_processes():
 def test_warns_with_the_fix_when_not_converged():
     X, y = wall_scene(400)
     with pytest.warns(ConvergenceWarning, match="increase n_steps or lr"):
-        AutomorphingHilbertMap(n_steps=5, **FAST).fit(X, y)
+        AutomorphingHilbertMap(n_steps=5, tol=0.01, **FAST).fit(X, y)
 
 
 def test_nothing_touches_a_gpu():

@@ -389,9 +389,9 @@ def _short(model: str) -> str:
 
 def _abhm_window(pts, Xt: np.ndarray, cfg: InstantaneousConfig, seed: int,
                  counts: dict[str, int]) -> tuple[np.ndarray, float]:
-    from ..models.abhm import AutomorphingHilbertMap, TiledABHM
+    from ..models.abhm import NO_BACKGROUND, AutomorphingHilbertMap, TiledABHM
 
-    params = dict(cfg.abhm_params)
+    params = {**NO_BACKGROUND, **dict(cfg.abhm_params)}  # the paper's ABHM: no background
     tile = {k: params.pop(k) for k in ("region_size", "border") if k in params}
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:

@@ -517,7 +517,7 @@ def _source_model_factory(source_model: str, hinge_spacing: float, params: dict)
     check_in("source_model", source_model, SOURCE_MODELS)
     if source_model in ("auto", "abhm"):
         try:  # ABHM needs torch; "auto" falls back to BHM without it
-            from ..models.abhm import AutomorphingHilbertMap
+            from ..models.abhm import NO_BACKGROUND, AutomorphingHilbertMap
         except ImportError:
             if source_model == "abhm":
                 raise ValidationError(
@@ -526,8 +526,10 @@ def _source_model_factory(source_model: str, hinge_spacing: float, params: dict)
         else:
             def make_abhm(area, seed):
                 # ABHM draws its initial hinges and its ELBO samples: seed it from
-                # build_atoms' random_state unless source_params names its own
-                return AutomorphingHilbertMap(**{"random_state": seed,
+                # build_atoms' random_state unless source_params names its own. Atoms keep
+                # ABHM without a background (a transported BHM would speak for space the
+                # sector never saw), as the BHM source keeps SINGLE_SCALE
+                return AutomorphingHilbertMap(**{**NO_BACKGROUND, "random_state": seed,
                                                  "hinge_spacing": hinge_spacing, **params})
 
             return "abhm", make_abhm

@@ -19,7 +19,7 @@ Examples
 True
 """
 
-from .estimator import AutomorphingHilbertMap
+from .estimator import NO_BACKGROUND, AutomorphingHilbertMap
 from .features import NeighbourList
 from .hinges import hit_hinges, initial_hinges
 from .likelihood import BernoulliLogitLikelihood
@@ -28,7 +28,7 @@ from .posterior import ABHMPrior, Positive, VariationalPosterior
 from .prediction import mc_predict
 from .regions import TiledABHM, fit_abhm_scans
 
-__all__ = ["AutomorphingHilbertMap", "TiledABHM", "fit_abhm_scans", "load", "initial_hinges",
+__all__ = ["AutomorphingHilbertMap", "NO_BACKGROUND", "TiledABHM", "fit_abhm_scans", "load", "initial_hinges",
            "hit_hinges", "mc_predict", "NeighbourList",
            "BernoulliLogitLikelihood", "ELBOTerms", "VariationalELBO", "ABHMPrior", "Positive",
            "VariationalPosterior"]

@@ -40,33 +40,32 @@ from ...features import DEFAULT_CUTOFF, gamma_to_lengthscale, lengthscale_to_gam
 from ...io.atomic import load_npz, save_npz
 from ..kernel_map import KernelMap
 from ..predictive import proba_columns, probability_mean_std, probit_probability
+from .background import BACKGROUNDS, fit_background
 from .features import NeighbourList
-from .hinges import (
-    hit_hinges,
-    initial_hinges,
-)
+from .hinges import hit_hinges, initial_hinges
 from .likelihood import BernoulliLogitLikelihood
 from .objective import VariationalELBO
 from .posterior import ABHMPrior, VariationalPosterior
-from .prediction import (
-    mc_predict,
-)
-from .warm_start import (
-    _jj_weights,
-)
+from .prediction import mc_predict
+from .warm_start import _jj_weights
 
-__all__ = ["AutomorphingHilbertMap", "initial_hinges", "hit_hinges", "mc_predict"]
+__all__ = ["AutomorphingHilbertMap", "initial_hinges", "hit_hinges", "mc_predict",
+           "NO_BACKGROUND"]
 
 log = logging.getLogger(__name__)
 
+#: ABHM without a background, as before issue 13 (``AutomorphingHilbertMap(**NO_BACKGROUND)``):
+#: no BHM under the kernels, up to 500 steps with the early stop (the transport's source maps
+#: and the paper experiments keep it)
+NO_BACKGROUND = {"background": None, "n_steps": 500, "tol": 0.01}
 _KIND = "abhm"
-_VERSION = 1
+_VERSION = 2  # 2: the background kernels (version 1 files have none and still load)
 _SCALE_GAIN = 5.0
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 #: the constructor parameters (kept for callers; get_params reads the signature)
 _PARAMS = ("hinge_spacing", "hit_spacing", "n_hinges", "hinges", "init", "area", "prune_empty", "lengthscale",
            "prior_hinge_std", "prior_gamma_shape", "prior_gamma_rate", "prior_weight_std",
-           "prior_bias_std", "bias", "init_weights", "n_samples", "n_steps", "lr", "batch_size", "tol",
+           "prior_bias_std", "bias", "background", "init_weights", "n_samples", "n_steps", "lr", "batch_size", "tol",
            "refresh_margin", "cutoff", "device", "dtype", "n_threads", "random_state")
 
 
@@ -132,22 +131,32 @@ class AutomorphingHilbertMap(ParamsMixin):
     bias : bool or float, default True
         True: a learned bias weight; a float: a fixed bias of that value (tiles share one);
         False: no bias (unseen space predicts 0.5).
+    background : {None, "bhm", "coarse"}, default "bhm"
+        ``"bhm"``: fit a :class:`~potmap.models.bhm.BayesianHilbertMap` with its defaults first
+        (batch, on the same points) and learn the automorphing kernels as a correction of its
+        logit, which enters the ELBO as a fixed per-point mean and variance; the warm start of
+        ``q(w)`` then starts from the BHM's prediction, and the map predicts with both kernel
+        sets. ``"coarse"``: the same with a coarse BHM only (a 2 m lattice of 1 m kernels and
+        a bias). None: no background (then use ``NO_BACKGROUND``'s 500 steps with the early
+        stop). See ``potmap.models.abhm.background`` and ``docs/defaults.md``.
     init_weights : {"jj", "zero"}, default "jj"
         Start ``q(w)`` from the Jaakkola-Jordan mean-field solution for the initial geometry
         (a few sparse CG solves), or from zero.
     n_samples : int, default 4
         Geometry samples ``S`` per ELBO step (the authors use 19; 4 beats 1 and 2 here).
-    n_steps : int, default 500
-        Maximum Adam steps.
+    n_steps : int, default 50
+        Maximum Adam steps. Over the BHM background 50 steps from the warm start do as well as
+        500 with the early stop on the dev logs, at a fraction of the time
+        (``docs/defaults.md``); without a background use 500 (``NO_BACKGROUND``).
     lr : float, default 0.02
         Adam learning rate (hinge means use ``lr * hinge_spacing`` metres).
     batch_size : int, default 32768
         Points per step; full batch when ``n <= batch_size``, else minibatches with the
         ``N / B`` likelihood scaling.
-    tol : float or None, default 0.01
-        Stop when the ELBO (averaged over windows of 25 steps) rose over the last window by
-        less than ``tol`` times its total rise since the first window; None runs all
-        ``n_steps``. Otherwise a :class:`~potmap.errors.ConvergenceWarning` names the fix.
+    tol : float or None, default None
+        None runs all ``n_steps``; a float (``NO_BACKGROUND``: 0.01) stops when the ELBO
+        (averaged over windows of 25 steps) rose over the last window by less than ``tol``
+        times its total rise since the first window (judged from 100 steps on). Otherwise a :class:`~potmap.errors.ConvergenceWarning` names the fix.
     refresh_margin : float, optional
         Drift (m) a hinge may make before the neighbour lists are rebuilt; default a quarter
         of the smallest initial spacing (``hit_spacing`` with ``init="hits"``). Lists are also
@@ -190,9 +199,9 @@ class AutomorphingHilbertMap(ParamsMixin):
                  lengthscale: float | None = None, prior_hinge_std: float | None = None,
                  prior_gamma_shape: float = 1.05, prior_gamma_rate: float = 0.03,
                  prior_weight_std: float = 10.0, prior_bias_std: float = 0.3,
-                 bias: bool | float = True,
-                 init_weights: str = "jj", n_samples: int = 4, n_steps: int = 500,
-                 lr: float = 0.02, batch_size: int = 32768, tol: float | None = 0.01,
+                 bias: bool | float = True, background: str | None = "bhm",
+                 init_weights: str = "jj", n_samples: int = 4, n_steps: int = 50,
+                 lr: float = 0.02, batch_size: int = 32768, tol: float | None = None,
                  refresh_margin: float | None = None, cutoff: float = DEFAULT_CUTOFF,
                  device: str = "cpu", dtype: str = "float32", n_threads: int | None = 1,
                  random_state=None) -> None:
@@ -210,6 +219,7 @@ class AutomorphingHilbertMap(ParamsMixin):
         self.prior_weight_std = prior_weight_std
         self.prior_bias_std = prior_bias_std
         self.bias = bias
+        self.background = background
         self.init_weights = init_weights
         self.n_samples = n_samples
         self.n_steps = n_steps
@@ -260,6 +270,7 @@ class AutomorphingHilbertMap(ParamsMixin):
             weight_std=check_positive("prior_weight_std", self.prior_weight_std),
             bias_std=check_positive("prior_bias_std", self.prior_bias_std),
             bias_mode=bias_mode, bias_value=bias_value,
+            background=self._validated_background(),
             init_weights=check_in("init_weights", self.init_weights, ("jj", "zero")),
             min_spacing=min(spacing, check_positive("hit_spacing", self.hit_spacing))
             if self.init == "hits" and self.hinges is None else spacing,
@@ -276,6 +287,13 @@ class AutomorphingHilbertMap(ParamsMixin):
             n_threads=None if self.n_threads is None else check_int("n_threads", self.n_threads,
                                                                     minimum=1),
         )
+
+    def _validated_background(self) -> str | None:
+        if self.background is None or (isinstance(self.background, str)
+                                       and self.background in BACKGROUNDS):
+            return self.background
+        raise ValidationError(f"background must be None or one of {BACKGROUNDS}, got "
+                              f"{self.background!r}")
 
     # ------------------------------------------------------------------ fitting
     def fit(self, X, y) -> AutomorphingHilbertMap:
@@ -332,22 +350,30 @@ class AutomorphingHilbertMap(ParamsMixin):
             H0, ls0 = H0[keep], ls0[keep]
         return H0, lengthscale_to_gamma(ls0)
 
-    def _fit(self, X: np.ndarray, y: np.ndarray) -> AutomorphingHilbertMap:
+    def _fit(self, X: np.ndarray, y: np.ndarray, background: KernelMap | None = None
+             ) -> AutomorphingHilbertMap:
+        """Fit; ``background`` is a fitted background map (``TiledABHM`` fits one per map)."""
         p = self._validated()
         with torch_threads(p["n_threads"]):
-            return self._fit_inner(X, y, p)
+            return self._fit_inner(X, y, p, background)
 
-    def _fit_inner(self, X: np.ndarray, y: np.ndarray, p: dict) -> AutomorphingHilbertMap:
+    def _fit_inner(self, X: np.ndarray, y: np.ndarray, p: dict,
+                   background: KernelMap | None) -> AutomorphingHilbertMap:
         t_start = time.perf_counter()
         rng = check_random_state(self.random_state)
         seed = int(rng.integers(2 ** 62))
         gen = torch.Generator(device=p["device"]).manual_seed(seed)
+        if background is None and p["background"] is not None:
+            background = fit_background(X, y, p["background"], p["cutoff"])
+        offset = None if background is None else background.predict_logit(X)
         H0, g0 = self._initial_geometry(X, y, p, rng)
         n, m = X.shape[0], H0.shape[0]
         bias_mode = p["bias_mode"]
-        # a learned bias starts at the log-odds of the data
+        # a learned bias starts at the log-odds of the data (at 0 over a background, which
+        # has its own)
         rate = float(np.clip(y.mean(), 1e-3, 1 - 1e-3))
-        bias_init = math.log(rate / (1 - rate)) if bias_mode == "learn" else p["bias_value"]
+        bias_init = (0.0 if offset is not None else math.log(rate / (1 - rate))) \
+            if bias_mode == "learn" else p["bias_value"]
         q = VariationalPosterior(H0, g0, hinge_scale=0.05 * p["spacing"],
                                  log_gamma_scale=0.05, weight_scale=0.5, bias=bias_mode,
                                  bias_value=bias_init, dtype=p["dtype"], device=p["device"])
@@ -357,7 +383,8 @@ class AutomorphingHilbertMap(ParamsMixin):
         if p["init_weights"] == "jj":
             wm, wv = _jj_weights(X, y, H0, g0, prior_var=p["weight_std"] ** 2,
                                  bias_mode=bias_mode, bias_value=bias_init,
-                                 bias_var0=p["bias_std"] ** 2, cutoff=p["cutoff"])
+                                 bias_var0=p["bias_std"] ** 2, cutoff=p["cutoff"],
+                                 offset=offset)
             with torch.no_grad():
                 q.weight_loc.copy_(torch.as_tensor(wm[:m]))
                 q.raw_weight_scale.copy_(q.constraint.inverse(torch.as_tensor(np.sqrt(wv[:m]))))
@@ -380,6 +407,8 @@ class AutomorphingHilbertMap(ParamsMixin):
         dev, dt = p["device"], p["dtype"]
         Xt = torch.as_tensor(X, dtype=dt, device=dev)
         yt = torch.as_tensor(y, dtype=dt, device=dev)
+        off_t = None if offset is None else tuple(torch.as_tensor(o, dtype=dt, device=dev)
+                                                  for o in offset)
         full = n <= p["batch_size"]
         B = n if full else p["batch_size"]
         perm, pos = rng.permutation(n), 0
@@ -402,7 +431,7 @@ class AutomorphingHilbertMap(ParamsMixin):
                     rows = torch.as_tensor(r, device=dev)
                     cached = (rows, torch.as_tensor(c, device=dev), Xt.index_select(0, rows))
                 rows, cols, xr = cached
-                xb, yb = Xt, yt
+                xb, yb, ob = Xt, yt, off_t
             else:
                 if pos + B > n:
                     perm, pos = rng.permutation(n), 0
@@ -412,8 +441,10 @@ class AutomorphingHilbertMap(ParamsMixin):
                 rows, cols = torch.as_tensor(r, device=dev), torch.as_tensor(c, device=dev)
                 it = torch.as_tensor(idx, device=dev)
                 xb, yb = Xt[it], yt[it]
+                ob = None if off_t is None else (off_t[0][it], off_t[1][it])
                 xr = None
-            terms = objective(xb, yb, rows, cols, n_samples=p["n_samples"], generator=gen, Xr=xr)
+            terms = objective(xb, yb, rows, cols, n_samples=p["n_samples"], generator=gen, Xr=xr,
+                              offset=ob)
             loss = -terms.elbo / n
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -437,6 +468,7 @@ class AutomorphingHilbertMap(ParamsMixin):
                     converged = True
                     break
         self._store(q, H0, history, step, converged, nl.n_builds, p)
+        self.background_ = background
         self.fit_time_ = time.perf_counter() - t_start
         self.n_points_ = int(n)
         if not converged and p["tol"] is not None:
@@ -492,26 +524,40 @@ class AutomorphingHilbertMap(ParamsMixin):
 
     @property
     def n_kernels_(self) -> int:
+        """Kernels of the map: the background's (if any) and the automorphing ones."""
         self._check_fitted()
-        return int(self.hinges_.shape[0])
+        return int(self.hinges_.shape[0]) + self.n_background_kernels_
+
+    @property
+    def n_background_kernels_(self) -> int:
+        self._check_fitted()
+        bg = getattr(self, "background_", None)
+        return 0 if bg is None else len(bg)
 
     def __len__(self) -> int:
         return self.n_kernels_
 
     # ------------------------------------------------------------------ prediction
+    def _own_kernel_map(self) -> KernelMap:
+        """The automorphing kernels and the bias alone (without the background)."""
+        return KernelMap(self.hinges_, self.gammas_, self.weights_mean_, self.weights_var_,
+                         self.bias_mean_, self.bias_var_, self.cutoff_,
+                         {"hinge_scale": self.hinge_scales_, "log_gamma_loc": self.log_gamma_loc_,
+                          "log_gamma_scale": self.log_gamma_scales_})
+
     def to_kernel_map(self) -> KernelMap:
         """The plug-in map: posterior-mean hinges, median gammas, ``q(w)`` means and variances.
 
         The variational scales travel along as per-kernel metadata (``extra``): ``hinge_scale``
-        (M, 2), ``log_gamma_loc`` and ``log_gamma_scale`` (M,).
+        (M, 2), ``log_gamma_loc`` and ``log_gamma_scale`` (M,). With a background its kernels
+        come first (scales 0) and the bias is the sum of both biases.
         """
         self._check_fitted()
         if getattr(self, "_kmap", None) is None:
-            self._kmap = KernelMap(self.hinges_, self.gammas_, self.weights_mean_,
-                                   self.weights_var_, self.bias_mean_, self.bias_var_,
-                                   self.cutoff_, {"hinge_scale": self.hinge_scales_,
-                                                  "log_gamma_loc": self.log_gamma_loc_,
-                                                  "log_gamma_scale": self.log_gamma_scales_})
+            own, bg = self._own_kernel_map(), getattr(self, "background_", None)
+            self._kmap = own if bg is None else KernelMap.concatenate(
+                [bg, own], bias_mean=bg.bias_mean + own.bias_mean,
+                bias_var=bg.bias_var + own.bias_var, extra_keys=list(own.extra))
         return self._kmap
 
     def predict_logit(self, X) -> tuple[np.ndarray, np.ndarray]:
@@ -545,10 +591,11 @@ class AutomorphingHilbertMap(ParamsMixin):
         X = check_points("X", X)
         n_samples = check_int("n_samples", n_samples, minimum=1)
         rng = check_random_state(self.random_state)
-        return mc_predict(X, self.hinges_, self.hinge_scales_, self.log_gamma_loc_,
-                          self.log_gamma_scales_, self.weights_mean_, self.weights_var_,
-                          self.bias_mean_, self.bias_var_, cutoff=self.cutoff_,
-                          n_samples=n_samples, rng=rng)
+        km = self.to_kernel_map()
+        return mc_predict(X, km.hinges, km.extra["hinge_scale"], km.extra["log_gamma_loc"],
+                          km.extra["log_gamma_scale"], km.weight_mean, km.weight_var,
+                          km.bias_mean, km.bias_var, cutoff=km.cutoff, n_samples=n_samples,
+                          rng=rng)
 
     # ------------------------------------------------------------------ files
     def _meta_params(self) -> dict:
@@ -583,14 +630,20 @@ class AutomorphingHilbertMap(ParamsMixin):
                   "log_gamma_scales": self.log_gamma_scales_,
                   "weights_mean": self.weights_mean_, "weights_var": self.weights_var_,
                   "initial_hinges": self.initial_hinges_, "elbo_history": self.elbo_history_}
+        bg = getattr(self, "background_", None)
+        if bg is not None:
+            meta["background_bias"] = [bg.bias_mean, bg.bias_var]
+            arrays.update({f"background__{k}": getattr(bg, k)
+                           for k in ("hinges", "gammas", "weight_mean", "weight_var")})
         return save_npz(path, kind=_KIND, version=_VERSION, meta=meta, arrays=arrays)
 
     @classmethod
     def load(cls, path: str | Path) -> AutomorphingHilbertMap:
-        """Read a file written by :meth:`save`."""
-        meta, arr = load_npz(path, kind=_KIND, versions=(_VERSION,))
+        """Read a file written by :meth:`save` (version 1 files: no background)."""
+        meta, arr = load_npz(path, kind=_KIND, versions=(1, _VERSION))
         try:
-            model = cls(**meta["params"])
+            # version 1 files predate the background parameter: they were fitted without one
+            model = cls(**{"background": None, **meta["params"]})
             model.hinges_ = np.asarray(arr["hinges"], dtype=np.float64)
             m = model.hinges_.shape[0]
             model.hinge_scales_ = np.asarray(arr["hinge_scales"], dtype=np.float64)
@@ -608,6 +661,14 @@ class AutomorphingHilbertMap(ParamsMixin):
             model.fit_time_ = float(meta.get("fit_time", 0.0))
             model.n_points_ = int(meta.get("n_points", 0))
             model.n_neighbour_builds_ = int(meta.get("n_neighbour_builds", 0))
+            model.background_ = None
+            if "background_bias" in meta:
+                from .background import fixed_geometry
+
+                bm, bv = (float(v) for v in meta["background_bias"])
+                model.background_ = fixed_geometry(KernelMap(
+                    *(arr[f"background__{k}"] for k in ("hinges", "gammas", "weight_mean",
+                                                          "weight_var")), bm, bv, model.cutoff_))
             model._kmap = None
         except (KeyError, TypeError, ValueError, AttributeError, IndexError,
                 OverflowError) as exc:  # ValidationError is a ValueError

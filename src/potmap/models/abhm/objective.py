@@ -75,11 +75,14 @@ class VariationalELBO:
     def logit_moments(self, X: torch.Tensor, rows: torch.Tensor | None,
                       cols: torch.Tensor | None, n_samples: int,
                       generator: torch.Generator | None = None, *, dense: bool = False,
-                      Xr: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                      Xr: torch.Tensor | None = None,
+                      offset: tuple[torch.Tensor, torch.Tensor] | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(S, B)`` mean and variance of the logit under ``q(w)``, at ``S`` geometry samples.
 
         ``rows, cols`` are the (batch row, kernel) pairs (ignored when ``dense``); ``Xr`` is
-        ``X[rows]`` if already gathered.
+        ``X[rows]`` if already gathered; ``offset`` is the ``(B,)`` mean and variance of a fixed
+        background logit added to every point's (``potmap.models.abhm.background``).
         """
         q = self.posterior
         H, G = q.sample_geometry(n_samples, generator)
@@ -89,13 +92,17 @@ class VariationalELBO:
             Xr = X.index_select(0, rows) if Xr is None else Xr
             mean, var = sparse_logit_moments(Xr, rows, cols, H, G, q.weight_loc, q.weight_var,
                                              self.cutoff, X.shape[0])
+        if offset is not None:
+            mean, var = mean + offset[0], var + offset[1]
         return mean + q.bias_loc, var + q.bias_var
 
     def __call__(self, X: torch.Tensor, y: torch.Tensor, rows: torch.Tensor | None,
                  cols: torch.Tensor | None, *, n_samples: int,
                  generator: torch.Generator | None = None, dense: bool = False,
-                 Xr: torch.Tensor | None = None) -> ELBOTerms:
-        mean, var = self.logit_moments(X, rows, cols, n_samples, generator, dense=dense, Xr=Xr)
+                 Xr: torch.Tensor | None = None,
+                 offset: tuple[torch.Tensor, torch.Tensor] | None = None) -> ELBOTerms:
+        mean, var = self.logit_moments(X, rows, cols, n_samples, generator, dense=dense, Xr=Xr,
+                                       offset=offset)
         ll = self.likelihood.expected_log_prob(y.unsqueeze(0), mean, var, generator)
         scale = self.num_data / X.shape[0]
         exp_ll = ll.to(torch.float64).sum(1).mean(0) * scale

@@ -10,7 +10,9 @@ when the fitted copies drift across the border (ownership by fitted positions dr
 or kept both, and made visible seams). Because every kept kernel was fitted with all the data within ``border`` of its
 tile, and the kernels of the border are replaced by the neighbouring tile's own, the joined map
 has no seams where ``border`` exceeds a few kernel radii. All tiles share one fixed bias (the
-log-odds of all the data by default), so the joined map has one bias too.
+log-odds of all the data by default), so the joined map has one bias too. With an estimator
+whose ``background`` is set, one background BHM is fitted on all the data first; every tile
+corrects it, and its kernels lead the joined map (``tile`` -1), its bias added to the shared one.
 
 The result is a :class:`~potmap.models.kernel_map.KernelMap` (the type that parameter transport
 consumes and produces) with per-kernel metadata ``tile``, ``hinge_scale``, ``log_gamma_loc``
@@ -40,6 +42,7 @@ from ...errors import ConvergenceWarning, FileFormatError, NotFittedError, Valid
 from ...io.atomic import load_npz, save_npz
 from ..kernel_map import KernelMap
 from ..predictive import proba_columns, probability_mean_std, probit_probability
+from .background import fit_background
 from .estimator import AutomorphingHilbertMap
 from .prediction import mc_predict
 
@@ -78,7 +81,8 @@ class TiledABHM(ParamsMixin):
     kernel_map_ : KernelMap, the joined map
     tiles_ : list of dict, per fitted tile: ``box``, ``n_points``, ``n_kernels``, ``n_iter``,
         ``converged``, ``fit_time``
-    bias_, bias_var_ : float, the shared bias and its variance (0 without one)
+    bias_, bias_var_ : float, the joined map's bias and its variance: the shared bias plus the
+        background's (0 without either)
     fit_time_ : float, seconds
 
     Examples
@@ -176,6 +180,9 @@ class TiledABHM(ParamsMixin):
             order.remove(pilot)
             order.insert(0, pilot)
         t0 = time.perf_counter()
+        bg_kind = template._validated_background()
+        background = None if bg_kind is None else fit_background(
+            X, y.astype(np.float64), bg_kind, check_positive("cutoff", template.cutoff))
         parts, tiles, not_converged, done = [], [], 0, 0
         for t in order:
             box, sel, n = boxes[t], selections[t], int(counts[t])
@@ -185,7 +192,7 @@ class TiledABHM(ParamsMixin):
                                random_state=int(seeds[t]))
                 with warnings.catch_warnings(record=True) as caught:
                     warnings.simplefilter("always", ConvergenceWarning)
-                    est._fit(X[sel], y[sel].astype(np.float64))
+                    est._fit(X[sel], y[sel].astype(np.float64), background)
                 for w in caught:
                     if not issubclass(w.category, ConvergenceWarning):
                         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
@@ -199,7 +206,7 @@ class TiledABHM(ParamsMixin):
                 own[:, 0] = np.clip(own[:, 0], 0, nx - 1)
                 own[:, 1] = np.clip(own[:, 1], 0, ny - 1)
                 keep = (own[:, 0] * ny + own[:, 1]) == t
-                km = est.to_kernel_map().select(keep)
+                km = est._own_kernel_map().select(keep)
                 km.extra["tile"] = np.full(len(km), t, dtype=np.int64)
                 parts.append(km)
                 tiles.append({"index": int(t), "box": [float(v) for v in box], "n_points": n,
@@ -218,6 +225,10 @@ class TiledABHM(ParamsMixin):
         self.bias_var_ = float(bias_var)
         tiles.sort(key=lambda d: d["index"])
         parts.sort(key=lambda km: int(km.extra["tile"][0]) if len(km) else -1)
+        if background is not None:  # the joined map's bias: the background's plus the shared
+            parts.insert(0, background)
+            self.bias_ += background.bias_mean
+            self.bias_var_ += background.bias_var
         self.kernel_map_ = _concatenate(parts, self.bias_, self.bias_var_, template.cutoff)
         self.tiles_ = tiles
         self.fit_time_ = time.perf_counter() - t0
@@ -307,7 +318,9 @@ class TiledABHM(ParamsMixin):
         """Read a file written by :meth:`save`."""
         meta, arr = load_npz(path, kind=_KIND, versions=(_VERSION,))
         try:
-            model = cls(AutomorphingHilbertMap(**meta["estimator"]), **meta["params"])
+            # files written before the background parameter were fitted without one
+            model = cls(AutomorphingHilbertMap(**{"background": None, **meta["estimator"]}),
+                        **meta["params"])
             model.bias_ = float(meta["bias"])
             model.bias_var_ = float(meta["bias_var"])
             model.kernel_map_ = KernelMap(

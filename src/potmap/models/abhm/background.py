@@ -1,0 +1,75 @@
+"""ABHM's background: a BHM fitted first, whose logit the automorphing kernels correct.
+
+With ``background="bhm"`` the map's logit is
+
+    a(x) = b(x) + bias + sum_m phi_m(x; h_m, gamma_m) w_m,    b(x) ~ N(m_0(x), v_0(x)),
+
+where ``b`` is the logit of a :class:`~potmap.models.bhm.BayesianHilbertMap` with its defaults
+(fine and coarse lattices and a bias) mapped from the same points first, sequentially in chunks
+of ``CHUNK`` points in their given order (scan order for points sampled from scans: a BHM's
+batch ``fit`` is 40x slower for the same accuracy, a throwaway check on simulated data). ``b`` is fixed while
+the ELBO is maximised: it enters each point's logit moments as a known mean and variance (an
+empirical-Bayes prior mean for the automorphing part), so the kernels only learn what the BHM
+misses, and the Jaakkola-Jordan warm start of ``q(w)`` starts from the BHM's prediction.
+``"coarse"`` uses only a coarse BHM (one 2 m lattice with 1 m kernels and a bias) as the
+background. The joined map is one :class:`~potmap.models.kernel_map.KernelMap`: the background's
+kernels (their geometry fixed: hinge and log-gamma scales 0) followed by the automorphing ones.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...errors import ValidationError
+from ..kernel_map import KernelMap
+
+__all__ = ["BACKGROUNDS", "background_params", "fit_background", "fixed_geometry"]
+
+#: the background kinds ``AutomorphingHilbertMap(background=...)`` accepts (besides None)
+BACKGROUNDS = ("bhm", "coarse")
+#: points per ``partial_fit`` of the background (about one indoor scan's labelled points)
+CHUNK = 1000
+_COARSE = {"hinge_spacing": 2.0, "lengthscale": 1.0, "coarse_spacing": None, "bias": True}
+
+
+def background_params(kind: str, cutoff: float) -> dict:
+    """:class:`~potmap.models.bhm.BayesianHilbertMap` parameters of a background ``kind``.
+
+    Examples
+    --------
+    >>> background_params("coarse", 3.5)["hinge_spacing"]
+    2.0
+    """
+    if kind not in BACKGROUNDS:
+        raise ValidationError(f"background must be None or one of {BACKGROUNDS}, got {kind!r}")
+    return {**(_COARSE if kind == "coarse" else {}), "cutoff": float(cutoff)}
+
+
+def fixed_geometry(km: KernelMap) -> KernelMap:
+    """``km`` with the per-kernel ABHM metadata of kernels whose geometry is fixed.
+
+    ``hinge_scale`` (M, 2) and ``log_gamma_scale`` (M,) are 0 and ``log_gamma_loc`` is
+    ``log(gamma)``, so Monte Carlo prediction over ``q(h, gamma)`` leaves them where they are;
+    ``tile`` is -1 (no region owns them).
+    """
+    m = len(km)
+    extra = {"hinge_scale": np.zeros((m, 2)), "log_gamma_loc": np.log(km.gammas),
+             "log_gamma_scale": np.zeros(m), "tile": np.full(m, -1, dtype=np.int64)}
+    return KernelMap(km.hinges, km.gammas, km.weight_mean, km.weight_var, km.bias_mean,
+                     km.bias_var, km.cutoff, extra)
+
+
+def fit_background(X: np.ndarray, y: np.ndarray, kind: str, cutoff: float) -> KernelMap:
+    """Map ``(X, y)`` with the background BHM of ``kind``; its kernel map, geometry fixed.
+
+    The points are absorbed in their order, ``CHUNK`` at a time (``partial_fit``), on a lattice
+    over their bounding box.
+    """
+    from ..bhm import BayesianHilbertMap
+
+    lo, hi = X.min(0), X.max(0)
+    bhm = BayesianHilbertMap(**background_params(kind, cutoff),
+                             area=(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
+    for start in range(0, X.shape[0], CHUNK):
+        bhm.partial_fit(X[start:start + CHUNK], y[start:start + CHUNK])
+    return fixed_geometry(bhm.to_kernel_map())

@@ -1,0 +1,115 @@
+"""ABHM over a BHM background (issue 13): bad values, the joined map, files old and new, and
+accuracy against the kNN floor and BHM on a simulated dev seed."""
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from potmap.errors import ValidationError
+from potmap.io.atomic import save_npz
+from potmap.models.abhm import AutomorphingHilbertMap, TiledABHM, load
+from potmap.models.abhm.background import fit_background
+
+pytestmark = pytest.mark.filterwarnings("ignore::potmap.errors.ConvergenceWarning")
+
+
+def wall_scene(n=800, seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(0, 4, (n, 2))
+    y = (np.abs(X[:, 0] - 2.0) < 0.15).astype(int)
+    return X, y
+
+
+@pytest.mark.parametrize("value", ["BHM", "fine", 1, True])
+def test_bad_background_names_the_parameter_value_and_choices(value):
+    X, y = wall_scene(100)
+    with pytest.raises(ValidationError, match=r"background must be None or one of \('bhm', "
+                                              r"'coarse'\), got " + repr(value).replace("'", ".")):
+        AutomorphingHilbertMap(background=value, n_steps=2, random_state=0).fit(X, y)
+    with pytest.raises(ValidationError, match="background"):
+        TiledABHM(AutomorphingHilbertMap(background=value)).fit(X, y)
+
+
+@pytest.mark.parametrize("kind", ["bhm", "coarse"])
+def test_the_map_is_the_background_plus_the_kernels(kind):
+    X, y = wall_scene()
+    m = AutomorphingHilbertMap(background=kind, n_steps=10, tol=None, random_state=0).fit(X, y)
+    bg = fit_background(X, y.astype(float), kind, m.cutoff)
+    km = m.to_kernel_map()
+    nb = m.n_background_kernels_
+    assert nb == len(bg) > 0 and m.n_kernels_ == len(km) == nb + m.hinges_.shape[0]
+    np.testing.assert_array_equal(km.hinges[:nb], bg.hinges)
+    assert km.bias_mean == pytest.approx(bg.bias_mean + m.bias_mean_)
+    Xq = np.random.default_rng(1).uniform(0, 4, (40, 2))
+    mean, var = km.predict_logit(Xq)
+    bm, bv = bg.predict_logit(Xq)
+    own = m._own_kernel_map().predict_logit(Xq)
+    np.testing.assert_allclose(mean, bm + own[0], atol=1e-9)
+    np.testing.assert_allclose(var, bv + own[1], atol=1e-9)
+    # the background's geometry is fixed: MC prediction does not move its kernels
+    assert not km.extra["hinge_scale"][:nb].any() and not km.extra["log_gamma_scale"][:nb].any()
+    # the warm start already corrects the background (a few steps, not from zero)
+    assert abs(m.bias_mean_) < 1.0
+
+
+def test_files_with_a_background_round_trip_and_version_1_files_still_load(tmp_path):
+    X, y = wall_scene()
+    Xq = np.random.default_rng(2).uniform(0, 4, (50, 2))
+    m = AutomorphingHilbertMap(background="bhm", n_steps=10, tol=None, random_state=0).fit(X, y)
+    m2 = load(m.save(tmp_path / "abhm.npz"))
+    assert m2.background == "bhm" and m2.n_background_kernels_ == m.n_background_kernels_
+    np.testing.assert_array_equal(m2.predict_proba(Xq), m.predict_proba(Xq))
+    np.testing.assert_array_equal(m2.predict_std(Xq, method="mc", n_samples=3)[1],
+                                  m.predict_std(Xq, method="mc", n_samples=3)[1])
+
+    t = TiledABHM(AutomorphingHilbertMap(background="bhm", n_steps=10, tol=None),
+                  region_size=2.0, border=1.0, random_state=0).fit(X, y)
+    assert (t.kernel_map_.extra["tile"] == -1).sum() > 0
+    t2 = load(t.save(tmp_path / "tiled.npz"))
+    assert t2.estimator.background == "bhm"
+    np.testing.assert_array_equal(t2.predict_proba(Xq), t.predict_proba(Xq))
+
+    # a version-1 file (written before the background existed: no such parameter or arrays)
+    old = AutomorphingHilbertMap(background=None, n_steps=10, tol=None, random_state=0).fit(X, y)
+    path = old.save(tmp_path / "new.npz")
+    with np.load(path, allow_pickle=False) as z:
+        header = json.loads(str(z["__format__"]))
+        arrays = {k: z[k] for k in z.files if k != "__format__"}
+    del header["meta"]["params"]["background"]
+    v1 = save_npz(tmp_path / "v1.npz", kind="abhm", version=1, meta=header["meta"],
+                  arrays=arrays)
+    m1 = load(v1)
+    assert m1.background is None and m1.n_background_kernels_ == 0
+    np.testing.assert_array_equal(m1.predict_proba(Xq), old.predict_proba(Xq))
+    # and a version-1 tiled file, whose estimator parameters lack it
+    t_old = TiledABHM(AutomorphingHilbertMap(background=None, n_steps=10, tol=None),
+                      region_size=2.0, border=1.0, random_state=0).fit(X, y)
+    tp = t_old.save(tmp_path / "tiled_old.npz")
+    with np.load(tp, allow_pickle=False) as z:
+        header = json.loads(str(z["__format__"]))
+        arrays = {k: z[k] for k in z.files if k != "__format__"}
+    del header["meta"]["estimator"]["background"]
+    tp1 = save_npz(tmp_path / "tiled_v1.npz", kind="abhm-tiled", version=1,
+                   meta=header["meta"], arrays=arrays)
+    assert load(tp1).estimator.background is None
+    np.testing.assert_array_equal(load(tp1).predict_proba(Xq), t_old.predict_proba(Xq))
+
+
+@pytest.mark.parametrize("protocol", ["blocks"])
+def test_defaults_beat_the_floor_and_bhm_on_a_dev_seed(protocol):
+    """On a simulated building (dev seed 1), ABHM with its defaults (the BHM background, 50
+    steps) beats the kNN floor and BHM in AUC and NLL (about 12 s on one free core)."""
+    from potmap.evaluation.runner import evaluate
+    from potmap.sim import simulate
+
+    seq = simulate("indoor", n_scans=15, seed=1)
+    kw = dict(protocol=protocol, seed=0, measure_query=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        floor = evaluate(seq, "knn", **kw)
+        bhm = evaluate(seq, "bhm", **kw)
+        abhm = evaluate(seq, "abhm", **kw)
+    assert abhm.auc >= floor.auc and abhm.nll <= floor.nll
+    assert abhm.auc >= bhm.auc and abhm.nll <= bhm.nll
