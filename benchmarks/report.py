@@ -415,6 +415,40 @@ def render_bhm_basis(figures: Path, log: str, name: str = "bhm_basis_dev.json") 
     return out
 
 
+def render_abhm_basis(figures: Path, name: str) -> list[str]:
+    """ABHM's ablation (``benchmarks/abhm_basis.py``): per log and protocol, AUC / NLL of the
+    floor, BHM and every ABHM variant (▼: below the floor; ◇: below BHM in AUC or NLL), then
+    the fit time per scan and its ratio to BHM's in the same run."""
+    rows = _load(figures, name)["rows"]
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    cells = [(d, p) for d in dict.fromkeys(r["dataset"] for r in rows)
+             for p in ("beams", "blocks", "sparse", "forward")
+             if any(r["dataset"] == d and r["protocol"] == p for r in rows)]
+    cell = {(r["dataset"], r["protocol"], r["variant"]): r for r in rows}
+    out = ["| log | protocol | " + " | ".join(variants) + " |",
+           "|" + "---|" * (2 + len(variants))]
+    for d, p in cells:
+        f, b = cell.get((d, p, "knn floor")), cell.get((d, p, "bhm"))
+        txt = []
+        for v in variants:
+            r = cell.get((d, p, v))
+            if r is None:
+                txt.append("not run")
+                continue
+            t = f"{_fmt(r['auc'])} / {_fmt(r['nll'], 3)}"
+            if v != "knn floor" and f is not None and not beats_floor(r, f):
+                t += " ▼"
+            if v.startswith("abhm") and b is not None and not beats_floor(r, b):
+                t += " ◇"
+            if v not in ("knn floor", "bhm") and b is not None:
+                t += f" ({_fmt(r['fit_ms_per_scan'], 0)} ms, {r['fit_ms_per_scan'] / b['fit_ms_per_scan']:.0f}x)"
+            elif v == "bhm":
+                t += f" ({_fmt(r['fit_ms_per_scan'], 0)} ms)"
+            txt.append(t)
+        out.append(f"| {d} | {p} | " + " | ".join(txt) + " |")
+    return out
+
+
 ONLINE_LABELS = {
     "knn": "kNN floor", "bhm": "BHM (defaults)", "bhm_bias": "BHM at RePOT's `prior_var=10` (RePOT without transport)",
     "pot": "POT", "repot": "RePOT (online)", "abhm": "ABHM", "repot_batch": "RePOT batch",
@@ -505,7 +539,7 @@ RENDERERS = {
     "pot-transfer": render_pot_transfer, "abhm-summary": render_abhm_summary,
     "abhm-per-seed": render_abhm_per_seed, "abhm-timing": render_abhm_timing,
     "pot-speed-authors": render_pot_speed_authors, "pot-targets": render_pot_targets,
-    "bhm-basis": render_bhm_basis,
+    "bhm-basis": render_bhm_basis, "abhm-basis": render_abhm_basis,
     "pot-online": render_pot_online, "pot-fusion": render_pot_fusion,
     "pot-online-targets": render_pot_online_targets,
 }
