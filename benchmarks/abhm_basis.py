@@ -20,7 +20,6 @@ rows the file holds). ``python benchmarks/report.py`` renders the JSON into
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from pathlib import Path
@@ -30,9 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import torch  # noqa: E402
 
-from bhm_basis import ablate  # noqa: E402
+from bhm_basis import ablate, ablation_parser  # noqa: E402
 from potmap.models.abhm import NO_BACKGROUND  # noqa: E402
-from record import DEV, PROTOCOLS  # noqa: E402
 
 #: ABHM variants (model parameters); the floor and BHM come first in every run
 VARIANTS: dict[str, dict] = {
@@ -47,15 +45,8 @@ VARIANTS: dict[str, dict] = {
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--logs", nargs="+", default=DEV)
-    ap.add_argument("--protocols", nargs="+", default=PROTOCOLS, choices=PROTOCOLS)
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    ap.add_argument("--max-scans", type=int, default=30)
+    ap = ablation_parser(__doc__, VARIANTS, 30)
     ap.add_argument("--checkpoints", type=int, default=3, help="forward's checkpoints")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     variants = {"knn floor": ("knn", {}), "bhm": ("bhm", {}),

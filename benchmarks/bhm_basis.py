@@ -48,16 +48,20 @@ VARIANTS: dict[str, dict] = {
 }
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawTextHelpFormatter)
+def ablation_parser(doc: str, variants, max_scans: int) -> argparse.ArgumentParser:
+    """The options every ablation takes: logs, protocols, variants, scans, seed, JSON."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--logs", nargs="+", default=DEV)
     ap.add_argument("--protocols", nargs="+", default=PROTOCOLS, choices=PROTOCOLS)
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    ap.add_argument("--max-scans", type=int, default=100)
+    ap.add_argument("--variants", nargs="+", default=list(variants), choices=list(variants))
+    ap.add_argument("--max-scans", type=int, default=max_scans)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = ablation_parser(__doc__, VARIANTS, 100).parse_args(argv)
 
     return ablate(args, {"knn floor": ("knn", {}),
                          **{v: ("bhm", VARIANTS[v]) for v in args.variants}},

@@ -401,18 +401,19 @@ def render_bhm_basis(figures: Path, log: str, name: str = "bhm_basis_dev.json") 
     cell = {(r["variant"], r["protocol"]): r for r in rows}
     out = ["| variant | " + " | ".join(protocols) + " |", "|" + "---|" * (1 + len(protocols))]
     for v in variants:
-        cells = []
-        for p in protocols:
-            r, f = cell.get((v, p)), cell.get(("knn floor", p))
-            if r is None:
-                cells.append("not run")
-                continue
-            txt = f"{_fmt(r['auc'])} / {_fmt(r['nll'], 3)}"
-            if v != "knn floor" and f is not None and not beats_floor(r, f):
-                txt += " ▼"
-            cells.append(txt)
+        cells = [_floor_cell(cell.get((v, p)), cell.get(("knn floor", p)), v) for p in protocols]
         out.append(f"| {v} | " + " | ".join(cells) + " |")
     return out
+
+
+def _floor_cell(r: dict | None, floor: dict | None, variant: str) -> str:
+    """``AUC / NLL``, with ▼ where ``r`` does not beat the floor; ``not run`` without a row."""
+    if r is None:
+        return "not run"
+    txt = f"{_fmt(r['auc'])} / {_fmt(r['nll'], 3)}"
+    if variant != "knn floor" and floor is not None and not beats_floor(r, floor):
+        txt += " ▼"
+    return txt
 
 
 def render_abhm_basis(figures: Path, name: str) -> list[str]:
@@ -432,12 +433,10 @@ def render_abhm_basis(figures: Path, name: str) -> list[str]:
         txt = []
         for v in variants:
             r = cell.get((d, p, v))
+            t = _floor_cell(r, f, v)
             if r is None:
-                txt.append("not run")
+                txt.append(t)
                 continue
-            t = f"{_fmt(r['auc'])} / {_fmt(r['nll'], 3)}"
-            if v != "knn floor" and f is not None and not beats_floor(r, f):
-                t += " ▼"
             if v.startswith("abhm") and b is not None and not beats_floor(r, b):
                 t += " ◇"
             if v not in ("knn floor", "bhm") and b is not None:
