@@ -401,17 +401,50 @@ def render_bhm_basis(figures: Path, log: str, name: str = "bhm_basis_dev.json") 
     cell = {(r["variant"], r["protocol"]): r for r in rows}
     out = ["| variant | " + " | ".join(protocols) + " |", "|" + "---|" * (1 + len(protocols))]
     for v in variants:
-        cells = []
-        for p in protocols:
-            r, f = cell.get((v, p)), cell.get(("knn floor", p))
-            if r is None:
-                cells.append("not run")
-                continue
-            txt = f"{_fmt(r['auc'])} / {_fmt(r['nll'], 3)}"
-            if v != "knn floor" and f is not None and not beats_floor(r, f):
-                txt += " ▼"
-            cells.append(txt)
+        cells = [_floor_cell(cell.get((v, p)), cell.get(("knn floor", p)), v) for p in protocols]
         out.append(f"| {v} | " + " | ".join(cells) + " |")
+    return out
+
+
+def _floor_cell(r: dict | None, floor: dict | None, variant: str) -> str:
+    """``AUC / NLL``, with ▼ where ``r`` does not beat the floor; ``not run`` without a row."""
+    if r is None:
+        return "not run"
+    txt = f"{_fmt(r['auc'])} / {_fmt(r['nll'], 3)}"
+    if variant != "knn floor" and floor is not None and not beats_floor(r, floor):
+        txt += " ▼"
+    return txt
+
+
+def render_abhm_basis(figures: Path, name: str) -> list[str]:
+    """ABHM's ablation (``benchmarks/abhm_basis.py``): per log and protocol, AUC / NLL of the
+    floor, BHM and every ABHM variant (▼: below the floor; ◇: below BHM in AUC or NLL), then
+    the fit time per scan and its ratio to BHM's in the same run."""
+    rows = _load(figures, name)["rows"]
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    cells = [(d, p) for d in dict.fromkeys(r["dataset"] for r in rows)
+             for p in ("beams", "blocks", "sparse", "forward")
+             if any(r["dataset"] == d and r["protocol"] == p for r in rows)]
+    cell = {(r["dataset"], r["protocol"], r["variant"]): r for r in rows}
+    out = ["| log | protocol | " + " | ".join(variants) + " |",
+           "|" + "---|" * (2 + len(variants))]
+    for d, p in cells:
+        f, b = cell.get((d, p, "knn floor")), cell.get((d, p, "bhm"))
+        txt = []
+        for v in variants:
+            r = cell.get((d, p, v))
+            t = _floor_cell(r, f, v)
+            if r is None:
+                txt.append(t)
+                continue
+            if v.startswith("abhm") and b is not None and not beats_floor(r, b):
+                t += " ◇"
+            if v not in ("knn floor", "bhm") and b is not None:
+                t += f" ({_fmt(r['fit_ms_per_scan'], 0)} ms, {r['fit_ms_per_scan'] / b['fit_ms_per_scan']:.0f}x)"
+            elif v == "bhm":
+                t += f" ({_fmt(r['fit_ms_per_scan'], 0)} ms)"
+            txt.append(t)
+        out.append(f"| {d} | {p} | " + " | ".join(txt) + " |")
     return out
 
 
@@ -521,7 +554,7 @@ RENDERERS = {
     "pot-transfer": render_pot_transfer, "abhm-summary": render_abhm_summary,
     "abhm-per-seed": render_abhm_per_seed, "abhm-timing": render_abhm_timing,
     "pot-speed-authors": render_pot_speed_authors, "pot-targets": render_pot_targets,
-    "bhm-basis": render_bhm_basis,
+    "bhm-basis": render_bhm_basis, "abhm-basis": render_abhm_basis,
     "pot-online": render_pot_online, "pot-fusion": render_pot_fusion,
     "pot-online-targets": render_pot_online_targets, "rank-reuse": render_rank_reuse,
 }
