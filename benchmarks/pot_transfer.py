@@ -364,8 +364,8 @@ def fusion_toy(atoms, target, log) -> dict:
     out = {"source_spacing_m": spacing, "n_scans": len(scans), "pose_jitter_sd_m": 0.1}
     for label, delta in (("half_spacing", spacing / 2), ("spacing", spacing)):
         agg = AggregatorConfig(delta=delta)
-        one = ParameterTransport(atoms, aggregate=agg).fit(scans[:1]).kernel_map_
-        many = ParameterTransport(atoms, aggregate=agg).fit(scans).kernel_map_
+        one = ParameterTransport(atoms, aggregator=agg).fit(scans[:1]).kernel_map_
+        many = ParameterTransport(atoms, aggregator=agg).fit(scans).kernel_map_
         r = {"delta_m": delta, "n_kernels_one": len(one), "n_kernels_many": len(many)}
         for name, Q in (("wall", walls), ("free", free)):
             a, b = np.abs(one.predict_logit(Q)[0]), np.abs(many.predict_logit(Q)[0])

@@ -13,6 +13,7 @@ file skips the rows it already holds, so a long run can be resumed or split acro
 
     python benchmarks/record.py [--logs csail ...] [--models bhm knn] [--protocols beams]
                                 [--max-scans 100] [--seed 0] [--json docs/figures/record.json]
+                                [--redo]
 """
 
 from __future__ import annotations
@@ -91,12 +92,19 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None, help="rows are added to this file")
     ap.add_argument("--atom-cache", type=Path, default=Path("results/atoms"))
+    ap.add_argument("--redo", action="store_true",
+                    help="measure again the rows these --logs / --models / --protocols / --seed "
+                         "select (they replace the file's rows; e.g. after a model changed)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
     doc = {"rows": []}
     if args.json and args.json.exists():
         doc = json.loads(args.json.read_text())
+    if args.redo:
+        doc["rows"] = [r for r in doc["rows"] if not (
+            r["dataset"] in args.logs and r["model"] in args.models
+            and r["protocol"] in args.protocols and r["seed"] == args.seed)]
     done = {key(r) for r in doc["rows"]}
     doc["machine"] = {"platform": platform.platform(), "cpus": os.cpu_count(),
                       "python": platform.python_version(), "torch": torch.__version__}

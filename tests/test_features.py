@@ -112,3 +112,25 @@ def test_feature_errors():
         HingeGrid.from_area((0, 0, -1, 1), 0.5, 1.0)
     with pytest.raises(ValidationError, match="non-finite"):
         rbf_features([[np.nan, 0]], [[0, 0]], 1.0)
+
+
+def test_grid_window_is_cut_to_the_lattice_for_far_points():
+    """Points far outside the lattice (BHM.fit with a given area) neither blow up the window's
+    memory nor get neighbours; an empty batch gives empty arrays."""
+    import tracemalloc
+
+    g = HingeGrid.from_area((0, 0, 10, 10), 0.25, lengthscale_to_gamma(0.125))
+    X = np.vstack([np.random.default_rng(0).uniform(0, 10, (300, 2)), [[1e4, 1e4]], [[-3e4, 5]]])
+    tracemalloc.start()
+    nodes, cols, q, valid = g.window(X)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 20e6  # the lattice is 41 x 41 nodes; the points' span is 40 km
+    assert not valid[-2:].any()
+    dense = np.zeros((X.shape[0], g.n_hinges))
+    rows = np.repeat(np.arange(X.shape[0]), cols.shape[1]).reshape(cols.shape)
+    np.add.at(dense, (rows[valid], nodes[cols[valid]]), np.exp(-q[valid]))
+    np.testing.assert_allclose(dense, g.features(X).toarray(), atol=1e-14)
+    empty = g.window(np.zeros((0, 2)))
+    assert empty[0].size == 0 and empty[1].shape == (0, g.stencil().shape[0])
+    assert g.window(np.array([[1e5, 1e5]]))[0].size == 0

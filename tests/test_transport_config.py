@@ -199,6 +199,19 @@ def test_online_repot_transport_params(town_transfer, tmp_path):
     back = OnlineRePOT.load(path, atoms)
     assert back.transport_params == new.transport_params
     assert back.transport_.get_params() == new.transport_.get_params()
+    # a file of an earlier release holds flat keywords: they replace one field of the model's
+    # own defaults (rank_keep 4, its keyframes), not of the class defaults
+    meta["transport_params"] = {"rank_eps": 1e-2, "keyframe_cell": 2.0}
+    meta["params"]["keyframe_novelty"] = 0.5
+    old_path = tmp_path / "old.npz"
+    save_npz(old_path, kind="online-repot", version=1, meta=meta,
+             arrays={"bhm": load_npz(path, kind="online-repot", versions=(1,))[1]["bhm"]})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        old_back = OnlineRePOT.load(old_path, atoms)
+    tp = old_back.transport_.get_params(deep=False)
+    assert tp["ranking"] == RankingConfig(rank_keep=4, rank_eps=1e-2)
+    assert tp["keyframes"] == KeyframeConfig(keyframe_novelty=0.5, keyframe_cell=2.0)
 
 
 # ---------------------------------------------------------------------------- Atom.scale_m
@@ -262,3 +275,19 @@ def test_atom_file_written_the_old_way_still_loads(tmp_path, no_warnings):
     back = AtomDictionary.load(old)
     assert back.scale_m == 40.0 and [a.scale_m for a in back] == [40.0, 40.0]
     assert back.params["length_scale"] == 50.0   # what the file says, as it says it
+
+
+def test_flat_attribute_writes_set_the_config_field(town_transfer):
+    atoms, _ = town_transfer
+    pt = ParameterTransport(atoms)
+    with pytest.warns(DeprecationWarning, match=r"set_params\(ranking__rank_eps=\.\.\.\)"):
+        pt.rank_eps = 0.05
+    assert pt.ranking.rank_eps == 0.05 and "rank_eps" not in pt.__dict__
+
+
+def test_distributed_names_a_config_of_the_wrong_type(town_transfer):
+    from potmap.mapping.distributed import distributed_transfer
+
+    atoms, tgt = town_transfer
+    with pytest.raises(ValidationError, match="ranking must be a RankingConfig, got dict"):
+        distributed_transfer(list(tgt)[:1], atoms, scheduler="sync", ranking={"rank_keep": 4})

@@ -143,7 +143,8 @@ def check_fraction(name: str, value: Any) -> float:
 def check_instance(name: str, value: Any, cls: type, what: str | None = None) -> Any:
     """Return ``value`` if it is an instance of ``cls`` (``what``: how to name the class)."""
     if not isinstance(value, cls):
-        raise ValidationError(f"{name} must be {what or 'a ' + cls.__name__}, got "
+        article = "an" if cls.__name__[:1].lower() in "aeiou" else "a"
+        raise ValidationError(f"{name} must be {what or article + ' ' + cls.__name__}, got "
                               f"{type(value).__name__}")
     return value
 

@@ -301,37 +301,51 @@ class HingeGrid:
         ...                  np.exp(-q[valid])[np.argsort(cols[valid])]))
         True
         """
-        X = np.asarray(X, dtype=np.float64)
+        X = np.asarray(X, dtype=np.float64).reshape(-1, 2)
         st = _stencil(self.radius / self.spacing)
+        n, k = X.shape[0], st.shape[0]
+        if n == 0:
+            return (np.zeros(0, dtype=np.int64), np.zeros((0, k), dtype=np.int64),
+                    np.zeros((0, k)), np.zeros((0, k), dtype=bool))
         u = (X - np.asarray(self.origin)) / self.spacing
         fl = np.floor(u)
         frac = u - fl
         base = fl.astype(np.int64)
-        s0, s1 = int(st[:, 0].min()), int(st[:, 1].min())
-        lo0, lo1 = int(base[:, 0].min()) + s0, int(base[:, 1].min()) + s1
-        wi = int(base[:, 0].max()) + int(st[:, 0].max()) - lo0 + 1
-        wj = int(base[:, 1].max()) + int(st[:, 1].max()) - lo1 + 1
-        local = (((base[:, 0] - lo0) * wj + (base[:, 1] - lo1))[:, None]
-                 + (st[:, 0] * wj + st[:, 1])[None, :])
         dx = frac[:, 0:1] - st[None, :, 0]
         dy = frac[:, 1:2] - st[None, :, 1]
         d2 = dx * dx + dy * dy
         valid = d2 <= (self.radius / self.spacing) ** 2
+        nx, ny = self.shape
+        lo0 = int(base[:, 0].min()) + int(st[:, 0].min())
+        lo1 = int(base[:, 1].min()) + int(st[:, 1].min())
+        hi0 = int(base[:, 0].max()) + int(st[:, 0].max())
+        hi1 = int(base[:, 1].max()) + int(st[:, 1].max())
+        if lo0 >= 0 and lo1 >= 0 and hi0 < nx and hi1 < ny:
+            # every neighbour is a lattice node (the per-scan case: BHM grows the lattice)
+            wj = hi1 - lo1 + 1
+            local = (((base[:, 0] - lo0) * wj + (base[:, 1] - lo1))[:, None]
+                     + (st[:, 0] * wj + st[:, 1])[None, :])
+        else:
+            # neighbours off the lattice are not valid; the window is cut to the lattice (its
+            # size never exceeds the lattice's, however far the points lie)
+            i = base[:, 0:1] + st[None, :, 0]
+            j = base[:, 1:2] + st[None, :, 1]
+            valid &= (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+            lo0, lo1, hi0, hi1 = max(lo0, 0), max(lo1, 0), min(hi0, nx - 1), min(hi1, ny - 1)
+            if hi0 < lo0 or hi1 < lo1:  # no point reaches the lattice
+                return (np.zeros(0, dtype=np.int64), np.zeros((n, k), dtype=np.int64), d2,
+                        np.zeros((n, k), dtype=bool))
+            wj = hi1 - lo1 + 1
+            local = (np.clip(i, lo0, hi0) - lo0) * wj + (np.clip(j, lo1, hi1) - lo1)
+        wi = hi0 - lo0 + 1
         present = np.zeros(wi * wj, dtype=bool)
         present[local[valid]] = True
         cells = np.flatnonzero(present)
-        ci, cj = cells // wj + lo0, cells % wj + lo1
-        nx, ny = self.shape
-        inside = (ci >= 0) & (ci < nx) & (cj >= 0) & (cj < ny)
         # only the cells some valid neighbour reaches are read back where valid is True
         lut = np.empty(wi * wj, dtype=np.int64)
-        lut[cells[inside]] = np.arange(int(inside.sum()))
-        if not inside.all():
-            lut[cells[~inside]] = -1
+        lut[cells] = np.arange(cells.size)
         cols = lut[local]
-        if not inside.all():
-            valid &= cols >= 0
-        nodes = ci[inside] * ny + cj[inside]
+        nodes = (cells // wj + lo0) * ny + (cells % wj + lo1)
         return nodes, cols, (self.gamma * self.spacing ** 2) * d2, valid
 
     def features(self, X) -> sp.csr_matrix:

@@ -80,7 +80,7 @@ from typing import Any
 import numpy as np
 
 from .._threads import torch_threads as scoped_torch_threads
-from .._validation import check_int, check_positive
+from .._validation import check_instance, check_int, check_positive
 from ..data.scan import Scan, ScanSequence
 from ..errors import ValidationError
 from ..models.kernel_map import KernelMap
@@ -301,7 +301,7 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     >>> res = distributed_transfer(target, atoms, scheduler="processes", n_workers=2)  # doctest: +SKIP
     >>> res.kernel_map, res.scans_per_s                                                 # doctest: +SKIP
     """
-    from ..transport.config import changed_settings
+    from ..transport.config import CONFIGS, changed_settings
     from ..transport.transfer import ParameterTransport
 
     sched = _check_scheduler(scheduler)
@@ -317,6 +317,8 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     # the client's transport: validates every parameter before any cluster starts, and holds
     # the aggregator (same delta, precision and window as a serial run)
     ref = ParameterTransport(atoms, random_state=0, **params)
+    for group, cls in CONFIGS.items():
+        check_instance(group, getattr(ref, group), cls)
     if ref.keyframes.keyframe_novelty is not None:
         raise ValidationError(
             "keyframes.keyframe_novelty makes whether a scan is transported depend on the scans "

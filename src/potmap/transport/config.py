@@ -419,7 +419,9 @@ class KeyframeConfig(_Config):
 CONFIGS: dict[str, type] = {c.group: c for c in (RankingConfig, CouplingConfig, HingeMapConfig,
                                                  AggregatorConfig, KeyframeConfig)}
 #: deprecated flat keyword -> the config keyword it belongs to
-FLAT: dict[str, str] = {f.name: g for g, c in CONFIGS.items() for f in fields(c)}
+#: the flat keywords of earlier releases -> their config (rank_reuse came with the configs)
+FLAT: dict[str, str] = {f.name: g for g, c in CONFIGS.items() for f in fields(c)
+                        if f.name != "rank_reuse"}
 
 
 def fold_flat(func: str, configs: dict[str, Any], flat: dict[str, Any], *, warn: bool = True,
@@ -429,8 +431,9 @@ def fold_flat(func: str, configs: dict[str, Any], flat: dict[str, Any], *, warn:
     Each flat keyword replaces its field (with a :class:`DeprecationWarning` that names the
     new spelling, unless ``warn=False``) of the config given in ``configs``, or, where none is,
     of ``base``'s (a caller's own defaults) or the class default. An unknown name raises
-    ``TypeError`` (as Python does for an unexpected keyword); a field given both ways, and
-    differently, raises ``ValidationError``.
+    ``TypeError`` (as Python does for an unexpected keyword). A field given both ways raises
+    ``ValidationError`` when the config's value is not the class default and differs from the
+    flat one; where the config holds the default, the flat value wins.
     """
     unknown = sorted(set(flat) - set(FLAT))
     if unknown:
@@ -474,13 +477,15 @@ def settings_to_json(params: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def settings_from_json(d: dict[str, Any]) -> dict[str, Any]:
+def settings_from_json(d: dict[str, Any], *, base: dict[str, Any] | None = None
+                       ) -> dict[str, Any]:
     """The inverse of :func:`settings_to_json`; flat keywords of files written before the
-    configs existed are put into their configs (no warning: the caller did not write them)."""
+    configs existed are put into their configs (no warning: the caller did not write them),
+    over ``base``'s configs where given (the owner's own defaults, as :func:`fold_flat`)."""
     configs = {k: CONFIGS[k].from_dict(v) for k, v in d.items() if k in CONFIGS}
     flat = {k: v for k, v in d.items() if k in FLAT}
     rest = {k: v for k, v in d.items() if k not in CONFIGS and k not in FLAT}
-    return {**rest, **fold_flat("settings_from_json", configs, flat, warn=False)}
+    return {**rest, **fold_flat("settings_from_json", configs, flat, warn=False, base=base)}
 
 
 def changed_settings(params: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:

@@ -219,12 +219,12 @@ class _SectorRanking:
             flat = np.where(np.isfinite(scores), scores, np.inf).reshape(S, -1)
             k = min(reuse.candidates, flat.shape[1])
             order = np.argsort(flat, axis=1, kind="stable")[:, :k]
+            # only this ranking's sectors: one absent now is new when it comes back
+            self._reuse_state = {}
             for i, s in enumerate(sectors):
                 best = flat[i, order[i, 0]]
                 if np.isfinite(best):
                     self._reuse_state[s["k"]] = (order[i], div[0][i], div[1][i], float(best))
-                else:
-                    self._reuse_state.pop(s["k"], None)
         return scores, d_hit, d_free
 
     def _rank_reused(self, sectors, reuse):

@@ -166,10 +166,14 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         tp.setdefault("free_density", self.free_density)
         tp.setdefault("random_state", self.random_state)
         tp.setdefault("calibrate", "self")
-        own = {"keyframes": KeyframeConfig(keyframe_novelty=self.keyframe_novelty),
-               "coupling": CouplingConfig(hq_samples=400), "ranking": RankingConfig(rank_keep=4)}
+        own = self._own_transport()
         tp = fold_flat("OnlineRePOT(transport_params)", tp, flat, base=own, stacklevel=5)
         return {**own, **tp}
+
+    def _own_transport(self) -> dict:
+        """This model's own defaults for the transport's configs."""
+        return {"keyframes": KeyframeConfig(keyframe_novelty=self.keyframe_novelty),
+                "coupling": CouplingConfig(hq_samples=400), "ranking": RankingConfig(rank_keep=4)}
 
     def _setup(self) -> None:
         check_in("projection", self.projection, PROJECTIONS)
@@ -339,8 +343,10 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         meta, arr = load_npz(path, kind=_KIND, versions=(_VERSION,))
         try:
             params = dict(meta["params"])
-            tp = settings_from_json(meta["transport_params"] or {})
-            model = cls(atoms, transport_params=tp or None, **params)
+            model = cls(atoms, **params)
+            # flat keywords of older files replace one field of this model's own defaults
+            tp = settings_from_json(meta["transport_params"] or {}, base=model._own_transport())
+            model.transport_params = tp or None
             with tempfile.TemporaryDirectory() as d:
                 p = Path(d) / "bhm.npz"
                 p.write_bytes(np.asarray(arr["bhm"], dtype=np.uint8).tobytes())

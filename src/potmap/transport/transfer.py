@@ -14,14 +14,15 @@ Per target scan (:meth:`ParameterTransport.partial_fit`):
    (``rank_eps`` = 0.005, no cost normalisation, in the 1/50-scaled units), by **successive
    halving**: every candidate first with 24 hit points per side, then only the best
    ``rank_keep`` = 8 per sector with the full hit subsamples (``rank_keep=None``: the
-   authors' full ranking).
+   authors' full ranking). With ``RankingConfig(rank_reuse=RankReuse(...))`` (off by
+   default) most scans re-score only each sector's previous best candidates instead.
    Missing classes: an atom without hits cannot serve a sector with hits (hit cost +inf); a
    sector without hits is ranked on free points alone (the documented fallback for a target
    with no hits); likewise for free points.
 3. **High-quality transport.** The best atom's hits (``hq_samples`` = 1500 at most) are
-   transported onto the sector's hits with eps scaling down to ``hq_eps`` = 5e-4 on the
-   max-normalised cost, until the marginal error is below ``tol`` (converged; the authors'
-   2000-iteration plain solve does not converge at this eps). Free points are used instead
+   transported onto the sector's hits with eps scaling down to ``hq_eps`` = 2e-3 on the
+   max-normalised cost (the authors': 5e-4), until the marginal error is below ``hq_tol``
+   (converged; the authors' 2000-iteration plain solve does not converge at their eps). Free points are used instead
    when either side has no hits, with the free-point settings (``hq_free_samples`` = 200,
    ``hq_free_tol``) in the free-point batch (padded into the hit batch, one large free-only
    sector would make every hit problem of its scan that size). All hit problems of a scan
@@ -45,6 +46,7 @@ Examples
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import time as _time
 import warnings
@@ -169,6 +171,8 @@ class ParameterTransport(_SectorRanking, ParamsMixin):
     n_scans_ : int
     n_transported_ : int, scans actually transported (keyframes)
     last_scan_map_ : KernelMap, the kernels of the last scan (empty if it was skipped)
+    ranking_stats_ : dict, rankings run in full and re-scored, and the fallbacks
+        (:class:`~potmap.transport.config.RankReuse`)
 
     Examples
     --------
@@ -216,6 +220,17 @@ class ParameterTransport(_SectorRanking, ParamsMixin):
         warnings.warn(f"ParameterTransport.{name} is deprecated and will be removed in the next "
                       f"release; use .{group}.{name}", DeprecationWarning, stacklevel=2)
         return getattr(self.__dict__[group], name)
+
+    def __setattr__(self, name: str, value) -> None:
+        # writing a flat attribute of earlier releases sets that field of its config
+        group = FLAT.get(name)
+        if group is not None and group in self.__dict__:
+            warnings.warn(f"setting ParameterTransport.{name} is deprecated and will be removed "
+                          f"in the next release; use set_params({group}__{name}=...)",
+                          DeprecationWarning, stacklevel=2)
+            value = dataclasses.replace(self.__dict__[group], **{name: value})
+            name = group
+        object.__setattr__(self, name, value)
 
     # ------------------------------------------------------------------ setup
     def _setup(self) -> None:
