@@ -193,8 +193,8 @@ def sector_descriptor(scan: Scan, start: float, width: float, radius: float, n_b
     return out
 
 
-def _kmedoids(D: np.ndarray, k: int, n_iter: int = 20) -> np.ndarray:
-    """k-medoids (alternating) on a distance matrix, initialised by farthest-point sampling."""
+def _farthest_points(D: np.ndarray, k: int) -> np.ndarray:
+    """``k`` indices by farthest-point sampling on a distance matrix, from its medoid."""
     first = int(np.argmin(D.sum(1)))
     med = [first]
     mind = D[first].copy()
@@ -202,7 +202,12 @@ def _kmedoids(D: np.ndarray, k: int, n_iter: int = 20) -> np.ndarray:
         j = int(np.argmax(mind))
         med.append(j)
         mind = np.minimum(mind, D[j])
-    med = np.array(med)
+    return np.array(med)
+
+
+def _kmedoids(D: np.ndarray, k: int, n_iter: int = 20) -> np.ndarray:
+    """k-medoids (alternating) on a distance matrix, initialised by farthest-point sampling."""
+    med = _farthest_points(D, k)
     for _ in range(n_iter):
         assign = np.argmin(D[:, med], axis=1)
         new = med.copy()
@@ -269,14 +274,7 @@ def select_sectors(sources: Sequence[ScanSequence], n_atoms: int = 6, *,
     k = min(n_atoms, len(cands))
     D = np.sqrt(((desc[:, None, :] - desc[None, :, :]) ** 2).sum(-1))
     if selection == "fps":
-        first = int(np.argmin(D.sum(1)))
-        med = [first]
-        mind = D[first].copy()
-        while len(med) < k:
-            j = int(np.argmax(mind))
-            med.append(j)
-            mind = np.minimum(mind, D[j])
-        idx = np.array(med)
+        idx = _farthest_points(D, k)
     else:
         idx = _kmedoids(D, k)
     return [cands[i] for i in sorted(idx.tolist())]
