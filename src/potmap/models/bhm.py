@@ -97,8 +97,10 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
     bias : bool, default True
         Add a bias feature (the map's background logit, learned). Without it and without a
         coarse lattice, unseen space predicts exactly 0.5.
-    n_iter : int, default 20
-        Maximum EM iterations of a batch ``fit``.
+    n_iter : int, default 50
+        Maximum EM iterations of a batch ``fit`` (it stops at ``tol``; with the coarse lattice
+        and the bias, a small map can need twice the single lattice's iterations, 22 against 11
+        in the example below).
     scan_n_iter : int, default 3
         Maximum EM iterations per ``partial_fit`` call. Each call starts from the prior
         predictive, so few are needed: on the shared indoor logs 2, 3 and 5 iterations give the
@@ -150,7 +152,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
 
     def __init__(self, *, hinge_spacing: float = 0.25, lengthscale: float | None = None,
                  gamma: float | None = None, prior_var: float = 30.0, covariance: str = "diag",
-                 bias: bool = True, n_iter: int = 20, scan_n_iter: int = 3, tol: float = 1e-2,
+                 bias: bool = True, n_iter: int = 50, scan_n_iter: int = 3, tol: float = 1e-2,
                  max_precision: float | None = None, area=None, cutoff: float = DEFAULT_CUTOFF,
                  coarse_spacing: float | str | None = "auto",
                  coarse_lengthscale: float | None = None, coarse_prior_var: float | None = None,
