@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import json
 import os
 import socket
 import subprocess
@@ -201,6 +202,18 @@ def test_resume_refuses_another_target_or_parameters(atoms, target, tmp_path):
     with pytest.raises(ValidationError, match="another random_state"):
         distributed_transfer(target[:4], atoms, scheduler="sync", tiles=path, random_state=1,
                              **CHEAP)
+    # a record of an earlier release that named settings at their defaults resumes
+    rec_path = path / "transfer.json"
+    rec = json.loads(rec_path.read_text())
+    rec["params"] = {**rec["params"], "rank_keep": "8", "warm_start": "False", "calibrate": "None"}
+    rec_path.write_text(json.dumps(rec))
+    again = distributed_transfer(target[:4], atoms, scheduler="sync", tiles=path, **CHEAP)
+    assert again.n_skipped == 4 and again.n_done == 0
+    # but not one that named a setting at another value
+    rec["params"]["rank_keep"] = "4"
+    rec_path.write_text(json.dumps(rec))
+    with pytest.raises(ValidationError, match="another transport parameters"):
+        distributed_transfer(target[:4], atoms, scheduler="sync", tiles=path, **CHEAP)
     # a store written by hand (no transfer record) is not taken for a transfer journal
     other = TileStore(tmp_path / "other")
     other.add(KernelMap([[0.0, 0.0]], [1.0], [1.0], [1.0], extra={"scan": [0]}), scan_ids=[0])

@@ -301,7 +301,7 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     >>> res = distributed_transfer(target, atoms, scheduler="processes", n_workers=2)  # doctest: +SKIP
     >>> res.kernel_map, res.scans_per_s                                                 # doctest: +SKIP
     """
-    from ..transport.config import CONFIGS, changed_settings
+    from ..transport.config import CONFIGS, FLAT, changed_settings
     from ..transport.transfer import ParameterTransport
 
     sched = _check_scheduler(scheduler)
@@ -349,8 +349,12 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         # the record names the settings that differ from the defaults (flat names, as the
         # records of earlier releases did), so either spelling resumes the same run
         defaults = ParameterTransport(None).get_params(deep=False)
+        # a record of an earlier release may name settings at their defaults: the same run
+        flat_defaults = {f: getattr(CONFIGS[g](), f) for f, g in FLAT.items()}
+        default_reprs = {k: repr(v) for k, v in {**defaults, **flat_defaults}.items()
+                         if k not in CONFIGS}
         _check_run_record(store, _run_record(target, atoms, seed,
-                                             changed_settings(params, defaults)))
+                                             changed_settings(params, defaults)), default_reprs)
     done0 = set() if store is None else {s for s in store.done_scans() if isinstance(s, int)}
     pending = [i for i in range(len(target)) if i not in done0]
     n_skipped = len(target) - len(pending)

@@ -73,8 +73,12 @@ def _run_record(target, atoms, seed: int, params: dict) -> dict:
             "random_state": seed, "params": kept}
 
 
-def _check_run_record(store: TileStore, record: dict) -> None:
-    """Write the run record into a new store, or check that a resumed store matches it."""
+def _check_run_record(store: TileStore, record: dict,
+                      default_reprs: dict[str, str] | None = None) -> None:
+    """Write the run record into a new store, or check that a resumed store matches it.
+
+    ``default_reprs`` (parameter -> repr of its default): a stored parameter at its default is
+    the same run as one not named (records of earlier releases named every keyword given)."""
     path = store.path / RUN_FILE
     if path.exists():
         try:
@@ -86,6 +90,9 @@ def _check_run_record(store: TileStore, record: dict) -> None:
         if have.get("version") != _RUN_VERSION:
             raise PotmapError(f"{path}: transfer record version {have.get('version')!r} is not "
                               f"supported (this potmap reads [{_RUN_VERSION}])")
+        if default_reprs and isinstance(have.get("params"), dict):
+            have = {**have, "params": {k: v for k, v in have["params"].items()
+                                       if default_reprs.get(k) != v}}
         for key, what in (("n_scans", "number of target scans"), ("target_sha256", "target"),
                           ("atoms_sha256", "atom dictionary"), ("random_state", "random_state"),
                           ("params", "transport parameters")):
