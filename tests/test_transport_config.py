@@ -291,3 +291,12 @@ def test_distributed_names_a_config_of_the_wrong_type(town_transfer):
     atoms, tgt = town_transfer
     with pytest.raises(ValidationError, match="ranking must be a RankingConfig, got dict"):
         distributed_transfer(list(tgt)[:1], atoms, scheduler="sync", ranking={"rank_keep": 4})
+
+
+def test_numpy_scalars_in_a_config_save_as_json():
+    import json
+
+    from potmap.transport.config import settings_from_json, settings_to_json
+
+    text = json.dumps(settings_to_json({"ranking": RankingConfig(rank_keep=np.int64(4))}))
+    assert settings_from_json(json.loads(text))["ranking"] == RankingConfig(rank_keep=4)

@@ -37,6 +37,7 @@ import warnings
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 
 from .._validation import (
@@ -70,6 +71,8 @@ class _Config:
                 v = str(v).removeprefix("torch.")
             elif isinstance(v, RankReuse):
                 v = asdict(v)
+            elif isinstance(v, np.generic):  # numpy scalars (np.int64(4)) as plain numbers
+                v = v.item()
             out[f.name] = v
         return out
 
