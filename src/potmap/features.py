@@ -248,25 +248,42 @@ class HingeGrid:
         spacing)``, of every lattice node that can lie within the kernel radius."""
         return _stencil(self.radius / self.spacing).copy()
 
+    def _cells(self, X: np.ndarray):
+        """``(st, frac, base, box)`` of points ``X`` (n >= 1, 2): the stencil, each point's
+        position in its base cell and the base cell, and the box ``(lo0, lo1, hi0, hi1)`` of
+        every node index some point's stencil touches (it may reach beyond the lattice)."""
+        st = _stencil(self.radius / self.spacing)
+        u = (X - np.asarray(self.origin)) / self.spacing
+        fl = np.floor(u)
+        base = fl.astype(np.int64)
+        box = (int(base[:, 0].min()) + int(st[:, 0].min()),
+               int(base[:, 1].min()) + int(st[:, 1].min()),
+               int(base[:, 0].max()) + int(st[:, 0].max()),
+               int(base[:, 1].max()) + int(st[:, 1].max()))
+        return st, u - fl, base, box
+
+    def _inside(self, box) -> bool:
+        lo0, lo1, hi0, hi1 = box
+        return lo0 >= 0 and lo1 >= 0 and hi0 < self.shape[0] and hi1 < self.shape[1]
+
     def iter_offsets(self, X: np.ndarray):
         """Yield ``(flat_index, phi, valid)`` per stencil offset for points ``X`` (n, 2).
 
         ``flat_index`` is clipped to the grid where ``valid`` is False (then ``phi`` is 0), so
         callers can gather without bounds checks.
         """
-        u = (np.asarray(X, dtype=np.float64) - np.asarray(self.origin)) / self.spacing
-        fl = np.floor(u)
-        fx, fy = u[:, 0] - fl[:, 0], u[:, 1] - fl[:, 1]
-        base = fl.astype(np.int64)
+        X = np.asarray(X, dtype=np.float64).reshape(-1, 2)
+        if X.shape[0] == 0:
+            for _ in range(_stencil(self.radius / self.spacing).shape[0]):
+                yield np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=bool)
+            return
+        st, frac, base, box = self._cells(X)
+        fx, fy = frac[:, 0], frac[:, 1]
         r2max = (self.radius / self.spacing) ** 2
         gs = self.gamma * self.spacing ** 2
         nx, ny = self.shape
-        st = _stencil(self.radius / self.spacing)
         # every neighbour of every point inside the lattice: no bounds checks needed
-        inside = base.shape[0] == 0 or bool(
-            base[:, 0].min() + st[:, 0].min() >= 0 and base[:, 0].max() + st[:, 0].max() < nx
-            and base[:, 1].min() + st[:, 1].min() >= 0
-            and base[:, 1].max() + st[:, 1].max() < ny)
+        inside = self._inside(box)
         bflat = base[:, 0] * ny + base[:, 1]
         for di, dj in st.tolist():
             ex, ey = fx - di, fy - dj
@@ -302,25 +319,17 @@ class HingeGrid:
         True
         """
         X = np.asarray(X, dtype=np.float64).reshape(-1, 2)
-        st = _stencil(self.radius / self.spacing)
-        n, k = X.shape[0], st.shape[0]
+        n, k = X.shape[0], _stencil(self.radius / self.spacing).shape[0]
         if n == 0:
             return (np.zeros(0, dtype=np.int64), np.zeros((0, k), dtype=np.int64),
                     np.zeros((0, k)), np.zeros((0, k), dtype=bool))
-        u = (X - np.asarray(self.origin)) / self.spacing
-        fl = np.floor(u)
-        frac = u - fl
-        base = fl.astype(np.int64)
+        st, frac, base, (lo0, lo1, hi0, hi1) = self._cells(X)
         dx = frac[:, 0:1] - st[None, :, 0]
         dy = frac[:, 1:2] - st[None, :, 1]
         d2 = dx * dx + dy * dy
         valid = d2 <= (self.radius / self.spacing) ** 2
         nx, ny = self.shape
-        lo0 = int(base[:, 0].min()) + int(st[:, 0].min())
-        lo1 = int(base[:, 1].min()) + int(st[:, 1].min())
-        hi0 = int(base[:, 0].max()) + int(st[:, 0].max())
-        hi1 = int(base[:, 1].max()) + int(st[:, 1].max())
-        if lo0 >= 0 and lo1 >= 0 and hi0 < nx and hi1 < ny:
+        if self._inside((lo0, lo1, hi0, hi1)):
             # every neighbour is a lattice node (the per-scan case: BHM grows the lattice)
             wj = hi1 - lo1 + 1
             local = (((base[:, 0] - lo0) * wj + (base[:, 1] - lo1))[:, None]
