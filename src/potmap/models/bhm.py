@@ -47,9 +47,9 @@ from .._base import ParamsMixin
 from .._validation import check_in, check_int, check_labels, check_points, check_positive
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
 from ..features import DEFAULT_CUTOFF, HingeGrid, lengthscale_to_gamma
+from . import _bhm_kernels as _kernels
 from .bhm_files import load_bhm, save_bhm
-from .jj import jj_lambda, jj_system, spmv
-from .jj import pcg as _pcg
+from .jj import jj_lambda
 from .kernel_map import KernelMap
 from .predictive import ProbitPredictions
 
@@ -450,74 +450,64 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         self.fit_info_ = info
         return info
 
-    def _local_design(self, X: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix, sp.csr_matrix]:
-        """Features restricted to the weights ``X`` touches: ``(active, F, F**2)``.
+    def _lattice_arrays(self) -> tuple:
+        """The lattices as the arrays :func:`~._bhm_kernels.local_design` takes (cached)."""
+        blocks = self._blocks()
+        # keyed by the lattice objects themselves (held, so an id is never reused)
+        key = tuple(g for g, _ in blocks) + (bool(self.bias),)
+        cached = getattr(self, "_lattice_cache", None)
+        if (cached is not None and len(cached[0]) == len(key)
+                and all(a is b for a, b in zip(cached[0], key, strict=True))):
+            return cached[1]
+        sts = [g.stencil() for g, _ in blocks]
+        arrays = (
+            np.array([g.origin for g, _ in blocks], dtype=np.float64),
+            np.array([g.spacing for g, _ in blocks], dtype=np.float64),
+            np.array([g.shape for g, _ in blocks], dtype=np.int64),
+            np.array([g.gamma * g.spacing ** 2 for g, _ in blocks], dtype=np.float64),
+            np.array([(g.radius / g.spacing) ** 2 for g, _ in blocks], dtype=np.float64),
+            np.ascontiguousarray(np.vstack(sts), dtype=np.int64),
+            np.concatenate([[0], np.cumsum([st.shape[0] for st in sts])]).astype(np.int64),
+            np.array([start for _, start in blocks], dtype=np.int64),
+            int(self._n_lattice) if self.bias else -1,
+        )
+        self._lattice_cache = (key, arrays)
+        return arrays
 
-        Built straight in CSR order from each lattice's window (:meth:`HingeGrid.window`: no
-        sort, no column slicing); the columns of a row are the fine lattice's, then the coarse
-        one's, then the bias.
+    def _local_design(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                    np.ndarray]:
+        """Features restricted to the weights ``X`` touches: ``(active, indptr, indices,
+        data)``, a CSR matrix (n, active.size) with unsigned 32-bit indices.
+
+        The columns are numbered as :meth:`HingeGrid.window` numbers each lattice's nodes:
+        the fine lattice's, then the coarse one's, then the bias.
         """
-        n = X.shape[0]
-        cols_l, q_l, valid_l, active_l = [], [], [], []
-        n_cols = 0
-        for g, start in self._blocks():
-            nodes, cols, q, valid = g.window(X)
-            active_l.append(start + nodes)
-            cols_l.append(cols + n_cols if n_cols else cols)
-            q_l.append(q)
-            valid_l.append(valid)
-            n_cols += nodes.size
-        if self.bias:
-            cols_l.append(np.full((n, 1), n_cols, dtype=np.int64))
-            q_l.append(np.zeros((n, 1)))
-            valid_l.append(np.ones((n, 1), dtype=bool))
-            active_l.append(np.array([self._n_lattice]))
-        if len(cols_l) == 1:
-            cols, q, valid = cols_l[0], q_l[0], valid_l[0]
-        else:
-            cols, q, valid = np.hstack(cols_l), np.hstack(q_l), np.hstack(valid_l)
-        active = np.concatenate(active_l)
-        vals = np.exp(-q[valid])
-        # int32 indices where they fit, as scipy would convert them
-        itype = np.int32 if max(vals.size, active.size) < 2 ** 31 - 1 else np.int64
-        indices = cols[valid].astype(itype, copy=False)
-        indptr = np.zeros(n + 1, dtype=itype)
-        np.cumsum(valid.sum(1), out=indptr[1:])
-        F = sp.csr_matrix((vals, indices, indptr), shape=(n, active.size))
-        F2 = sp.csr_matrix((vals * vals, indices, indptr), shape=(n, active.size))
-        return active, F, F2
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        arrays = self._lattice_arrays()
+        per_point = int(arrays[6][-1]) + 1
+        if X.shape[0] * per_point >= 2 ** 32:
+            raise ValidationError(
+                f"X has {X.shape[0]} points, allowed fewer than {2 ** 32 // per_point} per call "
+                "at this lattice; map them in chunks with partial_fit")
+        return _kernels.local_design(X, *arrays)
 
     def _update_diag(self, X: np.ndarray, y: np.ndarray, p: dict, sequential: bool
                      ) -> FitInfo:
-        # restrict to the weights this batch touches
-        active, Fa, Fa2 = self._local_design(X)
-        FaT, Fa2T = Fa.T, Fa2.T
-        m0 = self.mean_[active]
+        # restrict to the weights this batch touches; the EM loop is compiled
+        # (:func:`~._bhm_kernels.em_update`)
+        active, indptr, indices, data = self._local_design(X)
         p0 = self._prec[active]
-        b = p0 * m0 + spmv(FaT, y - 0.5)
-        # xi from the prior predictive
-        xi = np.sqrt(spmv(Fa, m0) ** 2 + spmv(Fa2, 1.0 / p0))
-        m = m0.copy()
-        converged, change, it = False, np.inf, 0
-        for it in range(1, p["n_iter"] + 1):
-            # E-step at the current xi: exact mean-field mean P^-1 b and precisions diag(P)
-            lam2, diag, matvec = jj_system(p0, Fa, FaT, Fa2T, xi)
-            m, _, _ = _pcg(matvec, b, diag, m, rtol=_PCG_RTOL if sequential else 1e-10,
-                           maxiter=200 if sequential else 2000)
-            # M-step
-            xi_new = np.sqrt(spmv(Fa, m) ** 2 + spmv(Fa2, 1.0 / diag))
-            change = float(np.max(np.abs(xi_new - xi) / (1.0 + xi_new))) if xi.size else 0.0
-            xi = xi_new
-            if change <= p["tol"]:
-                converged = True
-                break
+        m, diag, it, converged, change, _ = _kernels.em_update(
+            indptr, indices, data, np.ascontiguousarray(y, dtype=np.float64),
+            self.mean_[active], p0, int(p["n_iter"]), float(p["tol"]),
+            _PCG_RTOL if sequential else 1e-10, 200 if sequential else 2000)
         if sequential and p["discount"] != 1.0:
             diag = p0 + (diag - p0) / p["discount"]
         if sequential and p["max_precision"] is not None:
             diag = np.minimum(diag, np.maximum(p["max_precision"], p0))
         self.mean_[active] = m
         self._prec[active] = diag
-        return FitInfo(it, converged, change, X.shape[0], int(active.size))
+        return FitInfo(int(it), bool(converged), float(change), X.shape[0], int(active.size))
 
     def _update_full(self, F: sp.csr_matrix, y: np.ndarray, p: dict) -> FitInfo:
         Fd = F.toarray()
