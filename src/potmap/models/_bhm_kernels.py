@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["local_design", "em_update", "warm_up"]
+__all__ = ["bounds", "local_design", "em_update", "warm_up"]
 
 
 @njit(cache=True, nogil=True)
@@ -37,6 +37,19 @@ def _lam2(xi):  # pragma: no cover - compiled
         else:
             out[i] = 2.0 * np.tanh(a / 2.0) / (4.0 * a)
     return out
+
+
+@njit(cache=True, nogil=True)
+def bounds(X):  # pragma: no cover - compiled
+    """``(xmin, ymin, xmax, ymax)`` of points ``X`` (n >= 1, 2) (numpy's ``X.min(0)`` on two
+    columns is a slow strided reduction)."""
+    x0, y0, x1, y1 = X[0, 0], X[0, 1], X[0, 0], X[0, 1]
+    for i in range(1, X.shape[0]):
+        x0 = min(x0, X[i, 0])
+        y0 = min(y0, X[i, 1])
+        x1 = max(x1, X[i, 0])
+        y1 = max(y1, X[i, 1])
+    return x0, y0, x1, y1
 
 
 @njit(cache=True, nogil=True)
@@ -319,6 +332,7 @@ def em_update(indptr, indices, data, y, m0, p0, n_iter, tol, rtol,
 def warm_up() -> None:
     """Compile the kernels (or load them from numba's cache) on a tiny input."""
     X = np.array([[0.3, 0.4], [1.2, 0.7]])
+    bounds(X)
     st = np.array([[0, 0], [0, 1], [1, 0], [1, 1]], dtype=np.int64)
     active, indptr, indices, data = local_design(
         X, np.zeros((1, 2)), np.ones(1), np.array([[3, 3]], dtype=np.int64), np.ones(1),

@@ -321,6 +321,17 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
 
     def _grow(self, X: np.ndarray, p: dict) -> None:
         """Enlarge the lattices (diagonal models only) so that they cover ``X``."""
+        # the per-scan case: every lattice already covers X with its kernel radius (plain
+        # floats; the array checks of grown_to_cover cost more than a scan's design)
+        x0, y0, x1, y1 = _kernels.bounds(np.ascontiguousarray(X, dtype=np.float64))
+        covered = True
+        for g, _ in self._blocks():
+            r = g.radius
+            covered &= (x0 - r >= g.origin[0] - 1e-9 and y0 - r >= g.origin[1] - 1e-9
+                        and x1 + r <= g.origin[0] + (g.shape[0] - 1) * g.spacing + 1e-9
+                        and y1 + r <= g.origin[1] + (g.shape[1] - 1) * g.spacing + 1e-9)
+        if covered:
+            return
         grown = [g.grown_to_cover(X) for g, _ in self._blocks()]
         if all(gr is None for gr in grown):
             return
