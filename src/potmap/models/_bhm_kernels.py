@@ -104,7 +104,20 @@ def local_design(X, origins, spacings, shapes, gs, r2, stencils, st_ptr, starts,
             lo0, lo1, hi0, hi1 = 0, 0, -1, -1
         boxes[lat, 0], boxes[lat, 1], boxes[lat, 2], boxes[lat, 3] = lo0, lo1, hi0, hi1
         lut_ptr[lat + 1] = lut_ptr[lat] + (hi0 - lo0 + 1) * (hi1 - lo1 + 1)
-    # pass 2: mark the window cells a valid neighbour reaches; count each row's entries
+    # pass 2: each (point, offset)'s window cell (-1 where out of reach or off the lattice)
+    # and feature; mark the cells reached, count each row's entries. The squared exponential
+    # is separable, exp(-g (ex^2 + ey^2)) = exp(-g ex^2) exp(-g ey^2), so a point needs one exp
+    # per stencil row and column instead of one per offset.
+    n_off = st_ptr[n_lat]
+    cell = np.full((n, n_off), -1, dtype=np.int64)
+    val = np.empty((n, n_off))
+    span = 0
+    for s in range(n_off):
+        span = max(span, abs(stencils[s, 0]), abs(stencils[s, 1]))
+    ex2 = np.empty(2 * span + 1)
+    ey2 = np.empty(2 * span + 1)
+    kx = np.empty(2 * span + 1)
+    ky = np.empty(2 * span + 1)
     lut = np.full(lut_ptr[n_lat], -1, dtype=np.int64)
     for lat in range(n_lat):
         lo0, lo1, hi0, hi1 = boxes[lat, 0], boxes[lat, 1], boxes[lat, 2], boxes[lat, 3]
@@ -112,18 +125,30 @@ def local_design(X, origins, spacings, shapes, gs, r2, stencils, st_ptr, starts,
             continue
         wj = hi1 - lo1 + 1
         off = lut_ptr[lat]
+        g = gs[lat]
         for i in range(n):
+            fx, fy = frac[lat, i, 0], frac[lat, i, 1]
+            for d in range(srange[lat, 0], srange[lat, 1] + 1):
+                e = fx - d
+                ex2[d + span] = e * e
+                kx[d + span] = np.exp(-(g * e * e))
+            for d in range(srange[lat, 2], srange[lat, 3] + 1):
+                e = fy - d
+                ey2[d + span] = e * e
+                ky[d + span] = np.exp(-(g * e * e))
+            b0, b1 = base[lat, i, 0], base[lat, i, 1]
             for s in range(st_ptr[lat], st_ptr[lat + 1]):
                 di, dj = stencils[s, 0], stencils[s, 1]
-                ex = frac[lat, i, 0] - di
-                ey = frac[lat, i, 1] - dj
-                if ex * ex + ey * ey > r2[lat]:
+                if ex2[di + span] + ey2[dj + span] > r2[lat]:
                     continue
-                ii = base[lat, i, 0] + di
-                jj = base[lat, i, 1] + dj
+                ii = b0 + di
+                jj = b1 + dj
                 if ii < lo0 or ii > hi0 or jj < lo1 or jj > hi1:
                     continue
-                lut[off + (ii - lo0) * wj + (jj - lo1)] = 0
+                c = off + (ii - lo0) * wj + (jj - lo1)
+                cell[i, s] = c
+                val[i, s] = kx[di + span] * ky[dj + span]
+                lut[c] = 0
                 counts[i + 1] += 1
     # number the marked cells in increasing window order, lattice by lattice
     n_active = 0
@@ -158,44 +183,14 @@ def local_design(X, origins, spacings, shapes, gs, r2, stencils, st_ptr, starts,
     nnz = counts[n]
     indices = np.empty(nnz, dtype=np.uint32)
     data = np.empty(nnz)
-    # pass 3: fill the rows (lattices in order, stencil order within one, the bias last); the
-    # squared exponential is separable, exp(-g (ex^2 + ey^2)) = exp(-g ex^2) exp(-g ey^2), so a
-    # point needs one exp per stencil row and column instead of one per offset
-    span = 0
-    for s in range(stencils.shape[0]):
-        span = max(span, abs(stencils[s, 0]), abs(stencils[s, 1]))
-    ex2 = np.empty(2 * span + 1)
-    ey2 = np.empty(2 * span + 1)
-    kx = np.empty(2 * span + 1)
-    ky = np.empty(2 * span + 1)
+    # pass 3: fill the rows (lattices in order, stencil order within one, the bias last)
     for i in range(n):
         pos = counts[i]
-        for lat in range(n_lat):
-            lo0, lo1, hi0, hi1 = boxes[lat, 0], boxes[lat, 1], boxes[lat, 2], boxes[lat, 3]
-            if hi0 < lo0:
-                continue
-            wj = hi1 - lo1 + 1
-            off = lut_ptr[lat]
-            g = gs[lat]
-            fx, fy = frac[lat, i, 0], frac[lat, i, 1]
-            for d in range(srange[lat, 0], srange[lat, 1] + 1):
-                e = fx - d
-                ex2[d + span] = e * e
-                kx[d + span] = np.exp(-(g * e * e))
-            for d in range(srange[lat, 2], srange[lat, 3] + 1):
-                e = fy - d
-                ey2[d + span] = e * e
-                ky[d + span] = np.exp(-(g * e * e))
-            for s in range(st_ptr[lat], st_ptr[lat + 1]):
-                di, dj = stencils[s, 0], stencils[s, 1]
-                if ex2[di + span] + ey2[dj + span] > r2[lat]:
-                    continue
-                ii = base[lat, i, 0] + di
-                jj = base[lat, i, 1] + dj
-                if ii < lo0 or ii > hi0 or jj < lo1 or jj > hi1:
-                    continue
-                indices[pos] = lut[off + (ii - lo0) * wj + (jj - lo1)]
-                data[pos] = kx[di + span] * ky[dj + span]
+        for s in range(n_off):
+            c = cell[i, s]
+            if c >= 0:
+                indices[pos] = lut[c]
+                data[pos] = val[i, s]
                 pos += 1
         if has_bias:
             indices[pos] = n_active
