@@ -24,6 +24,7 @@ from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN
 from ..data.scan import ScanSequence
 from ..data.splits import EvaluationPlan, make_plan
 from ..errors import ValidationError
+from ..models.bhm import compile_kernels
 from .metrics import Metrics, compute_metrics
 from .pipeline import Run, run_sequential, test_train_distances
 from .transfer import TRANSFER_MODELS, run_transfer
@@ -238,6 +239,8 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
         raise ValidationError("the split left no training scans")
     if any(len(t) == 0 for t in plan.tests):
         raise ValidationError("the hold-out has no test points")
+    if model in ("bhm", "abhm", "repot"):
+        compile_kernels()  # BHM's compiled update: its JIT (or cache load) is not timed
     if model in TRANSFER:
         run = run_transfer(plan, model, atoms, params, seed, progress)
     elif model == "abhm":

@@ -53,7 +53,8 @@ from .jj import jj_lambda
 from .kernel_map import KernelMap
 from .predictive import ProbitPredictions
 
-__all__ = ["BayesianHilbertMap", "jj_lambda", "FitInfo", "SINGLE_SCALE", "COARSE_FACTOR"]
+__all__ = ["BayesianHilbertMap", "jj_lambda", "FitInfo", "SINGLE_SCALE", "COARSE_FACTOR",
+           "compile_kernels"]
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,17 @@ COARSE_FACTOR = 8.0
 SINGLE_SCALE = {"bias": False, "coarse_spacing": None, "prior_var": 10.0,
                 "precision_discount": 1.0}
 _PCG_RTOL = 1e-5  # relative residual of the CG solve in partial_fit (fit uses 1e-10)
+
+
+def compile_kernels() -> None:
+    """Compile BHM's numba kernels now (or load them from numba's on-disk cache), so that the
+    first ``fit`` or ``partial_fit`` is not slowed by it, e.g. before timing.
+
+    Examples
+    --------
+    >>> compile_kernels()
+    """
+    _kernels.warm_up()
 
 
 @dataclass(frozen=True)
