@@ -113,3 +113,68 @@ def test_defaults_beat_the_floor_and_bhm_on_a_dev_seed(protocol):
         abhm = evaluate(seq, "abhm", **kw)
     assert abhm.auc >= floor.auc and abhm.nll <= floor.nll
     assert abhm.auc >= bhm.auc and abhm.nll <= bhm.nll
+
+
+def two_rooms(seed=0):
+    """Data in x < 1 and x > 3 only: the lattice over their bounding box has untouched hinges
+    in 1 < x < 3."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(0, 4, (1200, 2))
+    X = X[(X[:, 0] < 1) | (X[:, 0] > 3)]
+    y = ((np.abs(X[:, 0] - 0.5) < 0.1) | (np.abs(X[:, 0] - 3.5) < 0.1)).astype(int)
+    return X, y
+
+
+def test_bhm_kernel_map_with_untouched_hinges_predicts_the_bhms_variance():
+    from potmap.models.bhm import BayesianHilbertMap
+
+    X, y = two_rooms()
+    b = BayesianHilbertMap(area=(0, 0, 4, 4)).fit(X, y)
+    Xq = np.column_stack([np.linspace(0, 4, 41), np.full(41, 2.0)])
+    mean, var = b.predict_logit(Xq)
+    km, full = b.to_kernel_map(), b.to_kernel_map(untouched=True)
+    assert len(full) == b.n_weights_ - 1 > len(km)
+    for k in (km, full):
+        np.testing.assert_allclose(k.predict_logit(Xq)[0], mean, atol=1e-9)
+    np.testing.assert_allclose(full.predict_logit(Xq)[1], var, rtol=1e-9)
+    gap = np.abs(Xq[:, 0] - 2.0) < 0.5  # between the rooms: only untouched hinges there
+    assert (km.predict_logit(Xq)[1][gap] < 0.1 * var[gap]).all()
+
+
+def test_the_background_is_as_uncertain_as_its_bhm_away_from_the_data():
+    from potmap.models.bhm import BayesianHilbertMap
+
+    X, y = two_rooms()
+    bg = fit_background(X, y.astype(float), "bhm", 3.5)
+    lo, hi = X.min(0), X.max(0)
+    b = BayesianHilbertMap(area=(lo[0], lo[1], hi[0], hi[1]))
+    for s in range(0, X.shape[0], 1000):
+        b.partial_fit(X[s:s + 1000], y[s:s + 1000])
+    Xq = np.column_stack([np.linspace(0.2, 3.8, 37), np.full(37, 2.0)])
+    for got, want in zip(bg.predict_logit(Xq), b.predict_logit(Xq)):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+    assert bg.predict_logit([[2.0, 2.0]])[1][0] > 5.0  # the prior variance, not the bias's
+
+
+def test_groups_give_one_background_update_per_scan():
+    from potmap.models.abhm.background import chunks
+    from potmap.models.bhm import BayesianHilbertMap
+
+    X, y = two_rooms()
+    scan = np.repeat(np.arange(4), -(-X.shape[0] // 4))[:X.shape[0]]
+    assert [s.stop - s.start for s in chunks(X.shape[0], scan)] == \
+        np.bincount(scan).tolist()
+    bg = fit_background(X, y.astype(float), "bhm", 3.5, groups=scan)
+    lo, hi = X.min(0), X.max(0)
+    b = BayesianHilbertMap(area=(lo[0], lo[1], hi[0], hi[1]))
+    for k in range(4):
+        b.partial_fit(X[scan == k], y[scan == k])
+    Xq = np.random.default_rng(3).uniform(0, 4, (30, 2))
+    np.testing.assert_allclose(bg.predict_logit(Xq)[0], b.predict_logit(Xq)[0], atol=1e-9)
+    assert not np.allclose(bg.predict_logit(Xq)[0],
+                           fit_background(X, y.astype(float), "bhm", 3.5).predict_logit(Xq)[0])
+    t = TiledABHM(AutomorphingHilbertMap(n_steps=3), region_size=8.0, random_state=0)
+    np.testing.assert_array_equal(t.fit(X, y, groups=scan).kernel_map_.weight_mean[:len(bg)],
+                                  bg.weight_mean)
+    with pytest.raises(ValidationError, match=r"groups must have shape \(%d,\)" % X.shape[0]):
+        AutomorphingHilbertMap(n_steps=2).fit(X, y, groups=scan[:-1])

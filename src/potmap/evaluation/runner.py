@@ -176,7 +176,7 @@ def _run_abhm(plan: EvaluationPlan, params: dict, seed: int) -> Run:
             raise ValidationError("the split left no training points")
         t0 = time.perf_counter()
         km = TiledABHM(AutomorphingHilbertMap(random_state=seed, **params), random_state=seed,
-                       **tile_kw).fit(train.X, train.y)
+                       **tile_kw).fit(train.X, train.y, groups=train.scan)
         fit_s += time.perf_counter() - t0
         out.append(km.predict_proba(test.X)[:, 1])
         n_train = len(train)

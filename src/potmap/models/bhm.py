@@ -598,15 +598,22 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         return mean, var
 
     # ------------------------------------------------------------------ export & files
-    def to_kernel_map(self) -> KernelMap:
-        """The fitted map as a :class:`KernelMap` (hinges with data only; same predictions)."""
+    def to_kernel_map(self, *, untouched: bool = False) -> KernelMap:
+        """The fitted map as a :class:`KernelMap`.
+
+        By default only the hinges that data touched are kept: the logit mean is the same as
+        :meth:`predict_logit`'s, but its variance lacks the prior variance of the untouched
+        hinges (``phi^2 prior_var``), so away from the data the kernel map is more confident
+        than the BHM. ``untouched=True`` keeps every hinge of the lattice (mean 0, prior
+        variance for the untouched ones): then mean and variance equal :meth:`predict_logit`'s.
+        """
         self._check_fitted()
         var = self.var_
         H, G, M, V = [], [], [], []
         for g, start in self._blocks():
             sl = slice(start, start + g.n_hinges)
             prior_var = 1.0 / self._prior_prec(g)
-            touched = (self.mean_[sl] != 0) | (var[sl] < prior_var * (1 - 1e-12))
+            touched = (self.mean_[sl] != 0) | (var[sl] < prior_var * (1 - 1e-12)) | untouched
             H.append(g.hinges()[touched])
             G.append(np.full(int(touched.sum()), g.gamma))
             M.append(self.mean_[sl][touched])

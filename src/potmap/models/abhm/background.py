@@ -5,9 +5,15 @@ With ``background="bhm"`` the map's logit is
     a(x) = b(x) + bias + sum_m phi_m(x; h_m, gamma_m) w_m,    b(x) ~ N(m_0(x), v_0(x)),
 
 where ``b`` is the logit of a :class:`~potmap.models.bhm.BayesianHilbertMap` with its defaults
-(fine and coarse lattices and a bias) mapped from the same points first, sequentially in chunks
-of ``CHUNK`` points in their given order (scan order for points sampled from scans: a BHM's
-batch ``fit`` is 40x slower for the same accuracy, a throwaway check on simulated data). ``b`` is fixed while
+(fine and coarse lattices and a bias) mapped from the same points first, sequentially: one
+``partial_fit`` per scan when the points' scan ids (``groups``) are given, as the BHM of the
+table of record maps them, else in chunks of ``CHUNK`` points in their given order (a BHM's
+batch ``fit`` is 40x slower for the same accuracy, a throwaway check on simulated data; on
+freiburg-campus chunks of 1000 points are measurably worse than whole scans of about 4500,
+``docs/defaults.md``). Its kernel map keeps the lattice's untouched hinges (mean 0, prior
+variance), so that ``v_0`` is the BHM's own predictive variance also away from the data (without
+them the background is confident where no data are, and ABHM lost to BHM on held-out
+regions, ``docs/defaults.md``). ``b`` is fixed while
 the ELBO is maximised: it enters each point's logit moments as a known mean and variance (an
 empirical-Bayes prior mean for the automorphing part), so the kernels only learn what the BHM
 misses, and the Jaakkola-Jordan warm start of ``q(w)`` starts from the BHM's prediction.
@@ -23,7 +29,7 @@ import numpy as np
 from ...errors import ValidationError
 from ..kernel_map import KernelMap
 
-__all__ = ["BACKGROUNDS", "background_params", "fit_background", "fixed_geometry"]
+__all__ = ["BACKGROUNDS", "background_params", "chunks", "fit_background", "fixed_geometry"]
 
 #: the background kinds ``AutomorphingHilbertMap(background=...)`` accepts (besides None)
 BACKGROUNDS = ("bhm", "coarse")
@@ -59,17 +65,42 @@ def fixed_geometry(km: KernelMap) -> KernelMap:
                      km.bias_var, km.cutoff, extra)
 
 
-def fit_background(X: np.ndarray, y: np.ndarray, kind: str, cutoff: float) -> KernelMap:
+def chunks(n: int, groups: np.ndarray | None = None) -> list[slice]:
+    """Consecutive slices of ``n`` points the background absorbs one ``partial_fit`` each.
+
+    One slice per run of equal ``groups`` values (a scan's points), else ``CHUNK`` points each.
+
+    Examples
+    --------
+    >>> chunks(5, np.array([0, 0, 1, 1, 1]))
+    [slice(0, 2, None), slice(2, 5, None)]
+    >>> len(chunks(2500))
+    3
+    """
+    if groups is None:
+        return [slice(s, min(s + CHUNK, n)) for s in range(0, n, CHUNK)]
+    g = np.asarray(groups).reshape(-1)
+    if g.shape != (n,):
+        raise ValidationError(f"groups must have shape ({n},) (one scan id per point), got "
+                              f"{g.shape}")
+    cuts = np.r_[0, np.flatnonzero(g[1:] != g[:-1]) + 1, n]
+    return [slice(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])]
+
+
+def fit_background(X: np.ndarray, y: np.ndarray, kind: str, cutoff: float,
+                   groups: np.ndarray | None = None) -> KernelMap:
     """Map ``(X, y)`` with the background BHM of ``kind``; its kernel map, geometry fixed.
 
-    The points are absorbed in their order, ``CHUNK`` at a time (``partial_fit``), on a lattice
-    over their bounding box.
+    The points are absorbed in their order, one :func:`chunks` slice per ``partial_fit`` (a scan
+    at a time with ``groups``, the points' scan ids), on a lattice over their bounding box. The
+    kernel map has every hinge of the lattice, touched or not, so it predicts the BHM's logit
+    mean and variance everywhere.
     """
     from ..bhm import BayesianHilbertMap
 
     lo, hi = X.min(0), X.max(0)
     bhm = BayesianHilbertMap(**background_params(kind, cutoff),
                              area=(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
-    for start in range(0, X.shape[0], CHUNK):
-        bhm.partial_fit(X[start:start + CHUNK], y[start:start + CHUNK])
-    return fixed_geometry(bhm.to_kernel_map())
+    for sl in chunks(X.shape[0], groups):
+        bhm.partial_fit(X[sl], y[sl])
+    return fixed_geometry(bhm.to_kernel_map(untouched=True))

@@ -292,8 +292,12 @@ class AutomorphingHilbertMap(ParamsMixin):
                               f"{self.background!r}")
 
     # ------------------------------------------------------------------ fitting
-    def fit(self, X, y) -> AutomorphingHilbertMap:
+    def fit(self, X, y, *, groups=None) -> AutomorphingHilbertMap:
         """Fit ``q(h, gamma, w)`` to points ``X`` (n, 2) with 0/1 labels ``y`` (n,).
+
+        ``groups`` (n,), optional: the scan each point came from (points of a scan
+        consecutive); the background BHM then absorbs one scan per ``partial_fit``
+        (:func:`~potmap.models.abhm.background.chunks`).
 
         Raises
         ------
@@ -308,7 +312,7 @@ class AutomorphingHilbertMap(ParamsMixin):
             raise ValidationError(
                 f"y has one class only (all {cls}); ABHM needs both occupied and free points. "
                 "Fit by regions (TiledABHM), which handles one-class regions, or add free samples")
-        return self._fit(X, y.astype(np.float64))
+        return self._fit(X, y.astype(np.float64), groups=groups)
 
     def _initial_geometry(self, X: np.ndarray, y: np.ndarray, p: dict, rng
                           ) -> tuple[np.ndarray, np.ndarray]:
@@ -346,21 +350,21 @@ class AutomorphingHilbertMap(ParamsMixin):
             H0, ls0 = H0[keep], ls0[keep]
         return H0, lengthscale_to_gamma(ls0)
 
-    def _fit(self, X: np.ndarray, y: np.ndarray, background: KernelMap | None = None
-             ) -> AutomorphingHilbertMap:
+    def _fit(self, X: np.ndarray, y: np.ndarray, background: KernelMap | None = None,
+             groups=None) -> AutomorphingHilbertMap:
         """Fit; ``background`` is a fitted background map (``TiledABHM`` fits one per map)."""
         p = self._validated()
         with torch_threads(p["n_threads"]):
-            return self._fit_inner(X, y, p, background)
+            return self._fit_inner(X, y, p, background, groups)
 
     def _fit_inner(self, X: np.ndarray, y: np.ndarray, p: dict,
-                   background: KernelMap | None) -> AutomorphingHilbertMap:
+                   background: KernelMap | None, groups=None) -> AutomorphingHilbertMap:
         t_start = time.perf_counter()
         rng = check_random_state(self.random_state)
         seed = int(rng.integers(2 ** 62))
         gen = torch.Generator(device=p["device"]).manual_seed(seed)
         if background is None and p["background"] is not None:
-            background = fit_background(X, y, p["background"], p["cutoff"])
+            background = fit_background(X, y, p["background"], p["cutoff"], groups)
         offset = None if background is None else background.predict_logit(X)
         H0, g0 = self._initial_geometry(X, y, p, rng)
         n, m = X.shape[0], H0.shape[0]

@@ -148,9 +148,11 @@ class TiledABHM(ParamsMixin):
                                  lo[0] + (i + 1) * size, lo[1] + (j + 1) * size])
         return boxes, (nx, ny), lo
 
-    def fit(self, X, y, *, callback=None) -> TiledABHM:
+    def fit(self, X, y, *, groups=None, callback=None) -> TiledABHM:
         """Fit every tile and join the kept kernels.
 
+        ``groups`` (n,), optional: the scan each point came from; the background BHM then
+        absorbs one scan per ``partial_fit`` (:func:`~potmap.models.abhm.background.chunks`).
         ``callback(done, total)`` (optional) is called after each tile, e.g. for a progress bar.
         One-class tiles (all free, say) are fitted too: the shared bias carries the rest.
         """
@@ -182,7 +184,7 @@ class TiledABHM(ParamsMixin):
         t0 = time.perf_counter()
         bg_kind = template._validated_background()
         background = None if bg_kind is None else fit_background(
-            X, y.astype(np.float64), bg_kind, check_positive("cutoff", template.cutoff))
+            X, y.astype(np.float64), bg_kind, check_positive("cutoff", template.cutoff), groups)
         parts, tiles, not_converged, done = [], [], 0, 0
         for t in order:
             box, sel, n = boxes[t], selections[t], int(counts[t])
@@ -250,7 +252,7 @@ class TiledABHM(ParamsMixin):
             random_state=self.random_state if random_state is None else random_state)
         if len(pts) == 0:
             raise ValidationError("the scans gave no labelled points")
-        return self.fit(pts.X, pts.y, callback=callback)
+        return self.fit(pts.X, pts.y, groups=pts.scan, callback=callback)
 
     # ------------------------------------------------------------------ prediction
     def _check_fitted(self) -> None:
