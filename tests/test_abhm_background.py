@@ -178,3 +178,20 @@ def test_groups_give_one_background_update_per_scan():
                                   bg.weight_mean)
     with pytest.raises(ValidationError, match=r"groups must have shape \(%d,\)" % X.shape[0]):
         AutomorphingHilbertMap(n_steps=2).fit(X, y, groups=scan[:-1])
+
+
+def test_over_a_background_the_weight_prior_is_tighter_and_tiles_learn_no_bias():
+    from potmap.models.abhm import NO_BACKGROUND
+
+    assert AutomorphingHilbertMap()._validated()["weight_std"] == 3.0
+    assert AutomorphingHilbertMap(**NO_BACKGROUND)._validated()["weight_std"] == 10.0
+    assert AutomorphingHilbertMap(prior_weight_std=7.0)._validated()["weight_std"] == 7.0
+    X, y = two_rooms()
+    bg = fit_background(X, y.astype(float), "bhm", 3.5)
+    t = TiledABHM(AutomorphingHilbertMap(n_steps=5), region_size=2.0, border=1.0,
+                  random_state=0).fit(X, y)
+    assert t.bias_ == bg.bias_mean and t.bias_var_ == bg.bias_var
+    assert t.kernel_map_.bias_mean == bg.bias_mean
+    old = TiledABHM(AutomorphingHilbertMap(background=None, n_steps=5), region_size=2.0,
+                    border=1.0, random_state=0).fit(X, y)
+    assert old.bias_ != 0.0 and old.bias_var_ > 0.0  # without one, the shared bias is learned

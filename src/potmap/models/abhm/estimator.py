@@ -62,6 +62,8 @@ NO_BACKGROUND = {"background": None, "n_steps": 500, "tol": 0.01}
 _KIND = "abhm"
 _VERSION = 2  # 2: the background kernels (version 1 files have none and still load)
 _SCALE_GAIN = 5.0
+#: the default ``prior_weight_std`` without (False) and over (True) a background
+_WEIGHT_STD = {False: 10.0, True: 3.0}
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 #: the constructor parameters (kept for callers; get_params reads the signature)
 _PARAMS = ("hinge_spacing", "hit_spacing", "n_hinges", "hinges", "init", "area", "prune_empty", "lengthscale",
@@ -121,9 +123,12 @@ class AutomorphingHilbertMap(ParamsMixin):
         lengthscale 2.4 m) forces wide kernels. Rate 0.03 (prior mean lengthscale 0.12 m, as
         narrow as the finest hit kernels) suits ``hit_spacing`` 0.2 m
         (``docs/architecture.md``, ``docs/abhm.md``).
-    prior_weight_std : float, default 10.0
-        ``s_w`` of the kernel weights (the authors' 900 makes maps over-confident; 3
-        under-fits).
+    prior_weight_std : float, optional
+        ``s_w`` of the kernel weights; default 3.0 over a background, 10.0 without one. Without
+        a background the authors' 900 makes maps over-confident and 3 under-fits; over the
+        BHM background, which carries most of the map, the kernels only correct it, and 3 keeps
+        the correction from growing confident where held-out scans look (issue 13, dev logs,
+        ``docs/defaults.md``).
     prior_bias_std : float, default 0.3
         ``s_b`` of the bias weight. A loose prior (10) lets the bias run to -10: the map then
         calls every gap between hits "free" with confidence. 0.3 keeps it near -4.5, so
@@ -199,7 +204,7 @@ class AutomorphingHilbertMap(ParamsMixin):
                  n_hinges: int | None = None, hinges=None, init: str = "hits", area=None, prune_empty: bool = True,
                  lengthscale: float | None = None, prior_hinge_std: float | None = None,
                  prior_gamma_shape: float = 1.05, prior_gamma_rate: float = 0.03,
-                 prior_weight_std: float = 10.0, prior_bias_std: float = 0.3,
+                 prior_weight_std: float | None = None, prior_bias_std: float = 0.3,
                  bias: bool | float = True, background: str | None = "bhm",
                  init_weights: str = "jj", n_samples: int = 4, n_steps: int = 50,
                  lr: float = 0.02, batch_size: int = 32768, tol: float | None = None,
@@ -256,6 +261,10 @@ class AutomorphingHilbertMap(ParamsMixin):
             dtype = {v: k for k, v in _DTYPES.items()}.get(dtype, str(dtype))
         check_in("dtype", dtype, tuple(_DTYPES))
         ls = check_optional(check_positive, "lengthscale", self.lengthscale)
+        background = self._validated_background()
+        weight_std = check_optional(check_positive, "prior_weight_std", self.prior_weight_std)
+        if weight_std is None:
+            weight_std = _WEIGHT_STD[background is not None]
         return dict(
             spacing=spacing,
             n_hinges=check_optional(check_int, "n_hinges", self.n_hinges, minimum=1),
@@ -265,10 +274,10 @@ class AutomorphingHilbertMap(ParamsMixin):
             hinge_std=check_optional(check_positive, "prior_hinge_std", self.prior_hinge_std),
             gamma_shape=check_positive("prior_gamma_shape", self.prior_gamma_shape),
             gamma_rate=check_positive("prior_gamma_rate", self.prior_gamma_rate),
-            weight_std=check_positive("prior_weight_std", self.prior_weight_std),
+            weight_std=weight_std,
             bias_std=check_positive("prior_bias_std", self.prior_bias_std),
             bias_mode=bias_mode, bias_value=bias_value,
-            background=self._validated_background(),
+            background=background,
             init_weights=check_in("init_weights", self.init_weights, ("jj", "zero")),
             min_spacing=min(spacing, check_positive("hit_spacing", self.hit_spacing))
             if self.init == "hits" and self.hinges is None else spacing,

@@ -71,6 +71,10 @@ class TiledABHM(ParamsMixin):
     bias : "shared", float or False, default "shared"
         ``"shared"``: the tile with the most points learns the bias, and every other tile is
         fitted with that bias fixed; a float: that fixed bias everywhere; False: no bias.
+        Over a background (the estimator's ``background`` set) ``"shared"`` is the
+        background's bias alone: the tiles learn none of their own (a second bias, learned on
+        one tile, shifted the logit of every unseen place and cost NLL on held-out scans of
+        the dev logs, ``docs/defaults.md``).
     min_points : int, default 20
         Tiles with fewer points (tile plus border) are skipped.
     random_state : None or int
@@ -185,6 +189,8 @@ class TiledABHM(ParamsMixin):
         bg_kind = template._validated_background()
         background = None if bg_kind is None else fit_background(
             X, y.astype(np.float64), bg_kind, check_positive("cutoff", template.cutoff), groups)
+        if background is not None and bias == "shared":
+            bias, order = False, list(range(boxes.shape[0]))  # the background's bias is shared
         parts, tiles, not_converged, done = [], [], 0, 0
         for t in order:
             box, sel, n = boxes[t], selections[t], int(counts[t])
