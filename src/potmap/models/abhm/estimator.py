@@ -139,7 +139,9 @@ class AutomorphingHilbertMap(ParamsMixin):
         False: no bias (unseen space predicts 0.5).
     background : {None, "bhm", "coarse"}, default "bhm"
         ``"bhm"``: fit a :class:`~potmap.models.bhm.BayesianHilbertMap` with its defaults first
-        (batch, on the same points) and learn the automorphing kernels as a correction of its
+        (sequentially on the same points, a scan per update with ``fit(..., groups=)``; every
+        lattice hinge kept, so it is as uncertain as the BHM away from the data) and learn the
+        automorphing kernels as a correction of its
         logit, which enters the ELBO as a fixed per-point mean and variance; the warm start of
         ``q(w)`` then starts from the BHM's prediction, and the map predicts with both kernel
         sets. ``"coarse"``: the same with a coarse BHM only (a 2 m lattice of 1 m kernels and
