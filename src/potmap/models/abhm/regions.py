@@ -71,6 +71,10 @@ class TiledABHM(ParamsMixin):
     bias : "shared", float or False, default "shared"
         ``"shared"``: the tile with the most points learns the bias, and every other tile is
         fitted with that bias fixed; a float: that fixed bias everywhere; False: no bias.
+        Over a background (the estimator's ``background`` set) ``"shared"`` is the
+        background's bias alone: the tiles learn none of their own (a second bias, learned on
+        one tile, shifted the logit of every unseen place and cost NLL on held-out scans of
+        the dev logs, ``docs/defaults.md``).
     min_points : int, default 20
         Tiles with fewer points (tile plus border) are skipped.
     random_state : None or int
@@ -148,9 +152,11 @@ class TiledABHM(ParamsMixin):
                                  lo[0] + (i + 1) * size, lo[1] + (j + 1) * size])
         return boxes, (nx, ny), lo
 
-    def fit(self, X, y, *, callback=None) -> TiledABHM:
+    def fit(self, X, y, *, groups=None, callback=None) -> TiledABHM:
         """Fit every tile and join the kept kernels.
 
+        ``groups`` (n,), optional: the scan each point came from; the background BHM then
+        absorbs one scan per ``partial_fit`` (:func:`~potmap.models.abhm.background.chunks`).
         ``callback(done, total)`` (optional) is called after each tile, e.g. for a progress bar.
         One-class tiles (all free, say) are fitted too: the shared bias carries the rest.
         """
@@ -182,7 +188,9 @@ class TiledABHM(ParamsMixin):
         t0 = time.perf_counter()
         bg_kind = template._validated_background()
         background = None if bg_kind is None else fit_background(
-            X, y.astype(np.float64), bg_kind, check_positive("cutoff", template.cutoff))
+            X, y.astype(np.float64), bg_kind, check_positive("cutoff", template.cutoff), groups)
+        if background is not None and bias == "shared":
+            bias, order = False, list(range(boxes.shape[0]))  # the background's bias is shared
         parts, tiles, not_converged, done = [], [], 0, 0
         for t in order:
             box, sel, n = boxes[t], selections[t], int(counts[t])
@@ -250,7 +258,7 @@ class TiledABHM(ParamsMixin):
             random_state=self.random_state if random_state is None else random_state)
         if len(pts) == 0:
             raise ValidationError("the scans gave no labelled points")
-        return self.fit(pts.X, pts.y, callback=callback)
+        return self.fit(pts.X, pts.y, groups=pts.scan, callback=callback)
 
     # ------------------------------------------------------------------ prediction
     def _check_fitted(self) -> None:
