@@ -151,7 +151,7 @@ def test_the_background_is_as_uncertain_as_its_bhm_away_from_the_data():
     for s in range(0, X.shape[0], 1000):
         b.partial_fit(X[s:s + 1000], y[s:s + 1000])
     Xq = np.column_stack([np.linspace(0.2, 3.8, 37), np.full(37, 2.0)])
-    for got, want in zip(bg.predict_logit(Xq), b.predict_logit(Xq)):
+    for got, want in zip(bg.predict_logit(Xq), b.predict_logit(Xq), strict=True):
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
     assert bg.predict_logit([[2.0, 2.0]])[1][0] > 5.0  # the prior variance, not the bias's
 
@@ -176,7 +176,7 @@ def test_groups_give_one_background_update_per_scan():
     t = TiledABHM(AutomorphingHilbertMap(n_steps=3), region_size=8.0, random_state=0)
     np.testing.assert_array_equal(t.fit(X, y, groups=scan).kernel_map_.weight_mean[:len(bg)],
                                   bg.weight_mean)
-    with pytest.raises(ValidationError, match=r"groups must have shape \(%d,\)" % X.shape[0]):
+    with pytest.raises(ValidationError, match=rf"groups must have shape \({X.shape[0]},\)"):
         AutomorphingHilbertMap(n_steps=2).fit(X, y, groups=scan[:-1])
 
 

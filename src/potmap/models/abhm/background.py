@@ -84,7 +84,7 @@ def chunks(n: int, groups: np.ndarray | None = None) -> list[slice]:
         raise ValidationError(f"groups must have shape ({n},) (one scan id per point), got "
                               f"{g.shape}")
     cuts = np.r_[0, np.flatnonzero(g[1:] != g[:-1]) + 1, n]
-    return [slice(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])]
+    return [slice(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
 
 
 def fit_background(X: np.ndarray, y: np.ndarray, kind: str, cutoff: float,
