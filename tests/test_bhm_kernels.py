@@ -66,6 +66,12 @@ def test_local_design_of_no_points_and_of_points_off_the_lattice():
     assert active.tolist() == [25] and indptr.tolist() == [0] and indices.size == 0
     active, indptr, indices, data = K.local_design(np.array([[1e5, 1e5]]), *arrays)
     assert active.tolist() == [25] and indices.tolist() == [0] and data.tolist() == [1.0]
+    # points spanning 2,000 km (a fit with a given area): the window is cut to the lattice, or
+    # it would need about 1e13 cells; the points inside keep their neighbours
+    X = np.array([[1e6, 1e6], [2.0, 2.0], [-1e6, 3.0]])
+    active, indptr, indices, data = K.local_design(X, *arrays)
+    np.testing.assert_array_equal(np.diff(indptr), [1, g.features([[2.0, 2.0]]).nnz + 1, 1])
+    assert active[-1] == 25 and active[:-1].max() < g.n_hinges
 
 
 def _reference_em(F, y, m0, p0, n_iter, tol, rtol):

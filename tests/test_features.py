@@ -58,15 +58,6 @@ def test_grid_features_equal_kdtree_features():
     A = g.features(X).toarray()
     B = rbf_features(X, g.hinges(), g.gamma, cutoff=g.cutoff).toarray()
     np.testing.assert_allclose(A, B, atol=1e-14)
-    # the window numbering (used by BHM's per-scan design), points partly outside the lattice
-    nodes, cols, q, valid = g.window(X)
-    assert np.all(np.diff(nodes) > 0) and nodes.min() >= 0 and nodes.max() < g.n_hinges
-    dense = np.zeros_like(A)
-    rows = np.repeat(np.arange(500), cols.shape[1]).reshape(cols.shape)
-    np.add.at(dense, (rows[valid], nodes[cols[valid]]), np.exp(-q[valid]))
-    np.testing.assert_allclose(dense, A, atol=1e-14)
-    # every node some point reaches is numbered, and only those
-    np.testing.assert_array_equal(nodes, np.flatnonzero(A.any(0) | (B > 0).any(0)))
     # the per-offset iteration of the queries: outside (bounds-checked) and inside (fast) paths
     for pts in (X, np.random.default_rng(2).uniform(1.5, 4.5, (300, 2))):
         acc = np.zeros((pts.shape[0], g.n_hinges))
@@ -112,25 +103,3 @@ def test_feature_errors():
         HingeGrid.from_area((0, 0, -1, 1), 0.5, 1.0)
     with pytest.raises(ValidationError, match="non-finite"):
         rbf_features([[np.nan, 0]], [[0, 0]], 1.0)
-
-
-def test_grid_window_is_cut_to_the_lattice_for_far_points():
-    """Points far outside the lattice (BHM.fit with a given area) neither blow up the window's
-    memory nor get neighbours; an empty batch gives empty arrays."""
-    import tracemalloc
-
-    g = HingeGrid.from_area((0, 0, 10, 10), 0.25, lengthscale_to_gamma(0.125))
-    X = np.vstack([np.random.default_rng(0).uniform(0, 10, (300, 2)), [[1e4, 1e4]], [[-3e4, 5]]])
-    tracemalloc.start()
-    nodes, cols, q, valid = g.window(X)
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
-    assert peak < 20e6  # the lattice is 41 x 41 nodes; the points' span is 40 km
-    assert not valid[-2:].any()
-    dense = np.zeros((X.shape[0], g.n_hinges))
-    rows = np.repeat(np.arange(X.shape[0]), cols.shape[1]).reshape(cols.shape)
-    np.add.at(dense, (rows[valid], nodes[cols[valid]]), np.exp(-q[valid]))
-    np.testing.assert_allclose(dense, g.features(X).toarray(), atol=1e-14)
-    empty = g.window(np.zeros((0, 2)))
-    assert empty[0].size == 0 and empty[1].shape == (0, g.stencil().shape[0])
-    assert g.window(np.array([[1e5, 1e5]]))[0].size == 0

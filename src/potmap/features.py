@@ -219,17 +219,28 @@ class HingeGrid:
         return np.column_stack([self.origin[0] + i.ravel() * self.spacing,
                                 self.origin[1] + j.ravel() * self.spacing])
 
-    def grown_to_cover(self, X: np.ndarray):
+    def grown_to_cover(self, X: np.ndarray | None = None, *, bounds=None):
         """The lattice enlarged (by whole spacings, with slack so that growth is rare) to
         cover ``X`` with its kernel radius, and the ``(rows, cols)`` slice of this lattice in
-        it; None when this lattice already covers ``X``."""
+        it; None when this lattice already covers ``X``.
+
+        ``bounds = (xmin, ymin, xmax, ymax)`` of ``X`` may be given instead of ``X`` (the
+        per-scan case: the already-covered test then runs on plain floats, cheaper than the
+        array reductions).
+        """
         g = self
         r = g.radius
-        lo_have = np.asarray(g.origin)
-        hi_have = lo_have + (np.asarray(g.shape) - 1) * g.spacing
-        lo_need, hi_need = X.min(0) - r, X.max(0) + r
-        if (lo_need >= lo_have - 1e-9).all() and (hi_need <= hi_have + 1e-9).all():
+        if bounds is None:
+            lo, hi = X.min(0), X.max(0)
+            bounds = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+        x0, y0, x1, y1 = (float(v) for v in bounds)
+        ox, oy = g.origin
+        ex, ey = ox + (g.shape[0] - 1) * g.spacing, oy + (g.shape[1] - 1) * g.spacing
+        if (x0 - r >= ox - 1e-9 and y0 - r >= oy - 1e-9 and x1 + r <= ex + 1e-9
+                and y1 + r <= ey + 1e-9):
             return None
+        lo_have, hi_have = np.array([ox, oy]), np.array([ex, ey])
+        lo_need, hi_need = np.array([x0 - r, y0 - r]), np.array([x1 + r, y1 + r])
         # grow by whole cells, with slack so that growth is rare
         slack = max(10.0 * g.spacing, 0.25 * float((hi_have - lo_have).max()))
         shift = np.ceil(np.maximum(lo_have - lo_need, 0) / g.spacing
@@ -300,62 +311,6 @@ class HingeGrid:
             phi = np.exp(d2, out=d2)
             phi *= valid
             yield flat, phi, valid
-
-    def window(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The stencil neighbours of ``X`` (n, 2), numbered among the nodes they reach.
-
-        Returns ``(nodes, cols, q, valid)``: ``nodes`` (c,) are the flat indices of the lattice
-        nodes within the kernel radius of some point, in increasing order; ``cols`` (n, k)
-        indexes ``nodes`` (arbitrary where ``valid`` is False); ``q`` (n, k) is the exponent
-        ``gamma * |x - h|**2``, so the feature is ``exp(-q)`` where ``valid``. Nodes outside
-        the lattice are not valid.
-
-        Examples
-        --------
-        >>> g = HingeGrid.from_area((0, 0, 4, 4), spacing=1.0, gamma=2.0)
-        >>> nodes, cols, q, valid = g.window(np.array([[2.0, 2.0]]))
-        >>> bool(np.allclose(g.features([[2.0, 2.0]]).toarray()[0, nodes],
-        ...                  np.exp(-q[valid])[np.argsort(cols[valid])]))
-        True
-        """
-        X = np.asarray(X, dtype=np.float64).reshape(-1, 2)
-        n, k = X.shape[0], _stencil(self.radius / self.spacing).shape[0]
-        if n == 0:
-            return (np.zeros(0, dtype=np.int64), np.zeros((0, k), dtype=np.int64),
-                    np.zeros((0, k)), np.zeros((0, k), dtype=bool))
-        st, frac, base, (lo0, lo1, hi0, hi1) = self._cells(X)
-        dx = frac[:, 0:1] - st[None, :, 0]
-        dy = frac[:, 1:2] - st[None, :, 1]
-        d2 = dx * dx + dy * dy
-        valid = d2 <= (self.radius / self.spacing) ** 2
-        nx, ny = self.shape
-        if self._inside((lo0, lo1, hi0, hi1)):
-            # every neighbour is a lattice node (the per-scan case: BHM grows the lattice)
-            wj = hi1 - lo1 + 1
-            local = (((base[:, 0] - lo0) * wj + (base[:, 1] - lo1))[:, None]
-                     + (st[:, 0] * wj + st[:, 1])[None, :])
-        else:
-            # neighbours off the lattice are not valid; the window is cut to the lattice (its
-            # size never exceeds the lattice's, however far the points lie)
-            i = base[:, 0:1] + st[None, :, 0]
-            j = base[:, 1:2] + st[None, :, 1]
-            valid &= (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
-            lo0, lo1, hi0, hi1 = max(lo0, 0), max(lo1, 0), min(hi0, nx - 1), min(hi1, ny - 1)
-            if hi0 < lo0 or hi1 < lo1:  # no point reaches the lattice
-                return (np.zeros(0, dtype=np.int64), np.zeros((n, k), dtype=np.int64), d2,
-                        np.zeros((n, k), dtype=bool))
-            wj = hi1 - lo1 + 1
-            local = (np.clip(i, lo0, hi0) - lo0) * wj + (np.clip(j, lo1, hi1) - lo1)
-        wi = hi0 - lo0 + 1
-        present = np.zeros(wi * wj, dtype=bool)
-        present[local[valid]] = True
-        cells = np.flatnonzero(present)
-        # only the cells some valid neighbour reaches are read back where valid is True
-        lut = np.empty(wi * wj, dtype=np.int64)
-        lut[cells] = np.arange(cells.size)
-        cols = lut[local]
-        nodes = (cells // wj + lo0) * ny + (cells % wj + lo1)
-        return nodes, cols, (self.gamma * self.spacing ** 2) * d2, valid
 
     def features(self, X) -> sp.csr_matrix:
         """Sparse features ``(n, n_hinges)`` of points ``X`` (equal to :func:`rbf_features`)."""

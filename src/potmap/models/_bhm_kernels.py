@@ -6,9 +6,9 @@ overhead, which together cost more than the arithmetic. These kernels do the sam
 in compiled loops:
 
 * :func:`local_design` builds the CSR design of points over one or more hinge lattices (and
-  a bias column) restricted to the nodes the points reach, numbered in the order of
-  :meth:`potmap.features.HingeGrid.window` (increasing flat index per lattice, lattices in
-  order, the bias last);
+  a bias column) restricted to the nodes the points reach, numbered in increasing flat index
+  per lattice, lattices in order, the bias last (the neighbours are those of
+  :meth:`potmap.features.HingeGrid.features`: the stencil offsets within the kernel radius);
 * :func:`em_update` runs the Jaakkola-Jordan variational EM of
   :meth:`potmap.models.bhm.BayesianHilbertMap._update_diag`: Jacobi-preconditioned CG for the
   exact mean-field mean, the diagonal precisions, the M-step of ``xi``. The product

@@ -333,18 +333,10 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
 
     def _grow(self, X: np.ndarray, p: dict) -> None:
         """Enlarge the lattices (diagonal models only) so that they cover ``X``."""
-        # the per-scan case: every lattice already covers X with its kernel radius (plain
-        # floats; the array checks of grown_to_cover cost more than a scan's design)
-        x0, y0, x1, y1 = _kernels.bounds(np.ascontiguousarray(X, dtype=np.float64))
-        covered = True
-        for g, _ in self._blocks():
-            r = g.radius
-            covered &= (x0 - r >= g.origin[0] - 1e-9 and y0 - r >= g.origin[1] - 1e-9
-                        and x1 + r <= g.origin[0] + (g.shape[0] - 1) * g.spacing + 1e-9
-                        and y1 + r <= g.origin[1] + (g.shape[1] - 1) * g.spacing + 1e-9)
-        if covered:
-            return
-        grown = [g.grown_to_cover(X) for g, _ in self._blocks()]
+        # the batch's bounds once, from a compiled loop (numpy's X.min(0) on two columns costs
+        # more than a scan's design)
+        bounds = _kernels.bounds(np.ascontiguousarray(X, dtype=np.float64))
+        grown = [g.grown_to_cover(bounds=bounds) for g, _ in self._blocks()]
         if all(gr is None for gr in grown):
             return
         if self._cov is not None:
@@ -502,12 +494,13 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         """Features restricted to the weights ``X`` touches: ``(active, indptr, indices,
         data)``, a CSR matrix (n, active.size) with unsigned 32-bit indices.
 
-        The columns are numbered as :meth:`HingeGrid.window` numbers each lattice's nodes:
-        the fine lattice's, then the coarse one's, then the bias.
+        Within a lattice the nodes are numbered in increasing flat index; the fine lattice's
+        come first, then the coarse one's, then the bias.
         """
         X = np.ascontiguousarray(X, dtype=np.float64)
         arrays = self._lattice_arrays()
-        per_point = int(arrays[6][-1]) + 1
+        st_ptr = arrays[6]
+        per_point = int(st_ptr[-1]) + 1  # every stencil offset of every lattice, and the bias
         if X.shape[0] * per_point >= 2 ** 32:
             raise ValidationError(
                 f"X has {X.shape[0]} points, allowed fewer than {2 ** 32 // per_point} per call "
