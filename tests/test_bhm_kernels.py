@@ -38,23 +38,44 @@ def _arrays(grids, starts, bias_index):
             np.array([(g.radius / g.spacing) ** 2 for g in grids]),
             np.vstack(sts).astype(np.int64),
             np.concatenate([[0], np.cumsum([s.shape[0] for s in sts])]).astype(np.int64),
-            np.asarray(starts, dtype=np.int64), bias_index)
+            np.asarray(starts, dtype=np.int64), bias_index,
+            np.full(sum(g.n_hinges for g in grids), -1, dtype=np.int32))
 
 
-@pytest.mark.parametrize("bias", [True, False])
-def test_local_design_equals_the_lattice_features(bias):
-    fine = HingeGrid.from_area((0, 0, 6, 4), 0.25, lengthscale_to_gamma(0.125))
+def _sorted_columns(active, F):
+    """``active`` and the columns of the dense ``F`` in increasing weight order."""
+    order = np.argsort(active, kind="stable")
+    return active[order], F[:, order]
+
+
+@pytest.mark.parametrize(("bias", "fine_lengthscale"), [(True, 0.125), (False, 0.125),
+                                                        (True, 0.015)])
+def test_local_design_equals_the_lattice_features(bias, fine_lengthscale):
+    # 0.015 m kernels on a 0.25 m lattice: gamma * spacing**2 = 139 > 100, the direct exps
+    fine = HingeGrid.from_area((0, 0, 6, 4), 0.25, lengthscale_to_gamma(fine_lengthscale))
     coarse = HingeGrid.from_area((-3, -3, 9, 7), 2.0, lengthscale_to_gamma(1.0))
     grids, starts = [fine, coarse], [0, fine.n_hinges]
     bias_index = fine.n_hinges + coarse.n_hinges if bias else -1
     rng = np.random.default_rng(3)
     # points inside, near the edges, and far outside both lattices
     X = np.vstack([rng.uniform(-1, 7, (400, 2)), [[1e6, -1e6], [-50.0, 2.0]]])
-    active, indptr, indices, data = K.local_design(X, *_arrays(grids, starts, bias_index))
+    arrays = _arrays(grids, starts, bias_index)
+    active, indptr, indices, data = K.local_design(X, *arrays)
     ref_active, ref = _reference_design(grids, starts, bias_index, X)
-    np.testing.assert_array_equal(active, ref_active)
-    np.testing.assert_allclose(_csr(active, indptr, indices, data, X.shape[0]).toarray(), ref,
-                               rtol=1e-13, atol=1e-300)
+    got_active, got = _sorted_columns(active,
+                                      _csr(active, indptr, indices, data, X.shape[0]).toarray())
+    np.testing.assert_array_equal(got_active, ref_active)
+    np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-300)
+    if bias:
+        assert active[-1] == bias_index  # the bias is the last column
+    # columns are numbered as the points first reach them, and the scratch map is reset
+    lattice_cols = indices[indices < active.size - (1 if bias else 0)]
+    first = np.unique(lattice_cols, return_index=True)[1]
+    assert np.all(np.diff(first) > 0)
+    assert np.all(arrays[-1] == -1)
+    again = K.local_design(X, *arrays)
+    for a, b in zip(again, (active, indptr, indices, data), strict=True):
+        np.testing.assert_array_equal(a, b)
     # the far points reach no lattice node: their rows hold only the bias
     assert np.all(np.diff(indptr)[-2:] == (1 if bias else 0))
 

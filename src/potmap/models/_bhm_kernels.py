@@ -6,8 +6,8 @@ overhead, which together cost more than the arithmetic. These kernels do the sam
 in compiled loops:
 
 * :func:`local_design` builds the CSR design of points over one or more hinge lattices (and
-  a bias column) restricted to the nodes the points reach, numbered in increasing flat index
-  per lattice, lattices in order, the bias last (the neighbours are those of
+  a bias column) restricted to the nodes the points reach, numbered in the order the points
+  first reach them, the bias last (the neighbours are those of
   :meth:`potmap.features.HingeGrid.features`: the stencil offsets within the kernel radius);
 * :func:`em_update` runs the Jaakkola-Jordan variational EM of
   :meth:`potmap.models.bhm.BayesianHilbertMap._update_diag`: Jacobi-preconditioned CG for the
@@ -53,8 +53,8 @@ def bounds(X):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def local_design(X, origins, spacings, shapes, gs, r2, stencils, st_ptr, starts,
-                 bias_index):  # pragma: no cover - compiled
+def local_design(X, origins, spacings, shapes, gs, r2, stencils, st_ptr, starts, bias_index,
+                 lut):  # pragma: no cover - compiled
     """CSR design ``(active, indptr, indices, data)`` of points ``X`` (n, 2).
 
     Lattice ``l`` has its first node at ``origins[l]``, spacing ``spacings[l]``, ``shapes[l]``
@@ -62,180 +62,200 @@ def local_design(X, origins, spacings, shapes, gs, r2, stencils, st_ptr, starts,
     spacing)**2`` in spacings squared; its stencil offsets are ``stencils[st_ptr[l]:st_ptr[l +
     1]]`` and its first weight index ``starts[l]``. ``bias_index >= 0`` adds a bias column (the
     last) of ones, weight ``bias_index``. A neighbour is kept where it lies within the reach
-    and on its lattice; its value is ``exp(-gs * d2)``.
+    and on its lattice; its value is ``exp(-gs * d2)``. The columns are the weights reached,
+    numbered in the order the points first reach them (``active[k]`` is column ``k``'s weight).
+
+    ``lut`` (int32, one entry per lattice weight, every entry -1) is scratch space: it maps a
+    weight to its column while the design is built, and is all -1 again on return, so one
+    array serves every call (no per-call work proportional to the area the points span).
     """
     n = X.shape[0]
     n_lat = origins.shape[0]
-    counts = np.zeros(n + 1, dtype=np.int64)
-    boxes = np.zeros((n_lat, 4), dtype=np.int64)
-    base = np.empty((n_lat, n, 2), dtype=np.int64)
-    frac = np.empty((n_lat, n, 2))
-    lut_ptr = np.zeros(n_lat + 1, dtype=np.int64)
-    srange = np.zeros((n_lat, 4), dtype=np.int64)  # stencil rows min, max; columns min, max
-    # pass 1: each point's base cell, the window box (cut to the lattice), the window size
-    for lat in range(n_lat):
-        s0, s1 = st_ptr[lat], st_ptr[lat + 1]
-        smin0, smin1 = stencils[s0, 0], stencils[s0, 1]
-        smax0, smax1 = smin0, smin1
-        for s in range(s0, s1):
-            smin0 = min(smin0, stencils[s, 0])
-            smin1 = min(smin1, stencils[s, 1])
-            smax0 = max(smax0, stencils[s, 0])
-            smax1 = max(smax1, stencils[s, 1])
-        srange[lat, 0], srange[lat, 1], srange[lat, 2], srange[lat, 3] = smin0, smax0, smin1, smax1
-        lo0, lo1 = 1 << 62, 1 << 62
-        hi0, hi1 = -(1 << 62), -(1 << 62)
-        for i in range(n):
-            for a in range(2):
-                u = (X[i, a] - origins[lat, a]) / spacings[lat]
-                u = min(max(u, -1e15), 1e15)  # far points: no int64 overflow (never valid)
-                f = np.floor(u)
-                base[lat, i, a] = np.int64(f)
-                frac[lat, i, a] = u - f
-            lo0 = min(lo0, base[lat, i, 0])
-            lo1 = min(lo1, base[lat, i, 1])
-            hi0 = max(hi0, base[lat, i, 0])
-            hi1 = max(hi1, base[lat, i, 1])
-        lo0 = max(lo0 + smin0, 0)
-        lo1 = max(lo1 + smin1, 0)
-        hi0 = min(hi0 + smax0, shapes[lat, 0] - 1)
-        hi1 = min(hi1 + smax1, shapes[lat, 1] - 1)
-        if n == 0 or hi0 < lo0 or hi1 < lo1:
-            lo0, lo1, hi0, hi1 = 0, 0, -1, -1
-        boxes[lat, 0], boxes[lat, 1], boxes[lat, 2], boxes[lat, 3] = lo0, lo1, hi0, hi1
-        lut_ptr[lat + 1] = lut_ptr[lat] + (hi0 - lo0 + 1) * (hi1 - lo1 + 1)
-    # pass 2: each (point, offset)'s window cell (-1 where out of reach or off the lattice)
-    # and feature; mark the cells reached, count each row's entries. The squared exponential
-    # is separable, exp(-g (ex^2 + ey^2)) = exp(-g ex^2) exp(-g ey^2), so a point needs one exp
-    # per stencil row and column instead of one per offset.
     n_off = st_ptr[n_lat]
-    cell = np.full((n, n_off), -1, dtype=np.int64)
-    val = np.empty((n, n_off))
     span = 0
     for s in range(n_off):
         span = max(span, abs(stencils[s, 0]), abs(stencils[s, 1]))
-    ex2 = np.empty(2 * span + 1)
-    ey2 = np.empty(2 * span + 1)
-    kx = np.empty(2 * span + 1)
-    ky = np.empty(2 * span + 1)
-    lut = np.full(lut_ptr[n_lat], -1, dtype=np.int64)
-    for lat in range(n_lat):
-        lo0, lo1, hi0, hi1 = boxes[lat, 0], boxes[lat, 1], boxes[lat, 2], boxes[lat, 3]
-        if hi0 < lo0:
-            continue
-        wj = hi1 - lo1 + 1
-        off = lut_ptr[lat]
-        g = gs[lat]
-        for i in range(n):
-            fx, fy = frac[lat, i, 0], frac[lat, i, 1]
-            for d in range(srange[lat, 0], srange[lat, 1] + 1):
+    w = 2 * span + 1
+    kx = np.empty(w)
+    ky = np.empty(w)
+    ex2 = np.empty(w)
+    ey2 = np.empty(w)
+    col = np.empty(n * n_off, dtype=np.int32)  # each entry's column
+    val = np.empty(n * n_off)
+    rowlen = np.zeros(n, dtype=np.int64)
+    act = np.empty(min(n * n_off, lut.shape[0]) + 1, dtype=np.int64)
+    n_active = 0
+    pos = 0
+    for i in range(n):
+        first = pos
+        for lat in range(n_lat):
+            g = gs[lat]
+            inv = 1.0 / spacings[lat]
+            # far points: clamped, so no int64 overflow (and never on the lattice)
+            u0 = min(max((X[i, 0] - origins[lat, 0]) * inv, -1e15), 1e15)
+            u1 = min(max((X[i, 1] - origins[lat, 1]) * inv, -1e15), 1e15)
+            f0 = np.floor(u0)
+            f1 = np.floor(u1)
+            b0 = np.int64(f0)
+            b1 = np.int64(f1)
+            nx, ny = shapes[lat, 0], shapes[lat, 1]
+            if b0 + span < 0 or b0 - span >= nx or b1 + span < 0 or b1 - span >= ny:
+                continue
+            fx = u0 - f0
+            fy = u1 - f1
+            for d in range(-span, span + 1):
                 e = fx - d
                 ex2[d + span] = e * e
-                kx[d + span] = np.exp(-(g * e * e))
-            for d in range(srange[lat, 2], srange[lat, 3] + 1):
                 e = fy - d
                 ey2[d + span] = e * e
-                ky[d + span] = np.exp(-(g * e * e))
-            b0, b1 = base[lat, i, 0], base[lat, i, 1]
+            if g <= 100.0:
+                # the squared exponential is separable, and along one axis exp(-g (f - d)^2)
+                # follows from its neighbour in d by the factor exp(+-2 g f) exp(-g (2 d - 1)):
+                # 4 exps per lattice and point instead of one per stencil row and column
+                kx[span] = np.exp(-g * fx * fx)
+                ky[span] = np.exp(-g * fy * fy)
+                ux = np.exp(2.0 * g * fx)
+                uy = np.exp(2.0 * g * fy)
+                dx = 1.0 / ux
+                dy = 1.0 / uy
+                for d in range(1, span + 1):
+                    c = np.exp(-g * (2 * d - 1))
+                    kx[span + d] = kx[span + d - 1] * ux * c
+                    ky[span + d] = ky[span + d - 1] * uy * c
+                    kx[span - d] = kx[span - d + 1] * dx * c
+                    ky[span - d] = ky[span - d + 1] * dy * c
+            else:  # exp(2 g f) could overflow
+                for d in range(w):
+                    kx[d] = np.exp(-(g * ex2[d]))
+                    ky[d] = np.exp(-(g * ey2[d]))
+            start = starts[lat]
+            reach = r2[lat]
             for s in range(st_ptr[lat], st_ptr[lat + 1]):
-                di, dj = stencils[s, 0], stencils[s, 1]
-                if ex2[di + span] + ey2[dj + span] > r2[lat]:
+                di = stencils[s, 0] + span
+                dj = stencils[s, 1] + span
+                if ex2[di] + ey2[dj] > reach:
                     continue
-                ii = b0 + di
-                jj = b1 + dj
-                if ii < lo0 or ii > hi0 or jj < lo1 or jj > hi1:
+                ii = b0 + di - span
+                jj = b1 + dj - span
+                if ii < 0 or ii >= nx or jj < 0 or jj >= ny:
                     continue
-                c = off + (ii - lo0) * wj + (jj - lo1)
-                cell[i, s] = c
-                val[i, s] = kx[di + span] * ky[dj + span]
-                lut[c] = 0
-                counts[i + 1] += 1
-    # number the marked cells in increasing window order, lattice by lattice
-    n_active = 0
-    for c in range(lut.shape[0]):
-        if lut[c] == 0:
-            lut[c] = n_active
-            n_active += 1
-        else:
-            lut[c] = -1
+                weight = start + ii * ny + jj
+                k = lut[weight]
+                if k < 0:
+                    k = n_active
+                    lut[weight] = k
+                    act[k] = weight
+                    n_active += 1
+                col[pos] = k
+                val[pos] = kx[di] * ky[dj]
+                pos += 1
+        rowlen[i] = pos - first
+    for k in range(n_active):
+        lut[act[k]] = -1
     has_bias = bias_index >= 0
-    active = np.empty(n_active + (1 if has_bias else 0), dtype=np.int64)
-    for lat in range(n_lat):
-        lo0, lo1, hi0, hi1 = boxes[lat, 0], boxes[lat, 1], boxes[lat, 2], boxes[lat, 3]
-        if hi0 < lo0:
-            continue
-        wj = hi1 - lo1 + 1
-        ny = shapes[lat, 1]
-        for c in range(lut_ptr[lat], lut_ptr[lat + 1]):
-            k = lut[c]
-            if k >= 0:
-                w = c - lut_ptr[lat]
-                active[k] = starts[lat] + (w // wj + lo0) * ny + (w % wj + lo1)
-    if has_bias:
-        active[n_active] = bias_index
-        for i in range(n):
-            counts[i + 1] += 1
+    nb = 1 if has_bias else 0
     indptr = np.empty(n + 1, dtype=np.uint32)
+    indices = np.empty(pos + nb * n, dtype=np.uint32)
+    data = np.empty(pos + nb * n)
+    q = 0
+    src = 0
     indptr[0] = 0
     for i in range(n):
-        counts[i + 1] += counts[i]
-        indptr[i + 1] = counts[i + 1]
-    nnz = counts[n]
-    indices = np.empty(nnz, dtype=np.uint32)
-    data = np.empty(nnz)
-    # pass 3: fill the rows (lattices in order, stencil order within one, the bias last)
-    for i in range(n):
-        pos = counts[i]
-        for s in range(n_off):
-            c = cell[i, s]
-            if c >= 0:
-                indices[pos] = lut[c]
-                data[pos] = val[i, s]
-                pos += 1
+        for k in range(src, src + rowlen[i]):
+            indices[q] = col[k]
+            data[q] = val[k]
+            q += 1
+        src += rowlen[i]
         if has_bias:
-            indices[pos] = n_active
-            data[pos] = 1.0
-    return active, indptr, indices, data
+            indices[q] = n_active
+            data[q] = 1.0
+            q += 1
+        indptr[i + 1] = q
+    if has_bias:
+        act[n_active] = bias_index
+        n_active += 1
+    return act[:n_active].copy(), indptr, indices, data
 
 
 @njit(cache=True, nogil=True)
-def _rows(indptr, indices, data, v, square):  # pragma: no cover - compiled
-    # F v (square=False) or F**2 v (square=True)
+def _rows(indptr, indices, data, v, w):  # pragma: no cover - compiled
+    # F v and F**2 w in one pass over the rows
     n = indptr.shape[0] - 1
-    out = np.zeros(n)
+    fv = np.empty(n)
+    f2w = np.empty(n)
     for i in range(n):
         s = 0.0
+        s2 = 0.0
         for k in range(indptr[i], indptr[i + 1]):
             d = data[k]
-            s += (d * d if square else d) * v[indices[k]]
-        out[i] = s
-    return out
+            j = indices[k]
+            s += d * v[j]
+            s2 += d * d * w[j]
+        fv[i] = s
+        f2w[i] = s2
+    return fv, f2w
 
 
 @njit(cache=True, nogil=True)
-def _cols(indptr, indices, data, u, m, square):  # pragma: no cover - compiled
-    # F^T u (square=False) or (F**2)^T u (square=True), F with m columns
+def _cols(indptr, indices, data, u, m):  # pragma: no cover - compiled
+    # F^T u, F with m columns
     out = np.zeros(m)
     for i in range(indptr.shape[0] - 1):
         ui = u[i]
         for k in range(indptr[i], indptr[i + 1]):
-            d = data[k]
-            out[indices[k]] += (d * d if square else d) * ui
+            out[indices[k]] += data[k] * ui
     return out
 
 
 @njit(cache=True, nogil=True)
 def _precision_times(indptr, indices, data, lam2, p0, v, out):  # pragma: no cover - compiled
-    # out = F^T diag(lam2) F v + p0 * v, one pass over the rows
+    # out = F^T diag(lam2) F v + p0 * v, one pass over the rows; a row's product uses four
+    # partial sums (a single chain of dependent adds is latency-bound: about 25 % slower)
     for j in range(v.shape[0]):
         out[j] = p0[j] * v[j]
     for i in range(indptr.shape[0] - 1):
-        s = 0.0
-        for k in range(indptr[i], indptr[i + 1]):
-            s += data[k] * v[indices[k]]
-        s *= lam2[i]
-        for k in range(indptr[i], indptr[i + 1]):
+        a = indptr[i]
+        b = indptr[i + 1]
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        s3 = 0.0
+        k = a
+        while k + 3 < b:
+            s0 += data[k] * v[indices[k]]
+            s1 += data[k + 1] * v[indices[k + 1]]
+            s2 += data[k + 2] * v[indices[k + 2]]
+            s3 += data[k + 3] * v[indices[k + 3]]
+            k += 4
+        while k < b:
+            s0 += data[k] * v[indices[k]]
+            k += 1
+        s = ((s0 + s1) + (s2 + s3)) * lam2[i]
+        for k in range(a, b):
             out[indices[k]] += data[k] * s
+
+
+@njit(cache=True, nogil=True)
+def _precision_diag(indptr, indices, data, lam2, p0, v, out, diag):  # pragma: no cover
+    # out = (F^T diag(lam2) F + diag(p0)) v as _precision_times, and in the same pass the
+    # diagonal of that matrix, diag = p0 + (F**2)^T lam2 (an E-step's first product and its
+    # Jacobi preconditioner)
+    for j in range(v.shape[0]):
+        out[j] = p0[j] * v[j]
+        diag[j] = p0[j]
+    for i in range(indptr.shape[0] - 1):
+        a = indptr[i]
+        b = indptr[i + 1]
+        s = 0.0
+        for k in range(a, b):
+            s += data[k] * v[indices[k]]
+        li = lam2[i]
+        s *= li
+        for k in range(a, b):
+            d = data[k]
+            j = indices[k]
+            out[j] += d * s
+            diag[j] += d * d * li
 
 
 @njit(cache=True, nogil=True)
@@ -249,11 +269,10 @@ def _dot(a, b):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _pcg(indptr, indices, data, lam2, p0, b, diag, x, rtol, maxiter):  # pragma: no cover
-    # Jacobi-preconditioned CG on P = F^T diag(lam2) F + diag(p0), from x (updated in place)
+def _pcg(indptr, indices, data, lam2, p0, b, diag, x, rtol, maxiter, ap):  # pragma: no cover
+    # Jacobi-preconditioned CG on P = F^T diag(lam2) F + diag(p0), from x (updated in place);
+    # ap holds P x on entry (scratch afterwards)
     m = b.shape[0]
-    ap = np.empty(m)
-    _precision_times(indptr, indices, data, lam2, p0, x, ap)
     r = b - ap
     bnorm = np.sqrt(_dot(b, b))
     if bnorm == 0.0:
@@ -295,23 +314,25 @@ def em_update(indptr, indices, data, y, m0, p0, n_iter, tol, rtol,
     ``(mean, diag_precision, iterations, converged, change, cg_iterations)``.
     """
     m_w = m0.shape[0]
-    b = p0 * m0 + _cols(indptr, indices, data, y - 0.5, m_w, False)
+    b = p0 * m0 + _cols(indptr, indices, data, y - 0.5, m_w)
     # xi from the prior predictive
-    fm = _rows(indptr, indices, data, m0, False)
-    xi = np.sqrt(fm * fm + _rows(indptr, indices, data, 1.0 / p0, True))
+    fm, fv = _rows(indptr, indices, data, m0, 1.0 / p0)
+    xi = np.sqrt(fm * fm + fv)
     m = m0.copy()
     diag = p0.copy()
+    ap = np.empty(m_w)
     converged = False
     change = np.inf
     it = 0
     cg_total = 0
     for it in range(1, n_iter + 1):
         lam2 = _lam2(xi)
-        diag = p0 + _cols(indptr, indices, data, lam2, m_w, True)
-        cg, _ = _pcg(indptr, indices, data, lam2, p0, b, diag, m, rtol, maxiter)
+        diag = np.empty(m_w)
+        _precision_diag(indptr, indices, data, lam2, p0, m, ap, diag)
+        cg, _ = _pcg(indptr, indices, data, lam2, p0, b, diag, m, rtol, maxiter, ap)
         cg_total += cg
-        fm = _rows(indptr, indices, data, m, False)
-        xi_new = np.sqrt(fm * fm + _rows(indptr, indices, data, 1.0 / diag, True))
+        fm, fv = _rows(indptr, indices, data, m, 1.0 / diag)
+        xi_new = np.sqrt(fm * fm + fv)
         change = 0.0
         for i in range(xi.shape[0]):
             c = abs(xi_new[i] - xi[i]) / (1.0 + xi_new[i])
@@ -331,6 +352,7 @@ def warm_up() -> None:
     st = np.array([[0, 0], [0, 1], [1, 0], [1, 1]], dtype=np.int64)
     active, indptr, indices, data = local_design(
         X, np.zeros((1, 2)), np.ones(1), np.array([[3, 3]], dtype=np.int64), np.ones(1),
-        np.full(1, 2.0), st, np.array([0, 4], dtype=np.int64), np.zeros(1, dtype=np.int64), 9)
+        np.full(1, 2.0), st, np.array([0, 4], dtype=np.int64), np.zeros(1, dtype=np.int64), 9,
+        np.full(9, -1, dtype=np.int32))
     em_update(indptr, indices, data, np.array([1.0, 0.0]), np.zeros(active.size),
               np.ones(active.size), 2, 1e-2, 1e-5, 50)

@@ -485,6 +485,8 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
             np.concatenate([[0], np.cumsum([st.shape[0] for st in sts])]).astype(np.int64),
             np.array([start for _, start in blocks], dtype=np.int64),
             int(self._n_lattice) if self.bias else -1,
+            # the kernel's scratch map of weights to columns (all -1 between calls)
+            np.full(self._n_lattice, -1, dtype=np.int32),
         )
         self._lattice_cache = (key, arrays)
         return arrays
@@ -494,16 +496,16 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         """Features restricted to the weights ``X`` touches: ``(active, indptr, indices,
         data)``, a CSR matrix (n, active.size) with unsigned 32-bit indices.
 
-        Within a lattice the nodes are numbered in increasing flat index; the fine lattice's
-        come first, then the coarse one's, then the bias.
+        The columns are numbered in the order the points first reach them (``active[k]`` is
+        column ``k``'s weight), the bias last.
         """
         X = np.ascontiguousarray(X, dtype=np.float64)
         arrays = self._lattice_arrays()
         st_ptr = arrays[6]
         per_point = int(st_ptr[-1]) + 1  # every stencil offset of every lattice, and the bias
-        if X.shape[0] * per_point >= 2 ** 32:
+        if X.shape[0] * per_point >= 2 ** 31:
             raise ValidationError(
-                f"X has {X.shape[0]} points, allowed fewer than {2 ** 32 // per_point} per call "
+                f"X has {X.shape[0]} points, allowed fewer than {2 ** 31 // per_point} per call "
                 "at this lattice; map them in chunks with partial_fit")
         return _kernels.local_design(X, *arrays)
 
