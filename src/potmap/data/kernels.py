@@ -15,8 +15,9 @@ import numpy as np
 
 from .._validation import check_points
 from ..errors import ValidationError
+from .lattice import LatticePrior
 
-__all__ = ["KernelParams", "check_kernel_arrays"]
+__all__ = ["KernelParams", "check_kernel_arrays", "check_lattices"]
 
 #: names a KernelMap has and KernelParams has not (for a helpful AttributeError)
 _MODEL_ONLY = frozenset({"predict_proba", "predict_logit", "predict_std", "select", "save",
@@ -69,6 +70,30 @@ def check_kernel_arrays(hinges: Any, gammas: Any, weight_mean: Any, weight_var: 
     return hinges, gammas, weight_mean, weight_var, bias_mean, bias_var, extra
 
 
+def check_lattices(lattices: Any) -> tuple[LatticePrior, ...]:
+    """``lattices`` as a tuple of :class:`~potmap.data.lattice.LatticePrior` (None: none).
+
+    Examples
+    --------
+    >>> check_lattices(None)
+    ()
+    """
+    if lattices is None:
+        return ()
+    if isinstance(lattices, LatticePrior):
+        lattices = (lattices,)
+    try:
+        out = tuple(lattices)
+    except TypeError:
+        raise ValidationError(f"lattices must be a sequence of LatticePrior, got "
+                              f"{type(lattices).__name__}") from None
+    for lp in out:
+        if not isinstance(lp, LatticePrior):
+            raise ValidationError(f"lattices must hold LatticePrior objects, got "
+                                  f"{type(lp).__name__}")
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class KernelParams:
     """The parameters of ``M`` RBF kernels with Gaussian weights, as read from a file.
@@ -93,6 +118,10 @@ class KernelParams:
     extra : dict of (M, ...) arrays, optional
         Per-kernel metadata carried along by selections and concatenations (e.g. ``"time"``,
         ``"scan"``, ``"source"``).
+    lattices : tuple of LatticePrior, default ()
+        Hinge lattices whose untouched hinges (weights at the prior ``N(0, prior_var)``) add
+        their prior variance to the logit's without being stored as kernels
+        (:mod:`potmap.data.lattice`).
 
     Examples
     --------
@@ -109,6 +138,7 @@ class KernelParams:
     bias_var: float = 0.0
     cutoff: float | None = None
     extra: dict[str, np.ndarray] = field(default_factory=dict)
+    lattices: tuple[LatticePrior, ...] = ()
 
     def __post_init__(self) -> None:
         checked = check_kernel_arrays(self.hinges, self.gammas, self.weight_mean,
@@ -116,6 +146,7 @@ class KernelParams:
         for name, value in zip(("hinges", "gammas", "weight_mean", "weight_var", "bias_mean",
                                 "bias_var", "extra"), checked, strict=True):
             object.__setattr__(self, name, value)
+        object.__setattr__(self, "lattices", check_lattices(self.lattices))
         if self.cutoff is not None:
             object.__setattr__(self, "cutoff", float(self.cutoff))
 

@@ -354,7 +354,10 @@ class TileStore(ProbitPredictions):
         ----------
         kernel_map : KernelMap (or a model with ``to_kernel_map()``)
             Its ``cutoff``, ``bias_mean``, ``bias_var`` and ``extra`` keys must match the
-            store's (fixed by the first kernels added).
+            store's (fixed by the first kernels added). The store holds kernels only: a map's
+            ``lattices`` (an ABHM background's untouched hinges) are stored as the kernels
+            :meth:`KernelMap.with_lattice_kernels` gives (the same predictions, one kernel
+            per untouched hinge).
         scan_ids : scan id, iterable of scan ids, or None
             The scans these kernels come from (integers or strings). Scans already done are
             skipped: with a per-kernel ``extra["scan"]`` array, kernels of done scans are
@@ -381,6 +384,7 @@ class TileStore(ProbitPredictions):
             raise ValidationError(
                 f"kernel_map must be a KernelMap (or have to_kernel_map()), got "
                 f"{type(kernel_map).__name__}")
+        km = km.with_lattice_kernels()
         ids = _norm_ids(scan_ids)
         done = set(self._state.scans)
         if "scan" in km.extra:

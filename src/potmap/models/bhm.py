@@ -45,6 +45,7 @@ import scipy.sparse as sp
 
 from .._base import ParamsMixin
 from .._validation import check_in, check_int, check_labels, check_points, check_positive
+from ..data.lattice import LatticePrior
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
 from ..features import DEFAULT_CUTOFF, HingeGrid, lengthscale_to_gamma
 from . import _bhm_kernels as _kernels
@@ -604,29 +605,43 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         return mean, var
 
     # ------------------------------------------------------------------ export & files
-    def to_kernel_map(self, *, untouched: bool = False) -> KernelMap:
+    def to_kernel_map(self, *, untouched: bool | str = False) -> KernelMap:
         """The fitted map as a :class:`KernelMap`.
 
         By default only the hinges that data touched are kept: the logit mean is the same as
         :meth:`predict_logit`'s, but its variance lacks the prior variance of the untouched
         hinges (``phi^2 prior_var``), so away from the data the kernel map is more confident
-        than the BHM. ``untouched=True`` keeps every hinge of the lattice (mean 0, prior
-        variance for the untouched ones): then mean and variance equal :meth:`predict_logit`'s.
+        than the BHM. ``untouched=True`` keeps every hinge of the lattice as a kernel (mean 0,
+        prior variance for the untouched ones); ``untouched="lattice"`` keeps the touched ones
+        as kernels and carries the others as the map's ``lattices``
+        (:class:`~potmap.data.lattice.LatticePrior`, one per lattice: the same predictions,
+        a fraction of the kernels). With either, mean and variance equal
+        :meth:`predict_logit`'s.
         """
         self._check_fitted()
+        if untouched not in (False, True, "lattice"):
+            raise ValidationError(f"untouched must be False, True or 'lattice', got "
+                                  f"{untouched!r}")
         var = self.var_
-        H, G, M, V = [], [], [], []
+        H, G, M, V, lattices = [], [], [], [], []
         for g, start in self._blocks():
             sl = slice(start, start + g.n_hinges)
             prior_var = 1.0 / self._prior_prec(g)
-            touched = (self.mean_[sl] != 0) | (var[sl] < prior_var * (1 - 1e-12)) | untouched
+            if untouched == "lattice":  # at the prior exactly (within rounding)
+                touched = (self.mean_[sl] != 0) | (np.abs(var[sl] - prior_var)
+                                                   > 1e-12 * prior_var)
+                lattices.append(LatticePrior(g.origin, g.spacing, g.shape, g.gamma, prior_var,
+                                             touched))
+            else:
+                touched = (self.mean_[sl] != 0) | (var[sl] < prior_var * (1 - 1e-12)) \
+                    | (untouched is True)
             H.append(g.hinges()[touched])
             G.append(np.full(int(touched.sum()), g.gamma))
             M.append(self.mean_[sl][touched])
             V.append(var[sl][touched])
         bm, bv = (self.mean_[-1], var[-1]) if self.bias else (0.0, 0.0)
         return KernelMap(np.concatenate(H), np.concatenate(G), np.concatenate(M),
-                         np.concatenate(V), bm, bv, self.grid_.cutoff)
+                         np.concatenate(V), bm, bv, self.grid_.cutoff, lattices=tuple(lattices))
 
     def _prior_prec(self, g: HingeGrid) -> float:
         if g is self.grid_ or self.coarse_prior_var is None:

@@ -8,6 +8,12 @@ variance
     E[a] = bias_mean + sum_m phi_m(x) mean_m,   Var[a] = bias_var + sum_m phi_m(x)^2 var_m,
 
 and ``P(occupied | x) = sigmoid(E[a] / sqrt(1 + pi Var[a] / 8))`` (probit approximation).
+
+A map may also carry ``lattices`` (:class:`~potmap.data.lattice.LatticePrior`): hinge lattices
+whose untouched hinges have weights at the prior ``N(0, prior_var)``. They are not kernels of
+the map (no rows in ``hinges``), but each adds ``prior_var * sum_{h untouched} phi(x, h)^2``
+to ``Var[a]``, exactly as if they were: a BHM's lattice is mostly untouched hinges, and this
+keeps the map as uncertain as the BHM away from the data at a fraction of the size.
 """
 
 from __future__ import annotations
@@ -20,9 +26,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .._validation import check_points
-from ..data.kernels import KernelParams, check_kernel_arrays
+from ..data.kernels import KernelParams, check_kernel_arrays, check_lattices
+from ..data.lattice import LatticePrior
 from ..errors import ValidationError
-from ..features import DEFAULT_CUTOFF, rbf_features
+from ..features import DEFAULT_CUTOFF, HingeGrid, rbf_features
 from ..io.kernelfile import load_kernel_params, save_kernel_params
 from .predictive import ProbitPredictions
 
@@ -40,12 +47,23 @@ class KernelMap(ProbitPredictions):
         by the same :func:`~potmap.data.kernels.check_kernel_arrays`);
         ``KernelMap.from_params(params)`` is the model of a ``KernelParams``.
     cutoff : float, default :data:`~potmap.features.DEFAULT_CUTOFF`
-        Truncation radius in lengthscales.
+        Truncation radius in lengthscales (of the kernels and of the lattices' hinges).
+    lattices : tuple of LatticePrior, default ()
+        Lattices whose untouched hinges add their prior variance (module docstring). They are
+        not counted in ``len`` (:attr:`n_untouched` counts them); :meth:`select` keeps them
+        whole, :meth:`concatenate` joins them, :meth:`with_lattice_kernels` turns them into
+        ordinary kernels (the same predictions) for consumers that take kernels only.
 
     Examples
     --------
     >>> km = KernelMap([[0.0, 0.0]], [1.0], [5.0], [0.1])
     >>> float(km.predict_proba([[0.0, 0.0]])[0, 1]) > 0.99
+    True
+    >>> lp = LatticePrior((-1.0, -1.0), 1.0, (3, 3), 2.0, 30.0, np.zeros(9, bool))
+    >>> wide = KernelMap(km.hinges, km.gammas, km.weight_mean, km.weight_var, lattices=(lp,))
+    >>> len(wide), wide.n_untouched
+    (1, 9)
+    >>> bool(wide.predict_logit([[0.0, 0.0]])[1][0] > km.predict_logit([[0.0, 0.0]])[1][0])
     True
     """
 
@@ -57,13 +75,16 @@ class KernelMap(ProbitPredictions):
     bias_var: float = 0.0
     cutoff: float = DEFAULT_CUTOFF
     extra: dict[str, np.ndarray] = field(default_factory=dict)
+    lattices: tuple[LatticePrior, ...] = ()
 
     def __post_init__(self) -> None:
         (self.hinges, self.gammas, self.weight_mean, self.weight_var, self.bias_mean,
          self.bias_var, self.extra) = check_kernel_arrays(
             self.hinges, self.gammas, self.weight_mean, self.weight_var, self.bias_mean,
             self.bias_var, self.extra)
+        self.lattices = check_lattices(self.lattices)
         self._tree: cKDTree | None = None
+        self._lattice_cache: list | None = None
 
     def __len__(self) -> int:
         return int(self.hinges.shape[0])
@@ -72,14 +93,17 @@ class KernelMap(ProbitPredictions):
     def n_kernels(self) -> int:
         return len(self)
 
+    @property
+    def n_untouched(self) -> int:
+        """Untouched lattice hinges the ``lattices`` carry (not kernels of the map)."""
+        return sum(lp.n_untouched for lp in self.lattices)
+
     def _get_tree(self) -> cKDTree:
         if self._tree is None:
             self._tree = cKDTree(self.hinges)
         return self._tree
 
-    def predict_logit(self, X, *, batch_size: int = 200_000) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and variance of the occupancy logit at ``X`` (n, 2)."""
-        X = check_points("X", X)
+    def _kernel_logit(self, X: np.ndarray, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
         mean = np.full(X.shape[0], self.bias_mean)
         var = np.full(X.shape[0], self.bias_var)
         if len(self) == 0:
@@ -93,16 +117,81 @@ class KernelMap(ProbitPredictions):
             var[s:s + batch_size] += F @ self.weight_var
         return mean, var
 
+    def predict_logit(self, X, *, batch_size: int = 200_000) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance of the occupancy logit at ``X`` (n, 2)."""
+        X = check_points("X", X)
+        mean, var = self._kernel_logit(X, batch_size)
+        if self.lattices:
+            var += self.lattice_variance(X)
+        return mean, var
+
+    def lattice_variance(self, X) -> np.ndarray:
+        """The variance the ``lattices``' untouched hinges add at ``X`` (n, 2): ``prior_var *
+        sum phi(x, h)^2`` over them (0 where none is within the cutoff)."""
+        X = check_points("X", X)
+        out = np.zeros(X.shape[0])
+        if self._lattice_cache is None:
+            self._lattice_cache = [
+                (HingeGrid(lp.origin, lp.spacing, lp.shape, lp.gamma, self.cutoff),
+                 np.where(lp.touched, 0.0, lp.prior_var)) for lp in self.lattices]
+        for grid, pv in self._lattice_cache:
+            for s in range(0, X.shape[0], 65536):
+                o = out[s:s + 65536]
+                for flat, phi, _ in grid.iter_offsets(X[s:s + 65536]):
+                    phi *= phi
+                    phi *= pv[flat]
+                    o += phi
+        return out
+
     def bounds(self) -> tuple[float, float, float, float]:
-        if len(self) == 0:
+        """``(xmin, ymin, xmax, ymax)`` of the hinges, the lattices' included."""
+        boxes = [lp.extent() for lp in self.lattices]
+        if len(self):
+            lo, hi = self.hinges.min(0), self.hinges.max(0)
+            boxes.append((lo[0], lo[1], hi[0], hi[1]))
+        if not boxes:
             raise ValidationError("the kernel map is empty: it has no bounds")
-        lo, hi = self.hinges.min(0), self.hinges.max(0)
-        return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+        b = np.asarray(boxes, dtype=np.float64)
+        return (float(b[:, 0].min()), float(b[:, 1].min()), float(b[:, 2].max()),
+                float(b[:, 3].max()))
 
     def select(self, mask) -> KernelMap:
+        """The kernels ``mask`` selects (bool or indices); the ``lattices`` are kept whole."""
         return KernelMap(self.hinges[mask], self.gammas[mask], self.weight_mean[mask],
                          self.weight_var[mask], self.bias_mean, self.bias_var, self.cutoff,
-                         {k: v[mask] for k, v in self.extra.items()})
+                         {k: v[mask] for k, v in self.extra.items()}, self.lattices)
+
+    def with_lattice_kernels(self) -> KernelMap:
+        """This map with the lattices' untouched hinges as ordinary kernels (mean 0, prior
+        variance; ``extra`` entries 0, -1 for ``"tile"``, ``log(gamma)`` for
+        ``"log_gamma_loc"``) appended after its own, and no ``lattices``: the same
+        predictions, for consumers that take kernels only (a tile store, transport).
+
+        Examples
+        --------
+        >>> lp = LatticePrior((0.0, 0.0), 1.0, (2, 2), 2.0, 30.0, np.zeros(4, bool))
+        >>> km = KernelMap(np.zeros((0, 2)), [], [], [], lattices=(lp,))
+        >>> full = km.with_lattice_kernels()
+        >>> len(full), full.n_untouched
+        (4, 0)
+        """
+        if not self.lattices:
+            return self
+        H = [lp.untouched_hinges() for lp in self.lattices]
+        G = [np.full(h.shape[0], lp.gamma) for h, lp in zip(H, self.lattices, strict=True)]
+        V = [np.full(h.shape[0], lp.prior_var) for h, lp in zip(H, self.lattices, strict=True)]
+        n = sum(h.shape[0] for h in H)
+        g = np.concatenate(G)
+        extra = {}
+        for k, v in self.extra.items():
+            fill = np.full((n, *v.shape[1:]), -1 if k == "tile" else 0, dtype=v.dtype)
+            if k == "log_gamma_loc":
+                fill = np.log(g).astype(v.dtype)
+            extra[k] = np.concatenate([v, fill])
+        return KernelMap(np.concatenate([self.hinges, *H]), np.concatenate([self.gammas, g]),
+                         np.concatenate([self.weight_mean, np.zeros(n)]),
+                         np.concatenate([self.weight_var, *V]), self.bias_mean, self.bias_var,
+                         self.cutoff, extra)
 
     @classmethod
     def concatenate(cls, parts: Sequence[KernelMap], *, bias_mean: float = 0.0,
@@ -113,7 +202,8 @@ class KernelMap(ProbitPredictions):
         Parameters
         ----------
         parts : sequence of KernelMap
-            At least one. Each must carry every key of ``extra_keys``.
+            At least one. Each must carry every key of ``extra_keys``. Their ``lattices`` are
+            joined, in order.
         bias_mean, bias_var : float
             The result's bias (the parts' biases are not combined).
         cutoff : float, optional
@@ -136,7 +226,8 @@ class KernelMap(ProbitPredictions):
                    np.concatenate([p.weight_mean for p in parts]),
                    np.concatenate([p.weight_var for p in parts]), bias_mean, bias_var,
                    parts[0].cutoff if cutoff is None else cutoff,
-                   {k: np.concatenate([p.extra[k] for p in parts]) for k in keys})
+                   {k: np.concatenate([p.extra[k] for p in parts]) for k in keys},
+                   tuple(lp for p in parts for lp in p.lattices))
 
     # ------------------------------------------------------------------ data and files
     @classmethod
@@ -154,12 +245,13 @@ class KernelMap(ProbitPredictions):
         return cls(params.hinges, params.gammas, params.weight_mean, params.weight_var,
                    params.bias_mean, params.bias_var,
                    DEFAULT_CUTOFF if params.cutoff is None else params.cutoff,
-                   dict(params.extra))
+                   dict(params.extra), params.lattices)
 
     def to_params(self) -> KernelParams:
         """The arrays of this map as plain data (shared, not copied)."""
         return KernelParams(self.hinges, self.gammas, self.weight_mean, self.weight_var,
-                            self.bias_mean, self.bias_var, self.cutoff, dict(self.extra))
+                            self.bias_mean, self.bias_var, self.cutoff, dict(self.extra),
+                            self.lattices)
 
     def save(self, path: str | Path) -> Path:
         """Write a versioned npz file atomically (no pickle; :mod:`potmap.io.kernelfile`)."""

@@ -149,7 +149,7 @@ class RePOT:
     def _validated(self) -> dict:
         """Every parameter, checked once (when a fit starts from the prior)."""
         check_instance("prior", self.prior, KernelMap, "a KernelMap (the transported map)")
-        if len(self.prior) == 0:
+        if len(self.prior) + self.prior.n_untouched == 0:
             raise ValidationError("the transported prior has no kernels; nothing to refine")
         fs = self.fill_spacing
         if isinstance(fs, (bool, str)) and fs != "auto":
@@ -204,7 +204,8 @@ class RePOT:
 
     def _init(self, X: np.ndarray | None = None) -> None:
         self._p = p = self._validated()
-        km, vs, mv = self.prior, p["var_scale"], p["min_var"]
+        # a prior's lattices (untouched BHM hinges) become kernels the refinement can move
+        km, vs, mv = self.prior.with_lattice_kernels(), p["var_scale"], p["min_var"]
         self.n_fill_ = 0
         self._bias = (self.fill_spacing is None) if self.bias is None else bool(self.bias)
         if self.fill_spacing is not None and X is not None:

@@ -13,7 +13,10 @@ freiburg-campus chunks of 1000 points are measurably worse than whole scans of a
 ``docs/defaults.md``). Its kernel map keeps the lattice's untouched hinges (mean 0, prior
 variance), so that ``v_0`` is the BHM's own predictive variance also away from the data (without
 them the background is confident where no data are, and ABHM lost to BHM on held-out
-regions, ``docs/defaults.md``). ``b`` is fixed while
+regions, ``docs/defaults.md``); it carries them as lattices
+(:class:`~potmap.data.lattice.LatticePrior`), not as kernels, which would be most of the map.
+They are beyond the cutoff of every point the BHM absorbed (a hinge within it is touched), so
+they add nothing at the training points and only enter prediction. ``b`` is fixed while
 the ELBO is maximised: it enters each point's logit moments as a known mean and variance (an
 empirical-Bayes prior mean for the automorphing part), so the kernels only learn what the BHM
 misses, and the Jaakkola-Jordan warm start of ``q(w)`` starts from the BHM's prediction.
@@ -62,7 +65,7 @@ def fixed_geometry(km: KernelMap) -> KernelMap:
     extra = {"hinge_scale": np.zeros((m, 2)), "log_gamma_loc": np.log(km.gammas),
              "log_gamma_scale": np.zeros(m), "tile": np.full(m, -1, dtype=np.int64)}
     return KernelMap(km.hinges, km.gammas, km.weight_mean, km.weight_var, km.bias_mean,
-                     km.bias_var, km.cutoff, extra)
+                     km.bias_var, km.cutoff, extra, km.lattices)
 
 
 def chunks(n: int, groups: np.ndarray | None = None) -> list[slice]:
@@ -93,8 +96,8 @@ def fit_background(X: np.ndarray, y: np.ndarray, kind: str, cutoff: float,
 
     The points are absorbed in their order, one :func:`chunks` slice per ``partial_fit`` (a scan
     at a time with ``groups``, the points' scan ids), on a lattice over their bounding box. The
-    kernel map has every hinge of the lattice, touched or not, so it predicts the BHM's logit
-    mean and variance everywhere.
+    kernel map has the touched hinges as kernels and the untouched ones (mean 0, prior
+    variance) as its ``lattices``, so it predicts the BHM's logit mean and variance everywhere.
     """
     from ..bhm import BayesianHilbertMap
 
@@ -103,4 +106,4 @@ def fit_background(X: np.ndarray, y: np.ndarray, kind: str, cutoff: float,
                              area=(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
     for sl in chunks(X.shape[0], groups):
         bhm.partial_fit(X[sl], y[sl])
-    return fixed_geometry(bhm.to_kernel_map(untouched=True))
+    return fixed_geometry(bhm.to_kernel_map(untouched="lattice"))

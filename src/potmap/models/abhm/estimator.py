@@ -36,13 +36,13 @@ from ..._validation import (
     check_positive,
     check_random_state,
 )
-from ...errors import ConvergenceWarning, FileFormatError, NotFittedError, ValidationError
+from ...errors import ConvergenceWarning, NotFittedError, ValidationError
 from ...features import DEFAULT_CUTOFF, gamma_to_lengthscale, lengthscale_to_gamma
-from ...io.atomic import load_npz, save_npz
 from ..kernel_map import KernelMap
 from ..predictive import proba_columns, probability_mean_std, probit_probability
 from .background import BACKGROUNDS, fit_background
 from .features import NeighbourList
+from .files import load_abhm, save_abhm
 from .hinges import hit_hinges, initial_hinges
 from .likelihood import BernoulliLogitLikelihood
 from .objective import VariationalELBO
@@ -59,8 +59,6 @@ log = logging.getLogger(__name__)
 #: no BHM under the kernels, up to 500 steps with the early stop (the transport's source maps
 #: and the paper experiments keep it)
 NO_BACKGROUND = {"background": None, "n_steps": 500, "tol": 0.01}
-_KIND = "abhm"
-_VERSION = 2  # 2: the background kernels (version 1 files have none and still load)
 _SCALE_GAIN = 5.0
 #: the default ``prior_weight_std`` without (False) and over (True) a background
 _WEIGHT_STD = {False: 10.0, True: 3.0}
@@ -606,7 +604,7 @@ class AutomorphingHilbertMap(ParamsMixin):
         return mc_predict(X, km.hinges, km.extra["hinge_scale"], km.extra["log_gamma_loc"],
                           km.extra["log_gamma_scale"], km.weight_mean, km.weight_var,
                           km.bias_mean, km.bias_var, cutoff=km.cutoff, n_samples=n_samples,
-                          rng=rng)
+                          rng=rng, extra_var=km.lattice_variance(X) if km.lattices else None)
 
     # ------------------------------------------------------------------ files
     def _meta_params(self) -> dict:
@@ -629,66 +627,13 @@ class AutomorphingHilbertMap(ParamsMixin):
         return out
 
     def save(self, path: str | Path) -> Path:
-        """Write a versioned npz file atomically (loads without pickle)."""
+        """Write a versioned npz file atomically (loads without pickle;
+        :mod:`potmap.models.abhm.files`)."""
         self._check_fitted()
-        meta = {"params": self._meta_params(), "bias_mean": self.bias_mean_,
-                "bias_var": self.bias_var_, "cutoff": self.cutoff_, "n_iter": self.n_iter_,
-                "converged": self.converged_, "fit_time": float(getattr(self, "fit_time_", 0.0)),
-                "n_points": int(getattr(self, "n_points_", 0)),
-                "n_neighbour_builds": self.n_neighbour_builds_}
-        arrays = {"hinges": self.hinges_, "hinge_scales": self.hinge_scales_,
-                  "log_gamma_loc": self.log_gamma_loc_,
-                  "log_gamma_scales": self.log_gamma_scales_,
-                  "weights_mean": self.weights_mean_, "weights_var": self.weights_var_,
-                  "initial_hinges": self.initial_hinges_, "elbo_history": self.elbo_history_}
-        bg = getattr(self, "background_", None)
-        if bg is not None:
-            meta["background_bias"] = [bg.bias_mean, bg.bias_var]
-            arrays.update({f"background__{k}": getattr(bg, k)
-                           for k in ("hinges", "gammas", "weight_mean", "weight_var")})
-        return save_npz(path, kind=_KIND, version=_VERSION, meta=meta, arrays=arrays)
+        return save_abhm(self, path)
 
     @classmethod
     def load(cls, path: str | Path) -> AutomorphingHilbertMap:
-        """Read a file written by :meth:`save` (version 1 files: no background)."""
-        meta, arr = load_npz(path, kind=_KIND, versions=(1, _VERSION))
-        try:
-            # version 1 files predate the background parameter: they were fitted without one
-            model = cls(**{"background": None, **meta["params"]})
-            model.hinges_ = np.asarray(arr["hinges"], dtype=np.float64)
-            m = model.hinges_.shape[0]
-            model.hinge_scales_ = np.asarray(arr["hinge_scales"], dtype=np.float64)
-            model.log_gamma_loc_ = np.asarray(arr["log_gamma_loc"], dtype=np.float64)
-            model.log_gamma_scales_ = np.asarray(arr["log_gamma_scales"], dtype=np.float64)
-            model.weights_mean_ = np.asarray(arr["weights_mean"], dtype=np.float64)
-            model.weights_var_ = np.asarray(arr["weights_var"], dtype=np.float64)
-            model.initial_hinges_ = np.asarray(arr["initial_hinges"], dtype=np.float64)
-            model.elbo_history_ = np.asarray(arr["elbo_history"], dtype=np.float64)
-            model.bias_mean_ = float(meta["bias_mean"])
-            model.bias_var_ = float(meta["bias_var"])
-            model.cutoff_ = float(meta["cutoff"])
-            model.n_iter_ = int(meta["n_iter"])
-            model.converged_ = bool(meta["converged"])
-            model.fit_time_ = float(meta.get("fit_time", 0.0))
-            model.n_points_ = int(meta.get("n_points", 0))
-            model.n_neighbour_builds_ = int(meta.get("n_neighbour_builds", 0))
-            model.background_ = None
-            if "background_bias" in meta:
-                from .background import fixed_geometry
-
-                bm, bv = (float(v) for v in meta["background_bias"])
-                model.background_ = fixed_geometry(KernelMap(
-                    *(arr[f"background__{k}"] for k in ("hinges", "gammas", "weight_mean",
-                                                          "weight_var")), bm, bv, model.cutoff_))
-            model._kmap = None
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
-                OverflowError) as exc:  # ValidationError is a ValueError
-            raise FileFormatError(f"{path}: abhm file is missing or has a bad entry ({exc})"
-                                  ) from None
-        shapes = {"hinges": (m, 2), "hinge_scales": (m, 2), "log_gamma_loc": (m,),
-                  "log_gamma_scales": (m,), "weights_mean": (m,), "weights_var": (m,)}
-        for k, s in shapes.items():
-            if arr[k].shape != s:
-                raise FileFormatError(f"{path}: abhm array {k!r} has shape {arr[k].shape}, "
-                                      f"expected {s}")
-        return model
+        """Read a file written by :meth:`save` (versions 1 and 2 too: see
+        :mod:`potmap.models.abhm.files`)."""
+        return load_abhm(cls, path)

@@ -11,8 +11,12 @@ from ..predictive import probability_mean_std
 def mc_predict(X: np.ndarray, hinges: np.ndarray, hinge_scale: np.ndarray,
                log_gamma_loc: np.ndarray, log_gamma_scale: np.ndarray, w_mean: np.ndarray,
                w_var: np.ndarray, bias_mean: float, bias_var: float, *, cutoff: float,
-               n_samples: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+               n_samples: int, rng: np.random.Generator, extra_var: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Probability and std under ``q(h, gamma, w)``: MC over ``(h, gamma)``, ``w`` integrated.
+
+    ``extra_var`` (n,), optional: logit variance added at every draw (the fixed lattices of a
+    background, :meth:`~potmap.models.KernelMap.lattice_variance`).
 
     For each of ``n_samples`` draws of the geometry the logit is Gaussian under ``q(w)``; its
     ``E[sigmoid]`` (probit) and ``Var[sigmoid]`` (Gauss-Hermite) are averaged by the law of
@@ -27,6 +31,8 @@ def mc_predict(X: np.ndarray, hinges: np.ndarray, hinge_scale: np.ndarray,
         mean = bias_mean + F @ w_mean
         F.data **= 2
         var = bias_var + F @ w_var
+        if extra_var is not None:
+            var += extra_var
         p, sd = probability_mean_std(mean, var)
         m1 += p
         m2 += sd * sd + p * p

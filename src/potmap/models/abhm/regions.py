@@ -38,6 +38,7 @@ from ..._validation import (
     check_positive,
     check_random_state,
 )
+from ...data.lattice import lattices_from_file, lattices_to_file
 from ...errors import ConvergenceWarning, FileFormatError, NotFittedError, ValidationError
 from ...io.atomic import load_npz, save_npz
 from ..kernel_map import KernelMap
@@ -51,7 +52,9 @@ __all__ = ["TiledABHM", "fit_abhm_scans"]
 log = logging.getLogger(__name__)
 
 _KIND = "abhm-tiled"
-_VERSION = 1
+#: 2: the background's untouched lattice hinges as ``lattices`` (version 1 files, whose
+#: background has them as kernels or which have none, still load)
+_VERSION = 2
 _TILE_PARAMS = ("region_size", "border", "bias", "min_points", "random_state")
 
 
@@ -303,7 +306,8 @@ class TiledABHM(ParamsMixin):
                           km.extra["log_gamma_scale"], km.weight_mean, km.weight_var,
                           km.bias_mean, km.bias_var, cutoff=km.cutoff,
                           n_samples=check_int("n_samples", n_samples, minimum=1),
-                          rng=check_random_state(self.random_state))
+                          rng=check_random_state(self.random_state),
+                          extra_var=km.lattice_variance(X) if km.lattices else None)
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> Path:
@@ -319,12 +323,14 @@ class TiledABHM(ParamsMixin):
         arrays = {"hinges": km.hinges, "gammas": km.gammas, "weight_mean": km.weight_mean,
                   "weight_var": km.weight_var}
         arrays.update({f"extra__{k}": v for k, v in km.extra.items()})
+        meta["lattices"], lattice_arrays = lattices_to_file(km.lattices, "lattice")
+        arrays.update(lattice_arrays)
         return save_npz(path, kind=_KIND, version=_VERSION, meta=meta, arrays=arrays)
 
     @classmethod
     def load(cls, path: str | Path) -> TiledABHM:
         """Read a file written by :meth:`save`."""
-        meta, arr = load_npz(path, kind=_KIND, versions=(_VERSION,))
+        meta, arr = load_npz(path, kind=_KIND, versions=(1, _VERSION))
         try:
             # files written before the background parameter were fitted without one
             model = cls(AutomorphingHilbertMap(**{"background": None, **meta["estimator"]}),
@@ -334,7 +340,8 @@ class TiledABHM(ParamsMixin):
             model.kernel_map_ = KernelMap(
                 arr["hinges"], arr["gammas"], arr["weight_mean"], arr["weight_var"],
                 model.bias_, model.bias_var_, float(meta["cutoff"]),
-                {k[7:]: v for k, v in arr.items() if k.startswith("extra__")})
+                {k[7:]: v for k, v in arr.items() if k.startswith("extra__")},
+                lattices_from_file(meta.get("lattices", []), arr, "lattice"))
             model.tiles_ = list(meta["tiles"])
             model.fit_time_ = float(meta.get("fit_time", 0.0))
         except (KeyError, TypeError, ValueError, AttributeError, IndexError,
