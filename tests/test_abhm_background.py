@@ -146,8 +146,7 @@ def test_the_background_is_as_uncertain_as_its_bhm_away_from_the_data():
 
     X, y = two_rooms()
     bg = fit_background(X, y.astype(float), "bhm", 3.5)
-    lo, hi = X.min(0), X.max(0)
-    b = BayesianHilbertMap(area=(lo[0], lo[1], hi[0], hi[1]))
+    b = BayesianHilbertMap()  # its own lattice: the first chunk's box, padded, then grown
     for s in range(0, X.shape[0], 1000):
         b.partial_fit(X[s:s + 1000], y[s:s + 1000])
     Xq = np.column_stack([np.linspace(0.2, 3.8, 37), np.full(37, 2.0)])
@@ -165,12 +164,12 @@ def test_groups_give_one_background_update_per_scan():
     assert [s.stop - s.start for s in chunks(X.shape[0], scan)] == \
         np.bincount(scan).tolist()
     bg = fit_background(X, y.astype(float), "bhm", 3.5, groups=scan)
-    lo, hi = X.min(0), X.max(0)
-    b = BayesianHilbertMap(area=(lo[0], lo[1], hi[0], hi[1]))
+    b = BayesianHilbertMap()  # as the runner maps the same points: one scan per partial_fit
     for k in range(4):
         b.partial_fit(X[scan == k], y[scan == k])
-    Xq = np.random.default_rng(3).uniform(0, 4, (30, 2))
-    np.testing.assert_allclose(bg.predict_logit(Xq)[0], b.predict_logit(Xq)[0], atol=1e-9)
+    Xq = np.random.default_rng(3).uniform(-1, 5, (30, 2))
+    for got, want in zip(bg.predict_logit(Xq), b.predict_logit(Xq), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
     assert not np.allclose(bg.predict_logit(Xq)[0],
                            fit_background(X, y.astype(float), "bhm", 3.5).predict_logit(Xq)[0])
     t = TiledABHM(AutomorphingHilbertMap(n_steps=3), region_size=8.0, random_state=0)

@@ -35,9 +35,7 @@ def two_rooms(seed=0):
 
 def all_kernel_background(X, y):
     """The background as it was before the lattice prior: every lattice hinge a kernel."""
-    lo, hi = X.min(0), X.max(0)
-    b = BayesianHilbertMap(**background_params("bhm", 3.5),
-                           area=(lo[0], lo[1], hi[0], hi[1]))
+    b = BayesianHilbertMap(**background_params("bhm", 3.5))
     for sl in chunks(X.shape[0]):
         b.partial_fit(X[sl], y[sl])
     return b, fixed_geometry(b.to_kernel_map(untouched=True))
@@ -63,7 +61,8 @@ def test_the_lattice_background_predicts_as_the_all_kernel_one_with_fewer_kernel
     for got, want in zip(new.predict_logit(Xq), old.predict_logit(Xq), strict=True):
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(new.predict_proba(Xq), old.predict_proba(Xq), atol=1e-10)
-    gap = np.abs(Xq[:, 0] - 2.0) < 0.4  # between the rooms the variance is the lattice's
+    # between the rooms (inside the data's extent) the variance is the lattice's
+    gap = (np.abs(Xq[:, 0] - 2.0) < 0.4) & (np.abs(Xq[:, 1] - 2.0) < 1.5)
     assert (new_bg.lattice_variance(Xq[gap]) > 1.0).all()
     assert new.to_kernel_map().bounds() == old.to_kernel_map().bounds()
 

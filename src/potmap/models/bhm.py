@@ -45,11 +45,10 @@ import scipy.sparse as sp
 
 from .._base import ParamsMixin
 from .._validation import check_in, check_int, check_labels, check_points, check_positive
-from ..data.lattice import LatticePrior
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
 from ..features import DEFAULT_CUTOFF, HingeGrid, lengthscale_to_gamma
 from . import _bhm_kernels as _kernels
-from .bhm_files import load_bhm, save_bhm
+from .bhm_files import kernel_map_of, load_bhm, save_bhm
 from .jj import jj_lambda
 from .kernel_map import KernelMap
 from .predictive import ProbitPredictions
@@ -619,29 +618,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         :meth:`predict_logit`'s.
         """
         self._check_fitted()
-        if untouched not in (False, True, "lattice"):
-            raise ValidationError(f"untouched must be False, True or 'lattice', got "
-                                  f"{untouched!r}")
-        var = self.var_
-        H, G, M, V, lattices = [], [], [], [], []
-        for g, start in self._blocks():
-            sl = slice(start, start + g.n_hinges)
-            prior_var = 1.0 / self._prior_prec(g)
-            if untouched == "lattice":  # at the prior exactly (within rounding)
-                touched = (self.mean_[sl] != 0) | (np.abs(var[sl] - prior_var)
-                                                   > 1e-12 * prior_var)
-                lattices.append(LatticePrior(g.origin, g.spacing, g.shape, g.gamma, prior_var,
-                                             touched))
-            else:
-                touched = (self.mean_[sl] != 0) | (var[sl] < prior_var * (1 - 1e-12)) \
-                    | (untouched is True)
-            H.append(g.hinges()[touched])
-            G.append(np.full(int(touched.sum()), g.gamma))
-            M.append(self.mean_[sl][touched])
-            V.append(var[sl][touched])
-        bm, bv = (self.mean_[-1], var[-1]) if self.bias else (0.0, 0.0)
-        return KernelMap(np.concatenate(H), np.concatenate(G), np.concatenate(M),
-                         np.concatenate(V), bm, bv, self.grid_.cutoff, lattices=tuple(lattices))
+        return kernel_map_of(self, untouched)
 
     def _prior_prec(self, g: HingeGrid) -> float:
         if g is self.grid_ or self.coarse_prior_var is None:

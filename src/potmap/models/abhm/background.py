@@ -95,15 +95,18 @@ def fit_background(X: np.ndarray, y: np.ndarray, kind: str, cutoff: float,
     """Map ``(X, y)`` with the background BHM of ``kind``; its kernel map, geometry fixed.
 
     The points are absorbed in their order, one :func:`chunks` slice per ``partial_fit`` (a scan
-    at a time with ``groups``, the points' scan ids), on a lattice over their bounding box. The
+    at a time with ``groups``, the points' scan ids), on the BHM's own lattice (the first
+    slice's bounding box padded by the kernel radius, grown as later slices need: with scan ids
+    the background is exactly the BHM that maps the same points scan by scan; over the
+    points' whole bounding box, unpadded, ABHM scored 0.9513 AUC on freiburg-campus `blocks`
+    against 0.9527,
+    ``docs/defaults.md``). The
     kernel map has the touched hinges as kernels and the untouched ones (mean 0, prior
     variance) as its ``lattices``, so it predicts the BHM's logit mean and variance everywhere.
     """
     from ..bhm import BayesianHilbertMap
 
-    lo, hi = X.min(0), X.max(0)
-    bhm = BayesianHilbertMap(**background_params(kind, cutoff),
-                             area=(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
+    bhm = BayesianHilbertMap(**background_params(kind, cutoff))
     for sl in chunks(X.shape[0], groups):
         bhm.partial_fit(X[sl], y[sl])
     return fixed_geometry(bhm.to_kernel_map(untouched="lattice"))
