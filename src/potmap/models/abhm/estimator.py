@@ -533,7 +533,8 @@ class AutomorphingHilbertMap(ParamsMixin):
 
     @property
     def n_kernels_(self) -> int:
-        """Kernels of the map: the background's (if any) and the automorphing ones."""
+        """Kernels of the map: the background's (if any) and the automorphing ones (the
+        background's untouched lattice hinges are not kernels: ``to_kernel_map().n_untouched``)."""
         self._check_fitted()
         return int(self.hinges_.shape[0]) + self.n_background_kernels_
 
