@@ -48,7 +48,8 @@ from .._validation import check_in, check_int, check_labels, check_points, check
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
 from ..features import DEFAULT_CUTOFF, HingeGrid, lengthscale_to_gamma
 from . import _bhm_kernels as _kernels
-from .bhm_files import kernel_map_of, load_bhm, save_bhm
+from .bhm_files import load_bhm, save_bhm
+from .bhm_kernel_map import kernel_map_of
 from .jj import jj_lambda
 from .kernel_map import KernelMap
 from .predictive import ProbitPredictions

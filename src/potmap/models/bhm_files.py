@@ -10,42 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data.lattice import LatticePrior
-from ..errors import FileFormatError, ValidationError
+from ..errors import FileFormatError
 from ..features import HingeGrid
 from ..io.atomic import load_npz, save_npz
-from .kernel_map import KernelMap
 
 KIND = "bhm"
 VERSION = 2
-
-
-def kernel_map_of(model, untouched: bool | str = False):
-    """A fitted BHM's :class:`~potmap.models.kernel_map.KernelMap`
-    (:meth:`~potmap.models.bhm.BayesianHilbertMap.to_kernel_map`)."""
-    if untouched not in (False, True, "lattice"):
-        raise ValidationError(f"untouched must be False, True or 'lattice', got "
-                              f"{untouched!r}")
-    var = model.var_
-    H, G, M, V, lattices = [], [], [], [], []
-    for g, start in model._blocks():
-        sl = slice(start, start + g.n_hinges)
-        prior_var = 1.0 / model._prior_prec(g)
-        if untouched == "lattice":  # at the prior exactly (within rounding)
-            touched = (model.mean_[sl] != 0) | (np.abs(var[sl] - prior_var)
-                                               > 1e-12 * prior_var)
-            lattices.append(LatticePrior(g.origin, g.spacing, g.shape, g.gamma, prior_var,
-                                         touched))
-        else:
-            touched = (model.mean_[sl] != 0) | (var[sl] < prior_var * (1 - 1e-12)) \
-                | (untouched is True)
-        H.append(g.hinges()[touched])
-        G.append(np.full(int(touched.sum()), g.gamma))
-        M.append(model.mean_[sl][touched])
-        V.append(var[sl][touched])
-    bm, bv = (model.mean_[-1], var[-1]) if model.bias else (0.0, 0.0)
-    return KernelMap(np.concatenate(H), np.concatenate(G), np.concatenate(M),
-                     np.concatenate(V), bm, bv, model.grid_.cutoff, lattices=tuple(lattices))
 
 
 def _grid_meta(g: HingeGrid) -> dict:
