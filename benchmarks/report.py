@@ -547,6 +547,47 @@ def render_rank_reuse(figures: Path) -> list[str]:
     return out
 
 
+def render_record_seeds(figures: Path, log: str, protocol: str) -> list[str]:
+    """One cell of the table of record over seeds: seed 0 from the record, others from
+    ``seeds_*.json`` (written by ``record.py --seed N``), and ABHM's lead over BHM."""
+    rows = [r for r in record_rows(figures) if r.get("seed", 0) == 0]
+    for f in sorted(figures.glob("seeds_*.json")):
+        rows.extend(json.loads(f.read_text())["rows"])
+    seeds = sorted({r["seed"] for r in rows if r["dataset"] == log and r["protocol"] == protocol})
+    out = ["| seed | knn | bhm | abhm | abhm - bhm (AUC) | abhm - bhm (NLL) |",
+           "|---|---|---|---|---|---|"]
+    leads = []
+    for seed in seeds:
+        c = {m: next((r for r in rows if r["dataset"] == log and r["protocol"] == protocol
+                      and r["model"] == m and r["seed"] == seed), None)
+             for m in ("knn", "bhm", "abhm")}
+        txt = [f"{_fmt(c[m]['auc'])} / {_fmt(c[m]['nll'])}" if c[m] else "not run"
+               for m in ("knn", "bhm", "abhm")]
+        if c["bhm"] and c["abhm"]:
+            leads.append((c["abhm"]["auc"] - c["bhm"]["auc"], c["abhm"]["nll"] - c["bhm"]["nll"]))
+            txt += [f"{leads[-1][0]:+.5f}", f"{leads[-1][1]:+.5f}"]
+        else:
+            txt += ["", ""]
+        out.append(f"| {seed} | " + " | ".join(txt) + " |")
+    if leads:
+        a, n = np.mean(leads, axis=0)
+        out.append(f"| mean of {len(leads)} | | | | {a:+.5f} | {n:+.5f} |")
+    return out
+
+
+def render_scan_points(figures: Path, name: str = "scan_points.json") -> list[str]:
+    """Labelled points per scan and the share from beams without a return, per log."""
+    d = _load(figures, name)
+    out = ["| log | split | beams per scan | beams without a return | labelled points per scan "
+           "(median) | points from beams without a return |", "|---|---|---|---|---|---|"]
+    for r in d["rows"]:
+        out.append(f"| {r['dataset']} | {r['split']} | {r['beams_per_scan']:.0f} | "
+                   f"{100 * r['no_return_beam_fraction']:.1f} % | "
+                   f"{r['points_per_scan_median']:,.0f} | "
+                   f"{100 * r['points_from_no_return_fraction']:.1f} % |")
+    return out
+
+
 RENDERERS = {
     "record": render_record, "record-floor": render_floor, "record-time": render_record_time,
     "record-distance": render_distance, "bhm-octomap": render_bhm_octomap,
@@ -557,6 +598,7 @@ RENDERERS = {
     "bhm-basis": render_bhm_basis, "abhm-basis": render_abhm_basis,
     "pot-online": render_pot_online, "pot-fusion": render_pot_fusion,
     "pot-online-targets": render_pot_online_targets, "rank-reuse": render_rank_reuse,
+    "record-seeds": render_record_seeds, "scan-points": render_scan_points,
 }
 
 

@@ -1,0 +1,88 @@
+"""Labelled points per scan on every shared CARMEN log, and how many come from beams without a return.
+
+BHM's time per scan grows with the labelled points a scan gives (about 3-5 us per point on this
+machine, ``docs/defaults.md``). A beam with no return is credited with free space out to the
+scan's ``max_range`` (82 m for the SICK logs) at the default ``free_density`` (0.5 per metre), so
+it gives about 41 free points while a returned beam gives one hit and a few free points. This
+counts, over the first ``--max-scans`` scans of each log (default 100, the table of record's), the
+beams per scan, the share of beams without a return, the labelled points per scan (the default
+sampling, ``potmap.data.scan_to_points``) and the share of them that beams without a return
+give. Counting only; nothing is timed.
+
+    python benchmarks/scan_points.py [--logs csail ...] [--max-scans 100] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from potmap.data import scan_to_points
+from potmap.io import load_carmen
+from potmap.io.atomic import atomic_write
+
+DEV = ["freiburg-079", "csail", "freiburg-campus"]
+TEST = ["freiburg-101", "acapulco", "belgioioso", "edmonton", "fhw", "infinite-corridor"]
+
+
+def data_dir() -> Path:
+    env = os.environ.get("POTMAP_SHARED_DATA")
+    if env:
+        return Path(env) / "radish-carmen-2d"
+    return Path(__file__).resolve().parents[2] / "shared" / "data" / "radish-carmen-2d"
+
+
+def count(scans) -> dict:
+    """Per-scan medians of beams, labelled points and the no-return share, for ``scans``."""
+    beams, no_return, points, from_no_return = [], [], [], []
+    for i, s in enumerate(scans):
+        pts = scan_to_points(s, scan_index=i, random_state=i)
+        miss = ~s.returned
+        beams.append(s.n_beams)
+        no_return.append(float(miss.mean()))
+        points.append(len(pts))
+        from_no_return.append(float(np.isin(pts.beam, np.flatnonzero(miss)).mean()))
+    return {"n_scans": len(scans), "beams_per_scan": float(np.median(beams)),
+            "no_return_beam_fraction": float(np.mean(no_return)),
+            "points_per_scan_median": float(np.median(points)),
+            "points_from_no_return_fraction": float(np.sum(np.multiply(from_no_return, points))
+                                                    / np.sum(points)),
+            "max_range_m": float(scans[0].max_range)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--logs", nargs="+", default=DEV + TEST)
+    ap.add_argument("--max-scans", type=int, default=100)
+    ap.add_argument("--json", type=Path, default=None, help="write the figures to this file")
+    args = ap.parse_args(argv)
+    rows = []
+    for name in args.logs:
+        path = data_dir() / f"{name}-corrected.log.gz"
+        if not path.exists():
+            print(f"skip {name}: {path} not found", file=sys.stderr)
+            continue
+        scans = load_carmen(path)[:args.max_scans]
+        rows.append({"dataset": name, "split": "dev" if name in DEV else "test", **count(scans)})
+    hdr = (f"{'log':18s} {'split':5s} {'beams':>5s} {'no return':>9s} {'points/scan':>11s} "
+           f"{'from no return':>14s}")
+    print(hdr)
+    print("-" * len(hdr))
+    for r in rows:
+        print(f"{r['dataset']:18s} {r['split']:5s} {r['beams_per_scan']:5.0f} "
+              f"{100 * r['no_return_beam_fraction']:8.1f}% {r['points_per_scan_median']:11.0f} "
+              f"{100 * r['points_from_no_return_fraction']:13.1f}%")
+    if args.json:
+        text = json.dumps({"max_scans": args.max_scans, "rows": rows}, indent=2)
+        atomic_write(args.json, lambda tmp: tmp.write_text(text))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
