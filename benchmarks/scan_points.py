@@ -9,7 +9,8 @@ beams per scan, the share of beams without a return, the labelled points per sca
 sampling, ``potmap.data.scan_to_points``) and the share of them that beams without a return
 give. Counting only; nothing is timed.
 
-    python benchmarks/scan_points.py [--logs csail ...] [--max-scans 100] [--json out.json]
+    python benchmarks/scan_points.py [--logs csail ...] [--max-scans 100] [--free-range M]
+                                     [--json out.json]
 """
 
 from __future__ import annotations
@@ -37,11 +38,11 @@ def data_dir() -> Path:
     return Path(__file__).resolve().parents[2] / "shared" / "data" / "radish-carmen-2d"
 
 
-def count(scans) -> dict:
+def count(scans, free_range: float | None = None) -> dict:
     """Per-scan medians of beams, labelled points and the no-return share, for ``scans``."""
     beams, no_return, points, from_no_return = [], [], [], []
     for i, s in enumerate(scans):
-        pts = scan_to_points(s, scan_index=i, random_state=i)
+        pts = scan_to_points(s, free_range=free_range, scan_index=i, random_state=i)
         miss = ~s.returned
         beams.append(s.n_beams)
         no_return.append(float(miss.mean()))
@@ -59,6 +60,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--logs", nargs="+", default=DEV + TEST)
     ap.add_argument("--max-scans", type=int, default=100)
+    ap.add_argument("--free-range", type=float, default=None,
+                    help="free length [m] credited to a beam without a return (default: the "
+                         "scan's max_range)")
     ap.add_argument("--json", type=Path, default=None, help="write the figures to this file")
     args = ap.parse_args(argv)
     rows = []
@@ -68,7 +72,8 @@ def main(argv=None) -> int:
             print(f"skip {name}: {path} not found", file=sys.stderr)
             continue
         scans = load_carmen(path)[:args.max_scans]
-        rows.append({"dataset": name, "split": "dev" if name in DEV else "test", **count(scans)})
+        rows.append({"dataset": name, "split": "dev" if name in DEV else "test",
+                     **count(scans, args.free_range)})
     hdr = (f"{'log':18s} {'split':5s} {'beams':>5s} {'no return':>9s} {'points/scan':>11s} "
            f"{'from no return':>14s}")
     print(hdr)
@@ -78,7 +83,8 @@ def main(argv=None) -> int:
               f"{100 * r['no_return_beam_fraction']:8.1f}% {r['points_per_scan_median']:11.0f} "
               f"{100 * r['points_from_no_return_fraction']:13.1f}%")
     if args.json:
-        text = json.dumps({"max_scans": args.max_scans, "rows": rows}, indent=2)
+        text = json.dumps({"max_scans": args.max_scans, "free_range": args.free_range,
+                           "rows": rows}, indent=2)
         atomic_write(args.json, lambda tmp: tmp.write_text(text))
         print(f"wrote {args.json}")
     return 0

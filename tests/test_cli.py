@@ -109,3 +109,27 @@ def test_export_pgm(tmp_path):
     assert res == 0.1 and (grid == 100).any() and (grid == 0).any() and (grid == -1).any()
     r = runner.invoke(app, ["export", str(model), "--format", "jpeg", "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "jpeg" in r.output
+
+
+def test_fit_free_range_reaches_the_map(tmp_path):
+    from potmap.data import Scan, ScanSequence
+    from potmap.io import save_scans
+
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 61)
+    ranges = np.where(angles > 0.1, 20.0, 3.0 / np.maximum(np.cos(angles), 0.2))
+    scans = tmp_path / "s.npz"
+    save_scans(scans, ScanSequence([Scan([0.1 * i, 0, 0], angles, ranges, 20.0)
+                                    for i in range(4)]))
+    far = np.array([[0.0, 14.0], [2.0, 15.0]])  # out along the beams without a return
+    p = {}
+    for fr in (None, "6"):
+        out = tmp_path / f"m{fr}.npz"
+        args = ["fit", str(scans), "--out", str(out)] + ([] if fr is None else
+                                                          ["--free-range", fr])
+        r = runner.invoke(app, args)
+        assert r.exit_code == 0, r.output
+        p[fr] = load_model(out).predict_proba(far)[:, 1]
+    assert (p[None] < 0.3).all() and (p["6"] > p[None] + 0.15).all()
+    r = runner.invoke(app, ["fit", str(scans), "--out", str(tmp_path / "x.npz"),
+                            "--free-range", "-2"])
+    assert r.exit_code != 0 and "free_range" in r.output

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from potmap.api import fit_dataset
-from potmap.data import Scan, scan_to_points, scans_to_points
+from potmap.data import Scan, ScanSequence, scan_to_points, scans_to_points
 from potmap.data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN
 from potmap.errors import ValidationError
 from potmap.models import BayesianHilbertMap, KernelMap
@@ -155,3 +155,56 @@ def test_bad_input_names_the_parameter(scans):
     with pytest.raises(ValidationError, match="random_state"):
         map_scans(BayesianHilbertMap(area=scans.bounds()), scans, random_state="x")
     assert isinstance(scans[0], Scan)
+
+
+def _no_return_scans(n=4):
+    """Scans whose beams on the left half return nothing (max range 20 m), the others hit a
+    wall 3 m ahead."""
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 61)
+    ranges = np.where(angles > 0.1, 20.0, 3.0 / np.maximum(np.cos(angles), 0.2))
+    return [Scan([0.1 * i, 0.0, 0.0], angles, ranges, max_range=20.0) for i in range(n)]
+
+
+def test_free_range_bounds_the_free_space_of_beams_without_a_return():
+    seq = _no_return_scans()
+    far = np.array([[0.0, 14.0], [2.0, 15.0]])   # 14-15 m out along no-return beams
+    near = np.array([[0.0, 4.0], [0.5, 5.0]])    # 4-5 m out along the same beams
+    area = (-20.0, -20.0, 20.0, 20.0)
+    full = BayesianHilbertMap(area=area).fit_scans(seq, random_state=0)
+    capped = BayesianHilbertMap(area=area).fit_scans(seq, free_range=6.0, random_state=0)
+    # the default credits free space out to max_range; capped at 6 m the far points stay
+    # unobserved (at the learned bias, not free), the near ones free
+    assert (full.predict_proba(far)[:, 1] < 0.3).all()
+    assert (capped.predict_proba(far)[:, 1] > full.predict_proba(far)[:, 1] + 0.15).all()
+    assert (capped.predict_proba(near)[:, 1] < 0.3).all()
+    # fewer labelled points: the free_range reaches the sampler (map_scans and fit_dataset)
+    counts = []
+    for fr in (None, 6.0, 0.0):
+        knn = map_scans(KNNVote(), seq, free_range=fr, random_state=0)
+        counts.append(knn.y_.size)
+    assert counts[0] > counts[1] > counts[2] > 0
+    ref = map_scans(BayesianHilbertMap(area=area), seq, free_range=6.0, random_state=0)
+    _same_bhm(fit_dataset(ScanSequence(seq), "bhm",
+                          params={"area": area}, free_range=6.0, random_state=0), ref, far)
+
+
+def test_free_range_is_refused_where_nothing_is_sampled(scans):
+    pts = scans_to_points(scans, random_state=0)
+    with pytest.raises(ValidationError, match="free_range"):
+        map_scans(BayesianHilbertMap(), pts, free_range=5.0)
+    with pytest.raises(ValidationError, match="free_range"):
+        map_scans(Recorder(), scans, free_range=5.0)
+    with pytest.raises(ValidationError, match="free_range=5.0"):
+        fit_dataset(pts, "bhm", free_range=5.0)
+    with pytest.raises(ValidationError, match="free_range"):
+        BayesianHilbertMap().fit_scans(_no_return_scans(), free_range=-1.0)
+
+
+def test_abhm_fit_takes_free_density_and_free_range():
+    seq = ScanSequence(_no_return_scans(3))
+    n = {}
+    for kw in ({}, {"free_range": 0.0}, {"free_density": 2.0}):
+        m = fit_dataset(seq, "abhm", params={"n_steps": 3}, random_state=0, **kw)
+        n[tuple(kw)] = sum(t["n_points"] for t in m.tiles_)
+    # free_range 0 drops the beams without a return; a higher density samples more
+    assert n[("free_range",)] < n[()] < n[("free_density",)]

@@ -46,7 +46,7 @@ log = logging.getLogger(__name__)
 
 def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
                 params: dict | None = None, free_density: float | None = None,
-                random_state: int | None = 0,
+                free_range: float | None = None, random_state: int | None = 0,
                 progress: Callable[[int, int], None] | None = None,
                 callback: Callable[[int, Any], None] | None = None):
     """Fit a model on a whole dataset, scan by scan (point data: grouped by scan id).
@@ -62,6 +62,10 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
         The model's constructor parameters.
     free_density : float, optional
         Free points per metre of beam (scans only).
+    free_range : float, optional
+        Free length in metres credited to a beam with no return (scans only; default each
+        scan's ``max_range``, 0 drops such beams). Such beams can give half of a scan's points
+        or more (``docs/defaults.md``): a smaller value maps faster and claims less free space.
     random_state : None or int, default 0
         Seeds the beam sampling (and ABHM).
     progress : callable, optional
@@ -84,11 +88,16 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
         warnings.warn("fit_dataset(callback=) is deprecated and will be removed in the next "
                       "release; use progress=, called as progress(done, total)",
                       DeprecationWarning, stacklevel=2)
+    if isinstance(data, LabelledPoints) and (free_density is not None or free_range is not None):
+        raise ValidationError(
+            f"free_density and free_range apply to scans; these are labelled points (sampled "
+            f"already), got free_density={free_density!r}, free_range={free_range!r}")
     if model == "abhm":
         from .models.abhm import TiledABHM, fit_abhm_scans
 
         if isinstance(data, ScanSequence):
-            return fit_abhm_scans(data, random_state=random_state, **(params or {}))
+            return fit_abhm_scans(data, free_density=free_density, free_range=free_range,
+                                  random_state=random_state, **(params or {}))
         from .models.abhm import AutomorphingHilbertMap
 
         return TiledABHM(AutomorphingHilbertMap(random_state=random_state, **(params or {})),
@@ -103,7 +112,8 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
         if est.area is None:
             est.area = data.bounds()
         items = data
-        kw = {"free_density": free_density, "random_state": random_state}
+        kw = {"free_density": free_density, "free_range": free_range,
+              "random_state": random_state}
     elif isinstance(data, LabelledPoints):
         if len(data) == 0:
             raise ValidationError("the dataset has no points")

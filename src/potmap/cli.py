@@ -113,6 +113,9 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
         lengthscale: float = typer.Option(None, help="BHM RBF lengthscale [m]"),
         prior_var: float = typer.Option(None, help="BHM prior weight variance"),
         free_density: float = typer.Option(None, help="free points per metre of beam"),
+        free_range: float = typer.Option(
+            None, help="free length [m] credited to a beam with no return (default: the "
+                       "scan's max range; 0 drops such beams)"),
         seed: int = typer.Option(0, help="random seed of the free-point sampler"),
         scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
         fixed_frame: str = FIXED_FRAME) -> None:
@@ -124,7 +127,8 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
         bar = _progress(len(ds) if hasattr(ds, "scans") else 0, "fit")
         params = _params(hinge_spacing, lengthscale, prior_var) if model == "bhm" else {}
         est = fit_dataset(ds, model, params=params,
-                          free_density=free_density, random_state=seed,
+                          free_density=free_density, free_range=free_range,
+                          random_state=seed,
                           progress=lambda done, total: bar.update(1))
         bar.close()
         path = est.save(out)

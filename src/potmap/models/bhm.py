@@ -560,7 +560,8 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         return FitInfo(it, converged, change, Fd.shape[0], Fd.shape[1])
 
     def fit_scans(self, scans, *, free_density: float | None = None, margin: float | None = None,
-                  random_state=None, callback=None) -> BayesianHilbertMap:
+                  free_range: float | None = None, random_state=None,
+                  callback=None) -> BayesianHilbertMap:
         """Sequentially map a scan sequence: sample each scan's labelled points, ``partial_fit``
         (:func:`potmap.models.pipeline.map_scans`).
 
@@ -572,7 +573,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         progress = None if callback is None else (
             lambda done, total: callback(done - 1, seq[done - 1]))
         return map_scans(self, seq, free_density=free_density, margin=margin,
-                         random_state=self.random_state if random_state is None
+                         free_range=free_range, random_state=self.random_state if random_state is None
                          else random_state, progress=progress)
 
     # ------------------------------------------------------------------ prediction

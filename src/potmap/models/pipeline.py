@@ -66,7 +66,8 @@ def _map_points(estimator, points: LabelledPoints, progress) -> None:
 
 def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
               free_density: float | None = None, margin: float | None = None,
-              random_state=None, progress: Callable[[int, int], None] | None = None):
+              free_range: float | None = None, random_state=None,
+              progress: Callable[[int, int], None] | None = None):
     """Fit ``estimator`` on ``scans``, one ``partial_fit`` per scan, in order.
 
     Parameters
@@ -78,7 +79,12 @@ def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
         Labelled points are grouped by their scan id (point estimators only).
     free_density, margin : float, optional
         Beam sampling of a point estimator's scans (defaults of :mod:`potmap.data.sampling`).
-        Scan estimators and labelled points have nothing to sample: giving either is an error.
+    free_range : float, optional
+        Free length credited to a beam with no return (default: the scan's ``max_range``; 0
+        drops such beams), as in :func:`potmap.data.scan_to_points`. Beams without a return
+        can give most of a scan's points (``docs/defaults.md``), so a smaller value maps faster.
+        Scan estimators and labelled points have nothing to sample: giving any of these three
+        is an error (OctoMap has its own ``free_range``).
     random_state : None, int or numpy Generator, optional
         Seeds the beam sampling (one generator for the whole sequence); default the
         estimator's ``random_state``. Unused by scan estimators and labelled points.
@@ -106,8 +112,8 @@ def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
     3
     """
     points = takes_points(estimator)
-    sampling = {k: v for k, v in (("free_density", free_density), ("margin", margin))
-                if v is not None}
+    sampling = {k: v for k, v in (("free_density", free_density), ("margin", margin),
+                                  ("free_range", free_range)) if v is not None}
     if isinstance(scans, LabelledPoints):
         if not points:
             raise ValidationError(f"scans must be scans for {type(estimator).__name__} (its "
@@ -135,7 +141,8 @@ def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
             raise ValidationError(f"scans must hold Scan objects, got a {type(s).__name__} at "
                                   f"position {i}")
         if points:
-            pts = scan_to_points(s, free_density=fd, margin=mg, scan_index=i, random_state=rng)
+            pts = scan_to_points(s, free_density=fd, margin=mg, free_range=free_range,
+                                 scan_index=i, random_state=rng)
             estimator.partial_fit(pts.X, pts.y)
         elif with_index:
             estimator.partial_fit(s, scan_index=i)

@@ -251,13 +251,18 @@ class TiledABHM(ParamsMixin):
         return self
 
     def fit_scans(self, scans, *, free_density: float | None = None, margin: float | None = None,
-                  random_state=None, callback=None) -> TiledABHM:
-        """Sample labelled points from every scan (:func:`potmap.data.scans_to_points`), fit."""
+                  free_range: float | None = None, random_state=None,
+                  callback=None) -> TiledABHM:
+        """Sample labelled points from every scan (:func:`potmap.data.scans_to_points`), fit.
+
+        ``free_range`` is the free length credited to a beam with no return (default: the
+        scan's ``max_range``; 0 drops such beams).
+        """
         from ...data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, scans_to_points
 
         pts = scans_to_points(
             scans, free_density=DEFAULT_FREE_DENSITY if free_density is None else free_density,
-            margin=DEFAULT_MARGIN if margin is None else margin,
+            margin=DEFAULT_MARGIN if margin is None else margin, free_range=free_range,
             random_state=self.random_state if random_state is None else random_state)
         if len(pts) == 0:
             raise ValidationError("the scans gave no labelled points")
@@ -361,8 +366,8 @@ def _concatenate(parts: list[KernelMap], bias: float, bias_var: float, cutoff: f
 
 def fit_abhm_scans(scans, *, region_size: float = 40.0, border: float = 5.0, bias="shared",
                    min_points: int = 20, free_density: float | None = None,
-                   margin: float | None = None, random_state=None, callback=None,
-                   **params) -> TiledABHM:
+                   margin: float | None = None, free_range: float | None = None,
+                   random_state=None, callback=None, **params) -> TiledABHM:
     """Map a scan sequence with ABHM by regions: labelled points, tiles, one joined map.
 
     The one-call entry for ``potmap fit --model abhm`` and the evaluation runner. ``params``
@@ -374,7 +379,8 @@ def fit_abhm_scans(scans, *, region_size: float = 40.0, border: float = 5.0, bia
     ----------
     scans : ScanSequence or iterable of Scan
     region_size, border, bias, min_points : see :class:`TiledABHM`
-    free_density, margin : beam sampling (defaults of :mod:`potmap.data.sampling`)
+    free_density, margin, free_range : beam sampling (defaults of
+        :func:`potmap.data.scan_to_points`)
     random_state : None or int, seeds the sampling and the tiles
     callback : callable, optional, ``callback(done_tiles, total_tiles)``
 
@@ -392,4 +398,4 @@ def fit_abhm_scans(scans, *, region_size: float = 40.0, border: float = 5.0, bia
     tiled = TiledABHM(AutomorphingHilbertMap(**params), region_size=region_size, border=border,
                       bias=bias, min_points=min_points, random_state=random_state)
     return tiled.fit_scans(scans, free_density=free_density, margin=margin,
-                           random_state=random_state, callback=callback)
+                           free_range=free_range, random_state=random_state, callback=callback)
