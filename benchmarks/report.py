@@ -578,8 +578,9 @@ def render_record_seeds(figures: Path, log: str, protocol: str) -> list[str]:
 def render_scan_points(figures: Path, name: str = "scan_points.json") -> list[str]:
     """Labelled points per scan and the share from beams without a return, per log."""
     d = _load(figures, name)
-    out = ["| log | split | beams per scan | beams without a return | labelled points per scan "
-           "(median) | points from beams without a return |", "|---|---|---|---|---|---|"]
+    out = ["| log | split | beams per scan | beams without a return (mean over scans) | "
+           "labelled points per scan (median) | points from beams without a return (of all) |",
+           "|---|---|---|---|---|---|"]
     for r in d["rows"]:
         out.append(f"| {r['dataset']} | {r['split']} | {r['beams_per_scan']:.0f} | "
                    f"{100 * r['no_return_beam_fraction']:.1f} % | "

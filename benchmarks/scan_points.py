@@ -1,7 +1,8 @@
-"""Labelled points per scan on every shared CARMEN log, and how many come from beams without a return.
+"""Labelled points per scan on the shared CARMEN logs, and how many come from beams without a
+return.
 
-BHM's time per scan grows with the labelled points a scan gives (about 3-5 us per point on this
-machine, ``docs/defaults.md``). A beam with no return is credited with free space out to the
+BHM's time per scan grows with the labelled points a scan gives (2.5-5.7 us per point on the
+indoor logs on this machine, ``docs/defaults.md``). A beam with no return is credited with free space out to the
 scan's ``max_range`` (82 m for the SICK logs) at the default ``free_density`` (0.5 per metre), so
 it gives about 41 free points while a returned beam gives one hit and a few free points. This
 counts, over the first ``--max-scans`` scans of each log (default 100, the table of record's), the
@@ -39,7 +40,8 @@ def data_dir() -> Path:
 
 
 def count(scans, free_range: float | None = None) -> dict:
-    """Per-scan medians of beams, labelled points and the no-return share, for ``scans``."""
+    """Beams and labelled points per scan (medians), the share of beams without a return (mean
+    over the scans) and the share of all labelled points they give (pooled), for ``scans``."""
     beams, no_return, points, from_no_return = [], [], [], []
     for i, s in enumerate(scans):
         pts = scan_to_points(s, free_range=free_range, scan_index=i, random_state=i)

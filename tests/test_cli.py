@@ -133,3 +133,12 @@ def test_fit_free_range_reaches_the_map(tmp_path):
     r = runner.invoke(app, ["fit", str(scans), "--out", str(tmp_path / "x.npz"),
                             "--free-range", "-2"])
     assert r.exit_code != 0 and "free_range" in r.output
+
+
+def test_fit_abhm_refuses_bhm_options(tmp_path):
+    scans = tmp_path / "s.npz"
+    assert runner.invoke(app, ["simulate", "--world", "indoor", "--scans", "3", "--seed", "0",
+                               "--out", str(scans)]).exit_code == 0
+    r = runner.invoke(app, ["fit", str(scans), "--model", "abhm", "--out",
+                            str(tmp_path / "a.npz"), "--prior-var", "5"])
+    assert r.exit_code != 0 and "BHM options" in r.output and "prior_var" in r.output

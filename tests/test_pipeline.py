@@ -208,3 +208,19 @@ def test_abhm_fit_takes_free_density_and_free_range():
         n[tuple(kw)] = sum(t["n_points"] for t in m.tiles_)
     # free_range 0 drops the beams without a return; a higher density samples more
     assert n[("free_range",)] < n[()] < n[("free_density",)]
+
+
+def test_bad_sampling_options_are_named_before_any_scan(scans):
+    pts = scans_to_points(scans, random_state=0)
+    with pytest.raises(ValidationError, match="free_density"):
+        fit_dataset(pts, "bhm", free_density=1.0)
+    with pytest.raises(ValidationError, match="free_range"):
+        map_scans(BayesianHilbertMap(), [], free_range=-1.0)   # no scan to sample, still refused
+    with pytest.raises(ValidationError, match="margin"):
+        map_scans(BayesianHilbertMap(), scans, margin="x")
+    with pytest.raises(ValidationError, match="free_range"):
+        fit_dataset(ScanSequence(_no_return_scans(2)), "abhm", free_range=float("nan"))
+    # inf is allowed: capped at each scan's max_range, like every value above it
+    a = map_scans(KNNVote(), _no_return_scans(2), free_range=np.inf, random_state=0)
+    b = map_scans(KNNVote(), _no_return_scans(2), random_state=0)
+    np.testing.assert_array_equal(a.y_, b.y_)

@@ -69,7 +69,7 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
     random_state : None or int, default 0
         Seeds the beam sampling (and ABHM).
     progress : callable, optional
-        ``progress(done, total)`` after each scan (BHM).
+        ``progress(done, total)`` after each scan (BHM) or region (ABHM, scans only).
     callback : callable, optional
         Deprecated, use ``progress``: ``callback(i, scan)`` (``callback(i, scan_id)`` for
         points) after each scan.
@@ -97,7 +97,8 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
 
         if isinstance(data, ScanSequence):
             return fit_abhm_scans(data, free_density=free_density, free_range=free_range,
-                                  random_state=random_state, **(params or {}))
+                                  random_state=random_state, callback=progress,
+                                  **(params or {}))
         from .models.abhm import AutomorphingHilbertMap
 
         return TiledABHM(AutomorphingHilbertMap(random_state=random_state, **(params or {})),

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import typer
 
-from .errors import PotmapError
+from .errors import PotmapError, ValidationError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="potmap: probabilistic occupancy maps from 2-D LIDAR.")
@@ -125,11 +125,20 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
     try:
         ds = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
         bar = _progress(len(ds) if hasattr(ds, "scans") else 0, "fit")
-        params = _params(hinge_spacing, lengthscale, prior_var) if model == "bhm" else {}
-        est = fit_dataset(ds, model, params=params,
-                          free_density=free_density, free_range=free_range,
-                          random_state=seed,
-                          progress=lambda done, total: bar.update(1))
+        params = _params(hinge_spacing, lengthscale, prior_var)
+        if model != "bhm" and params:
+            raise ValidationError(
+                f"--hinge-spacing, --lengthscale and --prior-var are BHM options; "
+                f"--model {model} takes none of them (got {params})")
+
+        def advance(done: int, total: int) -> None:
+            if bar.total != total:  # ABHM counts regions, not scans
+                bar.reset(total=total)
+                bar.update(done - 1)
+            bar.update(1)
+
+        est = fit_dataset(ds, model, params=params, free_density=free_density,
+                          free_range=free_range, random_state=seed, progress=advance)
         bar.close()
         path = est.save(out)
     except _ERRORS as exc:

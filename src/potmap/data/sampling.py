@@ -20,12 +20,37 @@ from ..errors import ValidationError
 from .points import LabelledPoints
 from .scan import Scan
 
-__all__ = ["scan_to_points", "scans_to_points", "DEFAULT_FREE_DENSITY", "DEFAULT_MARGIN"]
+__all__ = ["scan_to_points", "scans_to_points", "check_sampling", "DEFAULT_FREE_DENSITY",
+           "DEFAULT_MARGIN"]
 
 #: free points per metre of beam (chosen by measurement, see docs/defaults.md)
 DEFAULT_FREE_DENSITY = 0.5
 #: fraction of a beam's length left out at each end when sampling free points
 DEFAULT_MARGIN = 0.05
+
+
+def check_sampling(free_density: float = DEFAULT_FREE_DENSITY, margin: float = DEFAULT_MARGIN,
+                   free_range: float | None = None) -> tuple[float, float, float | None]:
+    """The beam-sampling options as floats, or a ``ValidationError`` naming the bad one.
+
+    ``free_density`` > 0, ``margin`` in [0, 0.5), ``free_range`` None or >= 0 (``inf`` is
+    allowed: it is capped at each scan's ``max_range``, as every value above it is).
+
+    Examples
+    --------
+    >>> check_sampling(1, 0.1, None)
+    (1.0, 0.1, None)
+    """
+    free_density = check_positive("free_density", free_density)
+    try:
+        m = float(margin)
+    except (TypeError, ValueError):
+        raise ValidationError(f"margin must be a number in [0, 0.5), got {margin!r}") from None
+    if not 0.0 <= m < 0.5:
+        raise ValidationError(f"margin must be in [0, 0.5), got {margin!r}")
+    if free_range is not None:
+        free_range = check_positive("free_range", free_range, strict=False, allow_inf=True)
+    return free_density, m, free_range
 
 
 def scan_to_points(
@@ -48,8 +73,8 @@ def scan_to_points(
     margin : float
         Fraction in [0, 0.5) of each beam left out at both ends when sampling free points.
     free_range : float, optional
-        Length of free space credited to a beam with no return (default ``scan.max_range``);
-        0 drops such beams.
+        Length of free space credited to a beam with no return (default ``scan.max_range``,
+        and never more); 0 drops such beams.
     scan_index : int
         Value stored in ``LabelledPoints.scan``.
     beams : ndarray of int, optional
@@ -65,13 +90,9 @@ def scan_to_points(
     >>> pts.n_occupied, pts.n_free
     (90, 360)
     """
-    free_density = check_positive("free_density", free_density)
-    margin = float(margin)
-    if not 0.0 <= margin < 0.5:
-        raise ValidationError(f"margin must be in [0, 0.5), got {margin!r}")
+    free_density, margin, free_range = check_sampling(free_density, margin, free_range)
     if free_range is None:
         free_range = scan.max_range
-    free_range = check_positive("free_range", free_range, strict=False)
     rng = check_random_state(random_state)
 
     idx = np.arange(scan.n_beams) if beams is None else np.asarray(beams, dtype=np.int64)

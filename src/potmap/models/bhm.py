@@ -563,18 +563,19 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
                   free_range: float | None = None, random_state=None,
                   callback=None) -> BayesianHilbertMap:
         """Sequentially map a scan sequence: sample each scan's labelled points, ``partial_fit``
-        (:func:`potmap.models.pipeline.map_scans`).
+        (:func:`potmap.models.pipeline.map_scans`, whose parameters these are).
 
-        ``callback(i, scan)`` (optional) is called after each scan, e.g. for a progress bar.
+        ``free_density``, ``margin``, ``free_range``: the beam sampling; ``random_state`` seeds
+        it (default the map's own); ``callback(i, scan)`` is called after each scan.
         """
         from .pipeline import map_scans
 
         seq = scans if hasattr(scans, "__getitem__") else list(scans)
         progress = None if callback is None else (
             lambda done, total: callback(done - 1, seq[done - 1]))
+        rs = self.random_state if random_state is None else random_state
         return map_scans(self, seq, free_density=free_density, margin=margin,
-                         free_range=free_range, random_state=self.random_state if random_state is None
-                         else random_state, progress=progress)
+                         free_range=free_range, random_state=rs, progress=progress)
 
     # ------------------------------------------------------------------ prediction
     def predict_logit(self, X, *, batch_size: int = 65536) -> tuple[np.ndarray, np.ndarray]:

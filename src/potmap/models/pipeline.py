@@ -26,7 +26,7 @@ import numpy as np
 
 from .._validation import check_random_state
 from ..data.points import LabelledPoints
-from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, scan_to_points
+from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, check_sampling, scan_to_points
 from ..data.scan import Scan
 from ..errors import ValidationError
 
@@ -80,9 +80,10 @@ def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
     free_density, margin : float, optional
         Beam sampling of a point estimator's scans (defaults of :mod:`potmap.data.sampling`).
     free_range : float, optional
-        Free length credited to a beam with no return (default: the scan's ``max_range``; 0
-        drops such beams), as in :func:`potmap.data.scan_to_points`. Beams without a return
-        can give most of a scan's points (``docs/defaults.md``), so a smaller value maps faster.
+        Free length credited to a beam with no return (default, and at most: the scan's
+        ``max_range``; 0 drops such beams), as in :func:`potmap.data.scan_to_points`. Beams
+        without a return can give half of a scan's points or more (``docs/defaults.md``), so a
+        smaller value maps faster.
         Scan estimators and labelled points have nothing to sample: giving any of these three
         is an error (OctoMap has its own ``free_range``).
     random_state : None, int or numpy Generator, optional
@@ -133,8 +134,9 @@ def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
     if points:
         rng = check_random_state(getattr(estimator, "random_state", None)
                                  if random_state is None else random_state)
-        fd = DEFAULT_FREE_DENSITY if free_density is None else free_density
-        mg = DEFAULT_MARGIN if margin is None else margin
+        fd, mg, free_range = check_sampling(
+            DEFAULT_FREE_DENSITY if free_density is None else free_density,
+            DEFAULT_MARGIN if margin is None else margin, free_range)
     with_index = not points and _takes_index(estimator)
     for i, s in enumerate(scans):
         if not isinstance(s, Scan):

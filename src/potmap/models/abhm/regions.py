@@ -255,14 +255,27 @@ class TiledABHM(ParamsMixin):
                   callback=None) -> TiledABHM:
         """Sample labelled points from every scan (:func:`potmap.data.scans_to_points`), fit.
 
-        ``free_range`` is the free length credited to a beam with no return (default: the
-        scan's ``max_range``; 0 drops such beams).
+        Parameters
+        ----------
+        scans : ScanSequence or iterable of Scan
+        free_density, margin : float, optional
+            Free points per metre of beam and the fraction left out at its ends (defaults of
+            :mod:`potmap.data.sampling`).
+        free_range : float, optional
+            Free length credited to a beam with no return (default, and at most: the scan's
+            ``max_range``; 0 drops such beams).
+        random_state : None or int, optional
+            Seeds the sampling (default the map's ``random_state``).
+        callback : callable, optional
+            ``callback(done_tiles, total_tiles)``.
         """
-        from ...data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, scans_to_points
+        from ...data import sampling
 
-        pts = scans_to_points(
-            scans, free_density=DEFAULT_FREE_DENSITY if free_density is None else free_density,
-            margin=DEFAULT_MARGIN if margin is None else margin, free_range=free_range,
+        fd, mg, fr = sampling.check_sampling(
+            sampling.DEFAULT_FREE_DENSITY if free_density is None else free_density,
+            sampling.DEFAULT_MARGIN if margin is None else margin, free_range)
+        pts = sampling.scans_to_points(
+            scans, free_density=fd, margin=mg, free_range=fr,
             random_state=self.random_state if random_state is None else random_state)
         if len(pts) == 0:
             raise ValidationError("the scans gave no labelled points")
@@ -379,8 +392,8 @@ def fit_abhm_scans(scans, *, region_size: float = 40.0, border: float = 5.0, bia
     ----------
     scans : ScanSequence or iterable of Scan
     region_size, border, bias, min_points : see :class:`TiledABHM`
-    free_density, margin, free_range : beam sampling (defaults of
-        :func:`potmap.data.scan_to_points`)
+    free_density, margin, free_range : float, optional
+        Beam sampling, as in :meth:`TiledABHM.fit_scans`.
     random_state : None or int, seeds the sampling and the tiles
     callback : callable, optional, ``callback(done_tiles, total_tiles)``
 
