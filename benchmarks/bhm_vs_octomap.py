@@ -21,19 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from _logs import load_log, log_path
 from potmap.evaluation.runner import evaluate
-from potmap.io import load_carmen
 from potmap.models.bhm import SINGLE_SCALE
 
 DEFAULT_DATASETS = ["freiburg-079", "csail", "freiburg-campus"]
 INDOOR = {"freiburg-079", "csail", "freiburg-101", "fhw", "belgioioso", "acapulco", "edmonton"}
-
-
-def data_dir() -> Path:
-    env = os.environ.get("POTMAP_SHARED_DATA")
-    if env:
-        return Path(env) / "radish-carmen-2d"
-    return Path(__file__).resolve().parents[2] / "shared" / "data" / "radish-carmen-2d"
 
 
 def main(argv=None) -> int:
@@ -49,13 +42,10 @@ def main(argv=None) -> int:
 
     rows = []
     for name in args.datasets:
-        path = data_dir() / f"{name}-corrected.log.gz"
-        if not path.exists():
-            print(f"skip {name}: {path} not found", file=sys.stderr)
+        scans = load_log(name, args.max_scans)
+        if scans is None:
+            print(f"skip {name}: {log_path(name)} not found", file=sys.stderr)
             continue
-        scans = load_carmen(path)
-        if args.max_scans and len(scans) > args.max_scans:
-            scans = scans[:args.max_scans]
         for seed in args.seeds:
             for model in args.models:
                 try:

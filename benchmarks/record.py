@@ -31,32 +31,14 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
+from _logs import DEV, TEST, load_log, log_path  # noqa: E402
 from potmap.evaluation.runner import MODELS, evaluate  # noqa: E402
 from potmap.io import load  # noqa: E402
 from potmap.io.atomic import atomic_write  # noqa: E402
 
-DEV = ["freiburg-079", "csail", "freiburg-campus"]
-TEST = ["freiburg-101", "acapulco", "belgioioso", "edmonton", "fhw", "infinite-corridor",
-        "kitti-0013"]
 PROTOCOLS = ["beams", "blocks", "sparse", "forward"]
 ATOM_SOURCE = "freiburg-079"
 ATOM_SOURCE_FOR_ITSELF = "csail"
-
-
-def data_dir() -> Path:
-    env = os.environ.get("POTMAP_SHARED_DATA")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
-def log_path(name: str) -> Path:
-    if name == "kitti-0013":
-        return data_dir() / "kitti-2011_09_26_drive_0013" / "kitti0013_2d_scans.npz"
-    return data_dir() / "radish-carmen-2d" / f"{name}-corrected.log.gz"
-
-
-def load_log(name: str, max_scans: int | None):
-    seq = load(log_path(name), format="kitti" if name == "kitti-0013" else None)
-    return seq[:max_scans] if max_scans and len(seq) > max_scans else seq
 
 
 _ATOMS: dict = {}

@@ -18,25 +18,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from _logs import DEV, TEST, load_log, log_path
 from potmap.data import scan_to_points
-from potmap.io import load_carmen
 from potmap.io.atomic import atomic_write
 
-DEV = ["freiburg-079", "csail", "freiburg-campus"]
-TEST = ["freiburg-101", "acapulco", "belgioioso", "edmonton", "fhw", "infinite-corridor"]
-
-
-def data_dir() -> Path:
-    env = os.environ.get("POTMAP_SHARED_DATA")
-    if env:
-        return Path(env) / "radish-carmen-2d"
-    return Path(__file__).resolve().parents[2] / "shared" / "data" / "radish-carmen-2d"
+#: the CARMEN logs (KITTI is not counted)
+LOGS = DEV + [t for t in TEST if t != "kitti-0013"]
 
 
 def count(scans, free_range: float | None = None) -> dict:
@@ -60,7 +52,7 @@ def count(scans, free_range: float | None = None) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--logs", nargs="+", default=DEV + TEST)
+    ap.add_argument("--logs", nargs="+", default=LOGS)
     ap.add_argument("--max-scans", type=int, default=100)
     ap.add_argument("--free-range", type=float, default=None,
                     help="free length [m] credited to a beam without a return (default: the "
@@ -69,11 +61,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     rows = []
     for name in args.logs:
-        path = data_dir() / f"{name}-corrected.log.gz"
-        if not path.exists():
-            print(f"skip {name}: {path} not found", file=sys.stderr)
+        scans = load_log(name, args.max_scans)
+        if scans is None:
+            print(f"skip {name}: {log_path(name)} not found", file=sys.stderr)
             continue
-        scans = load_carmen(path)[:args.max_scans]
         rows.append({"dataset": name, "split": "dev" if name in DEV else "test",
                      **count(scans, args.free_range)})
     hdr = (f"{'log':18s} {'split':5s} {'beams':>5s} {'no return':>9s} {'points/scan':>11s} "

@@ -1,0 +1,42 @@
+"""Where the benchmarks find the shared logs (a helper module of the scripts beside it).
+
+``POTMAP_SHARED_DATA`` names the shared data folder; without it, ``../shared/data`` beside the
+repository. The scripts run as ``python benchmarks/NAME.py``, which puts this folder on the
+import path.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+__all__ = ["shared_data", "log_path", "load_log", "DEV", "TEST"]
+
+#: the logs defaults may be tuned on
+DEV = ["freiburg-079", "csail", "freiburg-campus"]
+#: the logs only reported
+TEST = ["freiburg-101", "acapulco", "belgioioso", "edmonton", "fhw", "infinite-corridor",
+        "kitti-0013"]
+
+
+def shared_data() -> Path:
+    env = os.environ.get("POTMAP_SHARED_DATA")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def log_path(name: str) -> Path:
+    """The file of a shared log: a CARMEN log by its name, or ``kitti-0013``."""
+    if name == "kitti-0013":
+        return shared_data() / "kitti-2011_09_26_drive_0013" / "kitti0013_2d_scans.npz"
+    return shared_data() / "radish-carmen-2d" / f"{name}-corrected.log.gz"
+
+
+def load_log(name: str, max_scans: int | None = None):
+    """The log's scans (the first ``max_scans``), or None when its file is absent."""
+    from potmap.io import load
+
+    path = log_path(name)
+    if not path.exists():
+        return None
+    seq = load(path, format="kitti" if name == "kitti-0013" else None)
+    return seq[:max_scans] if max_scans and len(seq) > max_scans else seq
