@@ -8,9 +8,11 @@ import path.
 from __future__ import annotations
 
 import os
+import sys
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-__all__ = ["shared_data", "log_path", "load_log", "DEV", "TEST"]
+__all__ = ["shared_data", "log_path", "load_log", "iter_logs", "DEV", "TEST"]
 
 #: the logs defaults may be tuned on
 DEV = ["freiburg-079", "csail", "freiburg-campus"]
@@ -40,3 +42,14 @@ def load_log(name: str, max_scans: int | None = None):
         return None
     seq = load(path, format="kitti" if name == "kitti-0013" else None)
     return seq[:max_scans] if max_scans and len(seq) > max_scans else seq
+
+
+def iter_logs(names: Iterable[str], max_scans: int | None = None) -> Iterator[tuple[str, object]]:
+    """``(name, scans)`` for each log of ``names`` that is present; a line on stderr for each
+    that is not."""
+    for name in names:
+        scans = load_log(name, max_scans)
+        if scans is None:
+            print(f"skip {name}: {log_path(name)} not found", file=sys.stderr)
+            continue
+        yield name, scans

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _logs import load_log, log_path
+from _logs import iter_logs
 from potmap.evaluation.runner import evaluate
 from potmap.models.bhm import SINGLE_SCALE
 
@@ -41,11 +41,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     rows = []
-    for name in args.datasets:
-        scans = load_log(name, args.max_scans)
-        if scans is None:
-            print(f"skip {name}: {log_path(name)} not found", file=sys.stderr)
-            continue
+    for name, scans in iter_logs(args.datasets, args.max_scans):
         for seed in args.seeds:
             for model in args.models:
                 try:

@@ -18,12 +18,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from _logs import DEV, TEST, load_log, log_path
+from _logs import DEV, TEST, iter_logs
 from potmap.data import scan_to_points
 from potmap.io.atomic import atomic_write
 
@@ -60,11 +59,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write the figures to this file")
     args = ap.parse_args(argv)
     rows = []
-    for name in args.logs:
-        scans = load_log(name, args.max_scans)
-        if scans is None:
-            print(f"skip {name}: {log_path(name)} not found", file=sys.stderr)
-            continue
+    for name, scans in iter_logs(args.logs, args.max_scans):
         rows.append({"dataset": name, "split": "dev" if name in DEV else "test",
                      **count(scans, args.free_range)})
     hdr = (f"{'log':18s} {'split':5s} {'beams':>5s} {'no return':>9s} {'points/scan':>11s} "
