@@ -133,6 +133,7 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
 
         def advance(done: int, total: int) -> None:
             if bar.total != total:  # ABHM counts regions, not scans
+                bar.unit = "region"
                 bar.reset(total=total)
                 bar.update(done - 1)
             bar.update(1)
