@@ -33,7 +33,6 @@ import torch  # noqa: E402
 
 from _logs import DEV, TEST, load_log, log_path  # noqa: E402
 from potmap.evaluation.runner import MODELS, evaluate  # noqa: E402
-from potmap.io import load  # noqa: E402
 from potmap.io.atomic import atomic_write  # noqa: E402
 
 PROTOCOLS = ["beams", "blocks", "sparse", "forward"]
@@ -53,7 +52,7 @@ def atoms_for(target: str, cache: Path):
         if path.exists():
             _ATOMS[src] = AtomDictionary.load(path)
         else:
-            seq = load(log_path(src))
+            seq = load_log(src)
             _ATOMS[src] = build_atoms([seq], n_atoms=6, source_model="bhm", hinge_spacing=0.25,
                                       random_state=0)
             cache.mkdir(parents=True, exist_ok=True)

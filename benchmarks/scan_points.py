@@ -2,9 +2,10 @@
 return.
 
 BHM's time per scan grows with the labelled points a scan gives (2.5-5.7 us per point on the
-indoor logs on this machine, ``docs/defaults.md``). A beam with no return is credited with free space out to the
-scan's ``max_range`` (82 m for the SICK logs) at the default ``free_density`` (0.5 per metre), so
-it gives about 41 free points while a returned beam gives one hit and a few free points. This
+indoor logs on this machine, ``docs/defaults.md``). A beam with no return is credited with free
+space out to the scan's ``max_range`` (82 m for the SICK logs) at the default ``free_density``
+(0.5 per metre), so it gives about 41 free points while a returned beam gives one hit and a few
+free points. This
 counts, over the first ``--max-scans`` scans of each log (default 100, the table of record's), the
 beams per scan, the share of beams without a return, the labelled points per scan (the default
 sampling, ``potmap.data.scan_to_points``) and the share of them that beams without a return
@@ -33,19 +34,18 @@ LOGS = DEV + [t for t in TEST if t != "kitti-0013"]
 def count(scans, free_range: float | None = None) -> dict:
     """Beams and labelled points per scan (medians), the share of beams without a return (mean
     over the scans) and the share of all labelled points they give (pooled), for ``scans``."""
-    beams, no_return, points, from_no_return = [], [], [], []
+    beams, no_return, points, from_no_return = [], [], [], 0
     for i, s in enumerate(scans):
         pts = scan_to_points(s, free_range=free_range, scan_index=i, random_state=i)
         miss = ~s.returned
         beams.append(s.n_beams)
         no_return.append(float(miss.mean()))
         points.append(len(pts))
-        from_no_return.append(float(np.isin(pts.beam, np.flatnonzero(miss)).mean()))
+        from_no_return += int(miss[pts.beam].sum())
     return {"n_scans": len(scans), "beams_per_scan": float(np.median(beams)),
             "no_return_beam_fraction": float(np.mean(no_return)),
             "points_per_scan_median": float(np.median(points)),
-            "points_from_no_return_fraction": float(np.sum(np.multiply(from_no_return, points))
-                                                    / np.sum(points)),
+            "points_from_no_return_fraction": from_no_return / float(np.sum(points)),
             "max_range_m": float(scans[0].max_range)}
 
 

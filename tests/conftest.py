@@ -24,6 +24,18 @@ def digests_under_hash_seeds(code: str, hash_seeds=("1", "2")) -> list[str]:
     return digests
 
 
+def no_return_scans(n: int = 4) -> list:
+    """``n`` scans (max range 20 m) whose beams on the left return nothing and whose others hit
+    a wall 3 m ahead: a scene for the free space of beams without a return."""
+    import numpy as np
+
+    from potmap.data import Scan
+
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 61)
+    ranges = np.where(angles > 0.1, 20.0, 3.0 / np.maximum(np.cos(angles), 0.2))
+    return [Scan([0.1 * i, 0.0, 0.0], angles, ranges, max_range=20.0) for i in range(n)]
+
+
 def pytest_collection_modifyitems(config, items):
     """Every test that uses the ``shared_data`` fixture carries the ``shared_data`` marker
     (so ``-m "not shared_data"`` deselects exactly the tests that need ../shared/data)."""

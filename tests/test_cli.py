@@ -112,14 +112,12 @@ def test_export_pgm(tmp_path):
 
 
 def test_fit_free_range_reaches_the_map(tmp_path):
-    from potmap.data import Scan, ScanSequence
+    from conftest import no_return_scans
+    from potmap.data import ScanSequence
     from potmap.io import save_scans
 
-    angles = np.linspace(-np.pi / 2, np.pi / 2, 61)
-    ranges = np.where(angles > 0.1, 20.0, 3.0 / np.maximum(np.cos(angles), 0.2))
     scans = tmp_path / "s.npz"
-    save_scans(scans, ScanSequence([Scan([0.1 * i, 0, 0], angles, ranges, 20.0)
-                                    for i in range(4)]))
+    save_scans(scans, ScanSequence(no_return_scans(4)))
     far = np.array([[0.0, 14.0], [2.0, 15.0]])  # out along the beams without a return
     p = {}
     for fr in (None, "6"):

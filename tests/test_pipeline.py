@@ -8,6 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
+from conftest import no_return_scans
 from potmap.api import fit_dataset
 from potmap.data import Scan, ScanSequence, scan_to_points, scans_to_points
 from potmap.data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN
@@ -157,16 +158,8 @@ def test_bad_input_names_the_parameter(scans):
     assert isinstance(scans[0], Scan)
 
 
-def _no_return_scans(n=4):
-    """Scans whose beams on the left half return nothing (max range 20 m), the others hit a
-    wall 3 m ahead."""
-    angles = np.linspace(-np.pi / 2, np.pi / 2, 61)
-    ranges = np.where(angles > 0.1, 20.0, 3.0 / np.maximum(np.cos(angles), 0.2))
-    return [Scan([0.1 * i, 0.0, 0.0], angles, ranges, max_range=20.0) for i in range(n)]
-
-
 def test_free_range_bounds_the_free_space_of_beams_without_a_return():
-    seq = _no_return_scans()
+    seq = no_return_scans()
     far = np.array([[0.0, 14.0], [2.0, 15.0]])   # 14-15 m out along no-return beams
     near = np.array([[0.0, 4.0], [0.5, 5.0]])    # 4-5 m out along the same beams
     area = (-20.0, -20.0, 20.0, 20.0)
@@ -197,11 +190,11 @@ def test_free_range_is_refused_where_nothing_is_sampled(scans):
     with pytest.raises(ValidationError, match="free_range=5.0"):
         fit_dataset(pts, "bhm", free_range=5.0)
     with pytest.raises(ValidationError, match="free_range"):
-        BayesianHilbertMap().fit_scans(_no_return_scans(), free_range=-1.0)
+        BayesianHilbertMap().fit_scans(no_return_scans(), free_range=-1.0)
 
 
 def test_abhm_fit_takes_free_density_and_free_range():
-    seq = ScanSequence(_no_return_scans(3))
+    seq = ScanSequence(no_return_scans(3))
     n = {}
     for kw in ({}, {"free_range": 0.0}, {"free_density": 2.0}):
         m = fit_dataset(seq, "abhm", params={"n_steps": 3}, random_state=0, **kw)
@@ -219,8 +212,8 @@ def test_bad_sampling_options_are_named_before_any_scan(scans):
     with pytest.raises(ValidationError, match="margin"):
         map_scans(BayesianHilbertMap(), scans, margin="x")
     with pytest.raises(ValidationError, match="free_range"):
-        fit_dataset(ScanSequence(_no_return_scans(2)), "abhm", free_range=float("nan"))
+        fit_dataset(ScanSequence(no_return_scans(2)), "abhm", free_range=float("nan"))
     # inf is allowed: capped at each scan's max_range, like every value above it
-    a = map_scans(KNNVote(), _no_return_scans(2), free_range=np.inf, random_state=0)
-    b = map_scans(KNNVote(), _no_return_scans(2), random_state=0)
+    a = map_scans(KNNVote(), no_return_scans(2), free_range=np.inf, random_state=0)
+    b = map_scans(KNNVote(), no_return_scans(2), random_state=0)
     np.testing.assert_array_equal(a.y_, b.y_)

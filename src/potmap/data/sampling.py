@@ -29,18 +29,23 @@ DEFAULT_FREE_DENSITY = 0.5
 DEFAULT_MARGIN = 0.05
 
 
-def check_sampling(free_density: float = DEFAULT_FREE_DENSITY, margin: float = DEFAULT_MARGIN,
+def check_sampling(free_density: float | None = None, margin: float | None = None,
                    free_range: float | None = None) -> tuple[float, float, float | None]:
     """The beam-sampling options as floats, or a ``ValidationError`` naming the bad one.
 
-    ``free_density`` > 0, ``margin`` in [0, 0.5), ``free_range`` None or >= 0 (``inf`` is
-    allowed: it is capped at each scan's ``max_range``, as every value above it is).
+    ``free_density`` > 0, ``margin`` in [0, 0.5) (None: the module's defaults), ``free_range``
+    None or >= 0 (``inf`` is allowed: it is capped at each scan's ``max_range``, as every value
+    above it is).
 
     Examples
     --------
-    >>> check_sampling(1, 0.1, None)
-    (1.0, 0.1, None)
+    >>> check_sampling(1, None, None)
+    (1.0, 0.05, None)
     """
+    if free_density is None:
+        free_density = DEFAULT_FREE_DENSITY
+    if margin is None:
+        margin = DEFAULT_MARGIN
     free_density = check_positive("free_density", free_density)
     try:
         m = float(margin)

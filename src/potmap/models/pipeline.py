@@ -26,7 +26,7 @@ import numpy as np
 
 from .._validation import check_random_state
 from ..data.points import LabelledPoints
-from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, check_sampling, scan_to_points
+from ..data.sampling import check_sampling, scan_to_points
 from ..data.scan import Scan
 from ..errors import ValidationError
 
@@ -134,9 +134,7 @@ def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
     if points:
         rng = check_random_state(getattr(estimator, "random_state", None)
                                  if random_state is None else random_state)
-        fd, mg, free_range = check_sampling(
-            DEFAULT_FREE_DENSITY if free_density is None else free_density,
-            DEFAULT_MARGIN if margin is None else margin, free_range)
+        fd, mg, free_range = check_sampling(free_density, margin, free_range)
     with_index = not points and _takes_index(estimator)
     for i, s in enumerate(scans):
         if not isinstance(s, Scan):

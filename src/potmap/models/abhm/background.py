@@ -98,8 +98,9 @@ def fit_background(X: np.ndarray, y: np.ndarray, kind: str, cutoff: float,
     at a time with ``groups``, the points' scan ids), on the BHM's own lattice (the first
     slice's bounding box padded by the kernel radius, grown as later slices need: with scan ids
     the background is exactly the BHM that maps the same points scan by scan; the measurements
-    behind this choice are in ``docs/defaults.md``). The kernel map has the touched hinges as kernels and the untouched ones (mean 0, prior
-    variance) as its ``lattices``, so it predicts the BHM's logit mean and variance everywhere.
+    behind this choice are in ``docs/defaults.md``). The kernel map has the touched hinges as
+    kernels and the untouched ones (mean 0, prior variance) as its ``lattices``, so it predicts
+    the BHM's logit mean and variance everywhere.
     """
     from ..bhm import BayesianHilbertMap
 

@@ -269,12 +269,10 @@ class TiledABHM(ParamsMixin):
         callback : callable, optional
             ``callback(done_tiles, total_tiles)``.
         """
-        from ...data import sampling
+        from ...data.sampling import check_sampling, scans_to_points
 
-        fd, mg, fr = sampling.check_sampling(
-            sampling.DEFAULT_FREE_DENSITY if free_density is None else free_density,
-            sampling.DEFAULT_MARGIN if margin is None else margin, free_range)
-        pts = sampling.scans_to_points(
+        fd, mg, fr = check_sampling(free_density, margin, free_range)
+        pts = scans_to_points(
             scans, free_density=fd, margin=mg, free_range=fr,
             random_state=self.random_state if random_state is None else random_state)
         if len(pts) == 0:
