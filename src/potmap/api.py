@@ -48,7 +48,8 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
                 params: dict | None = None, free_density: float | None = None,
                 free_range: float | None = None, random_state: int | None = 0,
                 progress: Callable[[int, int], None] | None = None,
-                callback: Callable[[int, Any], None] | None = None):
+                callback: Callable[[int, Any], None] | None = None,
+                live: dict | None = None):
     """Fit a model on a whole dataset, scan by scan (point data: grouped by scan id).
 
     BHM goes through :func:`potmap.models.pipeline.map_scans`; ABHM is fitted by regions
@@ -73,6 +74,12 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
     callback : callable, optional
         Deprecated, use ``progress``: ``callback(i, scan)`` (``callback(i, scan_id)`` for
         points) after each scan.
+    live : dict, optional
+        Serve the map to Foxglove while it is fitted (``potmap fit --live``): the keyword
+        arguments of :class:`potmap.export.foxglove_live.LiveMap` (``port``, ``hz``,
+        ``linger``, ``record``, ``host``, ``notify``). The server starts before the fit (a
+        bad option or a port in use fails first) and returns after the final map has been
+        served for ``linger`` seconds (None: until Ctrl-C). Needs ``potmap[foxglove]``.
 
     Examples
     --------
@@ -81,13 +88,27 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
     >>> m.n_scans_
     5
     """
-    from .evaluation.runner import make_model
-    from .models.pipeline import map_scans
-
     if callback is not None:
         warnings.warn("fit_dataset(callback=) is deprecated and will be removed in the next "
                       "release; use progress=, called as progress(done, total)",
                       DeprecationWarning, stacklevel=2)
+    if live is None:
+        return _fit_dataset(data, model, params, free_density, free_range, random_state,
+                            progress, callback, None)
+    from .export.foxglove_live import LiveMap
+
+    with LiveMap(**live) as pub:
+        est = _fit_dataset(data, model, params, free_density, free_range, random_state,
+                           progress, callback, pub)
+        pub.finish(est)
+    return est
+
+
+def _fit_dataset(data, model, params, free_density, free_range, random_state, progress,
+                 callback, pub):
+    from .evaluation.runner import make_model
+    from .models.pipeline import map_scans
+
     if isinstance(data, LabelledPoints) and (free_density is not None or free_range is not None):
         raise ValidationError(
             f"free_density and free_range apply to scans; these are labelled points (sampled "
@@ -97,8 +118,9 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
 
         if isinstance(data, ScanSequence):
             return fit_abhm_scans(data, free_density=free_density, free_range=free_range,
-                                  random_state=random_state, callback=progress,
-                                  **(params or {}))
+                                  random_state=random_state, **(params or {}),
+                                  callback=progress if pub is None
+                                  else pub.region_hook(data, progress))
         from .models.abhm import AutomorphingHilbertMap
 
         return TiledABHM(AutomorphingHilbertMap(random_state=random_state, **(params or {})),
@@ -131,6 +153,8 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
             callback(done - 1, items[done - 1])
             if progress is not None:
                 progress(done, total)
+    if pub is not None and isinstance(data, ScanSequence):
+        report = pub.scan_hook(est, data, report)
     return map_scans(est, data, progress=report, **kw)
 
 
@@ -195,7 +219,8 @@ def transfer_dataset(target, atoms, *, refine: bool | str = False, scheduler="sy
                      rerun: str | Path | None = None, batch_size: int = 8,
                      tile_size: float | None = None, repot_params: dict | None = None,
                      random_state: int = 0, connect_timeout: float = 10.0,
-                     progress: Callable[[int, int], None] | None = None, **params):
+                     progress: Callable[[int, int], None] | None = None,
+                     live: dict | None = None, **params):
     """POT / RePOT of a target on a Dask scheduler, into a tile store, logged to rerun
     (``potmap transfer --scheduler ... --tiles ... --rerun ...``).
 
@@ -221,6 +246,11 @@ def transfer_dataset(target, atoms, *, refine: bool | str = False, scheduler="sy
     rerun : path, optional
         Write a rerun ``.rrd`` recording of the scans, their transported kernels and the final
         map (needs ``potmap[rerun]``); written atomically at the end.
+    live : dict, optional
+        Serve the scans and the map to Foxglove while they are transported, as
+        :func:`fit_dataset` does (the keyword arguments of
+        :class:`potmap.export.foxglove_live.LiveMap`); the final map, refined for RePOT, is
+        served for ``linger`` seconds (None: until Ctrl-C). Needs ``potmap[foxglove]``.
     tile_size : float, optional
         Tile edge (m) of a new tile store (default 50).
     repot_params : dict, optional
@@ -263,16 +293,27 @@ def transfer_dataset(target, atoms, *, refine: bool | str = False, scheduler="sy
             raise ValidationError(
                 f"tiles={str(tiles)!r} already holds {done} transferred scans; allowed: "
                 "resume=True (--resume) to continue that run, or a new folder")
-    rec = None
+    rec = pub = None
     on_scan = None
+    if live is not None:
+        from .export.foxglove_live import LiveMap
+
+        pub = LiveMap(**live)
     if rerun is not None:
         from .rerun_log import RerunLog
 
-        rec = RerunLog(rerun, seed=int(random_state) if isinstance(random_state, int) else 0)
+        try:
+            rec = RerunLog(rerun, seed=int(random_state) if isinstance(random_state, int) else 0)
+        except BaseException:
+            if pub is not None:
+                pub.close()
+            raise
 
         def on_scan(i, scan, km):
             rec.log_scan(i, scan)
             rec.log_kernels(i, km)
+    if pub is not None:
+        on_scan = _both(on_scan, pub.transfer_hook(atoms))
 
     try:
         res = distributed_transfer(target, atoms, scheduler=scheduler, n_workers=n_workers,
@@ -285,11 +326,37 @@ def transfer_dataset(target, atoms, *, refine: bool | str = False, scheduler="sy
             if model is not None and len(model):
                 rec.log_map(model)
             rec.close()
+        if pub is not None:
+            pub.finish(res.kernel_map if res.kernel_map is not None else res.tiles)
     except BaseException:
         if rec is not None:
             rec.abort()
         raise
+    finally:
+        if pub is not None:
+            pub.close()
     return res
+
+
+def _both(first, second):
+    """One ``on_scan`` that calls ``first`` (when set), then ``second``."""
+    if first is None:
+        return second
+
+    def on_scan(i, scan, km):
+        first(i, scan, km)
+        second(i, scan, km)
+    return on_scan
+
+
+def check_live(live: dict | None) -> dict | None:
+    """The options of ``fit --live`` / ``transfer --live`` checked, and the Foxglove SDK
+    found, before anything is loaded (:func:`potmap.export.foxglove_live.check_live`)."""
+    if live is None:
+        return None
+    from .export.foxglove_live import check_live as _check
+
+    return _check(live)
 
 
 def load_dataset(path: str | Path, format: str | None = None, *, scan_topic: str | None = None,
@@ -403,4 +470,4 @@ def run_experiment(name: str, out: str | Path = "results", *, tiny: bool = False
 
 __all__ += ["load_dataset", "load_atoms", "load_model_file", "plot_model_file", "describe_file",
             "simulate_to_file", "plot_world_file", "convert_dataset", "export_file",
-            "run_experiment"]
+            "run_experiment", "check_live"]

@@ -27,6 +27,31 @@ POSE_TOPIC = typer.Option(None, "--pose-topic",
                           "for the poses (default: /tf and /tf_static)")
 FIXED_FRAME = typer.Option(None, "--fixed-frame",
                            help="bags: the world frame (default: the root of the tf tree)")
+# Foxglove live view (potmap[foxglove]): shared by fit and transfer
+LIVE = typer.Option(False, "--live", help="serve the scans and the growing map to Foxglove "
+                    "(WebSocket on 127.0.0.1; needs potmap[foxglove])")
+LIVE_PORT = typer.Option(None, "--port", help="with --live: the port (default 8765; 0: any)")
+LIVE_HZ = typer.Option(None, "--live-hz", help="with --live: maps per second (default 2)")
+LIVE_LINGER = typer.Option(None, "--live-linger", help="with --live: seconds to serve the "
+                           "final map (default: until Ctrl-C)")
+LIVE_RECORD = typer.Option(None, "--record", help="with --live: also write the stream to "
+                           "FILE.mcap")
+
+
+def _live(live: bool, port, hz, linger, record) -> dict | None:
+    given = {k: v for k, v in (("--port", port), ("--live-hz", hz), ("--live-linger", linger),
+                               ("--record", record)) if v is not None}
+    if not live:
+        if given:
+            raise ValidationError(f"{', '.join(given)} apply with --live; add --live")
+        return None
+    from .api import check_live
+
+    return check_live({"port": 8765 if port is None else port, "hz": 2.0 if hz is None else hz,
+                       "linger": linger, "record": record,
+                       "notify": lambda msg: typer.echo(msg, err=True)})
+
+
 # what a command turns into one 'error:' line and exit status 2
 _ERRORS = (PotmapError, OSError)
 
@@ -118,11 +143,14 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
                        "scan's max range; 0 drops such beams)"),
         seed: int = typer.Option(0, help="random seed of the free-point sampler"),
         scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
-        fixed_frame: str = FIXED_FRAME) -> None:
+        fixed_frame: str = FIXED_FRAME,
+        live: bool = LIVE, port: int = LIVE_PORT, live_hz: float = LIVE_HZ,
+        live_linger: float = LIVE_LINGER, record: Path = LIVE_RECORD) -> None:
     """Fit a map on a whole dataset and save it."""
     from .api import fit_dataset
 
     try:
+        live_opts = _live(live, port, live_hz, live_linger, record)
         ds = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
         bar = _progress(len(ds) if hasattr(ds, "scans") else 0, "fit")
         params = _params(hinge_spacing, lengthscale, prior_var)
@@ -139,7 +167,8 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
             bar.update(1)
 
         est = fit_dataset(ds, model, params=params, free_density=free_density,
-                          free_range=free_range, random_state=seed, progress=advance)
+                          free_range=free_range, random_state=seed, progress=advance,
+                          live=live_opts)
         bar.close()
         path = est.save(out)
     except _ERRORS as exc:
@@ -289,7 +318,9 @@ def convert(data: Path = typer.Argument(..., help="scan dataset (CARMEN log, KIT
 def export(map_file: Path = typer.Argument(..., help="model file or tile-store folder"),
            fmt: str = typer.Option("pgm", "--format",
                                    help="pgm (ROS map_server), png, npz, grid, mcap (a ROS 2 "
-                                   "nav_msgs/OccupancyGrid; needs potmap[ros])"),
+                                   "nav_msgs/OccupancyGrid; needs potmap[ros]), foxglove (a "
+                                   "foxglove.Grid of p_occupied and std in MCAP; needs "
+                                   "potmap[foxglove])"),
            out: Path = typer.Option(..., "--out", help="output path (pgm: PATH.pgm + PATH.yaml; "
                                     "mcap: PATH.mcap)"),
            resolution: float = typer.Option(None, help="cell size [m]"),
@@ -369,7 +400,9 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
              connect_timeout: float = typer.Option(
                  10.0, help="seconds to wait for a tcp:// scheduler and its first worker"),
              scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
-             fixed_frame: str = FIXED_FRAME) -> None:
+             fixed_frame: str = FIXED_FRAME,
+             live: bool = LIVE, port: int = LIVE_PORT, live_hz: float = LIVE_HZ,
+             live_linger: float = LIVE_LINGER, record: Path = LIVE_RECORD) -> None:
     """Map a target without training: move the atoms' kernels into every scan (POT/RePOT)."""
     from .api import load_atoms, transfer_dataset
 
@@ -389,8 +422,9 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
         bar.update(done - bar.n)
 
     try:
+        live_opts = _live(live, port, live_hz, live_linger, record)
         ds = _load(target, fmt, scan_topic, pose_topic, fixed_frame)
-        res = transfer_dataset(ds, load_atoms(atoms), refine=mode,
+        res = transfer_dataset(ds, load_atoms(atoms), refine=mode, live=live_opts,
                                scheduler="sync" if scheduler is None else scheduler,
                                n_workers=workers, batch_size=batch_size, tiles=tiles,
                                tile_size=tile_size,

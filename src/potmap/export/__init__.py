@@ -21,6 +21,9 @@ format        files written by :func:`export_map`
 ``mcap``      ``PATH.mcap``: a ``nav_msgs/OccupancyGrid`` on ``/map`` in a ROS 2 MCAP file
               (Foxglove, ``ros2 bag play``; values by map_server's ``mode`` rules;
               needs ``potmap[ros]``)
+``foxglove``  ``PATH.mcap``: a ``foxglove.Grid`` on ``/map_grid`` with float32 fields
+              ``p_occupied`` and ``std``, and the kernels on ``/map_kernels``
+              (:mod:`potmap.export.foxglove_mcap`; needs ``potmap[foxglove]``)
 ============  =======================================================================
 
 Every file is written atomically; when a call fails, no file it would have written is left
@@ -46,6 +49,7 @@ import numpy as np
 from .._validation import check_in, check_positive
 from ..errors import ValidationError
 from .grid import OccupancyGrid, occupancy_grid
+from .foxglove_mcap import foxglove_layout, write_foxglove_mcap
 from .image import write_png
 from .mcap import occupancy_values, write_occupancy_mcap
 from .npz import load_occupancy_grid, load_raster, save_occupancy_grid, save_raster
@@ -87,10 +91,12 @@ __all__ = [
     "export_map",
     "occupancy_values",
     "write_occupancy_mcap",
+    "write_foxglove_mcap",
+    "foxglove_layout",
 ]
 
 #: formats of :func:`export_map`
-FORMATS = ("pgm", "png", "npz", "grid", "mcap")
+FORMATS = ("pgm", "png", "npz", "grid", "mcap", "foxglove")
 
 
 def _with_ext(path: str | os.PathLike, ext: str) -> Path:
@@ -111,8 +117,9 @@ def export_map(model, path: str | os.PathLike, format: str = "pgm", *,
     path : output path
         ``pgm``: the common stem of ``PATH.pgm`` and ``PATH.yaml`` (``PATH.png`` in scale
         mode); ``png``: ``PATH`` (``.png`` appended when missing); ``npz`` and ``grid``:
-        ``PATH`` (``.npz`` appended when missing); ``mcap``: ``PATH`` (``.mcap`` appended).
-    format : {"pgm", "png", "npz", "grid", "mcap"}
+        ``PATH`` (``.npz`` appended when missing); ``mcap`` and ``foxglove``: ``PATH``
+        (``.mcap`` appended).
+    format : {"pgm", "png", "npz", "grid", "mcap", "foxglove"}
     resolution : float, optional
         Cell size in metres (default: fine enough, at most 1.5 M cells).
     area : (xmin, ymin, xmax, ymax), optional
@@ -155,6 +162,10 @@ def export_map(model, path: str | os.PathLike, format: str = "pgm", *,
         _unknown_pixel(occupied_thresh, free_thresh, prefer_205=False)
     if not isinstance(negate, (bool, np.bool_, int)):
         raise ValidationError(f"negate must be a bool, got {negate!r}")
+    if format == "foxglove":
+        from .foxglove_mcap import _import_foxglove
+
+        _import_foxglove("--format foxglove")  # before the raster is predicted
     if isinstance(model, MapRaster):
         if resolution is not None or area is not None:
             raise ValidationError("resolution and area must be None when model is a MapRaster")
@@ -173,6 +184,9 @@ def export_map(model, path: str | os.PathLike, format: str = "pgm", *,
         return [write_png(raster, _with_ext(path, ".png"), std_threshold=std_threshold)]
     if format == "npz":
         return [save_raster(raster, _with_ext(path, ".npz"))]
+    if format == "foxglove":
+        return [write_foxglove_mcap(raster, _with_ext(path, ".mcap"),
+                                    kernels=None if model is raster else model)]
     if format == "mcap":
         return [write_occupancy_mcap(raster, _with_ext(path, ".mcap"), mode=mode,
                                      occupied_thresh=occupied_thresh, free_thresh=free_thresh,
