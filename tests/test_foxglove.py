@@ -23,8 +23,12 @@ import pytest
 
 fg = pytest.importorskip("foxglove")
 mcap_reader = pytest.importorskip("mcap.reader")
-pytest.importorskip("websockets.sync.client")
-from websockets.exceptions import ConnectionClosed  # noqa: E402
+try:  # the WebSocket client of the live tests (potmap[dev])
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+except ImportError:
+    connect = None
+needs_client = pytest.mark.skipif(connect is None, reason="needs the websockets package")
 
 from typer.testing import CliRunner  # noqa: E402
 
@@ -341,8 +345,6 @@ class Client(threading.Thread):
         self.error: BaseException | None = None
 
     def run(self) -> None:
-        from websockets.sync.client import connect
-
         end = time.monotonic() + self.timeout
         try:
             while time.monotonic() < end and not self.stop.is_set():
@@ -387,6 +389,7 @@ class Client(threading.Thread):
                 self.grids.append(decode(ch["schemaName"], schema, bytes(msg[13:])))
 
 
+@needs_client
 def test_live_fit_serves_scans_poses_and_the_growing_map(scans, tmp_path):
     threads0 = set(threading.enumerate())
     port = free_port()
@@ -436,6 +439,7 @@ def test_live_fit_serves_scans_poses_and_the_growing_map(scans, tmp_path):
     assert set(threading.enumerate()) <= threads0
 
 
+@needs_client
 def test_cli_fit_live_serves_then_lingers_then_exits(scans, tmp_path):
     data = save_scans(tmp_path / "s.npz", scans)
     port = free_port()

@@ -48,8 +48,8 @@ import numpy as np
 
 from .._validation import check_in, check_positive
 from ..errors import ValidationError
-from .grid import OccupancyGrid, occupancy_grid
 from .foxglove_mcap import foxglove_layout, write_foxglove_mcap
+from .grid import OccupancyGrid, occupancy_grid
 from .image import write_png
 from .mcap import occupancy_values, write_occupancy_mcap
 from .npz import load_occupancy_grid, load_raster, save_occupancy_grid, save_raster
