@@ -284,6 +284,30 @@ def test_tiles_join_without_seams():
     assert km.bias_mean == tiled.bias_ and km.bias_var == tiled.bias_var_ > 0
 
 
+def test_on_region_gets_the_map_joined_so_far():
+    """After each fitted tile, ``on_region`` gets the kernels of the tiles done, joined with
+    the shared bias; after the last it is the final map."""
+    rng = np.random.default_rng(1)
+    X = rng.uniform(0, 1, (3000, 2)) * [12.0, 4.0]
+    y = (np.abs(X[:, 1] - 2.0) < 0.4).astype(int)
+    seen = []
+    tiled = TiledABHM(AutomorphingHilbertMap(n_steps=20, tol=None, **FAST), region_size=4.0,
+                      border=1.0, random_state=0).fit(
+        X, y, on_region=lambda done, total, km: seen.append((done, total, km)))
+    assert len(tiled.tiles_) == 3
+    assert [(d, t) for d, t, _ in seen] == [(1, 3), (2, 3), (3, 3)]
+    tiles_so_far = [sorted(set(km.extra["tile"].tolist())) for _, _, km in seen]
+    assert [len(t) for t in tiles_so_far] == [1, 2, 3]
+    assert set(tiles_so_far[0]) < set(tiles_so_far[1]) < set(tiles_so_far[2]) == {0, 1, 2}
+    assert all(km.bias_mean == tiled.bias_ for _, _, km in seen)  # the pilot learns it first
+    final = tiled.to_kernel_map()
+    np.testing.assert_array_equal(seen[-1][2].hinges, final.hinges)
+    P = rng.uniform(0, 1, (200, 2)) * [12.0, 4.0]
+    np.testing.assert_array_equal(seen[-1][2].predict_std(P)[1], tiled.predict_std(P)[1])
+    # a partial map differs from the final one where its missing tiles are
+    assert not np.allclose(seen[0][2].predict_std(P)[0], tiled.predict_std(P)[0])
+
+
 def test_fit_abhm_scans_on_a_scan_sequence():
     angles = np.linspace(-np.pi, np.pi, 90, endpoint=False)
     scans = []

@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import signal
 import socket
 import struct
 import subprocess
@@ -267,6 +268,15 @@ def test_without_the_extra_the_error_names_the_install(model, scans, tmp_path, m
     assert r.exit_code == 2 and "potmap[foxglove]" in r.output
     r = runner.invoke(app, ["fit", str(data), "--out", str(tmp_path / "y.npz"), "--live"])
     assert r.exit_code == 2 and "potmap[foxglove]" in r.output
+    # said before any data is read: a missing dataset is not what it complains about
+    for cmd in (["fit", str(tmp_path / "missing.npz")],
+                ["transfer", str(tmp_path / "missing.npz"), "--atoms", str(path)]):
+        r = runner.invoke(app, [*cmd, "--out", str(tmp_path / "y.npz"), "--live"])
+        assert r.exit_code == 2 and "pip install 'potmap[foxglove]'" in r.output, r.output
+        assert "missing.npz" not in r.output
+    r = runner.invoke(app, ["export", str(tmp_path / "missing.npz"), "--format", "foxglove",
+                            "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "pip install 'potmap[foxglove]'" in r.output, r.output
     assert not (tmp_path / "x.mcap").exists() and not (tmp_path / "y.npz").exists()
 
 
@@ -321,6 +331,10 @@ def test_a_port_in_use_is_a_clear_error(tmp_path, scans):
                                 "--port", str(port)])
         assert r.exit_code == 2 and f"port={port} is in use" in r.output
         assert not (tmp_path / "m.npz").exists()
+        # found before the data is loaded
+        r = runner.invoke(app, ["fit", str(tmp_path / "missing.npz"), "--out",
+                                str(tmp_path / "m.npz"), "--live", "--port", str(port)])
+        assert r.exit_code == 2 and f"port={port} is in use" in r.output, r.output
 
 
 # ---------------------------------------------------------------------- live: the server
@@ -464,14 +478,31 @@ def test_cli_fit_live_serves_then_lingers_then_exits(scans, tmp_path):
     assert port_is_free(port)
 
 
-def test_live_abhm_and_transfer_record_their_stream(scans, town_transfer, tmp_path):
+def test_live_abhm_sends_each_regions_map_as_it_completes(scans, tmp_path):
+    params = {"n_steps": 30, "region_size": 6.0, "border": 2.0}
     m = fit_dataset(scans, "abhm", live={"port": 0, "linger": 0, "record": tmp_path / "a"},
-                    params={"n_steps": 30})
+                    params=params)
+    assert len(m.tiles_) >= 3
     msgs = read_mcap(tmp_path / "a.mcap")
     assert [c.topic for _, c, _ in msgs].count("/scan") == len(scans)
-    (s, c, g), = [x for x in msgs if x[1].topic == "/map_grid"]
-    assert_grid_is_the_models(decode(s.name, s.data, g.data), m)
+    grids = [decode(s.name, s.data, g.data) for s, c, g in msgs if c.topic == "/map_grid"]
+    # one map per fitted region (the regions so far, joined), then the final map
+    assert len(grids) == len(m.tiles_) + 1
+    from potmap.models.abhm import fit_abhm_scans
 
+    partial = []
+    fit_abhm_scans(scans, random_state=0, on_region=lambda d, t, km: partial.append(km),
+                   **params)
+    assert len(partial) == len(m.tiles_)
+    for grid, km in zip(grids[:-1], partial, strict=True):
+        assert_grid_is_the_models(grid, km)
+    # every region changes the map (ABHM's background first, corrected region by region)
+    p = [grid_arrays(g)[0]["p_occupied"] for g in grids[:-1]]
+    assert all(a.shape == b.shape and not np.array_equal(a, b) for a, b in zip(p, p[1:], strict=False))
+    assert_grid_is_the_models(grids[-1], m)
+
+
+def test_live_transfer_records_its_stream(town_transfer, tmp_path):
     atoms, target = town_transfer
     res = transfer_dataset(target, atoms, live={"port": 0, "linger": 0, "hz": 1000.0,
                                                 "record": tmp_path / "t.mcap"})
@@ -481,3 +512,76 @@ def test_live_abhm_and_transfer_record_their_stream(scans, town_transfer, tmp_pa
     grids = [decode(s.name, s.data, x.data) for s, c, x in msgs if c.topic == "/map_grid"]
     assert len(grids) >= 2  # the transported map so far, then the final one
     assert_grid_is_the_models(grids[-1], res.kernel_map)
+
+
+@needs_client
+def test_cli_fit_live_saves_first_then_serves_until_ctrl_c(scans, tmp_path):
+    """Without --live-linger the final map is served until Ctrl-C; the model is on disk
+    before that, and Ctrl-C ends the command cleanly (exit 0, the port free)."""
+    data = save_scans(tmp_path / "s.npz", scans)
+    out = tmp_path / "m.npz"
+    port = free_port()
+    client = Client(port, timeout=120)
+    client.start()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "potmap.cli", "fit", str(data), "--out", str(out),
+         "--hinge-spacing", "0.5", "--live", "--port", str(port)],
+        stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    lines: list[str] = []
+    serving = threading.Event()
+
+    def read() -> None:
+        for line in proc.stderr:
+            lines.append(line)
+            if "serving the final map" in line:
+                serving.set()
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        assert serving.wait(120), "".join(lines)
+        assert "until Ctrl-C" in "".join(lines)
+        assert out.exists()  # saved before the linger
+        end = time.monotonic() + 30
+        while not client.grids and time.monotonic() < end:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        assert proc.poll() is None  # still serving
+        proc.send_signal(signal.SIGINT)
+        stdout, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    client.stop.set()
+    client.join(10)
+    reader.join(10)
+    assert proc.returncode == 0, "".join(lines)
+    assert f"wrote {out}" in stdout and "Traceback" not in "".join(lines)
+    assert client.error is None, client.error
+    assert client.grids
+    assert_grid_is_the_models(client.grids[-1], load_model(out))
+    assert port_is_free(port)
+
+
+def test_cli_transfer_live_records_and_writes_the_map(town_transfer, tmp_path):
+    atoms, target = town_transfer
+    apath = atoms.save(tmp_path / "atoms.npz")
+    data = save_scans(tmp_path / "t.npz", target)
+    r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out",
+                            str(tmp_path / "km.npz"), "--live", "--port", "0", "--live-hz",
+                            "1000", "--live-linger", "0", "--record", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    km = load_model(tmp_path / "km.npz")
+    msgs = read_mcap(tmp_path / "run.mcap")
+    assert [c.topic for _, c, _ in msgs].count("/scan") == len(target)
+    grids = [decode(s.name, s.data, x.data) for s, c, x in msgs if c.topic == "/map_grid"]
+    assert_grid_is_the_models(grids[-1], km)
+    for args, msg in ((["--live", "--live-hz", "-2"], "hz must be"),
+                      (["--live", "--record", str(tmp_path / "km.npz" / "r.mcap")],
+                       "cannot write"),
+                      (["--live-linger", "3"], "--live-linger apply with --live")):
+        r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out",
+                                str(tmp_path / "km2.npz"), *args])
+        assert r.exit_code == 2 and msg in r.output, r.output
+    assert not (tmp_path / "km2.npz").exists()

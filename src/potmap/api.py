@@ -119,8 +119,8 @@ def _fit_dataset(data, model, params, free_density, free_range, random_state, pr
         if isinstance(data, ScanSequence):
             return fit_abhm_scans(data, free_density=free_density, free_range=free_range,
                                   random_state=random_state, **(params or {}),
-                                  callback=progress if pub is None
-                                  else pub.region_hook(data, progress))
+                                  callback=progress,
+                                  on_region=None if pub is None else pub.region_hook(data))
         from .models.abhm import AutomorphingHilbertMap
 
         return TiledABHM(AutomorphingHilbertMap(random_state=random_state, **(params or {})),
@@ -452,6 +452,10 @@ def export_file(map_file: str | Path, out: str | Path, fmt: str = "pgm", *,
     from .mapping import TileStore
     from .mapping.tiles import MANIFEST
 
+    if fmt == "foxglove":  # the missing extra is said before the map is read
+        from .export.foxglove_mcap import _import_foxglove
+
+        _import_foxglove("--format foxglove")
     map_file = Path(map_file)
     if map_file.is_dir() and not (map_file / MANIFEST).is_file():
         raise FileFormatError(f"{map_file}: a folder without {MANIFEST}, so not a tile store "

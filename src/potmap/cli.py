@@ -166,11 +166,19 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
                 bar.update(done - 1)
             bar.update(1)
 
+        saved: list[Path] = []
+        if live_opts is not None:  # saved before the final map lingers, however that ends
+
+            def on_final(est) -> None:
+                bar.close()
+                saved.append(est.save(out))
+                typer.echo(f"wrote {saved[0]}", err=True)
+            live_opts["on_final"] = on_final
         est = fit_dataset(ds, model, params=params, free_density=free_density,
                           free_range=free_range, random_state=seed, progress=advance,
                           live=live_opts)
         bar.close()
-        path = est.save(out)
+        path = saved[0] if saved else est.save(out)
     except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {path}")
@@ -424,6 +432,18 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
     try:
         live_opts = _live(live, port, live_hz, live_linger, record)
         ds = _load(target, fmt, scan_topic, pose_topic, fixed_frame)
+        saved: list[Path] = []
+        if live_opts is not None:  # saved before the final map lingers, however that ends
+
+            def on_final(model) -> None:
+                if bar is not None:
+                    bar.close()
+                from .models.kernel_map import KernelMap
+
+                if isinstance(model, KernelMap):  # not a tile store without a joined map
+                    saved.append(model.save(out))
+                    typer.echo(f"wrote {saved[0]}", err=True)
+            live_opts["on_final"] = on_final
         res = transfer_dataset(ds, load_atoms(atoms), refine=mode, live=live_opts,
                                scheduler="sync" if scheduler is None else scheduler,
                                n_workers=workers, batch_size=batch_size, tiles=tiles,
@@ -431,7 +451,7 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
                                resume=resume, rerun=rerun, random_state=seed,
                                connect_timeout=connect_timeout, progress=progress,
                                repot_params=repot_params)
-        path = res.kernel_map.save(out)
+        path = saved[0] if saved else res.kernel_map.save(out)
     except _ERRORS as exc:
         _fail(exc)
     finally:

@@ -24,9 +24,9 @@ into place atomically, and the server keeps serving the final map for ``linger``
 these topics.
 
 The publisher hangs off the fits' own progress hooks: :meth:`LiveMap.scan_hook` off
-:func:`potmap.models.pipeline.map_scans` (BHM), :meth:`LiveMap.region_hook` off the region
-callback of :func:`potmap.models.abhm.fit_abhm_scans` (ABHM: the scans first, then the map
-when the regions are joined) and :meth:`LiveMap.transfer_hook` off the ``on_scan`` of
+:func:`potmap.models.pipeline.map_scans` (BHM), :meth:`LiveMap.region_hook` off the
+``on_region`` of :func:`potmap.models.abhm.fit_abhm_scans` (ABHM: the scans first, then each
+region's map as it completes, joined with the regions before it) and :meth:`LiveMap.transfer_hook` off the ``on_scan`` of
 :func:`potmap.mapping.distributed.distributed_transfer` (POT / RePOT: the transported
 kernels so far, fused as the transport fuses them; the final map is the result, refined for
 RePOT).
@@ -52,6 +52,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -152,7 +153,26 @@ def check_live(options: dict) -> dict:
                               f"{type(options).__name__}")
     opts = check_live_options(**options)
     _import_foxglove("--live")
+    if opts["port"]:
+        _probe_port(opts["host"], opts["port"])
     return opts
+
+
+def _probe_port(host: str, port: int) -> None:
+    """Raise the error of a port in use now, before a long load (the server binds later)."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except OSError:
+        return  # the server says what is wrong with the host
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(addr)
+        except OSError as exc:
+            raise _bind_error(exc, host, port) from None
 
 
 def _bind_error(exc: Exception, host: str, port: int) -> PotmapError:
@@ -181,6 +201,10 @@ class LiveMap:
         The most cells of a map.
     notify : callable, optional
         ``notify(message)`` when the server starts and when the final map is served.
+    on_final : callable, optional
+        ``on_final(model)`` in :meth:`finish`, after the final map is published and the
+        recording is closed, before the server lingers: e.g. to save the map first
+        (``potmap fit --live`` does), so that it is on disk however the linger ends.
 
     Raises
     ------
@@ -193,12 +217,16 @@ class LiveMap:
     def __init__(self, *, port: int = DEFAULT_PORT, hz: float = DEFAULT_HZ,
                  linger: float | None = None, record: str | os.PathLike | None = None,
                  host: str = "127.0.0.1", max_cells: int = MAX_LIVE_CELLS,
-                 notify: Callable[[str], None] | None = None) -> None:
+                 notify: Callable[[str], None] | None = None,
+                 on_final: Callable[[Any], None] | None = None) -> None:
         opts = check_live_options(port=port, hz=hz, linger=linger, record=record, host=host)
         self.hz, self.linger, self.record, self.host = (opts["hz"], opts["linger"],
                                                         opts["record"], opts["host"])
         self.max_cells = check_int("max_cells", max_cells, minimum=1)
         self._notify = notify
+        if on_final is not None and not callable(on_final):
+            raise ValidationError(f"on_final must be callable, got {on_final!r}")
+        self._on_final = on_final
         fg = self._fg = _import_foxglove("--live")
         self._tmp: Path | None = None
         self._writer = None
@@ -356,18 +384,20 @@ class LiveMap:
                 progress(done, total)
         return hook
 
-    def region_hook(self, scans, progress: Callable[[int, int], None] | None = None):
-        """A ``callback(done, total)`` for ABHM's regions: the scans are published at the
-        first region (the fit has read them all), then ``progress``."""
+    def region_hook(self, scans):
+        """An ``on_region(done, total, kernel_map)`` for ABHM's regions
+        (:func:`~potmap.models.abhm.fit_abhm_scans`): the scans and poses at the first region
+        (the fit has read them all), then, as each region completes, the map joined so far,
+        over the area its regions cover (every region's map is sent, whatever ``hz``)."""
         state = {"sent": False}
 
-        def hook(done: int, total: int) -> None:
+        def hook(done: int, total: int, kernel_map) -> None:
             if not state["sent"]:
                 state["sent"] = True
                 for i, s in enumerate(scans):
                     self.publish_scan(i, s)
-            if progress is not None:
-                progress(done, total)
+            if self._wanted(self._grid_ch) and len(kernel_map):
+                self.publish_map(kernel_map, force=True)
         return hook
 
     def transfer_hook(self, atoms=None):
@@ -393,7 +423,7 @@ class LiveMap:
     # ------------------------------------------------------------------ the end
     def finish(self, model) -> None:
         """Publish the final map over the model's whole area (and its kernels), close the
-        recording, keep serving for ``linger`` seconds or until Ctrl-C, then stop."""
+        recording, call ``on_final(model)``, keep serving for ``linger`` seconds or until Ctrl-C, then stop."""
         self._check_open()
         fg = self._fg
         msgs = [(self._grid_ch, self._grid(model, covered=False))]
@@ -405,6 +435,8 @@ class LiveMap:
             ch.log(msg)
         self.n_maps += 1
         self._close_record()
+        if self._on_final is not None:
+            self._on_final(model)
         if self._last_scan is not None:  # sent again while lingering, with the map
             tf, ls = self._scan_messages(self._last_scan[1])
             msgs += [(self._tf_ch, tf), (self._scan_ch, ls)]

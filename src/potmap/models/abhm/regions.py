@@ -155,12 +155,15 @@ class TiledABHM(ParamsMixin):
                                  lo[0] + (i + 1) * size, lo[1] + (j + 1) * size])
         return boxes, (nx, ny), lo
 
-    def fit(self, X, y, *, groups=None, callback=None) -> TiledABHM:
+    def fit(self, X, y, *, groups=None, callback=None, on_region=None) -> TiledABHM:
         """Fit every tile and join the kept kernels.
 
         ``groups`` (n,), optional: the scan each point came from; the background BHM then
         absorbs one scan per ``partial_fit`` (:func:`~potmap.models.abhm.background.chunks`).
         ``callback(done, total)`` (optional) is called after each tile, e.g. for a progress bar.
+        ``on_region(done, total, kernel_map)`` (optional) is called after each fitted tile
+        with the map joined so far (the tiles done, as the final map joins them), e.g. to
+        show the map growing region by region (``potmap fit --model abhm --live``).
         One-class tiles (all free, say) are fitted too: the shared bias carries the rest.
         """
         X = check_points("X", X, allow_empty=False)
@@ -225,6 +228,9 @@ class TiledABHM(ParamsMixin):
                               "converged": est.converged_, "fit_time": est.fit_time_})
                 log.debug("tile %d (%d/%d): %d points, %d kernels kept, %.1f s", t, done + 1,
                           boxes.shape[0], n, int(keep.sum()), est.fit_time_)
+                if on_region is not None:
+                    on_region(done + 1, boxes.shape[0],
+                              _join(parts, background, bias, bias_var, template.cutoff)[0])
             elif bias == "shared":
                 raise ValidationError(f"no tile has at least min_points={min_points} points")
             done += 1
@@ -232,15 +238,9 @@ class TiledABHM(ParamsMixin):
                 callback(done, boxes.shape[0])
         if not parts:
             raise ValidationError(f"no tile has at least min_points={min_points} points")
-        self.bias_ = 0.0 if bias is False else float(bias)
-        self.bias_var_ = float(bias_var)
         tiles.sort(key=lambda d: d["index"])
-        parts.sort(key=lambda km: int(km.extra["tile"][0]) if len(km) else -1)
-        if background is not None:  # the joined map's bias: the background's plus the shared
-            parts.insert(0, background)
-            self.bias_ += background.bias_mean
-            self.bias_var_ += background.bias_var
-        self.kernel_map_ = _concatenate(parts, self.bias_, self.bias_var_, template.cutoff)
+        self.kernel_map_, self.bias_, self.bias_var_ = _join(parts, background, bias, bias_var,
+                                                             template.cutoff)
         self.tiles_ = tiles
         self.fit_time_ = time.perf_counter() - t0
         if not_converged:
@@ -252,7 +252,7 @@ class TiledABHM(ParamsMixin):
 
     def fit_scans(self, scans, *, free_density: float | None = None, margin: float | None = None,
                   free_range: float | None = None, random_state=None,
-                  callback=None) -> TiledABHM:
+                  callback=None, on_region=None) -> TiledABHM:
         """Sample labelled points from every scan (:func:`potmap.data.scans_to_points`), fit.
 
         Parameters
@@ -268,6 +268,8 @@ class TiledABHM(ParamsMixin):
             Seeds the sampling (default the map's ``random_state``).
         callback : callable, optional
             ``callback(done_tiles, total_tiles)``.
+        on_region : callable, optional
+            ``on_region(done_tiles, total_tiles, kernel_map_so_far)`` (see :meth:`fit`).
         """
         from ...data.sampling import check_sampling, scans_to_points
 
@@ -277,7 +279,7 @@ class TiledABHM(ParamsMixin):
             random_state=self.random_state if random_state is None else random_state)
         if len(pts) == 0:
             raise ValidationError("the scans gave no labelled points")
-        return self.fit(pts.X, pts.y, groups=pts.scan, callback=callback)
+        return self.fit(pts.X, pts.y, groups=pts.scan, callback=callback, on_region=on_region)
 
     # ------------------------------------------------------------------ prediction
     def _check_fitted(self) -> None:
@@ -375,10 +377,23 @@ def _concatenate(parts: list[KernelMap], bias: float, bias_var: float, cutoff: f
     return KernelMap.concatenate(parts, bias_mean=bias, bias_var=bias_var, cutoff=cutoff)
 
 
+def _join(parts: list[KernelMap], background: KernelMap | None, bias, bias_var: float,
+          cutoff: float) -> tuple[KernelMap, float, float]:
+    """``(kernel map, bias, bias variance)`` of the tiles' kept kernels (in tile order, the
+    background's first) with the shared bias (``bias`` False: none)."""
+    b, bv = 0.0 if bias is False else float(bias), float(bias_var)
+    parts = sorted(parts, key=lambda km: int(km.extra["tile"][0]) if len(km) else -1)
+    if background is not None:  # the joined map's bias: the background's plus the shared
+        parts.insert(0, background)
+        b += background.bias_mean
+        bv += background.bias_var
+    return _concatenate(parts, b, bv, cutoff), b, bv
+
+
 def fit_abhm_scans(scans, *, region_size: float = 40.0, border: float = 5.0, bias="shared",
                    min_points: int = 20, free_density: float | None = None,
                    margin: float | None = None, free_range: float | None = None,
-                   random_state=None, callback=None, **params) -> TiledABHM:
+                   random_state=None, callback=None, on_region=None, **params) -> TiledABHM:
     """Map a scan sequence with ABHM by regions: labelled points, tiles, one joined map.
 
     The one-call entry for ``potmap fit --model abhm`` and the evaluation runner. ``params``
@@ -394,6 +409,9 @@ def fit_abhm_scans(scans, *, region_size: float = 40.0, border: float = 5.0, bia
         Beam sampling, as in :meth:`TiledABHM.fit_scans`.
     random_state : None or int, seeds the sampling and the tiles
     callback : callable, optional, ``callback(done_tiles, total_tiles)``
+    on_region : callable, optional
+        ``on_region(done_tiles, total_tiles, kernel_map_so_far)`` after each fitted tile
+        (:meth:`TiledABHM.fit`).
 
     Examples
     --------
@@ -409,4 +427,5 @@ def fit_abhm_scans(scans, *, region_size: float = 40.0, border: float = 5.0, bia
     tiled = TiledABHM(AutomorphingHilbertMap(**params), region_size=region_size, border=border,
                       bias=bias, min_points=min_points, random_state=random_state)
     return tiled.fit_scans(scans, free_density=free_density, margin=margin,
-                           free_range=free_range, random_state=random_state, callback=callback)
+                           free_range=free_range, random_state=random_state, callback=callback,
+                           on_region=on_region)
