@@ -307,8 +307,11 @@ def test_bad_port_record_and_options_without_live(tmp_path, scans):
         LiveMap(port=0, record=blocker / "run.mcap")
     data = save_scans(tmp_path / "s.npz", scans)
     t0 = time.monotonic()
-    for args, msg in ((["--live", "--live-hz", "nan"], "hz must be finite"),
-                      (["--live", "--live-hz", "0"], "hz must be"),
+    for args, msg in ((["--live", "--live-hz", "nan"], "--live-hz must be finite"),
+                      (["--live", "--live-hz", "0"], "--live-hz must be > 0, got 0"),
+                      (["--live", "--live-linger", "-1"], "--live-linger must be >= 0"),
+                      (["--live", "--port", "70000"], "--port must be in 0..65535"),
+                      (["--live", "--record", str(tmp_path)], f"--record={str(tmp_path)!r}"),
                       (["--live", "--record", str(blocker / "r.mcap")], "cannot write"),
                       (["--port", "9000"], "--port apply with --live")):
         r = runner.invoke(app, ["fit", str(data), "--out", str(tmp_path / "m.npz"), *args])
@@ -316,6 +319,21 @@ def test_bad_port_record_and_options_without_live(tmp_path, scans):
         assert msg in r.output and "Traceback" not in r.output
     assert not (tmp_path / "m.npz").exists()
     assert time.monotonic() - t0 < 60
+
+
+def test_ctrl_c_during_the_fit_stops_the_server_and_leaves_no_recording(scans, tmp_path):
+    threads0 = set(threading.enumerate())
+    port = free_port()
+
+    def interrupt(done, total):
+        if done == 4:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        fit_dataset(scans, "bhm", progress=interrupt,
+                    live={"port": port, "hz": 100.0, "record": tmp_path / "run.mcap"})
+    assert list(tmp_path.iterdir()) == []  # no recording, no temporary file
+    assert port_is_free(port)
+    assert set(threading.enumerate()) <= threads0
 
 
 def test_a_port_in_use_is_a_clear_error(tmp_path, scans):

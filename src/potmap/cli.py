@@ -47,9 +47,17 @@ def _live(live: bool, port, hz, linger, record) -> dict | None:
         return None
     from .api import check_live
 
-    return check_live({"port": 8765 if port is None else port, "hz": 2.0 if hz is None else hz,
-                       "linger": linger, "record": record,
-                       "notify": lambda msg: typer.echo(msg, err=True)})
+    try:
+        return check_live({"port": 8765 if port is None else port,
+                           "hz": 2.0 if hz is None else hz, "linger": linger, "record": record,
+                           "notify": lambda msg: typer.echo(msg, err=True)})
+    except ValidationError as exc:  # named as the user wrote it
+        msg = str(exc)
+        for key, opt in (("hz", "--live-hz"), ("linger", "--live-linger"), ("port", "--port"),
+                         ("record", "--record")):
+            if msg.startswith((f"{key} ", f"{key}=")):
+                raise ValidationError(opt + msg[len(key):]) from None
+        raise
 
 
 # what a command turns into one 'error:' line and exit status 2
