@@ -106,6 +106,10 @@ def _decode(desc: dict, type_name: str, payload: bytes) -> dict:
     table = desc[type_name]
     for num, wt, v in _wire(payload):
         name, ftype, tname, repeated = table[num]
+        if repeated and wt == 2 and ftype in (1, 2):  # packed doubles / floats
+            out.setdefault(name, []).extend(struct.unpack(f"<{len(v) // (8 if ftype == 1 else 4)}"
+                                                          f"{'d' if ftype == 1 else 'f'}", v))
+            continue
         if ftype == 1:        # double
             val = struct.unpack("<d", v)[0]
         elif ftype == 2:      # float
@@ -334,6 +338,31 @@ def test_ctrl_c_during_the_fit_stops_the_server_and_leaves_no_recording(scans, t
     assert list(tmp_path.iterdir()) == []  # no recording, no temporary file
     assert port_is_free(port)
     assert set(threading.enumerate()) <= threads0
+
+
+def test_a_scan_with_dropped_beams_keeps_its_angles():
+    """A LaserScan has evenly spaced beams: beams dropped from a scan (a bag's NaN readings)
+    come back as NaN, and every remaining beam at its own angle."""
+    from potmap.data import Scan
+    from potmap.export.foxglove_live import _even_beams
+
+    angles = np.linspace(-1.0, 1.0, 21)
+    keep = np.ones(21, bool)
+    keep[[3, 4, 10]] = False
+    scan = Scan([1.0, 2.0, 0.5], angles[keep], np.arange(21.0)[keep] + 1.0, max_range=30.0)
+    with LiveMap(port=0) as live:
+        _, ls = live._scan_messages(scan)
+    msg = decode("foxglove.LaserScan", ls.get_schema().data, ls.encode())
+    r = np.array(msg["ranges"])
+    assert r.size == 21 and np.isnan(r[[3, 4, 10]]).all()
+    assert np.isclose(msg["start_angle"], -1.0) and np.isclose(msg["end_angle"], 1.0)
+    step = (msg["end_angle"] - msg["start_angle"]) / (r.size - 1)
+    at = msg["start_angle"] + step * np.flatnonzero(~np.isnan(r))
+    np.testing.assert_allclose(at, angles[keep], atol=1e-9)
+    np.testing.assert_array_equal(r[~np.isnan(r)], np.arange(21.0)[keep] + 1.0)
+    # evenly spaced beams are sent as they are
+    s, e, same = _even_beams(angles, np.ones(21))
+    assert (s, e) == (-1.0, 1.0) and same.size == 21
 
 
 def test_a_port_in_use_is_a_clear_error(tmp_path, scans):

@@ -175,6 +175,26 @@ def _probe_port(host: str, port: int) -> None:
             raise _bind_error(exc, host, port) from None
 
 
+def _even_beams(angles: np.ndarray, ranges: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """``(start, end, ranges)`` on evenly spaced beams, as a ``foxglove.LaserScan`` has them:
+    a scan whose unusable readings were dropped (a bag's NaN, ``-inf``) gets NaN where they
+    were, so that every beam keeps its angle."""
+    if angles.size == 0:
+        return 0.0, 0.0, ranges
+    start, end = float(angles[0]), float(angles[-1])
+    if angles.size > 2:
+        d = np.diff(angles)
+        step = float(np.min(d))
+        if step > 0 and not np.allclose(d, d[0], rtol=1e-6, atol=1e-12):
+            idx = np.rint((angles - angles[0]) / step).astype(np.int64)
+            if (np.all(np.diff(idx) > 0) and idx[-1] < 16 * angles.size
+                    and np.allclose(angles[0] + idx * step, angles, atol=0.25 * step)):
+                full = np.full(int(idx[-1]) + 1, np.nan)
+                full[idx] = ranges
+                return start, start + float(idx[-1]) * step, full
+    return start, end, ranges
+
+
 def _bind_error(exc: Exception, host: str, port: int) -> PotmapError:
     msg = str(exc)
     if "in use" in msg.lower():
@@ -316,13 +336,12 @@ class LiveMap:
                               translation=m.Vector3(x=x, y=y, z=0.0),
                               rotation=m.Quaternion(x=0.0, y=0.0, z=math.sin(th / 2),
                                                     w=math.cos(th / 2)))
-        angles = scan.angles
+        start, end, ranges = _even_beams(scan.angles,
+                                         np.where(scan.returned, scan.ranges, np.inf))
         ls = m.LaserScan(timestamp=stamp, frame_id=SENSOR_FRAME,
                          pose=m.Pose(position=m.Vector3(x=0.0, y=0.0, z=0.0),
                                      orientation=m.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
-                         start_angle=float(angles[0]) if angles.size else 0.0,
-                         end_angle=float(angles[-1]) if angles.size else 0.0,
-                         ranges=np.where(scan.returned, scan.ranges, np.inf).tolist())
+                         start_angle=start, end_angle=end, ranges=ranges.tolist())
         return tf, ls
 
     def _area(self, model, covered: bool):
