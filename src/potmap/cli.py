@@ -446,9 +446,7 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
             def on_final(model) -> None:
                 if bar is not None:
                     bar.close()
-                from .models.kernel_map import KernelMap
-
-                if isinstance(model, KernelMap):  # not a tile store without a joined map
+                if hasattr(model, "hinges"):  # the kernel map (not a tile store)
                     saved.append(model.save(out))
                     typer.echo(f"wrote {saved[0]}", err=True)
             live_opts["on_final"] = on_final
