@@ -3,8 +3,8 @@
 Fits BHM on one log scan by scan (:func:`potmap.api.fit_dataset`, as ``potmap fit`` does) twice
 in one run, side by side: without a stream, and with :class:`potmap.export.foxglove_live.LiveMap`
 serving the scans, the poses and the growing map at ``--live-hz`` (default 2, the CLI's) to a
-WebSocket client on 127.0.0.1 that subscribes to every channel (``websockets``, in
-``potmap[dev]``; without it the stream goes to an MCAP recording instead, so that maps are still
+WebSocket client on 127.0.0.1, in a process of its own as the Foxglove app would be, that
+subscribes to every channel (``websockets``, in ``potmap[dev]``; without it the stream goes to an MCAP recording instead, so that maps are still
 made). ``--repeats`` alternates the two.
 
 The time per scan is taken between the first and the last scan's progress call, so the server's
@@ -30,9 +30,9 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -45,51 +45,55 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _logs import load_log  # noqa: E402
 
 
-class _Subscriber(threading.Thread):
-    """A Foxglove WebSocket client that subscribes to every channel and counts messages."""
+def _subscribe(port: int) -> None:
+    """The client (run in a process of its own, as the Foxglove app would be): subscribe to
+    every channel, print ``subscribed`` once it has the three, then count messages until the
+    server stops, and print the counts as JSON."""
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    counts = {"messages": 0, "maps": 0}
+    with connect(f"ws://127.0.0.1:{port}", open_timeout=10, max_size=None,
+                 subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"]) as ws:
+        n_subs, grid_subs, told = 0, set(), False
+        while True:
+            try:
+                msg = ws.recv(timeout=60)
+            except (TimeoutError, ConnectionClosed):
+                break
+            if isinstance(msg, str):
+                op = json.loads(msg)
+                if op.get("op") == "advertise":
+                    subs = [{"id": n_subs + k + 1, "channelId": ch["id"]}
+                            for k, ch in enumerate(op["channels"])]
+                    n_subs += len(subs)
+                    grid_subs |= {sub["id"] for sub, ch in zip(subs, op["channels"], strict=True)
+                                  if ch["topic"] == "/map_grid"}
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    if n_subs >= 3 and not told:
+                        told = True
+                        time.sleep(0.2)  # the subscriptions reach the server
+                        print("subscribed", flush=True)
+            else:
+                counts["messages"] += 1
+                counts["maps"] += int.from_bytes(msg[1:5], "little") in grid_subs
+    print(json.dumps(counts), flush=True)
+
+
+class _Subscriber:
+    """The client process of a live run."""
 
     def __init__(self, port: int) -> None:
-        super().__init__(daemon=True)
-        self.port = port
-        self.messages = 0
-        self.maps = 0
-        self.stop = threading.Event()
-        self.subscribed = threading.Event()
-        self.error: BaseException | None = None
+        self.proc = subprocess.Popen([sys.executable, __file__, "--subscribe", str(port)],
+                                     stdout=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline()  # blocks until subscribed (or the client failed)
+        if line.strip() != "subscribed":
+            self.proc.kill()
+            raise RuntimeError(f"the client did not subscribe (it said {line!r})")
 
-    def run(self) -> None:
-        from websockets.exceptions import ConnectionClosed
-        from websockets.sync.client import connect
-
-        try:
-            with connect(f"ws://127.0.0.1:{self.port}", open_timeout=10, max_size=None,
-                         subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"]) as ws:
-                n_subs, grid_subs = 0, set()
-                while not self.stop.is_set():
-                    try:
-                        msg = ws.recv(timeout=0.2)
-                    except TimeoutError:
-                        continue
-                    except ConnectionClosed:
-                        return
-                    if isinstance(msg, str):
-                        op = json.loads(msg)
-                        if op.get("op") == "advertise":
-                            subs = [{"id": n_subs + k + 1, "channelId": ch["id"]}
-                                    for k, ch in enumerate(op["channels"])]
-                            grid_subs |= {s["id"] for s, ch in zip(subs, op["channels"],
-                                                                     strict=True)
-                                          if ch["topic"] == "/map_grid"}
-                            n_subs += len(subs)
-                            ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-                            if n_subs >= 3:
-                                self.subscribed.set()
-                    else:
-                        self.messages += 1
-                        self.maps += int.from_bytes(msg[1:5], "little") in grid_subs
-        except BaseException as exc:  # reported by the run
-            self.error = exc
-            self.subscribed.set()
+    def counts(self) -> dict:
+        out, _ = self.proc.communicate(timeout=60)
+        return json.loads(out.strip().splitlines()[-1])
 
 
 def _have_websockets() -> bool:
@@ -100,10 +104,26 @@ def _have_websockets() -> bool:
     return True
 
 
+def _timed(cls, name: str, spent: list[float]) -> None:
+    """Wrap ``cls.name`` so that the seconds spent in it add up in ``spent[0]``."""
+    inner = getattr(cls, name)
+
+    def wrapper(*a, **k):
+        t = time.perf_counter()
+        try:
+            return inner(*a, **k)
+        finally:
+            spent[0] += time.perf_counter() - t
+    wrapper.inner = inner
+    setattr(cls, name, wrapper)
+
+
 def _fit(scans, params: dict, live: dict | None, sink: str) -> dict:
     from potmap.api import fit_dataset
+    from potmap.export.foxglove_live import LiveMap
 
     stamps: list[float] = []
+    spent = [0.0]
 
     def progress(done: int, total: int) -> None:
         stamps.append(time.perf_counter())
@@ -116,24 +136,28 @@ def _fit(scans, params: dict, live: dict | None, sink: str) -> dict:
             def started(msg: str) -> None:  # the server is up: connect before the fit
                 nonlocal client
                 if client is None and msg.startswith("serving Foxglove on"):
-                    port = int(msg.rsplit(":", 1)[1])
-                    client = _Subscriber(port)
-                    client.start()
-                    if not client.subscribed.wait(30) or client.error is not None:
-                        raise RuntimeError(f"the client did not subscribe: {client.error}")
+                    client = _Subscriber(int(msg.rsplit(":", 1)[1]))
             live["notify"] = started
+    if live is not None:  # the publisher's own time, at each scan
+        for name in ("publish_scan", "publish_map"):
+            _timed(LiveMap, name, spent)
     t0 = time.perf_counter()
-    est = fit_dataset(scans, "bhm", params=params, progress=progress, live=live,
-                      random_state=0)
+    try:
+        est = fit_dataset(scans, "bhm", params=params, progress=progress, live=live,
+                          random_state=0)
+    finally:
+        for name in ("publish_scan", "publish_map"):
+            if hasattr(getattr(LiveMap, name), "inner"):
+                setattr(LiveMap, name, getattr(LiveMap, name).inner)
     wall = time.perf_counter() - t0
-    if client is not None:
-        client.stop.set()
-        client.join(10)
-        info["messages_received"] = client.messages
-        info["maps_received"] = client.maps
+    if client is not None:  # the server has stopped, so the client has ended
+        counts = client.counts()
+        info["messages_received"] = counts["messages"]
+        info["maps_received"] = counts["maps"]
     n = len(stamps)
     per_scan = (stamps[-1] - stamps[0]) / (n - 1) if n > 1 else float("nan")
     return {"ms_per_scan": 1e3 * per_scan, "wall_s": wall, "n_scans": n,
+            "publish_ms_per_scan": 1e3 * spent[0] / max(n, 1) if live is not None else None,
             "n_kernels": int(len(est.to_kernel_map())), **info}
 
 
@@ -146,7 +170,11 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--repeats", type=int, default=1, help="alternations plain / live")
     ap.add_argument("--tiny", action="store_true", help="40 simulated scans (seconds)")
     ap.add_argument("--json", default=None, help="write the figures to this JSON file")
+    ap.add_argument("--subscribe", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.subscribe is not None:
+        _subscribe(args.subscribe)
+        return {}
 
     import torch
 
@@ -179,13 +207,16 @@ def main(argv: list[str] | None = None) -> dict:
            "machine": {"python": platform.python_version(), "cpu": platform.processor(),
                        "cores": os.cpu_count(), "load": os.getloadavg()}}
     print(f"{name}: {len(scans)} scans, BHM, live stream at {args.live_hz:g} Hz to a {sink}")
-    print(f"{'run':6s} {'ms/scan':>9s} {'wall s':>8s} {'messages':>9s} {'maps':>5s}")
+    print(f"{'run':6s} {'ms/scan':>9s} {'publish ms/scan':>16s} {'wall s':>8s} "
+          f"{'messages':>9s} {'maps':>5s}")
     for k, v in runs.items():
         shown = []
         for key in ("messages_received", "maps_received"):
             got = [x.get(key) for x in v]
             shown.append("-" if got[0] is None else str(int(np.median(got))))
-        print(f"{k:6s} {med[k]:9.2f} {np.median([x['wall_s'] for x in v]):8.2f} "
+        pub = [x["publish_ms_per_scan"] for x in v]
+        pub_s = "-" if pub[0] is None else f"{np.median(pub):.3f}"
+        print(f"{k:6s} {med[k]:9.2f} {pub_s:>16s} {np.median([x['wall_s'] for x in v]):8.2f} "
               f"{shown[0]:>9s} {shown[1]:>5s}")
     print(f"overhead of the live stream: {overhead:+.1f} % per scan (target: at most +20 %)")
     if args.json:

@@ -365,6 +365,42 @@ def test_a_scan_with_dropped_beams_keeps_its_angles():
     assert (s, e) == (-1.0, 1.0) and same.size == 21
 
 
+class SlowModel:
+    """A model whose prediction costs 10 microseconds a cell."""
+
+    def __init__(self, inner, cost: float = 10e-6) -> None:
+        self.inner, self.cost, self.cells = inner, cost, []
+
+    def bounds(self):
+        return self.inner.bounds()
+
+    def predict_std(self, X):
+        self.cells.append(len(X))
+        time.sleep(self.cost * len(X))
+        return self.inner.predict_std(X)
+
+
+def test_a_slow_prediction_makes_coarser_live_maps_not_a_slower_fit(model, scans, tmp_path):
+    slow = SlowModel(model.to_kernel_map())
+    with LiveMap(port=0, hz=0.5, linger=0, record=tmp_path / "r.mcap") as live:
+        for i, scan in enumerate(scans):
+            live.publish_scan(i, scan)
+        spent = []
+        for _ in range(4):
+            t0 = time.monotonic()
+            live.publish_map(slow, force=True)
+            spent.append(time.monotonic() - t0)
+            time.sleep(0.05)
+        live.finish(slow)
+    first, *later, final = slow.cells
+    assert first <= 11_000  # about 10,000 before the cost of a cell is known
+    # then each map takes about 5 % of the time between two maps (2 s at 0.5 Hz) ...
+    assert max(spent[1:]) < 0.05 * 2.0 * 1.5, spent
+    assert all(2_000 < c < first for c in later), slow.cells
+    # ... and the final map has the full resolution
+    assert final > 5 * max(later)
+
+
 def test_a_port_in_use_is_a_clear_error(tmp_path, scans):
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
@@ -544,8 +580,9 @@ def test_live_abhm_sends_each_regions_map_as_it_completes(scans, tmp_path):
     for grid, km in zip(grids[:-1], partial, strict=True):
         assert_grid_is_the_models(grid, km)
     # every region changes the map (ABHM's background first, corrected region by region)
-    p = [grid_arrays(g)[0]["p_occupied"] for g in grids[:-1]]
-    assert all(a.shape == b.shape and not np.array_equal(a, b) for a, b in zip(p, p[1:], strict=False))
+    _, centres = grid_arrays(grids[-1])
+    p = [km.predict_std(centres)[0] for km in partial]
+    assert all(not np.allclose(a, b) for a, b in zip(p, p[1:], strict=False))
     assert_grid_is_the_models(grids[-1], m)
 
 

@@ -10,11 +10,12 @@ publishes, while a map is fitted:
 ``/map_grid`` (``foxglove.Grid``, frame ``map``)
     The map so far, with float32 fields ``p_occupied`` and ``std``, as
     :func:`~potmap.export.foxglove_mcap.write_foxglove_mcap` writes it. It is predicted over
-    the area the scans have covered so far, at the finest resolution that keeps it under
-    ``max_cells`` cells (250,000), at most ``hz`` times a second, and less often when one
-    map costs more than a tenth of the time between two (so that the stream adds little to
-    the fit, however slow the model's prediction is). Nothing is predicted while no client
-    is subscribed and nothing is recorded.
+    the area the scans have covered so far, at most ``hz`` times a second, at the finest
+    resolution (down to 5 cm, at most ``max_cells`` cells) whose prediction takes at most
+    5 % of the time since the previous map, from the cost per cell that the maps before it
+    took (the first has at most 10,000 cells); a map that takes longer anyway delays the
+    next. So the maps add about 5 % to the fit, however slow the model's prediction is. Nothing is predicted while no client is subscribed and nothing is recorded. The
+    final map has the full resolution (``max_cells``).
 
 When the fit ends, the final map (over the model's whole area) is published, the recording
 (``record=FILE.mcap``: the same stream, through the SDK's MCAP sink) is closed and moved
@@ -26,7 +27,8 @@ these topics.
 The publisher hangs off the fits' own progress hooks: :meth:`LiveMap.scan_hook` off
 :func:`potmap.models.pipeline.map_scans` (BHM), :meth:`LiveMap.region_hook` off the
 ``on_region`` of :func:`potmap.models.abhm.fit_abhm_scans` (ABHM: the scans first, then each
-region's map as it completes, joined with the regions before it) and :meth:`LiveMap.transfer_hook` off the ``on_scan`` of
+region's map as it completes, joined with the regions before it) and
+:meth:`LiveMap.transfer_hook` off the ``on_scan`` of
 :func:`potmap.mapping.distributed.distributed_transfer` (POT / RePOT: the transported
 kernels so far, fused as the transport fuses them; the final map is the result, refined for
 RePOT).
@@ -85,7 +87,10 @@ SCAN_TOPIC = "/scan"
 TF_TOPIC = "/tf"
 SENSOR_FRAME = "base_scan"
 #: a live map may take at most this share of the time between two maps
-_MAP_SHARE = 0.1
+_MAP_SHARE = 0.05
+#: the most cells of the first live map (before a cost per cell is known), and the fewest of any
+_FIRST_CELLS = 10_000
+_FEWEST_CELLS = 2_000
 #: the finest cell of a live map, metres
 _FINEST = 0.05
 #: margin (m) around the covered area
@@ -184,8 +189,8 @@ def _even_beams(angles: np.ndarray, ranges: np.ndarray) -> tuple[float, float, n
     start, end = float(angles[0]), float(angles[-1])
     if angles.size > 2:
         d = np.diff(angles)
-        step = float(np.min(d))
-        if step > 0 and not np.allclose(d, d[0], rtol=1e-6, atol=1e-12):
+        step, top = float(d.min()), float(d.max())
+        if step > 0 and top - step > 1e-6 * top:
             idx = np.rint((angles - angles[0]) / step).astype(np.int64)
             if (np.all(np.diff(idx) > 0) and idx[-1] < 16 * angles.size
                     and np.allclose(angles[0] + idx * step, angles, atol=0.25 * step)):
@@ -218,7 +223,8 @@ class LiveMap:
         Also write the stream to this MCAP file (``.mcap`` appended when missing).
     host : str, default "127.0.0.1"
     max_cells : int, default 250000
-        The most cells of a map.
+        The most cells of a map: the final map's; a live map has fewer when its prediction
+        would take more than 5 % of the time since the previous one.
     notify : callable, optional
         ``notify(message)`` when the server starts and when the final map is served.
     on_final : callable, optional
@@ -282,7 +288,13 @@ class LiveMap:
                 raise PotmapError(f"cannot write the recording {self.record}: {exc}") from exc
         self._open = True
         self._bounds: list[float] | None = None
-        self._next_map = time.monotonic() + 1.0 / self.hz
+        self._pending: list[Scan] = []
+        m = fg.messages
+        self._identity = m.Pose(position=m.Vector3(x=0.0, y=0.0, z=0.0),
+                                orientation=m.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+        self._next_map = self._last_map = time.monotonic()
+        self._next_map += 1.0 / self.hz
+        self._cell_cost: float | None = None  # seconds per cell of a live map, measured
         self._last_scan = None
         self._final: list = []
         self._agg = None
@@ -314,17 +326,24 @@ class LiveMap:
         self._check_open()
         if not isinstance(scan, Scan):
             raise ValidationError(f"scan must be a Scan, got {type(scan).__name__}")
-        pts = np.vstack([scan.hits(), scan.pose[None, :2]])
-        lo, hi = pts.min(0), pts.max(0)
-        b = self._bounds
-        self._bounds = [lo[0], lo[1], hi[0], hi[1]] if b is None else [
-            min(b[0], lo[0]), min(b[1], lo[1]), max(b[2], hi[0]), max(b[3], hi[1])]
+        self._pending.append(scan)  # its extent is taken when a map is made
         self.n_scans += 1
         self._last_scan = (index, scan)
         if self._wanted(self._tf_ch) or self._wanted(self._scan_ch):
             tf, ls = self._scan_messages(scan)
             self._tf_ch.log(tf)
             self._scan_ch.log(ls)
+
+    def _covered(self) -> list[float] | None:
+        """``[xmin, ymin, xmax, ymax]`` of the scans' poses and hits so far (None: no scan)."""
+        if self._pending:
+            pts = np.vstack([np.vstack([s.hits(), s.pose[None, :2]]) for s in self._pending])
+            self._pending.clear()
+            lo, hi = pts.min(0), pts.max(0)
+            b = self._bounds
+            self._bounds = [lo[0], lo[1], hi[0], hi[1]] if b is None else [
+                min(b[0], lo[0]), min(b[1], lo[1]), max(b[2], hi[0]), max(b[3], hi[1])]
+        return self._bounds
 
     def _scan_messages(self, scan: Scan):
         """``(FrameTransform, LaserScan)`` of a scan."""
@@ -339,9 +358,8 @@ class LiveMap:
         start, end, ranges = _even_beams(scan.angles,
                                          np.where(scan.returned, scan.ranges, np.inf))
         ls = m.LaserScan(timestamp=stamp, frame_id=SENSOR_FRAME,
-                         pose=m.Pose(position=m.Vector3(x=0.0, y=0.0, z=0.0),
-                                     orientation=m.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
-                         start_angle=start, end_angle=end, ranges=ranges.tolist())
+                         pose=self._identity, start_angle=start, end_angle=end,
+                         ranges=ranges.tolist())
         return tf, ls
 
     def _area(self, model, covered: bool):
@@ -350,28 +368,35 @@ class LiveMap:
             area = check_area(model_bounds(model))
         except (PotmapError, ValueError, AttributeError):
             area = None
-        if covered and self._bounds is not None:
-            b = self._bounds
+        b = self._covered()
+        if covered and b is not None:
             seen = (b[0] - _PAD, b[1] - _PAD, b[2] + _PAD, b[3] + _PAD)
             if area is None:
                 return check_area(seen)
             inter = (max(area[0], seen[0]), max(area[1], seen[1]),
                      min(area[2], seen[2]), min(area[3], seen[3]))
             return check_area(inter) if inter[2] > inter[0] and inter[3] > inter[1] else area
-        if area is None and self._bounds is not None:
-            b = self._bounds
+        if area is None and b is not None:
             return check_area((b[0] - _PAD, b[1] - _PAD, b[2] + _PAD, b[3] + _PAD))
         return area
 
-    def _grid(self, model, covered: bool):
+    def _grid(self, model, covered: bool, max_cells: int | None = None):
         area = self._area(model, covered)
         if area is None:
             raise ValidationError("cannot tell the live map's area: no scans yet and the model "
                                   "has no bounds")
-        res = default_resolution(area, max_cells=self.max_cells, finest=_FINEST)
+        res = default_resolution(area, max_cells=max_cells or self.max_cells, finest=_FINEST)
         raster = rasterize(model, resolution=res, area=area)
         t = 0.0 if self._last_scan is None else float(self._last_scan[1].time)
-        return grid_message(self._fg, raster, time=t)
+        return grid_message(self._fg, raster, time=t), raster.width * raster.height
+
+    def _live_cells(self, now: float) -> int:
+        """The most cells of a live map now: what 5 % of the time since the last map
+        buys at the measured cost per cell."""
+        if self._cell_cost is None:
+            return min(self.max_cells, _FIRST_CELLS)
+        budget = _MAP_SHARE * max(1.0 / self.hz, now - self._last_map)
+        return int(min(self.max_cells, max(_FEWEST_CELLS, budget / self._cell_cost)))
 
     def map_due(self) -> bool:
         """Whether a live map is due now (the rate limit, and someone to send it to)."""
@@ -384,9 +409,11 @@ class LiveMap:
         if not force and not self.map_due():
             return False
         t0 = time.monotonic()
-        msg = self._grid(model, covered=True)
+        msg, cells = self._grid(model, covered=True, max_cells=self._live_cells(t0))
         self._grid_ch.log(msg)
         t1 = time.monotonic()
+        self._cell_cost = (t1 - t0) / max(cells, 1)
+        self._last_map = t1
         self._next_map = t1 + max(1.0 / self.hz - (t1 - t0),
                                   (t1 - t0) * (1.0 / _MAP_SHARE - 1.0))
         self.n_maps += 1
@@ -445,7 +472,7 @@ class LiveMap:
         recording, call ``on_final(model)``, keep serving for ``linger`` seconds or until Ctrl-C, then stop."""
         self._check_open()
         fg = self._fg
-        msgs = [(self._grid_ch, self._grid(model, covered=False))]
+        msgs = [(self._grid_ch, self._grid(model, covered=False)[0])]
         km = _kernel_map_of(model)
         if km is not None:
             kch = fg.channels.PointCloudChannel("/map_kernels", context=self._ctx)
