@@ -190,7 +190,10 @@ def free_port() -> int:
 
 
 def port_is_free(port: int) -> bool:
+    """Whether a server could listen on the port now (connections of the stopped server in
+    TIME_WAIT do not count: servers bind with SO_REUSEADDR)."""
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
         except OSError:
@@ -399,6 +402,14 @@ def test_a_slow_prediction_makes_coarser_live_maps_not_a_slower_fit(model, scans
     assert all(2_000 < c < first for c in later), slow.cells
     # ... and the final map has the full resolution
     assert final > 5 * max(later)
+
+
+def test_the_port_is_free_as_soon_as_the_live_map_is_closed():
+    for _ in range(20):  # the SDK's server lets its socket go a little after stop()
+        with LiveMap(port=0) as live:
+            port = live.port
+            assert not port_is_free(port)
+        assert port_is_free(port)
 
 
 def test_a_port_in_use_is_a_clear_error(tmp_path, scans):

@@ -77,7 +77,7 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
     live : dict, optional
         Serve the map to Foxglove while it is fitted (``potmap fit --live``): the keyword
         arguments of :class:`potmap.export.foxglove_live.LiveMap` (``port``, ``hz``,
-        ``linger``, ``record``, ``host``, ``notify``). The server starts before the fit (a
+        ``linger``, ``record``, ``host``, ``notify``, ``on_final``). The server starts before the fit (a
         bad option or a port in use fails first) and returns after the final map has been
         served for ``linger`` seconds (None: until Ctrl-C). Needs ``potmap[foxglove]``.
 

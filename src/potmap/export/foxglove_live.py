@@ -200,6 +200,30 @@ def _even_beams(angles: np.ndarray, ranges: np.ndarray) -> tuple[float, float, n
     return start, end, ranges
 
 
+def _wait_port_free(host: str, port: int, timeout: float = 5.0) -> bool:
+    """Wait until a server could listen on ``host:port`` again; whether it could."""
+    import socket
+
+    try:
+        family, _, _, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    except OSError:
+        return True
+    end = time.monotonic() + timeout
+    while True:
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(addr)
+                return True
+            except OSError:
+                pass
+        if time.monotonic() >= end:
+            log.warning("port %d on %s still in use %.0f s after the server stopped", port,
+                        host, timeout)
+            return False
+        time.sleep(0.002)
+
+
 def _bind_error(exc: Exception, host: str, port: int) -> PotmapError:
     msg = str(exc)
     if "in use" in msg.lower():
@@ -537,6 +561,9 @@ class LiveMap:
         if self._server is not None:
             server, self._server = self._server, None
             server.stop()
+            # the SDK closes its listening socket a few milliseconds after stop() returns:
+            # wait for it, so that the port is free when close() returns
+            _wait_port_free(self.host, self.port)
 
     def close(self) -> None:
         """Stop the server; an unfinished recording is deleted (``record`` left as it was)."""
