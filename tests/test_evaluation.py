@@ -81,12 +81,21 @@ def test_evaluate_empty():
         evaluate(ScanSequence([]), "bhm")
 
 
-def test_all_free_scans_map_to_free():
+def test_scans_without_a_single_return_are_refused():
     a = np.linspace(-np.pi, np.pi, 180, endpoint=False)
     seq = ScanSequence([Scan([0, 0, 0], a, np.full(180, 10.0), 10.0, t) for t in range(5)])
-    r = evaluate(seq, "bhm", protocol="beams", seed=0, measure_query=False)
-    assert r.acc == 1.0  # every test point is free and predicted free
-    assert np.isnan(r.auc)
+    with pytest.raises(ValidationError, match="no return.*nothing to map"):
+        evaluate(seq, "bhm", protocol="beams", seed=0, measure_query=False)
+
+
+def test_all_free_test_points_score_free():
+    # one wall beam per scan gives the scans a reach; every test beam is free space
+    a = np.linspace(-np.pi, np.pi, 180, endpoint=False)
+    r = np.full(180, 10.0)
+    r[0] = 8.0
+    seq = ScanSequence([Scan([0, 0, 0], a, r, 10.0, t) for t in range(5)])
+    res = evaluate(seq, "bhm", protocol="beams", seed=0, measure_query=False)
+    assert res.acc > 0.95
 
 
 @pytest.mark.shared_data

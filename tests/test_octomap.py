@@ -162,7 +162,9 @@ def test_dense_and_sparse_cell_tables_agree(octomap, monkeypatch):
 def test_no_return_beams_mark_free_cells_only(octomap):
     scan = Scan([1.0, 2.0, 0.5], ANGLES, np.full(N_BEAMS, 3.0), max_range=3.0)
     assert not scan.returned.any()
-    m = OctoMapBaseline().fit([scan])
+    # by default a scan without a single return credits no free space (nothing verifies it)
+    assert OctoMapBaseline().fit([scan]).n_leaves_ == 0
+    m = OctoMapBaseline(free_range=np.inf).fit([scan])
     values = [it.getValue() for it in m.tree_.begin_leafs()]
     assert len(values) > 0 and max(values) < 0  # every observed cell is free
     centre = np.array([1.0, 2.0])
@@ -186,10 +188,14 @@ def test_mixed_scan_and_max_range_cut(octomap):
     ranges = np.where(np.arange(N_BEAMS) % 2 == 0, 2.0, 10.0)
     scan = Scan([0.0, 0.0, 0.0], ANGLES, ranges, max_range=10.0)
     d = np.column_stack([np.cos(ANGLES), np.sin(ANGLES)])
-    m = OctoMapBaseline().fit([scan])
+    m = OctoMapBaseline(free_range=np.inf).fit([scan])
     assert (m.predict_proba(2.0 * d[::2])[:, 1] > 0.5).all()
     assert (m.predict_proba(6.0 * d[1::2])[:, 1] < 0.5).all()
     np.testing.assert_array_equal(m.predict_proba(10.5 * d)[:, 1], 0.5)
+    # by default the no-return beams are free only as far as the scan's returns reach (2 m)
+    m = OctoMapBaseline().fit([scan])
+    assert (m.predict_proba(1.0 * d[1::2])[:, 1] < 0.5).all()
+    np.testing.assert_array_equal(m.predict_proba(3.5 * d[1::2])[:, 1], 0.5)
     # free_range shorter than max_range: no-return beams go in a separate batch
     m = OctoMapBaseline(free_range=4.0).fit([scan])
     assert (m.predict_proba(2.0 * d[::2])[:, 1] > 0.5).all()

@@ -214,6 +214,7 @@ def test_bad_sampling_options_are_named_before_any_scan(scans):
     with pytest.raises(ValidationError, match="free_range"):
         fit_dataset(ScanSequence(no_return_scans(2)), "abhm", free_range=float("nan"))
     # inf is allowed: capped at each scan's max_range, like every value above it
-    a = map_scans(KNNVote(), no_return_scans(2), free_range=np.inf, random_state=0)
-    b = map_scans(KNNVote(), no_return_scans(2), random_state=0)
+    scans2 = no_return_scans(2)
+    a = map_scans(KNNVote(), scans2, free_range=np.inf, random_state=0)
+    b = map_scans(KNNVote(), scans2, free_range=scans2[0].max_range, random_state=0)
     np.testing.assert_array_equal(a.y_, b.y_)

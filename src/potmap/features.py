@@ -312,6 +312,39 @@ class HingeGrid:
             phi *= valid
             yield flat, phi, valid
 
+    def exterior_sq(self, X: np.ndarray) -> np.ndarray:
+        """``sum phi(x, h)^2`` over the hinges ``h`` of the *unbounded* lattice that lie outside
+        this one (``(n,)``, 0 for points whose every neighbour is inside).
+
+        The lattice is a window of an infinite one whose other hinges were never reached by
+        data, so their weights are at the prior: a map adds ``prior_var`` times this to its
+        logit variance, which keeps a point far outside the window at the prior.
+
+        Examples
+        --------
+        >>> g = HingeGrid.from_area((0, 0, 10, 10), spacing=1.0, gamma=2.0)
+        >>> inside, far = g.exterior_sq(np.array([[5.0, 5.0], [500.0, 5.0]]))
+        >>> float(inside), round(float(far), 2)
+        (0.0, 1.07)
+        """
+        X = np.asarray(X, dtype=np.float64).reshape(-1, 2)
+        out = np.zeros(X.shape[0])
+        if X.shape[0] == 0:
+            return out
+        st, frac, base, box = self._cells(X)
+        if self._inside(box):
+            return out
+        r2max = (self.radius / self.spacing) ** 2
+        gs2 = 2.0 * self.gamma * self.spacing ** 2
+        nx, ny = self.shape
+        for di, dj in st.tolist():
+            ex, ey = frac[:, 0] - di, frac[:, 1] - dj
+            d2 = ex * ex + ey * ey
+            i, j = base[:, 0] + di, base[:, 1] + dj
+            outside = (d2 <= r2max) & ((i < 0) | (i >= nx) | (j < 0) | (j >= ny))
+            out += np.exp(-gs2 * d2) * outside
+        return out
+
     def features(self, X) -> sp.csr_matrix:
         """Sparse features ``(n, n_hinges)`` of points ``X`` (equal to :func:`rbf_features`)."""
         X = check_points("X", X)

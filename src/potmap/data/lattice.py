@@ -45,6 +45,12 @@ class LatticePrior:
     touched : (shape[0] * shape[1],) bool array
         True for the hinges (flat index ``i * shape[1] + j``) that are *not* at the prior; they
         contribute nothing here (the map holds them as kernels).
+    unbounded : bool, default False
+        The lattice is a window of an infinite one: every hinge outside the window is
+        untouched too and adds its prior variance (:meth:`HingeGrid.exterior_sq
+        <potmap.features.HingeGrid.exterior_sq>`), so a map far from its data returns to the
+        prior instead of to a variance of 0. Maps potmap fits set it; False reads files that
+        predate it.
 
     Examples
     --------
@@ -62,6 +68,7 @@ class LatticePrior:
     gamma: float
     prior_var: float
     touched: np.ndarray
+    unbounded: bool = False
 
     def __post_init__(self) -> None:
         o = np.asarray(self.origin, dtype=np.float64).reshape(-1)
@@ -90,6 +97,9 @@ class LatticePrior:
         object.__setattr__(self, "origin", (float(o[0]), float(o[1])))
         object.__setattr__(self, "shape", (int(s[0]), int(s[1])))
         object.__setattr__(self, "touched", t)
+        if not isinstance(self.unbounded, (bool, np.bool_)):
+            raise ValidationError(f"unbounded must be True or False, got {self.unbounded!r}")
+        object.__setattr__(self, "unbounded", bool(self.unbounded))
 
     @property
     def n_hinges(self) -> int:
@@ -132,7 +142,7 @@ def lattices_to_file(lattices, prefix: str) -> tuple[list[dict], dict[str, np.nd
     meta, arrays = [], {}
     for k, lp in enumerate(lattices):
         meta.append({"origin": list(lp.origin), "spacing": lp.spacing, "shape": list(lp.shape),
-                     "gamma": lp.gamma, "prior_var": lp.prior_var})
+                     "gamma": lp.gamma, "prior_var": lp.prior_var, "unbounded": lp.unbounded})
         arrays[f"{prefix}{k}__touched"] = np.packbits(lp.touched)
     return meta, arrays
 
@@ -152,5 +162,5 @@ def lattices_from_file(meta: Any, arrays: dict[str, np.ndarray], prefix: str
             raise ValueError(f"{prefix}{k}__touched must hold {n} packed flags")
         touched = np.unpackbits(packed, count=n).astype(bool)
         out.append(LatticePrior(tuple(d["origin"]), d["spacing"], shape, d["gamma"],
-                                d["prior_var"], touched))
+                                d["prior_var"], touched, bool(d.get("unbounded", False))))
     return tuple(out)

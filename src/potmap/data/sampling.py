@@ -4,9 +4,17 @@ Each returned beam (range below ``max_range``) gives its end point as an occupie
 (label 1). Free points (label 0) are sampled along each beam: ``n = round(L * free_density)``
 (at least one for a beam of positive length) at fractions ``U[margin, 1 - margin]`` of the
 free length ``L``. For a returned beam ``L`` is its range; for a beam with no return it is
-``free_range`` (default: the scan's ``max_range``) and the beam gives free points only.
-Free points are never placed closer than ``margin * L`` to the hit, so they do not land on
-the obstacle surface.
+``free_range`` and the beam gives free points only. Free points are never placed closer than
+``margin * L`` to the hit, so they do not land on the obstacle surface.
+
+A beam with no return (REP 117's ``+inf``, or a reading at ``max_range``) says only that
+nothing reflected the beam: indoors that is mostly glass, an open door or a dropout, not
+``max_range`` metres of verified free space. By default (``free_range=None``) such a beam is
+credited free up to the scan's own reach, :func:`no_return_cap`: the
+``NO_RETURN_QUANTILE`` (90 %) quantile of the ranges of the scan's returned beams, so an
+office scan credits a few metres and an outdoor one tens of metres. A number overrides it
+(clamped to the scan's ``max_range``; ``inf`` credits the whole ``max_range``); 0 drops such
+beams.
 """
 
 from __future__ import annotations
@@ -20,13 +28,76 @@ from ..errors import ValidationError
 from .points import LabelledPoints
 from .scan import Scan
 
-__all__ = ["scan_to_points", "scans_to_points", "check_sampling", "DEFAULT_FREE_DENSITY",
-           "DEFAULT_MARGIN"]
+__all__ = ["scan_to_points", "scans_to_points", "check_sampling", "no_return_cap",
+           "check_has_returns",
+           "free_length", "DEFAULT_FREE_DENSITY", "DEFAULT_MARGIN", "NO_RETURN_QUANTILE"]
 
 #: free points per metre of beam (chosen by measurement, see docs/defaults.md)
 DEFAULT_FREE_DENSITY = 0.5
 #: fraction of a beam's length left out at each end when sampling free points
 DEFAULT_MARGIN = 0.05
+#: a beam without a return is credited free up to this quantile of the scan's hit ranges
+#: (chosen on the dev logs: docs/defaults.md, "Beams without a return")
+NO_RETURN_QUANTILE = 0.9
+
+
+def no_return_cap(scan: Scan) -> float:
+    """The free length credited by default to a beam of ``scan`` without a return.
+
+    The ``NO_RETURN_QUANTILE`` quantile of the ranges of the scan's returned beams (its own
+    reach), never more than its ``max_range``; 0 for a scan without a single return (nothing
+    verifies any free space there).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from potmap.data import Scan
+    >>> s = Scan([0, 0, 0], np.linspace(-1, 1, 11), [1.0] * 5 + [80.0] + [3.0] * 5, max_range=80)
+    >>> round(no_return_cap(s), 2)
+    3.0
+    """
+    r = scan.ranges
+    hit = r[(r < scan.max_range) & (r > 0)]
+    if hit.size == 0:
+        return 0.0
+    return float(min(np.quantile(hit, NO_RETURN_QUANTILE), scan.max_range))
+
+
+def check_has_returns(scans: Iterable[Scan], free_range: float | None = None) -> None:
+    """A ``ValidationError`` when no beam of ``scans`` has a return and ``free_range`` is the
+    default: no hit and, with free space credited only up to the scans' own reach, no free
+    point either; nothing to map.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from potmap.data import Scan
+    >>> s = Scan([0, 0, 0], np.linspace(-1, 1, 5), np.full(5, 30.0), max_range=30)
+    >>> check_has_returns([s])
+    Traceback (most recent call last):
+    ...
+    potmap.errors.ValidationError: every beam of the 1 scans has no return: nothing to map (a beam without a return is credited free only up to its scan's returns; give free_range to credit such beams anyway)
+    """
+    if free_range is not None:
+        return
+    n = 0
+    for s in scans:
+        n += 1
+        if s.returned.any():
+            return
+    if n:
+        raise ValidationError(
+            f"every beam of the {n} scans has no return: nothing to map (a beam without a "
+            "return is credited free only up to its scan's returns; give free_range to credit "
+            "such beams anyway)")
+
+
+def free_length(scan: Scan, free_range: float | None) -> float:
+    """The free length of a beam of ``scan`` without a return: ``free_range`` clamped to
+    the scan's ``max_range``, or :func:`no_return_cap` when it is None."""
+    if free_range is None:
+        return no_return_cap(scan)
+    return float(min(free_range, scan.max_range))
 
 
 def check_sampling(free_density: float | None = None, margin: float | None = None,
@@ -34,8 +105,8 @@ def check_sampling(free_density: float | None = None, margin: float | None = Non
     """The beam-sampling options as floats, or a ``ValidationError`` naming the bad one.
 
     ``free_density`` > 0, ``margin`` in [0, 0.5) (None: the module's defaults), ``free_range``
-    None or >= 0 (``inf`` is allowed: it is capped at each scan's ``max_range``, as every value
-    above it is).
+    None (each scan's :func:`no_return_cap`) or >= 0 (``inf`` is allowed: it is capped at each
+    scan's ``max_range``, as every value above it is).
 
     Examples
     --------
@@ -78,8 +149,9 @@ def scan_to_points(
     margin : float
         Fraction in [0, 0.5) of each beam left out at both ends when sampling free points.
     free_range : float, optional
-        Length of free space credited to a beam with no return (default ``scan.max_range``,
-        and never more); 0 drops such beams.
+        Length of free space credited to a beam with no return (default
+        :func:`no_return_cap`, the scan's own reach; never more than ``scan.max_range``); 0
+        drops such beams.
     scan_index : int
         Value stored in ``LabelledPoints.scan``.
     beams : ndarray of int, optional
@@ -96,14 +168,13 @@ def scan_to_points(
     (90, 360)
     """
     free_density, margin, free_range = check_sampling(free_density, margin, free_range)
-    if free_range is None:
-        free_range = scan.max_range
+    free_range = free_length(scan, free_range)
     rng = check_random_state(random_state)
 
     idx = np.arange(scan.n_beams) if beams is None else np.asarray(beams, dtype=np.int64)
     r = scan.ranges[idx]
     hit = (r < scan.max_range) & (r > 0)
-    length = np.where(hit, r, min(free_range, scan.max_range))
+    length = np.where(hit, r, free_range)
     cos = np.cos(scan.angles[idx] + scan.pose[2])
     sin = np.sin(scan.angles[idx] + scan.pose[2])
     x0, y0 = scan.pose[0], scan.pose[1]

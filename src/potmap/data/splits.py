@@ -32,7 +32,7 @@ import numpy as np
 from .._validation import check_in, check_int
 from ..errors import ValidationError
 from .points import LabelledPoints
-from .sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, scan_to_points
+from .sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, check_has_returns, scan_to_points
 from .scan import Scan, ScanSequence
 
 __all__ = ["HoldOut", "EvaluationPlan", "make_holdout", "make_forward", "make_plan",
@@ -397,6 +397,7 @@ def make_plan(data: ScanSequence | LabelledPoints, protocol: str = "beams", seed
             f"data must be a ScanSequence or LabelledPoints, got {type(data).__name__}")
     if len(data) == 0:
         raise ValidationError("data has no scans")
+    check_has_returns(data)
     if protocol == "forward":
         return make_forward(data, seed, free_density=free_density, margin=margin, **opts)
     hold = make_holdout(data, protocol, seed, **opts)

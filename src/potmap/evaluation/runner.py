@@ -144,7 +144,8 @@ def _run_points_model(est, plan: EvaluationPlan, progress) -> Run:
 
     def absorb(i: int) -> int:
         pts = next(it)
-        est.partial_fit(pts.X, pts.y)
+        if len(pts):  # a scan whose beams all lack a return gives no point
+            est.partial_fit(pts.X, pts.y)
         return len(pts)
 
     def predict(test):

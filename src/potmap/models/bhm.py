@@ -590,6 +590,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
                 F = self._design(X[s:s + batch_size]).toarray()
                 mean[s:s + batch_size] = F @ self.mean_
                 var[s:s + batch_size] = np.einsum("ij,jk,ik->i", F, self._cov, F)
+            var += self._exterior_var(X)
             return mean, var
         mean[:] = 0.0
         var[:] = 0.0
@@ -606,7 +607,17 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         if self.bias:
             mean += self.mean_[-1]
             var += 1.0 / self._prec[-1]
+        var += self._exterior_var(X)
         return mean, var
+
+    def _exterior_var(self, X: np.ndarray) -> np.ndarray:
+        """The prior variance of the hinges beyond the stored lattices (they are windows of
+        unbounded lattices whose other hinges no data reached), so that the map returns to its
+        prior, not to a confident constant, away from its area."""
+        out = np.zeros(X.shape[0])
+        for g, _ in self._blocks():
+            out += g.exterior_sq(X) / self._prior_prec(g)
+        return out
 
     # ------------------------------------------------------------------ export & files
     def to_kernel_map(self, *, untouched: bool | str = False) -> KernelMap:
@@ -618,9 +629,9 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         than the BHM. ``untouched=True`` keeps every hinge of the lattice as a kernel (mean 0,
         prior variance for the untouched ones); ``untouched="lattice"`` keeps the touched ones
         as kernels and carries the others as the map's ``lattices``
-        (:class:`~potmap.data.lattice.LatticePrior`, one per lattice: the same predictions,
-        a fraction of the kernels). With either, mean and variance equal
-        :meth:`predict_logit`'s.
+        (:class:`~potmap.data.lattice.LatticePrior`, one per lattice, unbounded: the same
+        predictions, a fraction of the kernels). With either, mean and variance equal
+        :meth:`predict_logit`'s, beyond the lattices' area too.
         """
         self._check_fitted()
         return kernel_map_of(self, untouched)

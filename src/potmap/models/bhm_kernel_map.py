@@ -28,10 +28,13 @@ def kernel_map_of(model, untouched: bool | str = False):
             touched = (model.mean_[sl] != 0) | (np.abs(var[sl] - prior_var)
                                                > 1e-12 * prior_var)
             lattices.append(LatticePrior(g.origin, g.spacing, g.shape, g.gamma, prior_var,
-                                         touched))
+                                         touched, unbounded=True))
         else:
             touched = (model.mean_[sl] != 0) | (var[sl] < prior_var * (1 - 1e-12)) \
                 | (untouched is True)
+            if untouched is True:  # every hinge a kernel; beyond the lattice, the prior
+                lattices.append(LatticePrior(g.origin, g.spacing, g.shape, g.gamma, prior_var,
+                                             np.ones(g.n_hinges, dtype=bool), unbounded=True))
         H.append(g.hinges()[touched])
         G.append(np.full(int(touched.sum()), g.gamma))
         M.append(model.mean_[sl][touched])

@@ -29,11 +29,17 @@ from .._validation import check_points
 from ..data.kernels import KernelParams, check_kernel_arrays, check_lattices
 from ..data.lattice import LatticePrior
 from ..errors import ValidationError
-from ..features import DEFAULT_CUTOFF, HingeGrid, rbf_features
+from ..features import DEFAULT_CUTOFF, HingeGrid, lengthscale_to_gamma, rbf_features
 from ..io.kernelfile import load_kernel_params, save_kernel_params
 from .predictive import ProbitPredictions
 
-__all__ = ["KernelMap"]
+__all__ = ["KernelMap", "BACKGROUND_SPACING", "BACKGROUND_PRIOR_VAR"]
+
+#: spacing (m) of the background lattice of :meth:`KernelMap.with_background` (a BHM's coarse
+#: lattice at its default hinge spacing)
+BACKGROUND_SPACING = 2.0
+#: prior variance of the background lattice's weights (a BHM's default ``prior_var``)
+BACKGROUND_PRIOR_VAR = 30.0
 
 
 @dataclass(eq=False)
@@ -134,14 +140,61 @@ class KernelMap(ProbitPredictions):
             self._lattice_cache = [
                 (HingeGrid(lp.origin, lp.spacing, lp.shape, lp.gamma, self.cutoff),
                  np.where(lp.touched, 0.0, lp.prior_var)) for lp in self.lattices]
-        for grid, pv in self._lattice_cache:
+        for (grid, pv), lp in zip(self._lattice_cache, self.lattices, strict=True):
             for s in range(0, X.shape[0], 65536):
                 o = out[s:s + 65536]
-                for flat, phi, _ in grid.iter_offsets(X[s:s + 65536]):
-                    phi *= phi
-                    phi *= pv[flat]
-                    o += phi
+                if lp.n_untouched:
+                    for flat, phi, _ in grid.iter_offsets(X[s:s + 65536]):
+                        phi *= phi
+                        phi *= pv[flat]
+                        o += phi
+                if lp.unbounded:
+                    o += lp.prior_var * grid.exterior_sq(X[s:s + 65536])
         return out
+
+    def with_background(self, *, spacing: float = BACKGROUND_SPACING,
+                        lengthscale: float | None = None,
+                        prior_var: float = BACKGROUND_PRIOR_VAR) -> KernelMap:
+        """This map with an unbounded background lattice at its prior: wherever no kernel
+        of the map is within reach, the logit's variance is the prior's, so a point far from
+        every kernel predicts 0.5 with a wide standard deviation instead of a confident
+        constant.
+
+        The background is a lattice of ``spacing`` (default 2 m, the coarse lattice of a
+        BHM) with kernels of ``lengthscale`` (default ``spacing / 2``) whose weights are
+        ``N(0, prior_var)``; the hinges within the cutoff radius of a kernel of the map count
+        as touched (their space is the map's: they add nothing), every other hinge, to
+        infinity, adds ``prior_var * phi^2`` (:class:`~potmap.data.lattice.LatticePrior`,
+        ``unbounded``). A map that already has an unbounded lattice is returned as it is.
+
+        Examples
+        --------
+        >>> km = KernelMap([[0.0, 0.0]], [8.0], [5.0], [0.01]).with_background()
+        >>> p, sd = km.predict_std([[0.0, 0.0], [500.0, 0.0]])
+        >>> bool(p[0] > 0.9), round(float(p[1]), 2), bool(sd[1] > 0.25)
+        (True, 0.5, True)
+        """
+        if any(lp.unbounded for lp in self.lattices):
+            return self
+        ls = 0.5 * float(spacing) if lengthscale is None else float(lengthscale)
+        gamma = float(lengthscale_to_gamma(ls))
+        reach = self.cutoff * ls
+        if len(self):
+            lo = self.hinges.min(0) - reach
+            hi = self.hinges.max(0) + reach
+        else:
+            lo = hi = np.zeros(2)
+        grid = HingeGrid.from_area((lo[0], lo[1], hi[0], hi[1]), spacing, gamma, self.cutoff)
+        touched = np.zeros(grid.n_hinges, dtype=bool)
+        if len(self):
+            near = self._get_tree().query_ball_point(grid.hinges(), r=reach,
+                                                     return_length=True)
+            touched = np.asarray(near) > 0
+        lp = LatticePrior(grid.origin, grid.spacing, grid.shape, gamma, prior_var, touched,
+                          unbounded=True)
+        return KernelMap(self.hinges, self.gammas, self.weight_mean, self.weight_var,
+                         self.bias_mean, self.bias_var, self.cutoff, dict(self.extra),
+                         self.lattices + (lp,))
 
     def bounds(self) -> tuple[float, float, float, float]:
         """``(xmin, ymin, xmax, ymax)`` of the hinges, the lattices' included."""
@@ -164,8 +217,9 @@ class KernelMap(ProbitPredictions):
     def with_lattice_kernels(self) -> KernelMap:
         """This map with the lattices' untouched hinges as ordinary kernels (mean 0, prior
         variance; ``extra`` entries 0, -1 for ``"tile"``, ``log(gamma)`` for
-        ``"log_gamma_loc"``) appended after its own, and no ``lattices``: the same
-        predictions, for consumers that take kernels only (a tile store, transport).
+        ``"log_gamma_loc"``) appended after its own, and no ``lattices`` but what lies beyond
+        the windows of unbounded ones: the same predictions, for consumers that take kernels
+        only (a tile store, transport).
 
         Examples
         --------
@@ -176,6 +230,13 @@ class KernelMap(ProbitPredictions):
         (4, 0)
         """
         if not self.lattices:
+            return self
+        # an unbounded lattice's hinges beyond its window stay a lattice (all its own hinges
+        # touched: they are kernels now), so the map still returns to its prior far away
+        keep = tuple(LatticePrior(lp.origin, lp.spacing, lp.shape, lp.gamma, lp.prior_var,
+                                  np.ones(lp.n_hinges, dtype=bool), unbounded=True)
+                     for lp in self.lattices if lp.unbounded)
+        if all(not lp.n_untouched for lp in self.lattices) and len(keep) == len(self.lattices):
             return self
         H = [lp.untouched_hinges() for lp in self.lattices]
         G = [np.full(h.shape[0], lp.gamma) for h, lp in zip(H, self.lattices, strict=True)]
@@ -191,7 +252,7 @@ class KernelMap(ProbitPredictions):
         return KernelMap(np.concatenate([self.hinges, *H]), np.concatenate([self.gammas, g]),
                          np.concatenate([self.weight_mean, np.zeros(n)]),
                          np.concatenate([self.weight_var, *V]), self.bias_mean, self.bias_var,
-                         self.cutoff, extra)
+                         self.cutoff, extra, keep)
 
     @classmethod
     def concatenate(cls, parts: Sequence[KernelMap], *, bias_mean: float = 0.0,

@@ -16,7 +16,8 @@ octree behaves as a quadtree-like 2-D grid with cells ``resolution`` wide (cell 
 ``[i * resolution, (i + 1) * resolution)`` on each axis). Queries are made at the same height.
 
 **Beams** (per scan, with ``M`` = the scan's ``max_range``, or ``max_range`` if that is
-smaller, and ``F`` = ``free_range``, default ``M``, never more than the scan's ``max_range``):
+smaller, and ``F`` = ``free_range``, default the scan's own reach
+:func:`~potmap.data.sampling.no_return_cap`, as for every model, never more than ``M``):
 
 * a returned beam with range ``< M`` marks the cells it crosses free and its end cell occupied;
 * a returned beam with range ``>= M`` is cut at ``M`` and marks free cells only (OctoMap's
@@ -44,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from .._validation import check_points, check_positive
+from ..data.sampling import free_length
 from ..data.scan import Scan
 from ..errors import NotFittedError, ValidationError
 from .predictive import proba_columns, sigmoid
@@ -141,8 +143,9 @@ class OctoMapBaseline:
         ``max_range``. Returns at or beyond it mark free cells only.
     free_range : float or None, default None
         Length of free space credited to a beam with no return (capped at the scan's
-        ``max_range``); None: the same limit as ``max_range`` (the scan's ``max_range`` when
-        ``max_range`` is None); 0 drops such beams. These beams never mark an occupied cell.
+        ``max_range`` and at ``max_range``); None: the scan's own reach
+        (:func:`~potmap.data.sampling.no_return_cap`, the default of every model); 0 drops
+        such beams. These beams never mark an occupied cell.
     prob_hit, prob_miss : float, default 0.7, 0.4
         Inverse sensor model: occupancy probability of an end cell, in (0.5, 1), and of a cell
         a beam passes through, in (0, 0.5).
@@ -208,7 +211,8 @@ class OctoMapBaseline:
         res = check_positive("resolution", self.resolution)
         max_range = None if self.max_range is None else check_positive("max_range", self.max_range)
         free_range = (None if self.free_range is None
-                      else check_positive("free_range", self.free_range, strict=False))
+                      else check_positive("free_range", self.free_range, strict=False,
+                                                     allow_inf=True))
         prob_hit = _check_prob("prob_hit", self.prob_hit, 0.5, 1.0)
         prob_miss = _check_prob("prob_miss", self.prob_miss, 0.0, 0.5)
         cmin = _check_prob("clamping_thresh_min", self.clamping_thresh_min, 0.0, 1.0)
@@ -307,7 +311,7 @@ class OctoMapBaseline:
             raise ValidationError(f"{name} must be a Scan, got {type(scan).__name__}")
         res = p["resolution"]
         M = scan.max_range if p["max_range"] is None else min(p["max_range"], scan.max_range)
-        F = M if p["free_range"] is None else min(p["free_range"], scan.max_range)
+        F = min(free_length(scan, p["free_range"]), M)
         r = scan.ranges
         a = scan.world_angles()
         dirs = np.column_stack([np.cos(a), np.sin(a)])

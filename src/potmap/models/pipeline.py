@@ -26,7 +26,7 @@ import numpy as np
 
 from .._validation import check_random_state
 from ..data.points import LabelledPoints
-from ..data.sampling import check_sampling, scan_to_points
+from ..data.sampling import check_has_returns, check_sampling, scan_to_points
 from ..data.scan import Scan
 from ..errors import ValidationError
 
@@ -135,6 +135,8 @@ def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
         rng = check_random_state(getattr(estimator, "random_state", None)
                                  if random_state is None else random_state)
         fd, mg, free_range = check_sampling(free_density, margin, free_range)
+        if all(isinstance(s, Scan) for s in scans):
+            check_has_returns(scans, free_range)
     with_index = not points and _takes_index(estimator)
     for i, s in enumerate(scans):
         if not isinstance(s, Scan):
@@ -143,7 +145,8 @@ def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
         if points:
             pts = scan_to_points(s, free_density=fd, margin=mg, free_range=free_range,
                                  scan_index=i, random_state=rng)
-            estimator.partial_fit(pts.X, pts.y)
+            if len(pts):  # a scan whose beams all lack a return gives no point
+                estimator.partial_fit(pts.X, pts.y)
         elif with_index:
             estimator.partial_fit(s, scan_index=i)
         else:

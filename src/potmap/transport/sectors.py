@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._validation import check_in, check_int, check_positive
-from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN
+from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, no_return_cap
 from ..data.scan import Scan, ScanSequence
 from ..errors import ValidationError
 
@@ -118,14 +118,15 @@ def _beam_points(scan: Scan, free_density: float, margin: float, radius: float,
 
     Free points sit at the fractions ``margin + (1 - 2 margin) (k + 1/2) / n`` of each beam's
     free length (``n = max(1, round(length * free_density))``, the length of a beam with no
-    return being ``max_range``): the same density as :func:`potmap.data.scan_to_points` but
+    return being the scan's own reach, :func:`potmap.data.sampling.no_return_cap`, as in
+    training): the same density as :func:`potmap.data.scan_to_points` but
     deterministic, so that identical scans give identical point clouds (the transport only
     uses them as shape samples; the random sampler is for training and test points).
     """
     idx = np.arange(scan.n_beams) if beams is None else np.asarray(beams, dtype=np.int64)
     r = scan.ranges[idx]
     hit = (r < scan.max_range) & (r > 0)
-    length = np.where(hit, r, scan.max_range)
+    length = np.where(hit, r, no_return_cap(scan))
     wa = scan.angles[idx] + scan.pose[2]
     cos, sin = np.cos(wa), np.sin(wa)
     n_free = np.where(length > 0, np.maximum(1, np.rint(length * free_density)), 0).astype(np.int64)
