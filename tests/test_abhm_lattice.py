@@ -98,7 +98,9 @@ def test_with_lattice_kernels_select_and_concatenate(fitted):
     X, y, b, old_bg, new_bg, old, new, Xq = fitted
     km = new.to_kernel_map()
     full = km.with_lattice_kernels()
-    assert len(full) == len(old.to_kernel_map()) and full.lattices == ()
+    assert len(full) == len(old.to_kernel_map()) and full.n_untouched == 0
+    # what stays a lattice lies beyond the windows: the prior far from the map
+    assert all(lp.unbounded for lp in full.lattices)
     np.testing.assert_array_equal(full.extra["log_gamma_loc"][len(km):],
                                   np.log(full.gammas[len(km):]))
     assert not full.extra["hinge_scale"][len(km):].any()
@@ -132,7 +134,11 @@ def test_tiled_abhm_carries_the_lattices_and_its_files_round_trip(tmp_path, fitt
     t1 = load(save_npz(tmp_path / "v1.npz", kind="abhm-tiled", version=1, meta=meta,
                        arrays=arrays))
     assert t1.kernel_map_.lattices == ()
-    np.testing.assert_allclose(t1.predict_proba(Xq), t.predict_proba(Xq), atol=1e-10)
+    # the same inside the lattices' windows (beyond them a version-1 file knew no prior)
+    inside = full.lattice_variance(Xq) == 0
+    assert inside.mean() > 0.5
+    np.testing.assert_allclose(t1.predict_proba(Xq[inside]), t.predict_proba(Xq[inside]),
+                               atol=1e-10)
 
 
 def test_abhm_files_round_trip_and_version_2_files_still_load(tmp_path, fitted):
@@ -146,12 +152,16 @@ def test_abhm_files_round_trip_and_version_2_files_still_load(tmp_path, fitted):
     with np.load(path, allow_pickle=False) as z:
         header = json.loads(str(z["__format__"]))
         arrays = {k: z[k] for k in z.files if k != "__format__"}
-    assert header["meta"]["background_lattices"] == []
+    # (what lattices it has lie beyond the windows: the prior far away, unknown to version 2)
+    assert all(lp["unbounded"] for lp in header["meta"]["background_lattices"])
     del header["meta"]["background_lattices"]
     v2 = load(save_npz(tmp_path / "v2.npz", kind="abhm", version=2, meta=header["meta"],
                        arrays=arrays))
     assert v2.n_background_kernels_ == len(old_bg) and v2.background_.lattices == ()
-    np.testing.assert_allclose(v2.predict_proba(Xq), new.predict_proba(Xq), atol=1e-10)
+    inside = old_bg.lattice_variance(Xq) == 0
+    assert inside.mean() > 0.5
+    np.testing.assert_allclose(v2.predict_proba(Xq[inside]), new.predict_proba(Xq[inside]),
+                               atol=1e-10)
     # a damaged lattice mask is a clear file error
     path = new.save(tmp_path / "bad.npz")
     with np.load(path, allow_pickle=False) as z:
@@ -193,10 +203,12 @@ def test_exports_and_tile_stores_see_the_lattices(tmp_path, fitted):
     own = new._own_kernel_map()
     store = TileStore(tmp_path / "s", tile_size=2.0)
     store.add(KernelMap(km.hinges, km.gammas, km.weight_mean, km.weight_var, km.bias_mean,
-                        km.bias_var, km.cutoff, {}, km.lattices), scan_ids=0)
+                        km.bias_var, km.cutoff, {}, km.lattices, **km.bias_support), scan_ids=0)
     assert len(store.to_kernel_map()) == len(km) + km.n_untouched > len(own)
-    np.testing.assert_allclose(store.predict_logit(Xq)[1], km.predict_logit(Xq)[1],
-                               rtol=1e-9, atol=1e-9)
+    inside = km.with_lattice_kernels().lattice_variance(Xq) == 0  # within the windows
+    assert inside.mean() > 0.5
+    np.testing.assert_allclose(store.predict_logit(Xq[inside])[1],
+                               km.predict_logit(Xq[inside])[1], rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("kw, match", [

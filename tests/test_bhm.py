@@ -318,7 +318,7 @@ def test_loads_version_1_file_as_single_lattice(tmp_path):
                              precision_discount=1.0, prior_var=10.0).fit(X, y)
     params = {k: v for k, v in old.get_params().items()
               if k not in ("random_state", "coarse_spacing", "coarse_lengthscale",
-                           "coarse_prior_var", "precision_discount")}
+                           "coarse_prior_var", "precision_discount", "bias_reach")}
     g = old.grid_
     meta = {"params": params, "n_scans": 0,
             "grid": {"origin": list(map(float, g.origin)), "spacing": g.spacing,
@@ -327,6 +327,9 @@ def test_loads_version_1_file_as_single_lattice(tmp_path):
                     arrays={"mean": old.mean_, "prec": 1.0 / old.var_})
     loaded = BayesianHilbertMap.load(path)
     assert loaded.coarse_spacing is None and len(loaded.grids_) == 1
+    # it was fitted and predicted with its bias everywhere, and reads back so
+    assert loaded.extent_ is None
+    old.set_params(bias_reach=np.inf)
     Xq = np.random.default_rng(1).uniform(-1, 5, (100, 2))
     np.testing.assert_array_equal(loaded.predict_proba(Xq), old.predict_proba(Xq))
 

@@ -123,8 +123,9 @@ def test_transfer_refine_is_online_and_bad_scans_never_give_nan(town_transfer):
         rep = OnlineRePOT(atoms).fit(seq)
         p = rep.predict_proba(tgt[1].hits()[::7])
         assert np.isfinite(p).all()
-    # far from everything: the bias (free space seen along every beam), or 0.5 without one
-    assert OnlineRePOT(atoms).fit([blind]).predict_proba([[1e4, 1e4]])[0, 1] < 0.1
+    # far from everything: the prior, with its bias (which acts only over its data) or without
+    assert OnlineRePOT(atoms).fit([blind, tgt[1]]).predict_proba([[1e4, 1e4]])[0, 1] == \
+        pytest.approx(0.5)
     assert np.allclose(OnlineRePOT(atoms, bias=False).fit([blind]).predict_proba([[1e4, 1e4]]),
                        0.5)
     with pytest.raises(ValidationError, match="pose must be finite"):

@@ -66,9 +66,16 @@ def test_predictions_equal_the_single_map_everywhere(random_map, tmp_path):
     fresh = TileStore(tmp_path / "s")                       # reopened from disk
     m2, v2 = fresh.predict_logit(X)
     np.testing.assert_allclose(m2, m1, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(v2, v1, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(fresh.predict_proba(X), random_map.predict_proba(X), rtol=0,
-                               atol=1e-12)
+    # where no tile's kernel reaches, the store adds the prior (the single map's is 0 there)
+    d2 = np.stack([np.maximum(np.maximum(t.bounds[0] - X[:, 0], X[:, 0] - t.bounds[2]), 0) ** 2
+                   + np.maximum(np.maximum(t.bounds[1] - X[:, 1], X[:, 1] - t.bounds[3]), 0) ** 2
+                   - t.radius ** 2 for t in tiles])
+    near = (d2 <= 1e-9).any(0)
+    assert near.mean() > 0.8 and (~near).sum() > 10
+    np.testing.assert_allclose(v2[near], v1[near], rtol=0, atol=1e-12)
+    assert (v2[~near] > v1[~near] + 1.7).all()
+    np.testing.assert_allclose(fresh.predict_proba(X[near]), random_map.predict_proba(X[near]),
+                               rtol=0, atol=1e-12)
     # the border really matters: tiles alone (no neighbours) would predict differently
     own = np.floor(X / TILE)
     for t in tiles[:3]:

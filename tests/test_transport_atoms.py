@@ -53,7 +53,7 @@ def test_scan_sectors_tile_the_field_of_view():
     assert (np.hypot(*secs.free.T) <= 20.0).all()
     half = Scan([0, 0, 0], np.linspace(-math.pi / 2, math.pi / 2, 181), np.full(181, 5.0), 30.0)
     assert scan_sectors(half, n_sectors=5, random_state=0).n_sectors == 3
-    far = _room_scan(size=40.0)  # every hit beyond the radius: sectors hold free points only
+    far = _room_scan(size=40.0, max_range=100.0)  # every hit beyond the radius: sectors hold free points only
     secs = scan_sectors(far, radius=20.0, random_state=0)
     assert secs.hits.shape[0] == 0 and secs.free.shape[0] > 0
 

@@ -60,9 +60,10 @@ def test_fitted_id_record_and_assertion(setup):
     with pytest.raises(AssertionError, match="test beams"):
         rep.assert_not_fitted_on(train)
     # only the weights change
-    out = rep.kernel_map_
-    np.testing.assert_array_equal(out.hinges, km.hinges)
-    np.testing.assert_array_equal(out.gammas, km.gammas)
+    out = rep.kernel_map_  # the prior's background lattice refined as kernels, after its own
+    base = km.with_lattice_kernels()
+    np.testing.assert_array_equal(out.hinges, base.hinges)
+    np.testing.assert_array_equal(out.gammas, base.gammas)
     assert not np.array_equal(out.weight_mean, km.weight_mean)
     # refining helps on the held-out beams
     from potmap.evaluation.metrics import compute_metrics
@@ -134,11 +135,11 @@ def test_fill_adds_kernels_only_in_the_transport_gaps():
     far = np.array([[20.0, 2.0], [25.0, 7.0]])
     assert (filled.predict_proba(far)[:, 1] < 0.05).all()
     np.testing.assert_allclose(RePOT(prior, bias=False).fit(X, y).predict_proba(far)[:, 1], 0.5)
-    # with fill there is no bias by default, so space nobody observed stays unknown; the
-    # plain RePOT's bias paints it free
+    # space nobody observed stays unknown: with fill there is no bias by default, and the
+    # plain RePOT's bias acts only over the data it was learned on
     unseen = np.array([[60.0, 50.0]])
     assert filled.predict_proba(unseen)[0, 1] == pytest.approx(0.5)
-    assert plain.predict_proba(unseen)[0, 1] < 0.1
+    assert plain.predict_proba(unseen)[0, 1] == pytest.approx(0.5)
     assert len(filled.mean_) == len(km) and len(plain.mean_) == len(prior) + 1
     # "auto": twice the transported kernels' median lengthscale (gamma 2 -> 0.5 m -> 1 m)
     auto = RePOT(prior, fill_spacing="auto").fit(X, y)

@@ -203,11 +203,13 @@ def test_bad_input_errors_and_fallbacks(source):
     half = Scan(scan.pose, scan.angles[front], scan.ranges[front], scan.max_range)
     pt = ParameterTransport(atoms).fit([half])
     assert 0 < len(pt.choices_) < 5 and len(pt.kernel_map_) > 0
-    # a target with no hits: ranked and transported on free points (documented fallback)
+    # a target without a single return observed nothing: nothing is transported, the map is
+    # its prior
     blind = Scan(scan.pose, scan.angles, np.full(scan.n_beams, scan.max_range), scan.max_range)
     pt = ParameterTransport(atoms).fit([blind])
-    assert pt.choices_ and all(c.used == "free" for c in pt.choices_)
-    assert len(pt.kernel_map_) > 0
+    assert pt.choices_ == [] and len(pt.kernel_map_) == 0
+    p, sd = pt.kernel_map_.predict_std(scan.hits()[:5])
+    assert np.allclose(p, 0.5) and (sd > 0.25).all()
     # a dictionary with no atoms
     with pytest.raises(ValidationError, match="no atoms"):
         ParameterTransport(AtomDictionary([])).fit([scan])

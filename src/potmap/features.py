@@ -34,6 +34,9 @@ __all__ = [
     "rbf_features",
     "dense_rbf_features",
     "HingeGrid",
+    "BIAS_REACH",
+    "area_taper",
+    "extent_of",
 ]
 
 #: truncation radius in lengthscales
@@ -145,6 +148,54 @@ def rbf_features(X, hinges, gammas, *, cutoff: float = DEFAULT_CUTOFF, tree: cKD
             V.append(np.exp(-g[cols] * d2))
     return sp.csr_matrix((np.concatenate(V), (np.concatenate(R), np.concatenate(C))),
                          shape=(n, m))
+
+
+#: how far beyond its data's extent a map's bias (its learned background) acts [m]: the
+#: Gaussian fall-off of :func:`area_taper` (chosen on the dev logs: docs/defaults.md,
+#: "The learned background")
+BIAS_REACH = 3.0
+
+
+def extent_of(X, extent=None) -> tuple[float, float, float, float] | None:
+    """The bounding box ``(xmin, ymin, xmax, ymax)`` of the points ``X`` (n, 2), joined with
+    ``extent`` (a box or None); None for no points and no box.
+
+    Examples
+    --------
+    >>> extent_of(np.array([[0.0, 1.0], [2.0, -1.0]]), (1.0, 0.0, 5.0, 0.5))
+    (0.0, -1.0, 5.0, 1.0)
+    """
+    X = np.asarray(X, dtype=np.float64).reshape(-1, 2)
+    if X.shape[0] == 0:
+        return None if extent is None else tuple(float(v) for v in extent)
+    lo, hi = X.min(0), X.max(0)
+    if extent is not None:
+        lo = np.minimum(lo, extent[:2])
+        hi = np.maximum(hi, extent[2:])
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def area_taper(X, extent, reach: float = BIAS_REACH) -> np.ndarray:
+    """Where a map's bias acts: 1 inside the box ``extent`` ``(xmin, ymin, xmax, ymax)`` of its
+    data, ``exp(-d^2 / (2 reach^2))`` at a distance ``d`` outside it (``(n,)``).
+
+    A map's bias is its learned background ("this building is mostly free"); it is fitted
+    on the data and holds only where the data are: beyond their extent it fades within a few
+    ``reach`` and the map returns to its prior. ``extent=None`` or ``reach=inf`` give 1
+    everywhere (a global constant).
+
+    Examples
+    --------
+    >>> area_taper(np.array([[5.0, 5.0], [13.0, 5.0], [510.0, 5.0]]), (0, 0, 10, 10), 3.0)
+    array([1.        , 0.60653066, 0.        ])
+    """
+    X = np.asarray(X, dtype=np.float64).reshape(-1, 2)
+    if extent is None or not np.isfinite(reach):
+        return np.ones(X.shape[0])
+    e = np.asarray(extent, dtype=np.float64)
+    dx = np.maximum(np.maximum(e[0] - X[:, 0], X[:, 0] - e[2]), 0.0)
+    dy = np.maximum(np.maximum(e[1] - X[:, 1], X[:, 1] - e[3]), 0.0)
+    return np.exp(-(dx * dx + dy * dy) / (2.0 * reach * reach))
 
 
 @lru_cache(maxsize=64)

@@ -24,6 +24,30 @@ _MODEL_ONLY = frozenset({"predict_proba", "predict_logit", "predict_std", "selec
                          "concatenate", "bounds"})
 
 
+def check_bias_extent(extent: Any, reach: Any) -> tuple:
+    """``(extent, reach)`` of a bias checked: a finite box ``(xmin, ymin, xmax, ymax)`` with
+    ``min <= max`` or None, and a reach > 0 (``inf`` allowed) or None."""
+    if extent is not None:
+        try:
+            e = np.asarray(extent, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise ValidationError(f"bias_extent must be 4 numbers or None, got {extent!r}"
+                                  ) from None
+        if e.shape != (4,) or not np.isfinite(e).all() or e[0] > e[2] or e[1] > e[3]:
+            raise ValidationError(f"bias_extent must be (xmin, ymin, xmax, ymax) with min <= "
+                                  f"max, finite, or None; got {extent!r}")
+        extent = tuple(float(v) for v in e)
+    if reach is not None:
+        try:
+            r = float(reach)
+        except (TypeError, ValueError):
+            raise ValidationError(f"bias_reach must be a number or None, got {reach!r}") from None
+        if not r > 0:
+            raise ValidationError(f"bias_reach must be > 0 (inf allowed), got {reach!r}")
+        reach = r
+    return extent, reach
+
+
 def check_kernel_arrays(hinges: Any, gammas: Any, weight_mean: Any, weight_var: Any,
                         bias_mean: Any = 0.0, bias_var: Any = 0.0,
                         extra: dict[str, Any] | None = None) -> tuple:
@@ -122,6 +146,11 @@ class KernelParams:
         Hinge lattices whose untouched hinges (weights at the prior ``N(0, prior_var)``) add
         their prior variance to the logit's without being stored as kernels
         (:mod:`potmap.data.lattice`).
+    bias_extent : (xmin, ymin, xmax, ymax) or None, default None
+        The extent of the data the bias was learned on: it acts there and fades beyond within
+        ``bias_reach`` (:func:`potmap.features.area_taper`). None: everywhere.
+    bias_reach : float or None, default None
+        The fade of the bias beyond ``bias_extent`` [m]; None: the model's default.
 
     Examples
     --------
@@ -139,8 +168,13 @@ class KernelParams:
     cutoff: float | None = None
     extra: dict[str, np.ndarray] = field(default_factory=dict)
     lattices: tuple[LatticePrior, ...] = ()
+    bias_extent: tuple[float, float, float, float] | None = None
+    bias_reach: float | None = None
 
     def __post_init__(self) -> None:
+        ext, reach = check_bias_extent(self.bias_extent, self.bias_reach)
+        object.__setattr__(self, "bias_extent", ext)
+        object.__setattr__(self, "bias_reach", reach)
         checked = check_kernel_arrays(self.hinges, self.gammas, self.weight_mean,
                                       self.weight_var, self.bias_mean, self.bias_var, self.extra)
         for name, value in zip(("hinges", "gammas", "weight_mean", "weight_var", "bias_mean",

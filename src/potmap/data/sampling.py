@@ -26,7 +26,7 @@ import numpy as np
 from .._validation import check_positive, check_random_state
 from ..errors import ValidationError
 from .points import LabelledPoints
-from .scan import Scan
+from .scan import NO_RETURN_QUANTILE, Scan
 
 __all__ = ["scan_to_points", "scans_to_points", "check_sampling", "no_return_cap",
            "check_has_returns",
@@ -36,9 +36,6 @@ __all__ = ["scan_to_points", "scans_to_points", "check_sampling", "no_return_cap
 DEFAULT_FREE_DENSITY = 0.5
 #: fraction of a beam's length left out at each end when sampling free points
 DEFAULT_MARGIN = 0.05
-#: a beam without a return is credited free up to this quantile of the scan's hit ranges
-#: (chosen on the dev logs: docs/defaults.md, "Beams without a return")
-NO_RETURN_QUANTILE = 0.9
 
 
 def no_return_cap(scan: Scan) -> float:
@@ -56,11 +53,7 @@ def no_return_cap(scan: Scan) -> float:
     >>> round(no_return_cap(s), 2)
     3.0
     """
-    r = scan.ranges
-    hit = r[(r < scan.max_range) & (r > 0)]
-    if hit.size == 0:
-        return 0.0
-    return float(min(np.quantile(hit, NO_RETURN_QUANTILE), scan.max_range))
+    return scan.reach()
 
 
 def check_has_returns(scans: Iterable[Scan], free_range: float | None = None) -> None:

@@ -19,7 +19,11 @@ import numpy as np
 from .._validation import check_positive
 from ..errors import ValidationError
 
-__all__ = ["Scan", "ScanSequence"]
+__all__ = ["Scan", "ScanSequence", "NO_RETURN_QUANTILE"]
+
+#: a beam without a return is credited free up to this quantile of its scan's hit ranges
+#: (:meth:`Scan.reach`; chosen on the dev logs: docs/defaults.md, "Beams without a return")
+NO_RETURN_QUANTILE = 0.9
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,6 +127,24 @@ class Scan:
         """World coordinates of the returned beams' end points, ``(k, 2)``."""
         return self.endpoints()[self.returned]
 
+    def reach(self) -> float:
+        """How far this scan sees: the ``NO_RETURN_QUANTILE`` (90 %) quantile of its returned
+        beams' ranges (0 without a return). It is the free length credited by default to a
+        beam without a return (:func:`potmap.data.sampling.no_return_cap`)."""
+        r = self.ranges[self.returned]
+        if r.size == 0:
+            return 0.0
+        return float(min(np.quantile(r, NO_RETURN_QUANTILE), self.max_range))
+
+    def observed_endpoints(self) -> np.ndarray:
+        """Where each beam's observation ends, ``(n, 2)``: its hit, or for a beam without a
+        return the point at the scan's :meth:`reach` (the free space credited to it)."""
+        ends = self.endpoints()
+        blind = ~self.returned
+        if blind.any():
+            ends[blind] = self.endpoints(self.reach())[blind]
+        return ends
+
 
 @dataclass(eq=False)
 class ScanSequence(Sequence):
@@ -180,14 +202,16 @@ class ScanSequence(Sequence):
     def bounds(self, max_range: float | None = None) -> tuple[float, float, float, float]:
         """Bounding box ``(xmin, ymin, xmax, ymax)`` of all poses and beam end points.
 
-        No-return beams count up to ``max_range`` (default: each scan's own).
+        No-return beams count up to ``max_range``; by default up to each scan's
+        :meth:`Scan.reach`, as far as the maps credit them free space.
         """
         if not self.scans:
             raise ValidationError("the scan sequence is empty: it has no bounds")
         lo = np.array([np.inf, np.inf])
         hi = -lo
         for s in self.scans:
-            pts = np.vstack([s.endpoints(max_range), s.origin[None]])
+            ends = s.observed_endpoints() if max_range is None else s.endpoints(max_range)
+            pts = np.vstack([ends, s.origin[None]])
             lo = np.minimum(lo, pts.min(0))
             hi = np.maximum(hi, pts.max(0))
         return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])

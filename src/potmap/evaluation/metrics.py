@@ -16,7 +16,11 @@ from scipy.stats import rankdata
 from .._validation import check_labels
 from ..errors import ValidationError
 
-__all__ = ["Metrics", "compute_metrics", "roc_auc", "balanced_subsample", "NLL_CLIP"]
+__all__ = ["Metrics", "compute_metrics", "roc_auc", "balanced_subsample",
+           "expected_calibration_error", "reliability", "NLL_CLIP", "ECE_BINS"]
+
+#: equal-width probability bins of the expected calibration error
+ECE_BINS = 15
 
 #: probabilities are clipped to [NLL_CLIP, 1 - NLL_CLIP] before taking logs (as scikit-learn's
 #: log loss does), so one confident wrong point costs at most about 34.5 nats
@@ -25,7 +29,8 @@ NLL_CLIP = 1e-15
 
 @dataclass(frozen=True)
 class Metrics:
-    """Accuracy at threshold 0.5, ROC AUC, mean NLL (natural log, clipped) and counts.
+    """Accuracy at threshold 0.5, ROC AUC, mean NLL (natural log, clipped), the expected
+    calibration error (``ece``, :func:`expected_calibration_error`) and counts.
 
     ``acc_balanced`` and ``nll_balanced`` are the same on a seeded subsample with as many
     free as occupied points (NaN when one class is missing).
@@ -39,6 +44,7 @@ class Metrics:
     n_free: int
     acc_balanced: float = float("nan")
     nll_balanced: float = float("nan")
+    ece: float = float("nan")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -80,6 +86,42 @@ def balanced_subsample(y, seed: int = 0) -> np.ndarray:
     return np.sort(np.concatenate([occ, free])).astype(np.int64)
 
 
+def reliability(y_true, p_occupied, n_bins: int = ECE_BINS
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The reliability diagram of ``p_occupied``: per equal-width bin of ``[0, 1]``, the
+    number of points, their mean predicted probability and the fraction that is occupied
+    (NaN for an empty bin). The last bin includes 1.
+
+    Examples
+    --------
+    >>> n, conf, freq = reliability([0, 1, 1, 0], [0.1, 0.9, 0.8, 0.3], n_bins=2)
+    >>> n.tolist(), freq.tolist()
+    ([2, 2], [0.0, 1.0])
+    """
+    p = np.asarray(p_occupied, dtype=np.float64).reshape(-1)
+    y = np.asarray(y_true, dtype=np.float64).reshape(-1)
+    b = np.minimum((p * n_bins).astype(np.int64), n_bins - 1)
+    n = np.bincount(b, minlength=n_bins)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        conf = np.bincount(b, p, minlength=n_bins) / n
+        freq = np.bincount(b, y, minlength=n_bins) / n
+    return n, conf, freq
+
+
+def expected_calibration_error(y_true, p_occupied, n_bins: int = ECE_BINS) -> float:
+    """Expected calibration error: ``sum_b (n_b / n) |freq_b - conf_b|`` over ``n_bins``
+    equal-width probability bins (:func:`reliability`); 0 for a calibrated map.
+
+    Examples
+    --------
+    >>> round(expected_calibration_error([0, 1, 1, 0], [0.1, 0.9, 0.8, 0.3], n_bins=2), 3)
+    0.175
+    """
+    n, conf, freq = reliability(y_true, p_occupied, n_bins)
+    k = n > 0
+    return float(np.sum(n[k] * np.abs(freq[k] - conf[k])) / max(int(n.sum()), 1))
+
+
 def _nll(y: np.ndarray, p: np.ndarray) -> float:
     pc = np.clip(p, NLL_CLIP, 1.0 - NLL_CLIP)
     return float(-np.mean(np.where(y == 1, np.log(pc), np.log1p(-pc))))
@@ -114,4 +156,4 @@ def compute_metrics(y_true, p_occupied, *, balance_seed: int = 0) -> Metrics:
     nll_b = _nll(y[b], p[b]) if b.size else float("nan")
     return Metrics(acc=float(np.mean(correct)), auc=roc_auc(y, p), nll=_nll(y, p), n=int(y.size),
                    n_occupied=n1, n_free=int(y.size - n1), acc_balanced=acc_b,
-                   nll_balanced=nll_b)
+                   nll_balanced=nll_b, ece=expected_calibration_error(y, p))

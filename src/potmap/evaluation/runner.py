@@ -47,7 +47,8 @@ class EvaluationResult:
 
     ``acc``, ``auc`` and ``nll`` are over every test point (pooled over the checkpoints of
     ``forward``); ``acc_balanced`` and ``nll_balanced`` over a seeded subsample with as many
-    free as occupied test points; ``test_train_distance_median_m`` is the median distance from
+    free as occupied test points; ``ece`` is the expected calibration error over 15 equal-width
+    probability bins; ``test_train_distance_median_m`` is the median distance from
     a test point to the nearest training point the model had seen when it was scored.
     """
 
@@ -70,6 +71,7 @@ class EvaluationResult:
     n_kernels: int | None = None
     acc_balanced: float = float("nan")
     nll_balanced: float = float("nan")
+    ece: float = float("nan")
     n_test_occupied: int = 0
     n_test_free: int = 0
     test_train_distance_median_m: float = float("nan")
@@ -95,7 +97,7 @@ class EvaluationResult:
     @property
     def metrics(self) -> Metrics:
         return Metrics(self.acc, self.auc, self.nll, self.n_test, self.n_test_occupied,
-                       self.n_test_free, self.acc_balanced, self.nll_balanced)
+                       self.n_test_free, self.acc_balanced, self.nll_balanced, self.ece)
 
 
 def make_model(name: str, **params):
@@ -289,7 +291,8 @@ def _result(plan: EvaluationPlan, model: str, run: Run, data, params: dict,
         fit_ms_per_scan_median=float(median), query_us_per_point=float(q_us),
         dataset=getattr(data, "source", ""),
         params=_recorded_params(params),
-        acc_balanced=m.acc_balanced, nll_balanced=m.nll_balanced, n_test_occupied=m.n_occupied,
+        acc_balanced=m.acc_balanced, nll_balanced=m.nll_balanced, ece=m.ece,
+        n_test_occupied=m.n_occupied,
         n_test_free=m.n_free, test_train_distance_median_m=float(np.median(dist)),
         protocol_options=dict(plan.options), n_checkpoints=plan.n_checkpoints,
         estimator=run.model, **extra)

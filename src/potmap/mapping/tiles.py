@@ -52,7 +52,7 @@ import numpy as np
 
 from .._validation import check_int, check_points, check_positive
 from ..errors import FileFormatError, PotmapError, ValidationError
-from ..features import DEFAULT_CUTOFF, gamma_to_lengthscale
+from ..features import DEFAULT_CUTOFF, extent_of, gamma_to_lengthscale
 from ..io.atomic import atomic_write, load_npz, remove_quietly, save_npz
 from ..models.kernel_map import KernelMap
 from ..models.predictive import ProbitPredictions
@@ -66,6 +66,8 @@ MANIFEST = "manifest.json"
 
 _KIND = "potmap-tile-store"
 _VERSION = 1
+#: the prior where no tile's kernel reaches (an empty map's background lattice)
+_PRIOR = KernelMap(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0)).with_background()
 _TILE_KIND = "kernel-map-tile"
 _TILE_VERSION = 1
 _TILE_DIR = "tiles"
@@ -118,6 +120,8 @@ class _State:
     cutoff: float | None = None  # fixed by the first kernels
     bias_mean: float = 0.0
     bias_var: float = 0.0
+    bias_extent: list | None = None  # where the bias acts (the kernel maps' extents joined)
+    bias_reach: float | None = None
     extra: dict[str, list] | None = None  # key -> [dtype str, trailing shape]
     tiles: dict[tuple[int, int], TileInfo] = field(default_factory=dict)
     scans: list = field(default_factory=list)
@@ -129,7 +133,9 @@ class _State:
     def as_json(self) -> dict:
         return {"kind": _KIND, "version": _VERSION, "tile_size": self.tile_size,
                 "generation": self.generation, "cutoff": self.cutoff,
-                "bias_mean": self.bias_mean, "bias_var": self.bias_var, "extra": self.extra,
+                "bias_mean": self.bias_mean, "bias_var": self.bias_var,
+                "bias_extent": self.bias_extent, "bias_reach": self.bias_reach,
+                "extra": self.extra,
                 "n_kernels": self.n_kernels,
                 "tiles": [self.tiles[k].as_json() for k in sorted(self.tiles)],
                 "scans_done": list(self.scans)}
@@ -152,6 +158,7 @@ def _read_manifest(path: Path) -> _State:
         state = _State(tile_size=float(doc["tile_size"]), generation=int(doc["generation"]),
                        cutoff=None if doc["cutoff"] is None else float(doc["cutoff"]),
                        bias_mean=float(doc["bias_mean"]), bias_var=float(doc["bias_var"]),
+                       bias_extent=doc.get("bias_extent"), bias_reach=doc.get("bias_reach"),
                        extra=doc["extra"], tiles={t.index: t for t in tiles},
                        scans=[_norm_id(s) for s in doc["scans_done"]])
     except (KeyError, TypeError, ValueError, ValidationError) as exc:
@@ -509,6 +516,10 @@ class TileStore(ProbitPredictions):
                                           (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),
                                           r)
             new = replace(st, generation=gen, tiles=tiles, scans=st.scans + list(new_ids))
+            if len(km) and km.bias_extent is not None:  # the bias acts over every part's data
+                new.bias_extent = list(extent_of(np.reshape(km.bias_extent, (2, 2)),
+                                                 st.bias_extent))
+                new.bias_reach = km.bias_reach
             if len(km) and st.cutoff is None:
                 new.cutoff = float(km.cutoff)
                 new.bias_mean, new.bias_var = float(km.bias_mean), float(km.bias_var)
@@ -610,15 +621,24 @@ class TileStore(ProbitPredictions):
         whose kernels reach ``X``."""
         X = check_points("X", X)
         st = self._state
-        mean = np.full(X.shape[0], st.bias_mean)
-        var = np.full(X.shape[0], st.bias_var)
-        if X.shape[0] == 0 or not st.tiles:
-            return mean, var
-        for info, rows in self._tiles_for(X):
+        t = self._bias_map().bias_taper(X)
+        mean, var = t * st.bias_mean, t * t * st.bias_var
+        reached = np.zeros(X.shape[0], dtype=bool)
+        for info, rows in self._tiles_for(X) if st.tiles else ():
             m, v = self._load_tile(info).predict_logit(X[rows])
             mean[rows] += m
             var[rows] += v
+            reached[rows] = True
+        if not reached.all():  # where no tile's kernel reaches, the prior
+            var[~reached] += _PRIOR.predict_logit(X[~reached])[1]
         return mean, var
+
+    def _bias_map(self) -> KernelMap:
+        """An empty kernel map with the store's bias (where it acts)."""
+        st = self._state
+        z = np.zeros(0)
+        return KernelMap(np.zeros((0, 2)), z, z, z, st.bias_mean, st.bias_var,
+                         bias_extent=st.bias_extent, bias_reach=st.bias_reach)
 
 
     def to_kernel_map(self, area=None) -> KernelMap:
@@ -644,10 +664,13 @@ class TileStore(ProbitPredictions):
                 km = km.select(_box_dist2(km.hinges, box) <= r * r)
             parts.append(km)
         extra_keys = (st.extra or {})
-        if parts:
+        if parts:  # where no tile's kernel reaches, the prior
             return KernelMap.concatenate(parts, bias_mean=st.bias_mean, bias_var=st.bias_var,
-                                         cutoff=self.cutoff, extra_keys=extra_keys)
+                                         cutoff=self.cutoff, extra_keys=extra_keys,
+                                         bias_extent=st.bias_extent,
+                                         bias_reach=st.bias_reach).with_background()
         extra = {k: np.zeros((0, *shape), dtype=np.dtype(dt))
                  for k, (dt, shape) in extra_keys.items()}
         return KernelMap(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0),
-                         st.bias_mean, st.bias_var, self.cutoff, extra)
+                         st.bias_mean, st.bias_var, self.cutoff, extra,
+                         bias_extent=st.bias_extent, bias_reach=st.bias_reach).with_background()

@@ -46,7 +46,14 @@ import scipy.sparse as sp
 from .._base import ParamsMixin
 from .._validation import check_in, check_int, check_labels, check_points, check_positive
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
-from ..features import DEFAULT_CUTOFF, HingeGrid, lengthscale_to_gamma
+from ..features import (
+    BIAS_REACH,
+    DEFAULT_CUTOFF,
+    HingeGrid,
+    area_taper,
+    extent_of,
+    lengthscale_to_gamma,
+)
 from . import _bhm_kernels as _kernels
 from .bhm_files import load_bhm, save_bhm
 from .bhm_kernel_map import kernel_map_of
@@ -108,8 +115,15 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
     covariance : {"diag", "full"}, default "diag"
         Mean-field (sparse, any size) or full covariance (dense, at most 6000 weights).
     bias : bool, default True
-        Add a bias feature (the map's background logit, learned). Without it and without a
-        coarse lattice, unseen space predicts exactly 0.5.
+        Add a bias feature: the map's learned background logit ("this building is mostly
+        free"). It acts only where the data are: over the extent of the points the map has
+        absorbed (``extent_``), fading beyond it within ``bias_reach`` (:func:`~potmap.
+        features.area_taper`), so far from the data the map returns to its prior (P 0.5,
+        a wide spread). Without it and without a coarse lattice, unseen space inside the
+        area predicts exactly 0.5 too.
+    bias_reach : float, default :data:`~potmap.features.BIAS_REACH` (3 m)
+        The Gaussian fall-off of the bias beyond the data's extent [m]; ``inf`` makes the bias a
+        global constant (it then claims the background everywhere, 500 m from any beam too).
     n_iter : int, default 50
         Maximum EM iterations of a batch ``fit`` (it stops at ``tol``; with the coarse lattice
         and the bias, a small map can need twice the single lattice's iterations, 22 against 11
@@ -152,6 +166,8 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
     var_ : (n_weights,) posterior marginal variances
     fit_info_ : FitInfo
     n_scans_ : int, number of ``partial_fit`` calls so far
+    extent_ : (xmin, ymin, xmax, ymax) of the points absorbed (None before any), where the
+        bias acts
 
     Examples
     --------
@@ -169,7 +185,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
                  max_precision: float | None = None, area=None, cutoff: float = DEFAULT_CUTOFF,
                  coarse_spacing: float | str | None = "auto",
                  coarse_lengthscale: float | None = None, coarse_prior_var: float | None = None,
-                 precision_discount: float = 2.0,
+                 precision_discount: float = 2.0, bias_reach: float = BIAS_REACH,
                  random_state=None) -> None:
         self.hinge_spacing = hinge_spacing
         self.lengthscale = lengthscale
@@ -187,6 +203,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         self.coarse_lengthscale = coarse_lengthscale
         self.coarse_prior_var = coarse_prior_var
         self.precision_discount = precision_discount
+        self.bias_reach = bias_reach
         self.random_state = random_state
 
     # ------------------------------------------------------------------ params
@@ -219,6 +236,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
             max_precision=None if self.max_precision is None else check_positive(
                 "max_precision", self.max_precision),
             cutoff=cutoff,
+            bias_reach=check_positive("bias_reach", self.bias_reach, allow_inf=True),
             discount=self._validated_discount(),
             coarse=self._validated_coarse(spacing, gamma, cutoff),
         )
@@ -331,6 +349,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         self._cov = np.diag(1.0 / prec) if p["covariance"] == "full" else None
         self._full_prec = np.diag(prec) if p["covariance"] == "full" else None
         self.n_scans_ = 0
+        self.extent_ = None
 
     def _grow(self, X: np.ndarray, p: dict) -> None:
         """Enlarge the lattices (diagonal models only) so that they cover ``X``."""
@@ -386,6 +405,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         X, y = self._check_Xy(X, y)
         p = self._validated()
         self._init_state(X, p)
+        self.extent_ = extent_of(X)
         info = self._update(X, y, p, sequential=False)
         if not info.converged:
             warnings.warn(
@@ -406,6 +426,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
             self.n_scans_ += 1
             return self
         self._grow(X, p)
+        self.extent_ = extent_of(X, self.extent_)
         self._update(X, y, p, sequential=True)
         self.n_scans_ += 1
         return self
@@ -588,6 +609,8 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         if self._cov is not None:
             for s in range(0, n, batch_size):
                 F = self._design(X[s:s + batch_size]).toarray()
+                if self.bias:  # the bias column holds where the bias acts
+                    F[:, -1] = self.bias_taper(X[s:s + batch_size])
                 mean[s:s + batch_size] = F @ self.mean_
                 var[s:s + batch_size] = np.einsum("ij,jk,ik->i", F, self._cov, F)
             var += self._exterior_var(X)
@@ -605,10 +628,17 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
                     mu += phi * w[flat]
                     va += phi * phi * v[flat]
         if self.bias:
-            mean += self.mean_[-1]
-            var += 1.0 / self._prec[-1]
+            t = self.bias_taper(X)
+            mean += t * self.mean_[-1]
+            var += t * t / self._prec[-1]
         var += self._exterior_var(X)
         return mean, var
+
+    def bias_taper(self, X) -> np.ndarray:
+        """Where the bias acts at ``X`` (``(n,)``, 1 over :attr:`extent_`, fading beyond it
+        within ``bias_reach``: :func:`~potmap.features.area_taper`)."""
+        self._check_fitted()
+        return area_taper(X, getattr(self, "extent_", None), float(self.bias_reach))
 
     def _exterior_var(self, X: np.ndarray) -> np.ndarray:
         """The prior variance of the hinges beyond the stored lattices (they are windows of

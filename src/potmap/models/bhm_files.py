@@ -2,6 +2,8 @@
 
 Version 2 adds the optional coarse lattice; version-1 files (a single lattice, from before
 ``coarse_spacing`` and ``precision_discount`` existed) read back as that single-lattice model.
+Version 3 adds the data's extent, where the bias acts (``extent``); files before it read back
+with their bias acting everywhere, as they were fitted and predicted.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from ..features import HingeGrid
 from ..io.atomic import load_npz, save_npz
 
 KIND = "bhm"
-VERSION = 2
+VERSION = 3
 
 
 def _grid_meta(g: HingeGrid) -> dict:
@@ -33,7 +35,9 @@ def save_bhm(model, path: str | Path) -> Path:
     """Write a fitted :class:`~potmap.models.bhm.BayesianHilbertMap` to ``path``."""
     meta = {"params": {k: v for k, v in model.get_params().items() if k != "random_state"},
             "grid": _grid_meta(model.grid_),
-            "n_scans": int(getattr(model, "n_scans_", 0))}
+            "n_scans": int(getattr(model, "n_scans_", 0)),
+            "extent": (None if getattr(model, "extent_", None) is None
+                       else [float(v) for v in model.extent_])}
     if model._coarse is not None:
         meta["coarse_grid"] = _grid_meta(model._coarse)
     if meta["params"]["area"] is not None:
@@ -47,7 +51,7 @@ def save_bhm(model, path: str | Path) -> Path:
 
 def load_bhm(cls, path: str | Path):
     """Read a file written by :func:`save_bhm` as an instance of ``cls``."""
-    meta, arr = load_npz(path, kind=KIND, versions=(1, VERSION))
+    meta, arr = load_npz(path, kind=KIND, versions=(1, 2, VERSION))
     try:
         # files from before the coarse lattice (version 1) hold a single-lattice model whose
         # parameters did not exist yet: read them as that model
@@ -65,6 +69,10 @@ def load_bhm(cls, path: str | Path):
         else:
             model._full_prec = model._cov = None
         model.n_scans_ = int(meta.get("n_scans", 0))
+        ext = meta.get("extent")
+        model.extent_ = None if ext is None else tuple(float(v) for v in ext)
+        if model.extent_ is not None and len(model.extent_) != 4:
+            raise ValueError("extent must hold 4 numbers")
         expected = model._n_lattice + int(bool(model.bias))
     except (KeyError, TypeError, ValueError, AttributeError, IndexError,
             OverflowError) as exc:  # ValidationError is a ValueError

@@ -40,5 +40,8 @@ def kernel_map_of(model, untouched: bool | str = False):
         M.append(model.mean_[sl][touched])
         V.append(var[sl][touched])
     bm, bv = (model.mean_[-1], var[-1]) if model.bias else (0.0, 0.0)
+    # the bias acts where the BHM's does: over its data's extent, fading beyond
+    ext = getattr(model, "extent_", None) if model.bias else None
     return KernelMap(np.concatenate(H), np.concatenate(G), np.concatenate(M),
-                     np.concatenate(V), bm, bv, model.grid_.cutoff, lattices=tuple(lattices))
+                     np.concatenate(V), bm, bv, model.grid_.cutoff, lattices=tuple(lattices),
+                     bias_extent=ext, bias_reach=float(model.bias_reach))

@@ -8,6 +8,9 @@ variance
     E[a] = bias_mean + sum_m phi_m(x) mean_m,   Var[a] = bias_var + sum_m phi_m(x)^2 var_m,
 
 and ``P(occupied | x) = sigmoid(E[a] / sqrt(1 + pi Var[a] / 8))`` (probit approximation).
+The bias acts over the extent of the data it was learned on (``bias_extent``) and fades beyond
+it within ``bias_reach`` (:func:`~potmap.features.area_taper` ``t(x)``: the bias adds
+``t bias_mean`` and ``t^2 bias_var``), so far from the data the map returns to its prior.
 
 A map may also carry ``lattices`` (:class:`~potmap.data.lattice.LatticePrior`): hinge lattices
 whose untouched hinges have weights at the prior ``N(0, prior_var)``. They are not kernels of
@@ -26,10 +29,17 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .._validation import check_points
-from ..data.kernels import KernelParams, check_kernel_arrays, check_lattices
+from ..data.kernels import KernelParams, check_bias_extent, check_kernel_arrays, check_lattices
 from ..data.lattice import LatticePrior
 from ..errors import ValidationError
-from ..features import DEFAULT_CUTOFF, HingeGrid, lengthscale_to_gamma, rbf_features
+from ..features import (
+    BIAS_REACH,
+    DEFAULT_CUTOFF,
+    HingeGrid,
+    area_taper,
+    lengthscale_to_gamma,
+    rbf_features,
+)
 from ..io.kernelfile import load_kernel_params, save_kernel_params
 from .predictive import ProbitPredictions
 
@@ -54,6 +64,9 @@ class KernelMap(ProbitPredictions):
         ``KernelMap.from_params(params)`` is the model of a ``KernelParams``.
     cutoff : float, default :data:`~potmap.features.DEFAULT_CUTOFF`
         Truncation radius in lengthscales (of the kernels and of the lattices' hinges).
+    bias_extent, bias_reach
+        Where the bias acts (module docstring; :class:`~potmap.data.kernels.KernelParams`);
+        ``bias_reach=None`` is :data:`~potmap.features.BIAS_REACH`.
     lattices : tuple of LatticePrior, default ()
         Lattices whose untouched hinges add their prior variance (module docstring). They are
         not counted in ``len`` (:attr:`n_untouched` counts them); :meth:`select` keeps them
@@ -82,8 +95,12 @@ class KernelMap(ProbitPredictions):
     cutoff: float = DEFAULT_CUTOFF
     extra: dict[str, np.ndarray] = field(default_factory=dict)
     lattices: tuple[LatticePrior, ...] = ()
+    bias_extent: tuple[float, float, float, float] | None = None
+    bias_reach: float | None = None
 
     def __post_init__(self) -> None:
+        self.bias_extent, self.bias_reach = check_bias_extent(self.bias_extent,
+                                                              self.bias_reach)
         (self.hinges, self.gammas, self.weight_mean, self.weight_var, self.bias_mean,
          self.bias_var, self.extra) = check_kernel_arrays(
             self.hinges, self.gammas, self.weight_mean, self.weight_var, self.bias_mean,
@@ -109,9 +126,25 @@ class KernelMap(ProbitPredictions):
             self._tree = cKDTree(self.hinges)
         return self._tree
 
+    @property
+    def bias_support(self) -> dict:
+        """Where the bias acts, as keywords of the constructor (``bias_extent``,
+        ``bias_reach``): a map derived from this one passes them on."""
+        return {"bias_extent": self.bias_extent, "bias_reach": self.bias_reach}
+
+    def bias_taper(self, X) -> np.ndarray:
+        """Where the bias acts at ``X`` (``(n,)``: :func:`~potmap.features.area_taper` of
+        ``bias_extent`` and ``bias_reach``)."""
+        return area_taper(X, self.bias_extent,
+                          BIAS_REACH if self.bias_reach is None else self.bias_reach)
+
     def _kernel_logit(self, X: np.ndarray, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
-        mean = np.full(X.shape[0], self.bias_mean)
-        var = np.full(X.shape[0], self.bias_var)
+        if self.bias_extent is None:
+            mean = np.full(X.shape[0], self.bias_mean)
+            var = np.full(X.shape[0], self.bias_var)
+        else:
+            t = self.bias_taper(X)
+            mean, var = t * self.bias_mean, t * t * self.bias_var
         if len(self) == 0:
             return mean, var
         tree = self._get_tree()
@@ -194,7 +227,7 @@ class KernelMap(ProbitPredictions):
                           unbounded=True)
         return KernelMap(self.hinges, self.gammas, self.weight_mean, self.weight_var,
                          self.bias_mean, self.bias_var, self.cutoff, dict(self.extra),
-                         self.lattices + (lp,))
+                         self.lattices + (lp,), **self.bias_support)
 
     def bounds(self) -> tuple[float, float, float, float]:
         """``(xmin, ymin, xmax, ymax)`` of the hinges, the lattices' included."""
@@ -212,7 +245,8 @@ class KernelMap(ProbitPredictions):
         """The kernels ``mask`` selects (bool or indices); the ``lattices`` are kept whole."""
         return KernelMap(self.hinges[mask], self.gammas[mask], self.weight_mean[mask],
                          self.weight_var[mask], self.bias_mean, self.bias_var, self.cutoff,
-                         {k: v[mask] for k, v in self.extra.items()}, self.lattices)
+                         {k: v[mask] for k, v in self.extra.items()}, self.lattices,
+                         **self.bias_support)
 
     def with_lattice_kernels(self) -> KernelMap:
         """This map with the lattices' untouched hinges as ordinary kernels (mean 0, prior
@@ -252,12 +286,14 @@ class KernelMap(ProbitPredictions):
         return KernelMap(np.concatenate([self.hinges, *H]), np.concatenate([self.gammas, g]),
                          np.concatenate([self.weight_mean, np.zeros(n)]),
                          np.concatenate([self.weight_var, *V]), self.bias_mean, self.bias_var,
-                         self.cutoff, extra, keep)
+                         self.cutoff, extra, keep, **self.bias_support)
 
     @classmethod
     def concatenate(cls, parts: Sequence[KernelMap], *, bias_mean: float = 0.0,
                     bias_var: float = 0.0, cutoff: float | None = None,
-                    extra_keys: Iterable[str] | None = None) -> KernelMap:
+                    extra_keys: Iterable[str] | None = None,
+                    bias_extent: tuple | None = None,
+                    bias_reach: float | None = None) -> KernelMap:
         """The kernels of ``parts``, in order, as one kernel map.
 
         Parameters
@@ -267,6 +303,8 @@ class KernelMap(ProbitPredictions):
             joined, in order.
         bias_mean, bias_var : float
             The result's bias (the parts' biases are not combined).
+        bias_extent, bias_reach
+            Where the result's bias acts (None: everywhere; the default reach).
         cutoff : float, optional
             Default: the first part's.
         extra_keys : iterable of str, optional
@@ -288,7 +326,7 @@ class KernelMap(ProbitPredictions):
                    np.concatenate([p.weight_var for p in parts]), bias_mean, bias_var,
                    parts[0].cutoff if cutoff is None else cutoff,
                    {k: np.concatenate([p.extra[k] for p in parts]) for k in keys},
-                   tuple(lp for p in parts for lp in p.lattices))
+                   tuple(lp for p in parts for lp in p.lattices), bias_extent, bias_reach)
 
     # ------------------------------------------------------------------ data and files
     @classmethod
@@ -306,13 +344,13 @@ class KernelMap(ProbitPredictions):
         return cls(params.hinges, params.gammas, params.weight_mean, params.weight_var,
                    params.bias_mean, params.bias_var,
                    DEFAULT_CUTOFF if params.cutoff is None else params.cutoff,
-                   dict(params.extra), params.lattices)
+                   dict(params.extra), params.lattices, params.bias_extent, params.bias_reach)
 
     def to_params(self) -> KernelParams:
         """The arrays of this map as plain data (shared, not copied)."""
         return KernelParams(self.hinges, self.gammas, self.weight_mean, self.weight_var,
                             self.bias_mean, self.bias_var, self.cutoff, dict(self.extra),
-                            self.lattices)
+                            self.lattices, **self.bias_support)
 
     def save(self, path: str | Path) -> Path:
         """Write a versioned npz file atomically (no pickle; :mod:`potmap.io.kernelfile`)."""

@@ -43,7 +43,7 @@ from .._validation import (
 )
 from ..data.points import LabelledPoints
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
-from ..features import gamma_to_lengthscale, lengthscale_to_gamma, rbf_features
+from ..features import extent_of, gamma_to_lengthscale, lengthscale_to_gamma, rbf_features
 from ..models.jj import jj_system
 from ..models.jj import pcg as _pcg
 from ..models.kernel_map import KernelMap
@@ -195,12 +195,12 @@ class RePOT:
         extra["fill"] = np.r_[old_fill, np.ones(n, dtype=bool)]
         if n == 0:
             return KernelMap(km.hinges, km.gammas, km.weight_mean, km.weight_var,
-                             km.bias_mean, km.bias_var, km.cutoff, extra)
+                             km.bias_mean, km.bias_var, km.cutoff, extra, **km.bias_support)
         return KernelMap(np.vstack([km.hinges, H]),
                          np.r_[km.gammas, np.full(n, lengthscale_to_gamma(ls))],
                          np.r_[km.weight_mean, np.zeros(n)],
                          np.r_[km.weight_var, np.full(n, pv / p["var_scale"])],
-                         km.bias_mean, km.bias_var, km.cutoff, extra)
+                         km.bias_mean, km.bias_var, km.cutoff, extra, **km.bias_support)
 
     def _init(self, X: np.ndarray | None = None) -> None:
         self._p = p = self._validated()
@@ -222,6 +222,7 @@ class RePOT:
         self._ids: list[np.ndarray] = []
         self._km: KernelMap | None = None
         self.n_points_ = 0
+        self.extent_ = None  # of the points fitted: where a learned bias acts
 
     @property
     def var_(self) -> np.ndarray:
@@ -276,6 +277,7 @@ class RePOT:
         self._ids.append(ids)
         self._km = None
         self.n_points_ += int(X.shape[0])
+        self.extent_ = extent_of(X, self.extent_)
         if active.size == 0 and not self._bias:
             self.fit_info_ = {"n_iter": 0, "converged": True, "max_change": 0.0, "n_active": 0}
             return self
@@ -354,9 +356,12 @@ class RePOT:
             km = self._basis
             m = len(km)
             var = self.var_
+            # a bias learned here acts over the points it was learned on (fading beyond)
             bm, bv = (self.mean_[m], var[m]) if self._bias else (km.bias_mean, km.bias_var)
+            ext = self.extent_ if self._bias else km.bias_extent
             self._km = KernelMap(km.hinges, km.gammas, self.mean_[:m].copy(), var[:m], bm, bv,
-                                 km.cutoff, dict(km.extra))
+                                 km.cutoff, dict(km.extra), bias_extent=ext,
+                                 bias_reach=km.bias_reach).with_background()
         return self._km
 
     def predict_logit(self, X):

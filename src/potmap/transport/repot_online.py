@@ -298,21 +298,23 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
             raise NotFittedError("this OnlineRePOT is not fitted yet; call fit or partial_fit")
 
     def predict_logit(self, X) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and variance of the occupancy logit at ``X`` (0 and 0: P = 0.5, where the
-        map has absorbed nothing yet)."""
+        """Mean and variance of the occupancy logit at ``X`` (mean 0 and the prior's
+        variance, P = 0.5 with a wide spread, where the map has absorbed nothing yet)."""
         self._check_fitted()
         X = check_points("X", X)
         if not hasattr(self.bhm_, "mean_"):
-            return np.zeros(X.shape[0]), np.zeros(X.shape[0])
+            return np.zeros(X.shape[0]), np.full(X.shape[0], float(self.bhm_.prior_var))
         return self.bhm_.predict_logit(X)
 
     def to_kernel_map(self) -> KernelMap:
-        """The map as a :class:`KernelMap` (the lattice weights with data or a prior)."""
+        """The map as a :class:`KernelMap`: the lattice weights with data or a transported
+        prior as kernels, the untouched hinges as unbounded lattices (the same predictions as
+        the map, far from its data too)."""
         self._check_fitted()
         if not hasattr(self.bhm_, "mean_"):
             z = np.zeros(0)
-            return KernelMap(np.zeros((0, 2)), z, z, z)
-        return self.bhm_.to_kernel_map()
+            return KernelMap(np.zeros((0, 2)), z, z, z).with_background()
+        return self.bhm_.to_kernel_map(untouched="lattice")
 
     @property
     def kernel_map_(self) -> KernelMap:

@@ -383,7 +383,8 @@ class ParameterTransport(_SectorRanking, ParamsMixin):
     def kernel_map_(self) -> KernelMap:
         if not hasattr(self, "_agg"):
             raise NotFittedError("this ParameterTransport is not fitted yet; call fit(target)")
-        return self._agg.kernel_map()
+        # where no kernel landed, the prior (not a confident 0.5 with a std of 0)
+        return self._agg.kernel_map().with_background()
 
     def predict_proba(self, X) -> np.ndarray:
         """``[P(free), P(occupied)]`` of the aggregated map at ``X``."""

@@ -65,7 +65,7 @@ def fixed_geometry(km: KernelMap) -> KernelMap:
     extra = {"hinge_scale": np.zeros((m, 2)), "log_gamma_loc": np.log(km.gammas),
              "log_gamma_scale": np.zeros(m), "tile": np.full(m, -1, dtype=np.int64)}
     return KernelMap(km.hinges, km.gammas, km.weight_mean, km.weight_var, km.bias_mean,
-                     km.bias_var, km.cutoff, extra, km.lattices)
+                     km.bias_var, km.cutoff, extra, km.lattices, **km.bias_support)
 
 
 def chunks(n: int, groups: np.ndarray | None = None) -> list[slice]:

@@ -37,7 +37,7 @@ from ..._validation import (
     check_random_state,
 )
 from ...errors import ConvergenceWarning, NotFittedError, ValidationError
-from ...features import DEFAULT_CUTOFF, gamma_to_lengthscale, lengthscale_to_gamma
+from ...features import DEFAULT_CUTOFF, extent_of, gamma_to_lengthscale, lengthscale_to_gamma
 from ..kernel_map import KernelMap
 from ..predictive import proba_columns, probability_mean_std, probit_probability
 from .background import BACKGROUNDS, fit_background
@@ -185,6 +185,8 @@ class AutomorphingHilbertMap(ParamsMixin):
     hinges_, hinge_scales_ : (M, 2) posterior means and scales of the hinges
     gammas_ : (M,) median precisions ``exp(mu)``; log_gamma_loc_, log_gamma_scales_ : (M,)
     weights_mean_, weights_var_ : (M,) kernel weights; bias_mean_, bias_var_ : float
+    extent_ : (xmin, ymin, xmax, ymax) of the training points: the bias acts there, fading
+        beyond within :data:`~potmap.features.BIAS_REACH` (far away the map is its prior)
     initial_hinges_ : (M, 2) prior means of the hinges
     elbo_history_ : (n_iter_,) ELBO estimate per step
     n_iter_ : int; converged_ : bool; fit_time_ : float, seconds
@@ -369,6 +371,7 @@ class AutomorphingHilbertMap(ParamsMixin):
     def _fit_inner(self, X: np.ndarray, y: np.ndarray, p: dict,
                    background: KernelMap | None, groups=None) -> AutomorphingHilbertMap:
         t_start = time.perf_counter()
+        self.extent_ = extent_of(X)  # where the bias acts
         rng = check_random_state(self.random_state)
         seed = int(rng.integers(2 ** 62))
         gen = torch.Generator(device=p["device"]).manual_seed(seed)
@@ -553,7 +556,8 @@ class AutomorphingHilbertMap(ParamsMixin):
         return KernelMap(self.hinges_, self.gammas_, self.weights_mean_, self.weights_var_,
                          self.bias_mean_, self.bias_var_, self.cutoff_,
                          {"hinge_scale": self.hinge_scales_, "log_gamma_loc": self.log_gamma_loc_,
-                          "log_gamma_scale": self.log_gamma_scales_})
+                          "log_gamma_scale": self.log_gamma_scales_},
+                         bias_extent=getattr(self, "extent_", None))
 
     def to_kernel_map(self) -> KernelMap:
         """The plug-in map: posterior-mean hinges, median gammas, ``q(w)`` means and variances.
@@ -567,7 +571,8 @@ class AutomorphingHilbertMap(ParamsMixin):
             own, bg = self._own_kernel_map(), getattr(self, "background_", None)
             self._kmap = own if bg is None else KernelMap.concatenate(
                 [bg, own], bias_mean=bg.bias_mean + own.bias_mean,
-                bias_var=bg.bias_var + own.bias_var, extra_keys=list(own.extra))
+                bias_var=bg.bias_var + own.bias_var, extra_keys=list(own.extra),
+                bias_extent=own.bias_extent)
         return self._kmap
 
     def predict_logit(self, X) -> tuple[np.ndarray, np.ndarray]:
@@ -604,7 +609,8 @@ class AutomorphingHilbertMap(ParamsMixin):
         km = self.to_kernel_map()
         return mc_predict(X, km.hinges, km.extra["hinge_scale"], km.extra["log_gamma_loc"],
                           km.extra["log_gamma_scale"], km.weight_mean, km.weight_var,
-                          km.bias_mean, km.bias_var, cutoff=km.cutoff, n_samples=n_samples,
+                          km.bias_mean * km.bias_taper(X), km.bias_var * km.bias_taper(X) ** 2,
+                          cutoff=km.cutoff, n_samples=n_samples,
                           rng=rng, extra_var=km.lattice_variance(X) if km.lattices else None)
 
     # ------------------------------------------------------------------ files

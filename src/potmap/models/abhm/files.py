@@ -39,7 +39,9 @@ def save_abhm(model, path: str | Path) -> Path:
             "bias_var": model.bias_var_, "cutoff": model.cutoff_, "n_iter": model.n_iter_,
             "converged": model.converged_, "fit_time": float(getattr(model, "fit_time_", 0.0)),
             "n_points": int(getattr(model, "n_points_", 0)),
-            "n_neighbour_builds": model.n_neighbour_builds_}
+            "n_neighbour_builds": model.n_neighbour_builds_,
+            "extent": (None if getattr(model, "extent_", None) is None
+                       else [float(v) for v in model.extent_])}
     arrays = {"hinges": model.hinges_, "hinge_scales": model.hinge_scales_,
               "log_gamma_loc": model.log_gamma_loc_,
               "log_gamma_scales": model.log_gamma_scales_,
@@ -78,6 +80,9 @@ def load_abhm(cls, path: str | Path):
         model.fit_time_ = float(meta.get("fit_time", 0.0))
         model.n_points_ = int(meta.get("n_points", 0))
         model.n_neighbour_builds_ = int(meta.get("n_neighbour_builds", 0))
+        # files before the extent was stored: the bias acts everywhere, as it was fitted
+        model.extent_ = None if meta.get("extent") is None else tuple(
+            float(v) for v in meta["extent"])
         model.background_ = None
         if "background_bias" in meta:
             bm, bv = (float(v) for v in meta["background_bias"])

@@ -10,11 +10,13 @@ from ..predictive import probability_mean_std
 
 def mc_predict(X: np.ndarray, hinges: np.ndarray, hinge_scale: np.ndarray,
                log_gamma_loc: np.ndarray, log_gamma_scale: np.ndarray, w_mean: np.ndarray,
-               w_var: np.ndarray, bias_mean: float, bias_var: float, *, cutoff: float,
+               w_var: np.ndarray, bias_mean, bias_var, *, cutoff: float,
                n_samples: int, rng: np.random.Generator, extra_var: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
     """Probability and std under ``q(h, gamma, w)``: MC over ``(h, gamma)``, ``w`` integrated.
 
+    ``bias_mean`` and ``bias_var`` are numbers or ``(n,)`` arrays (a bias that acts only
+    where its data are: :meth:`~potmap.models.KernelMap.bias_taper`).
     ``extra_var`` (n,), optional: logit variance added at every draw (the fixed lattices of a
     background, :meth:`~potmap.models.KernelMap.lattice_variance`).
 

@@ -40,6 +40,7 @@ from ..._validation import (
 )
 from ...data.lattice import lattices_from_file, lattices_to_file
 from ...errors import ConvergenceWarning, FileFormatError, NotFittedError, ValidationError
+from ...features import extent_of
 from ...io.atomic import load_npz, save_npz
 from ..kernel_map import KernelMap
 from ..predictive import proba_columns, probability_mean_std, probit_probability
@@ -240,7 +241,10 @@ class TiledABHM(ParamsMixin):
             parts.insert(0, background)
             self.bias_ += background.bias_mean
             self.bias_var_ += background.bias_var
-        self.kernel_map_ = _concatenate(parts, self.bias_, self.bias_var_, template.cutoff)
+        # the bias acts over the data it was learned on, fading beyond (the prior far away)
+        self.kernel_map_ = KernelMap.concatenate(parts, bias_mean=self.bias_,
+                                                 bias_var=self.bias_var_, cutoff=template.cutoff,
+                                                 bias_extent=extent_of(X))
         self.tiles_ = tiles
         self.fit_time_ = time.perf_counter() - t0
         if not_converged:
@@ -320,7 +324,8 @@ class TiledABHM(ParamsMixin):
         X = check_points("X", X)
         return mc_predict(X, km.hinges, km.extra["hinge_scale"], km.extra["log_gamma_loc"],
                           km.extra["log_gamma_scale"], km.weight_mean, km.weight_var,
-                          km.bias_mean, km.bias_var, cutoff=km.cutoff,
+                          km.bias_mean * km.bias_taper(X), km.bias_var * km.bias_taper(X) ** 2,
+                          cutoff=km.cutoff,
                           n_samples=check_int("n_samples", n_samples, minimum=1),
                           rng=check_random_state(self.random_state),
                           extra_var=km.lattice_variance(X) if km.lattices else None)
@@ -334,7 +339,9 @@ class TiledABHM(ParamsMixin):
         rs = params["random_state"]
         params["random_state"] = int(rs) if isinstance(rs, (int, np.integer)) else None
         meta = {"params": params, "estimator": self._template()._meta_params(),
-                "bias": self.bias_, "bias_var": self.bias_var_, "cutoff": km.cutoff, "tiles": self.tiles_,
+                "bias": self.bias_, "bias_var": self.bias_var_, "cutoff": km.cutoff,
+                "bias_extent": None if km.bias_extent is None else list(km.bias_extent),
+                "bias_reach": km.bias_reach, "tiles": self.tiles_,
                 "fit_time": float(self.fit_time_)}
         arrays = {"hinges": km.hinges, "gammas": km.gammas, "weight_mean": km.weight_mean,
                   "weight_var": km.weight_var}
@@ -357,7 +364,8 @@ class TiledABHM(ParamsMixin):
                 arr["hinges"], arr["gammas"], arr["weight_mean"], arr["weight_var"],
                 model.bias_, model.bias_var_, float(meta["cutoff"]),
                 {k[7:]: v for k, v in arr.items() if k.startswith("extra__")},
-                lattices_from_file(meta.get("lattices", []), arr, "lattice"))
+                lattices_from_file(meta.get("lattices", []), arr, "lattice"),
+                meta.get("bias_extent"), meta.get("bias_reach"))
             model.tiles_ = list(meta["tiles"])
             model.fit_time_ = float(meta.get("fit_time", 0.0))
         except (KeyError, TypeError, ValueError, AttributeError, IndexError,
@@ -368,11 +376,6 @@ class TiledABHM(ParamsMixin):
             if k not in model.kernel_map_.extra:
                 raise FileFormatError(f"{path}: abhm-tiled file lacks per-kernel {k!r}")
         return model
-
-
-def _concatenate(parts: list[KernelMap], bias: float, bias_var: float, cutoff: float
-                 ) -> KernelMap:
-    return KernelMap.concatenate(parts, bias_mean=bias, bias_var=bias_var, cutoff=cutoff)
 
 
 def fit_abhm_scans(scans, *, region_size: float = 40.0, border: float = 5.0, bias="shared",
