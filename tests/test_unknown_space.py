@@ -3,6 +3,8 @@ bias acting only over its data, the reach of a scan, calibration metrics."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -230,3 +232,52 @@ def test_evaluate_reports_ece(building):
 
     r = evaluate(building, "bhm", protocol="beams", seed=0, measure_query=False)
     assert 0.0 <= r.ece < 0.2 and "ece" in r.as_dict()
+
+
+# ------------------------------------------------------------------ the command line
+def test_cli_evaluate_reports_ece_and_draws_the_reliability_diagram(tmp_path):
+    from typer.testing import CliRunner
+
+    from potmap.cli import app
+
+    runner = CliRunner()
+    data = tmp_path / "s.npz"
+    assert runner.invoke(app, ["simulate", "--world", "indoor", "--scans", "8",
+                               "--out", str(data)]).exit_code == 0
+    png = tmp_path / "rel.png"
+    r = runner.invoke(app, ["evaluate", str(data), "--plot-calibration", str(png), "--json"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.output.strip().splitlines()[-1])
+    assert 0 <= doc["ece"] < 0.2 and sum(doc["reliability"]["counts"]) == doc["n_test"]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # an unwritable target is refused before any work, and nothing is written
+    bad = tmp_path / "missing" / "rel.png"
+    r = runner.invoke(app, ["evaluate", str(data), "--plot-calibration", str(bad)])
+    assert r.exit_code == 2 and "--plot-calibration" in r.output and not bad.parent.exists()
+    r = runner.invoke(app, ["evaluate", str(data), "--plot-calibration", str(tmp_path)])
+    assert r.exit_code == 2 and "--plot-calibration" in r.output
+
+
+def test_fit_help_names_the_no_return_cap():
+    from typer.testing import CliRunner
+
+    from potmap.cli import app
+
+    out = CliRunner().invoke(app, ["fit", "--help"], terminal_width=200).output
+    assert "reach" in out and "quantile" in out and "hit ranges" in out
+
+
+def test_plot_draws_unknown_space_grey(building, tmp_path):
+    """The probability panel shows unknown cells (std above the threshold) in grey, not as
+    a colour of the probability scale."""
+    from potmap.plotting import plot_map
+
+    m = BayesianHilbertMap().fit_scans(building, random_state=0)
+    H = np.concatenate([s.hits() for s in building])
+    lo, hi = H.min(0) - 12.0, H.max(0) + 12.0
+    import matplotlib.image as mpimg
+
+    out = plot_map(m, tmp_path / "m.png", area=(lo[0], lo[1], hi[0], hi[1]), resolution=0.25)
+    img = mpimg.imread(out)[..., :3]
+    grey = (np.abs(img - 0.6).max(-1) < 0.02)
+    assert grey.mean() > 0.2  # the margin around the building is unknown

@@ -39,7 +39,8 @@ from .experiments.common import write_json
 
 __all__ = ["fit_dataset", "describe", "run_demo", "write_json",
            "build_atom_dictionary", "transfer_dataset", "evaluate", "EvaluationResult",
-           "check_protocol_options", "MODELS", "PROTOCOLS"]
+           "check_protocol_options", "check_output_file", "plot_calibration", "MODELS",
+           "PROTOCOLS"]
 
 log = logging.getLogger(__name__)
 
@@ -325,6 +326,48 @@ def load_model_file(path: str | Path):
     from .models import load_model
 
     return load_model(path)
+
+
+def check_output_file(name: str, path: str | Path, suffixes: tuple[str, ...] = (".png",)
+                      ) -> Path:
+    """Check, before any work, that ``path`` can be written: its folder exists and is
+    writable, it is not a folder, and it ends in one of ``suffixes``.
+
+    Examples
+    --------
+    >>> check_output_file("out", "/nonexistent-folder/x.png")
+    Traceback (most recent call last):
+    ...
+    potmap.errors.ValidationError: out='/nonexistent-folder/x.png': its folder does not exist
+    """
+    import os
+
+    p = Path(path)
+    if p.suffix.lower() not in suffixes:
+        raise ValidationError(f"{name}={str(path)!r} must end in {' or '.join(suffixes)}")
+    if p.is_dir():
+        raise ValidationError(f"{name}={str(path)!r} is a folder; give a file name")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValidationError(f"{name}={str(path)!r}: its folder does not exist")
+    if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise ValidationError(f"{name}={str(path)!r} is not writable")
+    return p
+
+
+def plot_calibration(result: EvaluationResult, out: str | Path) -> Path:
+    """Draw the reliability diagram of an evaluation (``potmap evaluate --plot-calibration``)
+    as a PNG, written atomically."""
+    from .plotting import plot_reliability
+
+    rel = result.reliability
+    if not rel:
+        raise ValidationError("this evaluation result holds no reliability diagram")
+    nan = float("nan")
+    conf = [nan if v is None else v for v in rel["confidence"]]
+    freq = [nan if v is None else v for v in rel["frequency"]]
+    return plot_reliability(rel["counts"], conf, freq, out, ece=result.ece,
+                            title=f"{result.model}, {result.protocol} ({result.n_test} test points)")
 
 
 def plot_model_file(model_file: str | Path, out: str | Path, *, area=None,

@@ -115,6 +115,7 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
         free_density: float = typer.Option(None, help="free points per metre of beam"),
         free_range: float = typer.Option(
             None, help="free length [m] credited to a beam with no return (default: the "
+                       "scan's reach, the 90 % quantile of its hit ranges; capped at the "
                        "scan's max range; 0 drops such beams)"),
         seed: int = typer.Option(0, help="random seed of the free-point sampler"),
         scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
@@ -168,16 +169,21 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
              prior_var: float = typer.Option(None, help="BHM prior weight variance"),
              resolution: float = typer.Option(None, help="OctoMap resolution [m]"),
              as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
+             plot_calibration: Path = typer.Option(
+                 None, "--plot-calibration", help="also draw the reliability diagram (PNG)"),
              scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
              fixed_frame: str = FIXED_FRAME) -> None:
-    """Fit on the training beams and score ACC, AUC and NLL on the held-out beams."""
-    from .api import check_protocol_options
+    """Fit on the training beams and score ACC, AUC, NLL and ECE on the held-out beams."""
+    from .api import check_output_file, check_protocol_options
     from .api import evaluate as run
+    from .api import plot_calibration as draw_calibration
 
     bar = None
     try:
         check_protocol_options(protocol, keep_every=keep_every, horizon=horizon,
                                checkpoints=checkpoints)
+        if plot_calibration is not None:
+            check_output_file("--plot-calibration", plot_calibration)
         ds = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
         params = (_params(hinge_spacing, lengthscale, prior_var,
                           resolution if model == "octomap" else None)
@@ -192,11 +198,17 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
             bar.close()
         _fail(exc)
     bar.close()
+    if plot_calibration is not None:
+        try:
+            draw_calibration(res, plot_calibration)
+        except _ERRORS as exc:
+            _fail(exc)
     if as_json:
         typer.echo(json.dumps(res.as_dict()))
     else:
         typer.echo(f"{res.model} on {data} ({res.protocol}, seed {res.seed}): "
                    f"ACC {res.acc:.4f}  AUC {res.auc:.4f}  NLL {res.nll:.4f}  "
+                   f"ECE {res.ece:.4f}  "
                    f"(balanced ACC {res.acc_balanced:.4f}  NLL {res.nll_balanced:.4f}; "
                    f"{res.n_train} train / {res.n_test} test points, median test-train "
                    f"distance {res.test_train_distance_median_m:.3f} m; "

@@ -25,7 +25,7 @@ from ..data.scan import ScanSequence
 from ..data.splits import EvaluationPlan, make_plan
 from ..errors import ValidationError
 from ..models.bhm import compile_kernels
-from .metrics import Metrics, compute_metrics
+from .metrics import Metrics, compute_metrics, reliability
 from .pipeline import Run, run_sequential, test_train_distances
 from .transfer import TRANSFER_MODELS, run_transfer
 
@@ -72,6 +72,9 @@ class EvaluationResult:
     acc_balanced: float = float("nan")
     nll_balanced: float = float("nan")
     ece: float = float("nan")
+    #: the reliability diagram of the test points (15 bins: ``counts``, ``confidence``, the
+    #: mean predicted P per bin, and ``frequency``, the fraction occupied; NaN for empty bins)
+    reliability: dict = field(default_factory=dict)
     n_test_occupied: int = 0
     n_test_free: int = 0
     test_train_distance_median_m: float = float("nan")
@@ -268,6 +271,13 @@ def _recorded_params(params: dict) -> dict:
                                                                type(None)))}
 
 
+def _reliability(y: np.ndarray, p: np.ndarray) -> dict:
+    n, conf, freq = reliability(y, p)
+    as_list = (lambda a: [None if not np.isfinite(v) else float(v) for v in a])
+    return {"counts": [int(v) for v in n], "confidence": as_list(conf),
+            "frequency": as_list(freq)}
+
+
 def _result(plan: EvaluationPlan, model: str, run: Run, data, params: dict,
             measure_query: bool) -> EvaluationResult:
     y = np.concatenate([t.y for t in plan.tests])
@@ -292,7 +302,7 @@ def _result(plan: EvaluationPlan, model: str, run: Run, data, params: dict,
         dataset=getattr(data, "source", ""),
         params=_recorded_params(params),
         acc_balanced=m.acc_balanced, nll_balanced=m.nll_balanced, ece=m.ece,
-        n_test_occupied=m.n_occupied,
+        reliability=_reliability(y, p), n_test_occupied=m.n_occupied,
         n_test_free=m.n_free, test_train_distance_median_m=float(np.median(dist)),
         protocol_options=dict(plan.options), n_checkpoints=plan.n_checkpoints,
         estimator=run.model, **extra)
