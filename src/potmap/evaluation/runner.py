@@ -273,7 +273,10 @@ def _recorded_params(params: dict) -> dict:
 
 def _reliability(y: np.ndarray, p: np.ndarray) -> dict:
     n, conf, freq = reliability(y, p)
-    as_list = (lambda a: [None if not np.isfinite(v) else float(v) for v in a])
+
+    def as_list(a: np.ndarray) -> list:
+        return [None if not np.isfinite(v) else float(v) for v in a]
+
     return {"counts": [int(v) for v in n], "confidence": as_list(conf),
             "frequency": as_list(freq)}
 
