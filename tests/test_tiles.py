@@ -61,21 +61,17 @@ def test_predictions_equal_the_single_map_everywhere(random_map, tmp_path):
     assert {t.index for t in tiles} == {(i, j) for i in range(-2, 2) for j in range(-2, 2)}
     assert all(isinstance(t, TileInfo) for t in tiles)
     assert sum(t.n_kernels for t in tiles) == len(random_map)
-    X = _points()
-    m1, v1 = random_map.predict_logit(X)
+    X = np.r_[_points(), [[60.0, 0.0], [500.0, 500.0]]]
+    # the store predicts like its kernels with the prior where none reaches (the background)
+    whole = random_map.with_background()
+    m1, v1 = whole.predict_logit(X)
     fresh = TileStore(tmp_path / "s")                       # reopened from disk
     m2, v2 = fresh.predict_logit(X)
     np.testing.assert_allclose(m2, m1, rtol=0, atol=1e-12)
-    # where no tile's kernel reaches, the store adds the prior (the single map's is 0 there)
-    d2 = np.stack([np.maximum(np.maximum(t.bounds[0] - X[:, 0], X[:, 0] - t.bounds[2]), 0) ** 2
-                   + np.maximum(np.maximum(t.bounds[1] - X[:, 1], X[:, 1] - t.bounds[3]), 0) ** 2
-                   - t.radius ** 2 for t in tiles])
-    near = (d2 <= 1e-9).any(0)
-    assert near.mean() > 0.8 and (~near).sum() > 10
-    np.testing.assert_allclose(v2[near], v1[near], rtol=0, atol=1e-12)
-    assert (v2[~near] > v1[~near] + 1.7).all()
-    np.testing.assert_allclose(fresh.predict_proba(X[near]), random_map.predict_proba(X[near]),
-                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(v2, v1, rtol=0, atol=1e-10)
+    assert (v2[-2:] > 1.7).all()
+    np.testing.assert_allclose(fresh.predict_proba(X), whole.predict_proba(X), rtol=0,
+                               atol=1e-12)
     # the border really matters: tiles alone (no neighbours) would predict differently
     own = np.floor(X / TILE)
     for t in tiles[:3]:
@@ -94,27 +90,31 @@ def test_predictions_equal_the_single_map_everywhere(random_map, tmp_path):
 
 
 def test_only_the_needed_tiles_are_read(tmp_path):
-    # hinges every 0.5 m over [0, 10)^2, radius 3.5 * 0.25 = 0.875 m; 4 tiles of 5 m
-    s = np.arange(0.0, 10.0, 0.5)
+    # hinges every 0.5 m over [0, 40)^2, radius 3.5 * 0.25 = 0.875 m; 4 tiles of 20 m. A query
+    # reads the tiles whose kernels reach it, and those with kernels within 9 m of it (which
+    # decide where the background prior is: 2 x 3.5 lengthscales of 1 m, and a 2 m spacing)
+    s = np.arange(0.0, 40.0, 0.5)
     gx, gy = np.meshgrid(s, s)
     H = np.column_stack([gx.ravel(), gy.ravel()])
     km = KernelMap(H, np.full(len(H), 8.0), np.ones(len(H)), np.full(len(H), 0.1))
     assert gamma_to_lengthscale(8.0) * km.cutoff == pytest.approx(0.875)
-    TileStore(tmp_path / "s", tile_size=5.0).add(km, scan_ids=0)
+    TileStore(tmp_path / "s", tile_size=20.0).add(km, scan_ids=0)
     store = TileStore(tmp_path / "s", cache_tiles=0)
     assert len(store.tiles()) == 4
 
     def loads(points) -> int:
         before = store.tile_loads
         p = store.predict_proba(points)
-        np.testing.assert_allclose(p, km.predict_proba(points), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(p, km.with_background().predict_proba(points), rtol=0,
+                                   atol=1e-12)
         return store.tile_loads - before
 
-    assert loads([[2.5, 2.5]]) == 1                 # middle of a tile
-    assert loads([[2.5, 3.9]]) == 1                 # 1.1 m from the next tile's hinges
-    assert loads([[2.5, 4.5]]) == 2                 # 0.5 m: its kernels reach across
-    assert loads([[4.9, 4.9]]) == 4                 # the corner of four tiles
-    assert loads([[40.0, 40.0]]) == 0               # far outside: no tile at all
+    assert loads([[10.0, 10.0]]) == 1 + 1           # middle of a tile
+    assert loads([[10.0, 10.5]]) == 1 + 1           # 9.5 m from the next tile's hinges
+    assert loads([[10.0, 18.9]]) == 1 + 2           # 1.1 m: only the background reads it
+    assert loads([[10.0, 19.5]]) == 2 + 2           # 0.5 m: its kernels reach across
+    assert loads([[19.9, 19.9]]) == 4 + 4           # the corner of four tiles
+    assert loads([[400.0, 400.0]]) == 0             # far outside: no tile at all
     assert loads(np.empty((0, 2))) == 0
     assert loads([[2.5, 2.5], [7.5, 7.5]]) == 2
     cached = TileStore(tmp_path / "s", cache_tiles=8)

@@ -99,8 +99,7 @@ def plot_map(model, out: str | Path, *, area=None, resolution: float | None = No
     panels = [(shown, "occupancy probability P(occupied) (grey: unknown)", "RdYlBu_r", (0, 1)),
               (sd, "standard deviation of P(occupied)", "viridis", (0, None))]
     for ax, (img, label, cmap, (lo, hi)) in zip(axes, panels, strict=True):
-        cm = matplotlib.colormaps[cmap].copy()
-        cm.set_bad("0.6")
+        cm = matplotlib.colormaps[cmap].with_extremes(bad="0.6")
         im = ax.imshow(img, origin="lower", extent=extent, cmap=cm, vmin=lo,
                        vmax=hi if hi is not None else np.nanmax(img) if np.isfinite(img).any()
                        else 1, interpolation="nearest")

@@ -66,8 +66,7 @@ MANIFEST = "manifest.json"
 
 _KIND = "potmap-tile-store"
 _VERSION = 1
-#: the prior where no tile's kernel reaches (an empty map's background lattice)
-_PRIOR = KernelMap(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0)).with_background()
+_EMPTY = KernelMap(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0))
 _TILE_KIND = "kernel-map-tile"
 _TILE_VERSION = 1
 _TILE_DIR = "tiles"
@@ -623,15 +622,37 @@ class TileStore(ProbitPredictions):
         st = self._state
         t = self._bias_map().bias_taper(X)
         mean, var = t * st.bias_mean, t * t * st.bias_var
-        reached = np.zeros(X.shape[0], dtype=bool)
         for info, rows in self._tiles_for(X) if st.tiles else ():
             m, v = self._load_tile(info).predict_logit(X[rows])
             mean[rows] += m
             var[rows] += v
-            reached[rows] = True
-        if not reached.all():  # where no tile's kernel reaches, the prior
-            var[~reached] += _PRIOR.predict_logit(X[~reached])[1]
+        # where no kernel reaches, the prior: the background lattice of the whole map
+        # (:meth:`KernelMap.with_background`), built per tile cell of the queries from the
+        # kernels near it: a background hinge within its reach (cutoff lengthscales of 1 m)
+        # of the query, touched by a kernel within the same reach of it, and a spacing of slack
+        T = self._state.tile_size
+        cells, inv = np.unique(np.floor(X / T).astype(np.int64), axis=0, return_inverse=True)
+        for c, (i, j) in enumerate(cells.tolist()):
+            rows = np.flatnonzero(inv.reshape(-1) == c)
+            r = 2.0 * self.cutoff * 1.0 + 2.0
+            lo, hi = X[rows].min(0) - r, X[rows].max(0) + r
+            box = (lo[0], lo[1], hi[0], hi[1])
+            near = self._kernels_near(box) if st.tiles else _EMPTY
+            var[rows] += near.with_background().lattice_variance(X[rows])
         return mean, var
+
+    def _kernels_near(self, box) -> KernelMap:
+        """The kernels whose hinges lie in ``box`` (of every tile that may hold one)."""
+        infos = [t for t in self.tiles() if _gap2(t.bounds, box) <= 0.0]
+        parts = [km.select(_box_dist2(km.hinges, box) <= 0.0)
+                 for km in (self._load_tile(t) for t in infos)]
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return _EMPTY
+        return KernelMap(np.concatenate([p.hinges for p in parts]),
+                         np.concatenate([p.gammas for p in parts]),
+                         np.concatenate([p.weight_mean for p in parts]),
+                         np.concatenate([p.weight_var for p in parts]), cutoff=self.cutoff)
 
     def _bias_map(self) -> KernelMap:
         """An empty kernel map with the store's bias (where it acts)."""

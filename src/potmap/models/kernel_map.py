@@ -212,9 +212,11 @@ class KernelMap(ProbitPredictions):
         ls = 0.5 * float(spacing) if lengthscale is None else float(lengthscale)
         gamma = float(lengthscale_to_gamma(ls))
         reach = self.cutoff * ls
+        # anchored at whole multiples of the spacing, so that the background of a part of a
+        # map (a tile store's neighbourhood of a query) is the background of the whole there
         if len(self):
-            lo = self.hinges.min(0) - reach
-            hi = self.hinges.max(0) + reach
+            lo = np.floor((self.hinges.min(0) - reach) / spacing) * spacing
+            hi = np.ceil((self.hinges.max(0) + reach) / spacing) * spacing
         else:
             lo = hi = np.zeros(2)
         grid = HingeGrid.from_area((lo[0], lo[1], hi[0], hi[1]), spacing, gamma, self.cutoff)
