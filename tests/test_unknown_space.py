@@ -281,3 +281,23 @@ def test_plot_draws_unknown_space_grey(building, tmp_path):
     img = mpimg.imread(out)[..., :3]
     grey = (np.abs(img - 0.6).max(-1) < 0.02)
     assert grey.mean() > 0.2  # the margin around the building is unknown
+
+
+def test_a_real_logs_export_covers_its_hits_not_its_no_return_beams(shared_data, tmp_path):
+    """The default area of a map is its data's extent plus a margin: at most 1.5 x the hits'
+    extent in each axis on a dev log (freiburg-campus: 15 % of its beams return nothing)."""
+    from potmap.api import fit_dataset
+    from potmap.export import export_map, read_ros_map
+    from potmap.data import ScanSequence
+    from potmap.io import load_carmen
+
+    path = shared_data / "radish-carmen-2d" / "freiburg-campus-corrected.log.gz"
+    if not path.exists():
+        pytest.skip(f"{path} absent")
+    seq = ScanSequence(list(load_carmen(path))[:60])
+    H = np.concatenate([s.hits() for s in seq])
+    extent = H.max(0) - H.min(0)
+    files = export_map(fit_dataset(seq, "bhm"), tmp_path / "m", "pgm")
+    grid, res, _ = read_ros_map(files[1])
+    covered = np.array(grid.shape[::-1]) * res
+    assert (covered <= 1.5 * extent).all(), (covered, extent)

@@ -152,8 +152,31 @@ def default_resolution(bounds, max_cells: int = 1_500_000, finest: float = 0.05)
     return max(finest, float(np.sqrt(area / max_cells)))
 
 
+#: how far beyond its data's extent a map's default area reaches [m] (plots and exports)
+MAP_MARGIN = 2.0
+
+
+def _data_extent(model):
+    """The extent of the data a fitted model learned from, where it knows it (else None)."""
+    for obj in (model, getattr(model, "bhm_", None), getattr(model, "kernel_map_", None)):
+        if obj is None:
+            continue
+        for name in ("extent_", "bias_extent"):
+            ext = getattr(obj, name, None)  # NotFittedError is an AttributeError: None
+            if ext is not None:
+                return ext
+    return None
+
+
 def model_bounds(model) -> tuple[float, float, float, float]:
-    """The area a fitted model covers (its hinge grid's extent, else its ``bounds()``)."""
+    """The area a fitted model covers: the extent of its data plus :data:`MAP_MARGIN` where the
+    model knows it (BHM, ABHM, online RePOT, a kernel map with a bias), else its hinge grid's
+    extent, else its ``bounds()``."""
+    ext = _data_extent(model)
+    if ext is not None:
+        e = np.asarray(ext, dtype=np.float64)
+        return (float(e[0] - MAP_MARGIN), float(e[1] - MAP_MARGIN), float(e[2] + MAP_MARGIN),
+                float(e[3] + MAP_MARGIN))
     if hasattr(model, "grid_"):
         g = model.grid_
         lo = np.asarray(g.origin)
