@@ -287,8 +287,8 @@ def test_a_real_logs_export_covers_its_hits_not_its_no_return_beams(shared_data,
     """The default area of a map is its data's extent plus a margin: at most 1.5 x the hits'
     extent in each axis on a dev log (freiburg-campus: 15 % of its beams return nothing)."""
     from potmap.api import fit_dataset
-    from potmap.export import export_map, read_ros_map
     from potmap.data import ScanSequence
+    from potmap.export import export_map, read_ros_map
     from potmap.io import load_carmen
 
     path = shared_data / "radish-carmen-2d" / "freiburg-campus-corrected.log.gz"
