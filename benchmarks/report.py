@@ -101,6 +101,101 @@ def render_record(figures: Path, protocol: str, split: str, metric: str = "auc-n
     return out
 
 
+def render_record_ece(figures: Path, split: str) -> list[str]:
+    """The expected calibration error (15 bins) of every model on every log and protocol of a
+    split; ``▲`` marks BHM above 0.02."""
+    rows = record_rows(figures)
+    out = ["| log | protocol | " + " | ".join(MODELS) + " |", "|" + "---|" * (2 + len(MODELS))]
+    for log in _logs(rows, split):
+        for p in ("beams", "blocks", "sparse", "forward"):
+            cells = []
+            for m in MODELS:
+                r = _cell(rows, log, m, p)
+                if r is None or "ece" not in r:
+                    cells.append("not run")
+                    continue
+                txt = _fmt(r["ece"], 4)
+                if m == "bhm" and r["ece"] > 0.02:
+                    txt += " ▲"
+                cells.append(txt)
+            if any(c != "not run" for c in cells):
+                out.append(f"| {log} | {p} | " + " | ".join(cells) + " |")
+    return out
+
+
+def render_unknown_bias(figures: Path, name: str = "unknown_space.json") -> list[str]:
+    """BHM's AUC / NLL / ECE with the bias fading within 3 m (the default), everywhere, within
+    1.5 or 6 m, or without one, on every dev cell (``benchmarks/unknown_space.py``)."""
+    return _unknown_table(figures, name, ["knn", "bhm", "bias global", "bias 1.5 m", "bias 6 m",
+                                          "no bias"])
+
+
+def render_unknown_levers(figures: Path, name: str = "unknown_space.json") -> list[str]:
+    """The calibration levers: ECE / NLL of each variant, and the oracle temperature."""
+    return _unknown_table(figures, name, ["bhm", "discount 1", "discount 4", "prior var 10",
+                                          "coarse var 3", "no coarse"], oracle=True)
+
+
+def _unknown_table(figures: Path, name: str, variants: list[str], oracle: bool = False
+                   ) -> list[str]:
+    d = _load(figures, name)
+    rows = d["variants"]
+    cells = []
+    for r in rows:
+        key = (r["dataset"], r["protocol"])
+        if key not in cells:
+            cells.append(key)
+    head = "| log | protocol | " + " | ".join(variants)
+    head += " | oracle temperature: k, ECE |" if oracle else " |"
+    out = [head, "|" + "---|" * (2 + len(variants) + int(oracle))]
+    for log, protocol in cells:
+        row = []
+        best = None
+        for v in variants:
+            r = next((x for x in rows if (x["dataset"], x["protocol"], x["model"])
+                      == (log, protocol, v)), None)
+            if r is None:
+                row.append("not run")
+                continue
+            row.append(f"{_fmt(r['auc'])} / {_fmt(r['nll'], 3)} / {_fmt(r['ece'], 3)}")
+            if v == "bhm":
+                best = r.get("oracle_temperature")
+        line = f"| {log} | {protocol} | " + " | ".join(row)
+        if oracle:
+            line += (f" | {best['k']:.2f}, {best['ece']:.3f} |" if best else " | n/a |")
+        else:
+            line += " |"
+        out.append(line)
+    return out
+
+
+def render_unknown_far(figures: Path, name: str = "unknown_space.json") -> list[str]:
+    """P(occupied) and its std 10 m outside the hits' extent (4 sides) and 500 m away."""
+    d = _load(figures, name)
+    out = ["| log | bias | P at 10 m | std at 10 m | P at 500 m | std at 500 m |",
+           "|---|---|---|---|---|---|"]
+    for log, per in d["far"].items():
+        for label, f in per.items():
+            out.append(f"| {log} | {label} | {min(f['p_10m']):.3f}-{max(f['p_10m']):.3f} | "
+                       f"{min(f['std_10m']):.3f}-{max(f['std_10m']):.3f} | "
+                       f"{min(f['p_500m']):.3f}-{max(f['p_500m']):.3f} | "
+                       f"{min(f['std_500m']):.3f}-{max(f['std_500m']):.3f} |")
+    return out
+
+
+def render_no_return_speed(figures: Path, name: str = "no_return_speed.json") -> list[str]:
+    """Points and fit time per scan with the no-return cap and to the sensor's range."""
+    d = _load(figures, name)
+    out = ["| log | split | points per scan, cap | ms per scan, cap | points per scan, max range "
+           "| ms per scan, max range |", "|---|---|---|---|---|---|"]
+    for r in d["rows"]:
+        a, b = r["cap (default)"], r["max range"]
+        out.append(f"| {r['dataset']} | {r['split']} | {a['points_per_scan']:,.0f} | "
+                   f"{a['ms_per_scan_best']:.2f} | {b['points_per_scan']:,.0f} | "
+                   f"{b['ms_per_scan_best']:.2f} |")
+    return out
+
+
 def render_floor(figures: Path) -> list[str]:
     """For each model and protocol: on how many logs it beats the floor (AUC and NLL)."""
     rows = record_rows(figures)
@@ -599,7 +694,10 @@ RENDERERS = {
     "bhm-basis": render_bhm_basis, "abhm-basis": render_abhm_basis,
     "pot-online": render_pot_online, "pot-fusion": render_pot_fusion,
     "pot-online-targets": render_pot_online_targets, "rank-reuse": render_rank_reuse,
-    "record-seeds": render_record_seeds, "scan-points": render_scan_points,
+    "record-seeds": render_record_seeds, "record-ece": render_record_ece,
+    "scan-points": render_scan_points, "unknown-bias": render_unknown_bias,
+    "unknown-levers": render_unknown_levers, "unknown-far": render_unknown_far,
+    "no-return-speed": render_no_return_speed,
 }
 
 
