@@ -40,6 +40,7 @@ from ..._validation import (
 )
 from ...data.lattice import lattices_from_file, lattices_to_file
 from ...errors import ConvergenceWarning, FileFormatError, NotFittedError, ValidationError
+from ...features import extent_of
 from ...io.atomic import load_npz, save_npz
 from ..kernel_map import KernelMap
 from ..predictive import proba_columns, probability_mean_std, probit_probability
@@ -198,6 +199,7 @@ class TiledABHM(ParamsMixin):
         if background is not None and bias == "shared":
             bias, order = False, list(range(boxes.shape[0]))  # the background's bias is shared
         parts, tiles, not_converged, done = [], [], 0, 0
+        extent = extent_of(X)  # where the shared bias acts
         for t in order:
             box, sel, n = boxes[t], selections[t], int(counts[t])
             if n >= min_points:
@@ -230,7 +232,8 @@ class TiledABHM(ParamsMixin):
                           boxes.shape[0], n, int(keep.sum()), est.fit_time_)
                 if on_region is not None:
                     on_region(done + 1, boxes.shape[0],
-                              _join(parts, background, bias, bias_var, template.cutoff)[0])
+                              _join(parts, background, bias, bias_var, template.cutoff,
+                                    extent)[0])
             elif bias == "shared":
                 raise ValidationError(f"no tile has at least min_points={min_points} points")
             done += 1
@@ -240,7 +243,7 @@ class TiledABHM(ParamsMixin):
             raise ValidationError(f"no tile has at least min_points={min_points} points")
         tiles.sort(key=lambda d: d["index"])
         self.kernel_map_, self.bias_, self.bias_var_ = _join(parts, background, bias, bias_var,
-                                                             template.cutoff)
+                                                             template.cutoff, extent)
         self.tiles_ = tiles
         self.fit_time_ = time.perf_counter() - t0
         if not_converged:
@@ -322,7 +325,8 @@ class TiledABHM(ParamsMixin):
         X = check_points("X", X)
         return mc_predict(X, km.hinges, km.extra["hinge_scale"], km.extra["log_gamma_loc"],
                           km.extra["log_gamma_scale"], km.weight_mean, km.weight_var,
-                          km.bias_mean, km.bias_var, cutoff=km.cutoff,
+                          km.bias_mean * km.bias_taper(X), km.bias_var * km.bias_taper(X) ** 2,
+                          cutoff=km.cutoff,
                           n_samples=check_int("n_samples", n_samples, minimum=1),
                           rng=check_random_state(self.random_state),
                           extra_var=km.lattice_variance(X) if km.lattices else None)
@@ -336,7 +340,9 @@ class TiledABHM(ParamsMixin):
         rs = params["random_state"]
         params["random_state"] = int(rs) if isinstance(rs, (int, np.integer)) else None
         meta = {"params": params, "estimator": self._template()._meta_params(),
-                "bias": self.bias_, "bias_var": self.bias_var_, "cutoff": km.cutoff, "tiles": self.tiles_,
+                "bias": self.bias_, "bias_var": self.bias_var_, "cutoff": km.cutoff,
+                "bias_extent": None if km.bias_extent is None else list(km.bias_extent),
+                "bias_reach": km.bias_reach, "tiles": self.tiles_,
                 "fit_time": float(self.fit_time_)}
         arrays = {"hinges": km.hinges, "gammas": km.gammas, "weight_mean": km.weight_mean,
                   "weight_var": km.weight_var}
@@ -359,7 +365,8 @@ class TiledABHM(ParamsMixin):
                 arr["hinges"], arr["gammas"], arr["weight_mean"], arr["weight_var"],
                 model.bias_, model.bias_var_, float(meta["cutoff"]),
                 {k[7:]: v for k, v in arr.items() if k.startswith("extra__")},
-                lattices_from_file(meta.get("lattices", []), arr, "lattice"))
+                lattices_from_file(meta.get("lattices", []), arr, "lattice"),
+                meta.get("bias_extent"), meta.get("bias_reach"))
             model.tiles_ = list(meta["tiles"])
             model.fit_time_ = float(meta.get("fit_time", 0.0))
         except (KeyError, TypeError, ValueError, AttributeError, IndexError,
@@ -372,22 +379,20 @@ class TiledABHM(ParamsMixin):
         return model
 
 
-def _concatenate(parts: list[KernelMap], bias: float, bias_var: float, cutoff: float
-                 ) -> KernelMap:
-    return KernelMap.concatenate(parts, bias_mean=bias, bias_var=bias_var, cutoff=cutoff)
-
-
 def _join(parts: list[KernelMap], background: KernelMap | None, bias, bias_var: float,
-          cutoff: float) -> tuple[KernelMap, float, float]:
+          cutoff: float, extent) -> tuple[KernelMap, float, float]:
     """``(kernel map, bias, bias variance)`` of the tiles' kept kernels (in tile order, the
-    background's first) with the shared bias (``bias`` False: none)."""
+    background's first) with the shared bias (``bias`` False: none), which acts over
+    ``extent`` (the data it was learned on) and fades beyond it."""
     b, bv = 0.0 if bias is False else float(bias), float(bias_var)
     parts = sorted(parts, key=lambda km: int(km.extra["tile"][0]) if len(km) else -1)
     if background is not None:  # the joined map's bias: the background's plus the shared
         parts.insert(0, background)
         b += background.bias_mean
         bv += background.bias_var
-    return _concatenate(parts, b, bv, cutoff), b, bv
+    km = KernelMap.concatenate(parts, bias_mean=b, bias_var=bv, cutoff=cutoff,
+                               bias_extent=extent)
+    return km, b, bv
 
 
 def fit_abhm_scans(scans, *, region_size: float = 40.0, border: float = 5.0, bias="shared",
