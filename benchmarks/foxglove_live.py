@@ -69,7 +69,10 @@ def _subscribe(port: int) -> None:
                     n_subs += len(subs)
                     grid_subs |= {sub["id"] for sub, ch in zip(subs, op["channels"], strict=True)
                                   if ch["topic"] == "/map_grid"}
-                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    try:
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    except ConnectionClosed:  # the server stopped as it advertised
+                        break
                     if n_subs >= 3 and not told:
                         told = True
                         time.sleep(0.2)  # the subscriptions reach the server
@@ -93,7 +96,10 @@ class _Subscriber:
 
     def counts(self) -> dict:
         out, _ = self.proc.communicate(timeout=60)
-        return json.loads(out.strip().splitlines()[-1])
+        lines = out.strip().splitlines()
+        if self.proc.returncode != 0 or not lines:
+            raise RuntimeError(f"the client failed (exit {self.proc.returncode})")
+        return json.loads(lines[-1])
 
 
 def _have_websockets() -> bool:

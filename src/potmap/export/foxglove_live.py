@@ -316,8 +316,6 @@ class LiveMap:
         m = fg.messages
         self._identity = m.Pose(position=m.Vector3(x=0.0, y=0.0, z=0.0),
                                 orientation=m.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
-        self._next_map = self._last_map = time.monotonic()
-        self._next_map += 1.0 / self.hz
         self._cell_cost: float | None = None  # seconds per cell of a live map, measured
         self._last_scan = None
         self._final: list = []
@@ -325,6 +323,9 @@ class LiveMap:
         self.n_scans = 0
         self.n_maps = 0
         self._say(f"serving Foxglove on {self.url}")
+        # the clock of the maps starts once the server is up (and notify has returned)
+        self._next_map = self._last_map = time.monotonic()
+        self._next_map += 1.0 / self.hz
 
     # ------------------------------------------------------------------ helpers
     @property
