@@ -4,7 +4,8 @@
 publishes, while a map is fitted:
 
 ``/scan`` (``foxglove.LaserScan``, frame ``base_scan``)
-    Every scan, as measured (a beam without a return has range ``inf``).
+    Every scan, as measured (a beam without a return has range ``inf``; a reading dropped
+    on loading, such as a bag's NaN, is NaN, so that every beam keeps its angle).
 ``/tf`` (``foxglove.FrameTransform``, ``map`` -> ``base_scan``)
     The pose of every scan.
 ``/map_grid`` (``foxglove.Grid``, frame ``map``)
