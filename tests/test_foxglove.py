@@ -238,6 +238,29 @@ def test_export_foxglove_reads_back_as_the_models_grid(model, tmp_path):
     np.testing.assert_array_equal(pts[:, 3], km.weight_mean.astype(np.float32))
 
 
+def test_a_real_logs_map_reads_back_from_export_foxglove(shared_data, tmp_path):
+    """A map of a real log (the first 60 scans of the FHW museum log), through the CLI: the
+    file holds the model's probability and std on the grid, as Foxglove would show them."""
+    log = shared_data / "radish-carmen-2d" / "fhw-corrected.log.gz"
+    if not log.exists():
+        pytest.skip(f"{log} not found")
+    from potmap.io import load
+
+    data = save_scans(tmp_path / "fhw.npz", load(log)[:60])
+    r = runner.invoke(app, ["fit", str(data), "--out", str(tmp_path / "m.npz")])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["export", str(tmp_path / "m.npz"), "--format", "foxglove",
+                            "--out", str(tmp_path / "map")])
+    assert r.exit_code == 0, r.output
+    (s, c, m), = [x for x in read_mcap(tmp_path / "map.mcap") if x[1].topic == "/map_grid"]
+    grid = decode(s.name, s.data, m.data)
+    assert_grid_is_the_models(grid, load_model(tmp_path / "m.npz"))
+    fields, _ = grid_arrays(grid)
+    p = fields["p_occupied"]
+    assert p.size > 10_000 and (p > 0.65).any() and (p < 0.35).any()  # walls and free space
+    assert np.nanmax(fields["std"]) > np.nanmin(fields["std"])
+
+
 def test_cli_export_foxglove_and_mcap_are_different_formats(model, tmp_path):
     path = model.save(tmp_path / "m.npz")
     r = runner.invoke(app, ["export", str(path), "--format", "foxglove", "--out",

@@ -181,7 +181,6 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
             def on_final(est) -> None:
                 bar.close()
                 saved.append(est.save(out))
-                typer.echo(f"wrote {saved[0]}", err=True)
             live_opts["on_final"] = on_final
         est = fit_dataset(ds, model, params=params, free_density=free_density,
                           free_range=free_range, random_state=seed, progress=advance,
@@ -460,8 +459,7 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
                     bar.close()
                 if hasattr(model, "hinges"):  # the kernel map (not a tile store)
                     saved.append(model.save(out))
-                    typer.echo(f"wrote {saved[0]}", err=True)
-            live_opts["on_final"] = on_final
+                live_opts["on_final"] = on_final
         res = transfer_dataset(ds, load_atoms(atoms), refine=mode, live=live_opts,
                                scheduler="sync" if scheduler is None else scheduler,
                                n_workers=workers, batch_size=batch_size, tiles=tiles,
