@@ -53,7 +53,7 @@ import math
 import os
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -98,8 +98,9 @@ _FINEST = 0.05
 _PAD = 1.0
 
 
-def check_live_options(*, port=DEFAULT_PORT, hz=DEFAULT_HZ, linger=None, record=None,
-                       host: str = "127.0.0.1", **others) -> dict:
+def check_live_options(*, port: int = DEFAULT_PORT, hz: float = DEFAULT_HZ,
+                       linger: float | None = None, record: str | os.PathLike | None = None,
+                       host: str = "127.0.0.1", **others: Any) -> dict:
     """The options of :class:`LiveMap`, checked, with ``record`` as the path it writes
     (``others``, e.g. ``notify``, are passed through); raises before any work. Does not
     import the SDK (:func:`check_live` does).
@@ -446,7 +447,9 @@ class LiveMap:
         return True
 
     # ------------------------------------------------------------------ hooks
-    def scan_hook(self, model, scans, progress: Callable[[int, int], None] | None = None):
+    def scan_hook(self, model, scans: Sequence[Scan],
+                  progress: Callable[[int, int], None] | None = None
+                  ) -> Callable[[int, int], None]:
         """A ``progress(done, total)`` for :func:`~potmap.models.pipeline.map_scans`: after
         each scan, its scan and pose, and the map when one is due; then ``progress``."""
         def hook(done: int, total: int) -> None:
@@ -456,7 +459,7 @@ class LiveMap:
                 progress(done, total)
         return hook
 
-    def region_hook(self, scans):
+    def region_hook(self, scans: Sequence[Scan]) -> Callable[[int, int, Any], None]:
         """An ``on_region(done, total, kernel_map)`` for ABHM's regions
         (:func:`~potmap.models.abhm.fit_abhm_scans`): the scans and poses at the first region
         (the fit has read them all), then, as each region completes, the map joined so far,
@@ -472,7 +475,8 @@ class LiveMap:
                 self.publish_map(kernel_map, force=True)
         return hook
 
-    def transfer_hook(self, atoms=None):
+    def transfer_hook(self, atoms: Sequence | None = None
+                      ) -> Callable[[int, Scan, Any], None]:
         """An ``on_scan(index, scan, kernels)`` for the transport: the scan, its pose, and
         the transported kernels so far (fused in cells of the atoms' hinge spacing, as
         :class:`~potmap.transport.ParameterTransport` fuses them) as the map when one is due."""
