@@ -133,7 +133,8 @@ def render_unknown_bias(figures: Path, name: str = "unknown_space.json") -> list
 def render_unknown_levers(figures: Path, name: str = "unknown_space.json") -> list[str]:
     """The calibration levers: ECE / NLL of each variant, and the oracle temperature."""
     return _unknown_table(figures, name, ["bhm", "discount 1", "discount 4", "prior var 10",
-                                          "coarse var 3", "no coarse"], oracle=True)
+                                          "coarse var 3", "no coarse", "coarse ls 0.5",
+                                          "lengthscale 0.15"], oracle=True)
 
 
 def _unknown_table(figures: Path, name: str, variants: list[str], oracle: bool = False

@@ -7,7 +7,7 @@ Three measurements, each a table and a section of ``--json``:
   ``bias_reach`` = 3 m of its data's extent) against the same BHM with the bias everywhere
   (``bias_reach=inf``, a global constant), fading within 1.5 m or 6 m, or no bias; and the
   calibration levers (precision discount 1 or 4, prior variance 10, coarse prior variance 3, no
-  coarse lattice) with, for the defaults, the temperature fitted on the test points themselves
+  coarse lattice, coarse lengthscale 0.5 m, fine lengthscale 0.15 m) with, for the defaults, the temperature fitted on the test points themselves
   (``oracle_temperature``: the best any single temperature could do, an upper bound).
 * ``far``: P(occupied) and its standard deviation 10 m outside the hits' extent (on each side)
   and 500 m away, per log and bias variant.
@@ -114,6 +114,8 @@ VARIANTS = {
     "prior var 10": ("bhm", {"prior_var": 10.0}),
     "coarse var 3": ("bhm", {"coarse_prior_var": 3.0}),
     "no coarse": ("bhm", {"coarse_spacing": None}),
+    "coarse ls 0.5": ("bhm", {"coarse_lengthscale": 0.5}),
+    "lengthscale 0.15": ("bhm", {"lengthscale": 0.15}),
 }
 BIAS_VARIANTS = ("bhm", "bias global", "bias 1.5 m", "bias 6 m", "no bias")
 
