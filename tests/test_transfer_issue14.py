@@ -42,11 +42,14 @@ def test_overlapping_scans_fuse_at_the_source_spacing(town_transfer):
     at half a spacing (the old default) they spread over cells and their logits add up."""
     atoms, tgt = town_transfer
     assert default_delta([a.hinges * a.scale_m for a in atoms]) == pytest.approx(1.0)
-    base = tgt[5]
+    # the view as the transport saw it with free space to the range limit: the beams without a
+    # return end just inside it (beyond the sectors' radius, so they give free space only)
+    t5 = tgt[5]
+    base = Scan(t5.pose, t5.angles, np.minimum(t5.ranges, 0.999 * t5.max_range), t5.max_range)
     rng = np.random.default_rng(0)
     scans = [Scan(base.pose + [*rng.normal(0, 0.1, 2), 0.0], base.angles, base.ranges,
                   base.max_range) for _ in range(12)]
-    Q = base.hits()[::3]
+    Q = t5.hits()[::3]
     ratio = {}
     for delta in (None, 0.5):
         one = ParameterTransport(atoms, aggregator=AggregatorConfig(delta=delta)).fit(scans[:1]).kernel_map_
@@ -71,7 +74,8 @@ def test_calibration_turns_a_wrong_wall_into_one_half(town_transfer):
     uncalibrated they are confident walls in free space; ``calibrate="walls"`` removes them."""
     atoms, tgt = town_transfer
     s = tgt[5]
-    blind = Scan(s.pose, s.angles, np.full(s.n_beams, s.max_range), s.max_range)
+    # every beam ends at the range limit, beyond the sectors' radius: free space only
+    blind = Scan(s.pose, s.angles, np.full(s.n_beams, 0.999 * s.max_range), s.max_range)
     raw = ParameterTransport(atoms).fit([blind]).kernel_map_
     cal = ParameterTransport(atoms, calibrate="walls").fit([blind]).kernel_map_
     Q = raw.hinges[raw.weight_mean > 0]       # every wall here is a wrong one
