@@ -116,8 +116,10 @@ def test_get_params_set_params_nested(no_warnings):
     # a whole config and one of its fields: the field wins (scikit-learn's order)
     pt.set_params(**{"hinge_map": HingeMapConfig(oos_map="knn"), "hinge_map__anchor_radius": 3.0})
     assert pt.hinge_map == HingeMapConfig(oos_map="knn", anchor_radius=3.0)
-    pt.set_params(**pt.get_params())
-    assert pt.get_params() == pt.get_params()
+    before = pt.get_params()
+    assert before["hinge_map__anchor_radius"] == 3.0 and before["n_sectors"] == 6
+    pt.set_params(**before)                                         # a round trip changes nothing
+    assert pt.get_params() == before
     with pytest.raises(ValidationError, match="ranking allows: n_rotations"):
         pt.set_params(ranking__rank_kep=1)
     with pytest.raises(ValidationError, match="'n_sectors' is not a configuration"):
