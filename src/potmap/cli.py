@@ -11,11 +11,38 @@ import sys
 from pathlib import Path
 
 import typer
+from typer.core import TyperCommand
 
 from .errors import PotmapError, ValidationError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="potmap: probabilistic occupancy maps from 2-D LIDAR.")
+
+class _Command(TyperCommand):
+    """A command whose usage line names its arguments in capitals (``potmap fit [OPTIONS]
+    DATA``), as click does, instead of typer's ``{data}``."""
+
+    def collect_usage_pieces(self, ctx) -> list[str]:
+        pieces = [self.options_metavar] if self.options_metavar else []
+        for param in self.get_params(ctx):
+            if param.param_type_name == "argument":
+                param.metavar = param.metavar or (param.name or "").upper()
+                name = param.metavar + ("..." if param.nargs != 1 else "")
+                pieces.append(name if param.required else f"[{name}]")
+        return pieces
+
+
+class _App(typer.Typer):
+    """Typer app whose commands use :class:`_Command`. Help is plain text (no rich markup),
+    so that units such as ``[m]`` and extras such as ``potmap[ros]`` print as written."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(rich_markup_mode=None, **kwargs)
+
+    def command(self, *args, cls=None, **kwargs):
+        return super().command(*args, cls=cls or _Command, **kwargs)
+
+
+app = _App(add_completion=False, no_args_is_help=True,
+           help="potmap: probabilistic occupancy maps from 2-D LIDAR.")
 
 FORMAT_HELP = ("input format (default: from the extension): carmen, bhm-csv, kitti, carla, "
                "potmap, rosbag")
@@ -112,7 +139,7 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
         hinge_spacing: float = typer.Option(None, help="BHM hinge spacing [m]"),
         lengthscale: float = typer.Option(None, help="BHM RBF lengthscale [m]"),
         prior_var: float = typer.Option(None, help="BHM prior weight variance"),
-        free_density: float = typer.Option(None, help="free points per metre of beam"),
+        free_density: float = typer.Option(None, help="free points per metre of beam [1/m]"),
         free_range: float = typer.Option(
             None, help="free length [m] credited to a beam with no return (default: the "
                        "scan's max range; 0 drops such beams)"),
@@ -209,7 +236,7 @@ def plot(model_file: Path = typer.Argument(..., help="model file"),
          out: Path = typer.Option(..., "--out", help="PNG to write"),
          resolution: float = typer.Option(None, help="raster cell size [m]"),
          area: tuple[float, float, float, float] | None = typer.Option(
-             None, help="XMIN YMIN XMAX YMAX [m]"),
+             None, metavar="XMIN YMIN XMAX YMAX", help="area to draw [m]"),
          kernels: bool = typer.Option(False, help="draw kernel centres and widths")) -> None:
     """Plot a model's probability and standard deviation maps."""
     from .api import plot_model_file
@@ -294,9 +321,9 @@ def export(map_file: Path = typer.Argument(..., help="model file or tile-store f
                                     "mcap: PATH.mcap)"),
            resolution: float = typer.Option(None, help="cell size [m]"),
            area: tuple[float, float, float, float] | None = typer.Option(
-               None, help="XMIN YMIN XMAX YMAX [m]"),
+               None, metavar="XMIN YMIN XMAX YMAX", help="area to export [m]"),
            mode: str = typer.Option("trinary", help="ROS map mode: trinary or scale"),
-           std_threshold: float = typer.Option(0.2, help="cells with a larger std are unknown")
+           std_threshold: float = typer.Option(0.2, help="cells with a larger std (of the probability) are unknown")
            ) -> None:
     """Export a map for ROS map_server (PGM + YAML), as PNG, npz, an OccupancyGrid array or an
     OccupancyGrid message in an MCAP file (Foxglove, ros2 bag play)."""
@@ -312,7 +339,7 @@ def export(map_file: Path = typer.Argument(..., help="model file or tile-store f
         typer.echo(f"wrote {f}")
 
 
-atoms_app = typer.Typer(help="Dictionaries of atoms for parameter transport.",
+atoms_app = _App(help="Dictionaries of atoms for parameter transport.",
                         no_args_is_help=True)
 app.add_typer(atoms_app, name="atoms")
 
@@ -351,7 +378,7 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
                                         "RePOT of the whole transported map (repot-batch)"),
              fill_spacing: float = typer.Option(
                  None, help="with --refine (batch): add plain BHM kernels on a lattice of this "
-                 "spacing (m) where the transport left gaps, e.g. beyond the 20 m sector radius"),
+                 "spacing [m] where the transport left gaps, e.g. beyond the 20 m sector radius"),
              fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
              seed: int = typer.Option(0, help="random seed"),
              scheduler: str = typer.Option(
@@ -361,13 +388,13 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
              batch_size: int = typer.Option(8, help="scans per Dask task"),
              tiles: Path = typer.Option(None, help="tile-store folder journalling the "
                                         "transported kernels (resumable; city scale)"),
-             tile_size: float = typer.Option(None, help="tile edge in metres of a new "
+             tile_size: float = typer.Option(None, help="tile edge [m] of a new "
                                              "--tiles store (default 50)"),
              resume: bool = typer.Option(False, help="continue the run already in --tiles"),
              rerun: Path = typer.Option(None, help="also write a rerun recording (.rrd) of "
                                         "scans, kernels and map (needs potmap[rerun])"),
              connect_timeout: float = typer.Option(
-                 10.0, help="seconds to wait for a tcp:// scheduler and its first worker"),
+                 10.0, help="time [s] to wait for a tcp:// scheduler and its first worker"),
              scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
              fixed_frame: str = FIXED_FRAME) -> None:
     """Map a target without training: move the atoms' kernels into every scan (POT/RePOT)."""
