@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import UNSET, renamed_keyword
+from ._validation import UNSET, check_in, renamed_keyword
 from .data.kernels import KernelParams
 from .data.points import LabelledPoints
 from .data.scan import ScanSequence
@@ -401,6 +401,122 @@ def run_experiment(name: str, out: str | Path = "results", *, tiny: bool = False
     return _run(name, out, tiny=tiny)
 
 
-__all__ += ["load_dataset", "load_atoms", "load_model_file", "plot_model_file", "describe_file",
+def check_command_options(command: str, **options: Any) -> dict:
+    """Check the options of ``potmap COMMAND`` before any data is read.
+
+    Every command checks its options first, so that a typo fails at once with one message
+    naming the option, its value and what is allowed, not after minutes of loading. Options
+    left as None are not checked (their defaults are).
+
+    Parameters
+    ----------
+    command : str
+        ``"fit"``, ``"evaluate"``, ``"atoms build"``, ``"transfer"``, ``"export"``, ``"plot"``,
+        ``"convert"``, ``"simulate"`` or ``"experiment"``.
+    **options
+        The command's options by their Python names (``model``, ``params``, ``format``,
+        ``free_density``, ...).
+
+    Returns
+    -------
+    dict
+        ``params`` with the model's defaults filled in (``fit`` and ``evaluate`` of a BHM or
+        OctoMap), else empty: what the run will use.
+
+    Raises
+    ------
+    ValidationError
+        The first bad option.
+
+    Examples
+    --------
+    >>> check_command_options("fit", model="bhm", params={"hinge_spacing": 0.5})["lengthscale"]
+    0.25
+    >>> check_command_options("fit", model="bhm", params={"hinge_spacing": -1.0})
+    Traceback (most recent call last):
+    ...
+    potmap.errors.ValidationError: hinge_spacing must be > 0, got -1.0
+    """
+    from ._validation import check_int, check_positive
+    from .data.raster import check_area
+    from .data.sampling import check_sampling
+    from .evaluation.runner import make_model
+    from .io.formats import check_format
+
+    o = {k: v for k, v in options.items() if v is not None}
+    if "format" in o and command != "export":
+        check_format(o["format"])
+    used: dict = {}
+    if command in ("fit", "evaluate"):
+        models = ("bhm", "abhm") if command == "fit" else MODELS
+        check_in("model", o.get("model", "bhm"), models)
+        check_sampling(o.get("free_density"), None, o.get("free_range"))
+        model, params = o.get("model", "bhm"), dict(o.get("params") or {})
+        if model == "bhm":
+            est = make_model("bhm", **params)
+            p = est._validated()
+            used = {"hinge_spacing": p["spacing"], "lengthscale": _lengthscale(p["gamma"]),
+                    "prior_var": p["prior_var"]}
+        elif model == "knn":
+            used = make_model("knn", **params).get_params()
+        elif model == "octomap":
+            res = make_model("octomap", **params).resolution
+            used = {"resolution": check_positive("resolution", res)}
+        if model in ("pot", "repot", "repot-batch") and o.get("atoms") is None:
+            raise ValidationError(f"model {model!r} needs atoms: pass atoms= (or --atoms FILE)")
+    elif command == "atoms build":
+        from .transport.atoms import SOURCE_MODELS
+
+        check_in("source_model", o.get("source_model", "abhm"), SOURCE_MODELS)
+        check_int("n_atoms", o.get("n_atoms", 6), minimum=1)
+    elif command == "transfer":
+        from .mapping.distributed import check_scheduler
+
+        if "scheduler" in o:
+            check_scheduler(o["scheduler"])
+        for name in ("workers", "batch_size"):
+            if name in o:
+                check_int(name, o[name], minimum=1)
+        for name in ("tile_size", "fill_spacing", "connect_timeout"):
+            if name in o:
+                check_positive(name, o[name])
+    elif command == "export":
+        from .export import check_export_options
+
+        check_export_options(o.get("format", "pgm"), resolution=o.get("resolution"),
+                             area=o.get("area"), std_threshold=o.get("std_threshold"),
+                             mode=o.get("mode", "trinary"))
+    elif command == "plot":
+        if "area" in o:
+            check_area(o["area"])
+        if "resolution" in o:
+            check_positive("resolution", o["resolution"])
+    elif command == "convert":
+        from .io.rosbag import STORAGES
+
+        check_in("storage", o.get("storage", "mcap"), STORAGES)
+    elif command == "simulate":
+        from .sim.presets import PRESETS
+
+        check_in("world", o.get("world", "town1"), tuple(PRESETS))
+        check_int("n_scans", o.get("n_scans", 200), minimum=1)
+        check_int("dynamic", o.get("dynamic", 0), minimum=0)
+        if "n_beams" in o:
+            check_int("n_beams", o["n_beams"], minimum=1)
+    elif command == "experiment":
+        from .experiments import EXPERIMENTS
+
+        check_in("experiment", o.get("name"), EXPERIMENTS)
+    else:
+        raise ValidationError(f"no options to check for command {command!r}")
+    return used
+
+
+def _lengthscale(gamma: float) -> float:
+    """The RBF lengthscale of ``gamma`` (``exp(-gamma d^2)``), rounded to 12 digits."""
+    return float(round(1.0 / np.sqrt(2.0 * gamma), 12))
+
+
+__all__ += ["check_command_options", "load_dataset", "load_atoms", "load_model_file", "plot_model_file", "describe_file",
             "simulate_to_file", "plot_world_file", "convert_dataset", "export_file",
             "run_experiment"]

@@ -68,6 +68,16 @@ def _fail(exc: Exception) -> None:
     raise typer.Exit(2)
 
 
+def _check(command: str, **options) -> dict:
+    """The command's options checked before any data is read (exit status 2 on a bad one)."""
+    from .api import check_command_options
+
+    try:
+        return check_command_options(command, **options)
+    except _ERRORS as exc:
+        _fail(exc)
+
+
 def _load(path: Path, fmt: str | None, scan_topic: str | None = None,
           pose_topic: str | None = None, fixed_frame: str | None = None):
     from .api import load_dataset
@@ -121,6 +131,8 @@ def demo(out: Path = typer.Option(Path("potmap-demo"), help="output folder"),
     try:
         res = run_demo(out, quick=quick, seed=seed, stage=stage, progress=progress)
     except _ERRORS as exc:
+        for bar in bars.values():
+            bar.close()
         _fail(exc)
     for name, m in res.metrics.items():
         typer.echo(f"{name:6s} AUC {m['auc']:.4f}  NLL {m['nll']:.4f}  ACC {m['acc']:.4f}")
@@ -149,14 +161,17 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
     """Fit a map on a whole dataset and save it."""
     from .api import fit_dataset
 
+    params = _params(hinge_spacing, lengthscale, prior_var)
+    if model != "bhm" and params:
+        _fail(ValidationError(
+            f"--hinge-spacing, --lengthscale and --prior-var are BHM options; "
+            f"--model {model} takes none of them (got {params})"))
+    _check("fit", model=model, params=params, format=fmt, free_density=free_density,
+           free_range=free_range)
+    bar = None
     try:
         ds = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
         bar = _progress(len(ds) if hasattr(ds, "scans") else 0, "fit")
-        params = _params(hinge_spacing, lengthscale, prior_var)
-        if model != "bhm" and params:
-            raise ValidationError(
-                f"--hinge-spacing, --lengthscale and --prior-var are BHM options; "
-                f"--model {model} takes none of them (got {params})")
 
         def advance(done: int, total: int) -> None:
             if bar.total != total:  # ABHM counts regions, not scans
@@ -170,6 +185,8 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
         bar.close()
         path = est.save(out)
     except _ERRORS as exc:
+        if bar is not None:
+            bar.close()
         _fail(exc)
     typer.echo(f"wrote {path}")
 
@@ -202,13 +219,14 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
     from .api import evaluate as run
 
     bar = None
+    params = (_params(hinge_spacing, lengthscale, prior_var,
+                      resolution if model == "octomap" else None)
+              if model in ("bhm", "octomap") else {})
+    used = _check("evaluate", model=model, params=params, format=fmt, atoms=atoms)
     try:
         check_protocol_options(protocol, keep_every=keep_every, horizon=horizon,
                                checkpoints=checkpoints)
         ds = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
-        params = (_params(hinge_spacing, lengthscale, prior_var,
-                          resolution if model == "octomap" else None)
-                  if model in ("bhm", "octomap") else {})
         n = len(ds.scans) if hasattr(ds, "scans") else 0
         bar = _progress(n, f"{model} fit")
         res = run(ds, model, protocol=protocol, seed=seed, params=params,
@@ -220,7 +238,9 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
         _fail(exc)
     bar.close()
     if as_json:
-        typer.echo(json.dumps(res.as_dict()))
+        d = res.as_dict()
+        d["params"] = {**used, **(d.get("params") or {})}  # the defaults it used, not only those given
+        typer.echo(json.dumps(d))
     else:
         typer.echo(f"{res.model} on {data} ({res.protocol}, seed {res.seed}): "
                    f"ACC {res.acc:.4f}  AUC {res.auc:.4f}  NLL {res.nll:.4f}  "
@@ -241,6 +261,7 @@ def plot(model_file: Path = typer.Argument(..., help="model file"),
     """Plot a model's probability and standard deviation maps."""
     from .api import plot_model_file
 
+    _check("plot", resolution=resolution, area=None if not area or area[0] is None else area)
     try:
         path = plot_model_file(model_file, out,
                                area=None if not area or area[0] is None else area,
@@ -271,6 +292,7 @@ def simulate(world: str = typer.Option("town1", help="preset: town1, town2 or in
     """Simulate a LIDAR drive through a generated world and save the scans."""
     from .api import simulate_to_file
 
+    _check("simulate", world=world, n_scans=scans, n_beams=beams, dynamic=dynamic)
     try:
         path, seq = simulate_to_file(out, world, n_scans=scans, n_beams=beams, seed=seed,
                                      dynamic=dynamic)
@@ -304,6 +326,7 @@ def convert(data: Path = typer.Argument(..., help="scan dataset (CARMEN log, KIT
     """Convert scans to a ROS bag (LaserScan on /scan, poses on /tf) or a potmap scan file."""
     from .api import convert_dataset
 
+    _check("convert", format=fmt, storage=storage)
     try:
         seq = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
         path = convert_dataset(seq, out, storage=storage)
@@ -329,6 +352,8 @@ def export(map_file: Path = typer.Argument(..., help="model file or tile-store f
     OccupancyGrid message in an MCAP file (Foxglove, ros2 bag play)."""
     from .api import export_file
 
+    _check("export", format=fmt, resolution=resolution, mode=mode, std_threshold=std_threshold,
+           area=None if not area or area[0] is None else area)
     try:
         files = export_file(map_file, out, fmt, resolution=resolution,
                             area=None if not area or area[0] is None else area, mode=mode,
@@ -358,6 +383,7 @@ def atoms_build(sources: list[Path] = typer.Argument(..., help="source scan data
     """Build an atom dictionary from source datasets (fits only the regions atoms need)."""
     from .api import build_atom_dictionary
 
+    _check("atoms build", source_model=source_model, n_atoms=n_atoms, format=fmt)
     try:
         seqs = [_load(p, fmt, scan_topic, pose_topic, fixed_frame) for p in sources]
         atoms = build_atom_dictionary(seqs, maps=map_file or None, source_model=source_model,
@@ -402,6 +428,8 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
 
     if (fill_spacing is not None or batch) and not refine:
         _fail(PotmapError("--fill-spacing and --batch apply to the refinement: add --refine"))
+    _check("transfer", format=fmt, scheduler=scheduler, workers=workers, batch_size=batch_size,
+           tile_size=tile_size, fill_spacing=fill_spacing, connect_timeout=connect_timeout)
     repot_params = None if fill_spacing is None else {"fill_spacing": fill_spacing}
     mode = ("batch" if batch or fill_spacing is not None else "online") if refine else False
     # one transfer path: serial is the synchronous scheduler (the same map, tested)
@@ -426,6 +454,8 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
                                repot_params=repot_params)
         path = res.kernel_map.save(out)
     except _ERRORS as exc:
+        if bar is not None:
+            bar.close()  # before the error line, so that it is not glued to the bar
         _fail(exc)
     finally:
         if bar is not None:
@@ -451,6 +481,7 @@ def experiment(name: str = typer.Argument(..., help="experiment name"),
     """Re-run one of the paper's experiments: writes a markdown table, figures and JSON."""
     from .api import run_experiment
 
+    _check("experiment", name=name)
     try:
         res = run_experiment(name, out, tiny=tiny)
     except _ERRORS as exc:

@@ -85,6 +85,7 @@ __all__ = [
     "save_occupancy_grid",
     "load_occupancy_grid",
     "export_map",
+    "check_export_options",
     "occupancy_values",
     "write_occupancy_mcap",
 ]
@@ -96,6 +97,29 @@ FORMATS = ("pgm", "png", "npz", "grid", "mcap")
 def _with_ext(path: str | os.PathLike, ext: str) -> Path:
     p = Path(path)
     return p if p.suffix.lower() == ext else p.with_name(p.name + ext)
+
+
+def check_export_options(format: str = "pgm", *, resolution: float | None = None, area=None,
+                         std_threshold: float | None = DEFAULT_STD_THRESHOLD,
+                         mode: str = "trinary") -> None:
+    """Check the options of :func:`export_map` without a model (``potmap export`` checks them
+    before it reads the map): a ``ValidationError`` names the first bad one.
+
+    Examples
+    --------
+    >>> check_export_options("png", resolution=0.1)
+    >>> check_export_options("tiff")
+    Traceback (most recent call last):
+    ...
+    potmap.errors.ValidationError: format must be one of ('pgm', 'png', 'npz', 'grid', 'mcap'), got 'tiff'
+    """
+    check_in("format", format, FORMATS)
+    check_in("mode", mode, MODES)
+    _check_std_threshold(std_threshold)
+    if area is not None:
+        _check_area(area)
+    if resolution is not None:
+        check_positive("resolution", resolution)
 
 
 def export_map(model, path: str | os.PathLike, format: str = "pgm", *,
@@ -146,9 +170,7 @@ def export_map(model, path: str | os.PathLike, format: str = "pgm", *,
     >>> export_map(km, "out/map", "pgm", resolution=0.05)     # doctest: +SKIP
     [PosixPath('out/map.pgm'), PosixPath('out/map.yaml')]
     """
-    format = check_in("format", format, FORMATS)
-    mode = check_in("mode", mode, MODES)
-    _check_std_threshold(std_threshold)
+    check_export_options(format, mode=mode, std_threshold=std_threshold)
     if format in ("pgm", "mcap"):
         occupied_thresh, free_thresh = _check_thresholds(occupied_thresh, free_thresh)
     if format == "pgm":

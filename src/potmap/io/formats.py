@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import FileFormatError, ValidationError
 from .rosbag import is_rosbag_path
 
-__all__ = ["FORMATS", "detect_format"]
+__all__ = ["FORMATS", "detect_format", "check_format"]
 
 FORMATS: tuple[str, ...] = ("carmen", "bhm-csv", "kitti", "carla", "potmap", "rosbag")
 
@@ -27,11 +27,23 @@ _ALLOWED = (f"allowed formats: {', '.join(FORMATS)} (.log/.log.gz = carmen, .csv
             "= rosbag)")
 
 
-def _normalise_format(fmt: str) -> str:
+def check_format(fmt: str) -> str:
+    """The input format name ``fmt`` normalised (``"BHM_CSV"`` -> ``"bhm-csv"``), or a
+    ``ValidationError`` listing :data:`FORMATS`.
+
+    Examples
+    --------
+    >>> check_format("BHM_CSV")
+    'bhm-csv'
+    """
     name = str(fmt).strip().lower().replace("_", "-")
     if name not in FORMATS:
-        raise ValidationError(f"format must be one of {FORMATS} or None, got {fmt!r}")
+        raise ValidationError(f"format must be one of {', '.join(FORMATS)} (or left out: from "
+                              f"the file), got {fmt!r}")
     return name
+
+
+_normalise_format = check_format
 
 
 def _npz_header(z: np.lib.npyio.NpzFile, path: Path) -> dict[str, Any]:

@@ -103,7 +103,7 @@ from .journal import (
 from .tiles import TileStore
 
 __all__ = ["distributed_transfer", "aggregate_store", "DistributedResult", "SCHEDULERS",
-           "RUN_FILE"]
+           "RUN_FILE", "check_scheduler"]
 
 log = logging.getLogger(__name__)
 
@@ -175,7 +175,15 @@ class DistributedResult:
 
 
 # ---------------------------------------------------------------------- checks
-def _check_scheduler(scheduler) -> str | Any:
+def check_scheduler(scheduler) -> str | Any:
+    """``scheduler`` if it is one of :data:`SCHEDULERS`, a ``tcp://HOST:PORT`` address or a
+    ``distributed.Client``; else a ``ValidationError`` saying what is allowed.
+
+    Examples
+    --------
+    >>> check_scheduler("tcp://10.0.0.5:8786")
+    'tcp://10.0.0.5:8786'
+    """
     if isinstance(scheduler, str):
         if scheduler in SCHEDULERS:
             return scheduler
@@ -188,6 +196,8 @@ def _check_scheduler(scheduler) -> str | Any:
         f"scheduler must be one of {SCHEDULERS}, a Dask scheduler address 'tcp://HOST:PORT' "
         f"(port 1-65535) or a distributed.Client; got {scheduler!r}")
 
+
+_check_scheduler = check_scheduler
 
 
 def _check_target(target) -> ScanSequence:
