@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import FileFormatError
 
-__all__ = ["atomic_write", "remove_quietly", "save_npz", "load_npz", "read_header"]
+__all__ = ["atomic_write", "current_umask", "remove_quietly", "save_npz", "load_npz", "read_header"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
@@ -23,7 +23,9 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
     The temporary file lives in the destination folder, so the final ``os.replace`` is atomic:
     readers see either the old file or the complete new one, never a partial file. On failure
     nothing is left behind (neither the temporary file nor folders this call created), and an
-    ``OSError`` names ``path`` (not the temporary file).
+    ``OSError`` names ``path`` (not the temporary file). The file gets the mode a plain
+    ``open(path, "w")`` would give (``0o666`` less the umask: 0644 under umask 022), so that
+    a map server running as another user can read it.
     """
     path = Path(path)
     created: list[Path] = []
@@ -40,6 +42,8 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
         write(tmp_path)
         with open(tmp_path, "rb+") as fh:
             os.fsync(fh.fileno())
+        # mkstemp creates 0600; a file written in place would get 0666 less the umask
+        os.chmod(tmp_path, 0o666 & ~current_umask())
         os.replace(tmp_path, path)
     except BaseException as exc:
         if tmp_path is not None:
@@ -54,6 +58,27 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
             raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
         raise
     return path
+
+
+def current_umask() -> int:
+    """The process's file-mode creation mask (read without changing it where the system
+    tells it, as Linux does in ``/proc/self/status``).
+
+    Examples
+    --------
+    >>> 0 <= current_umask() <= 0o777
+    True
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # elsewhere: set and restore at once
+    os.umask(mask)
+    return mask
 
 
 def remove_quietly(paths) -> None:

@@ -111,7 +111,6 @@ def plot_world(world_or_scans, out_png: str | Path, route=None, scans=None, *,
                  f"{world.n_segments} segments, {len(world.agents)} agents")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
     fig.tight_layout()
-    out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=dpi)
-    return out
+    from ..io.atomic import atomic_write
+
+    return atomic_write(Path(out_png), lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
