@@ -151,7 +151,8 @@ def build_atom_dictionary(sources, *, maps=None, source_model: str = "abhm", n_a
 
 
 def describe(model) -> dict:
-    """A JSON-serialisable summary of a fitted model (what ``potmap info`` prints)."""
+    """A JSON-serialisable summary of a fitted model, an atom dictionary, a scan sequence or a
+    tile store (what ``potmap info`` prints)."""
     from .models import BayesianHilbertMap, KernelMap
     from .plotting import model_bounds
 
@@ -176,7 +177,47 @@ def describe(model) -> dict:
                 "gamma_median": float(np.median(km.gammas)) if len(km) else None,
                 "lengthscale_median": float(np.median(1 / np.sqrt(2 * km.gammas)))
                 if len(km) else None}
+    from .mapping.tiles import TileStore
+    from .transport import AtomDictionary
+
+    if isinstance(model, AtomDictionary):
+        return _describe_atoms(model)
+    if isinstance(model, ScanSequence):
+        beams = [s.n_beams for s in model.scans]
+        return {"kind": "scan-sequence", "n_scans": len(model),
+                "beams_per_scan": {"min": min(beams), "max": max(beams)} if beams else None,
+                "max_range_m": max((s.max_range for s in model.scans), default=None),
+                "bounds": list(model.bounds()) if len(model) else None}
+    if isinstance(model, TileStore):
+        return {"kind": "tile-store", "n_tiles": len(model.tiles()),
+                "n_kernels": int(model.n_kernels), "n_scans": len(model.done_scans()),
+                "tile_size_m": model.tile_size,
+                "bounds": list(model.bounds()) if model.n_kernels else None}
     raise ValidationError(f"cannot describe a {type(model).__name__}")
+
+
+def _spread(values) -> dict | None:
+    """min / median / max of ``values`` (None when empty)."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return None
+    return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
+
+
+def _describe_atoms(atoms) -> dict:
+    """An atom dictionary: the number of atoms, and per atom its kernels, its points and the
+    spread of its kernel widths (lengthscale ``1 / sqrt(2 gamma)`` in metres)."""
+    per_atom = []
+    for i, a in enumerate(atoms.atoms):
+        per_atom.append({"atom": i, "source": a.source, "scan": int(a.scan),
+                         "n_kernels": int(a.n_kernels), "n_points": int(len(a.hits) + len(a.free)),
+                         "n_hits": int(len(a.hits)),
+                         "lengthscale_m": _spread(1.0 / np.sqrt(2.0 * np.asarray(a.gammas)))})
+    gammas = np.concatenate([np.asarray(a.gammas, dtype=np.float64) for a in atoms.atoms]) \
+        if atoms.atoms else np.zeros(0)
+    return {"kind": "atom-dictionary", "n_atoms": len(atoms), "n_kernels": int(atoms.n_kernels),
+            "scale_m": float(atoms.scale_m), "radius_m": float(atoms.radius),
+            "lengthscale_m": _spread(1.0 / np.sqrt(2.0 * gammas)), "atoms": per_atom}
 
 
 def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int = 0,
@@ -340,8 +381,36 @@ def plot_model_file(model_file: str | Path, out: str | Path, *, area=None,
 
 
 def describe_file(model_file: str | Path) -> dict:
-    """``potmap info``: :func:`describe` of a model file."""
-    return describe(load_model_file(model_file))
+    """``potmap info``: what a potmap file holds, for every kind potmap writes: models (BHM,
+    ABHM, kernel maps), atom dictionaries, scan files, tile stores (a folder), exported rasters
+    and occupancy grids.
+
+    Examples
+    --------
+    >>> describe_file("atoms.npz")["n_atoms"]                     # doctest: +SKIP
+    6
+    """
+    from .io.atomic import read_header
+
+    path = Path(model_file)
+    if path.is_dir():
+        from .mapping.tiles import MANIFEST, TileStore
+
+        if (path / MANIFEST).is_file():
+            return describe(TileStore(path))
+    header = read_header(path) if path.is_file() else None
+    kind = header.get("kind") if header else None
+    if kind == "atom-dictionary":
+        return describe(load_atoms(path))
+    if kind == "scan-sequence":
+        from .io import load_scans
+
+        return describe(load_scans(path))
+    if kind in ("occupancy-raster", "occupancy-grid"):
+        meta = header.get("meta")
+        return {"kind": kind, "version": header.get("version"),
+                **(meta if isinstance(meta, dict) else {})}
+    return describe(load_model_file(path))
 
 
 def simulate_to_file(out: str | Path, world: str = "town1", *, n_scans: int = 200,

@@ -44,6 +44,20 @@ class _App(typer.Typer):
 app = _App(add_completion=False, no_args_is_help=True,
            help="potmap: probabilistic occupancy maps from 2-D LIDAR.")
 
+
+def _version(value: bool) -> None:
+    if value:
+        from . import __version__
+
+        typer.echo(f"potmap {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="print the version and exit")) -> None:
+    """potmap: probabilistic occupancy maps from 2-D LIDAR."""
+
 FORMAT_HELP = ("input format (default: from the extension): carmen, bhm-csv, kitti, carla, "
                "potmap, rosbag")
 # ROS bag inputs (.bag, ROS 2 bag folder, .mcap): shared by every command that reads a dataset
@@ -91,6 +105,20 @@ def _progress(total: int, desc: str):
 
     return tqdm(total=total, desc=desc, unit="scan", leave=False, file=sys.stderr,
                 disable=total < 20)
+
+
+def _follow(bar):
+    """A ``progress(done, total)`` callback that moves ``bar`` to ``done`` of ``total`` (the
+    library's total may differ from the guess the bar was made with: the training scans of a
+    split, the regions of an ABHM), so that the bar ends at 100 %."""
+    def progress(done: int, total: int) -> None:
+        if bar.total != total:
+            bar.reset(total=total)
+        bar.update(done - bar.n)
+        if done == total:
+            bar.refresh()  # show the 100 % state even when it comes within tqdm's mininterval
+
+    return progress
 
 
 def _params(hinge_spacing, lengthscale, prior_var, resolution=None) -> dict:
@@ -231,11 +259,13 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
         bar = _progress(n, f"{model} fit")
         res = run(ds, model, protocol=protocol, seed=seed, params=params,
                   keep_every=keep_every, horizon=horizon, checkpoints=checkpoints,
-                  progress=lambda d, t: bar.update(1), atoms=atoms)
+                  progress=_follow(bar), atoms=atoms)
     except _ERRORS as exc:
         if bar is not None:
             bar.close()
         _fail(exc)
+    if bar.n != bar.total:  # a model fitted without per-scan steps (knn) ends at 100 % too
+        _follow(bar)(bar.total, bar.total)
     bar.close()
     if as_json:
         d = res.as_dict()
@@ -272,8 +302,10 @@ def plot(model_file: Path = typer.Argument(..., help="model file"),
 
 
 @app.command()
-def info(model_file: Path = typer.Argument(..., help="model file")) -> None:
-    """Print what a model file holds (JSON)."""
+def info(model_file: Path = typer.Argument(..., help="potmap file or tile-store folder")
+         ) -> None:
+    """Print what a potmap file holds (JSON): a model, an atom dictionary, a scan file, a tile
+    store, an exported raster or occupancy grid."""
     from .api import describe_file
 
     try:
@@ -474,11 +506,24 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
     typer.echo(f"wrote {len(res.kernel_map)} kernels to {path}")
 
 
-@app.command()
-def experiment(name: str = typer.Argument(..., help="experiment name"),
+#: ``potmap experiment NAME``: the names (those of potmap.experiments.EXPERIMENTS, tested)
+EXPERIMENTS = {
+    "carla-parity": "the POT authors' CARLA parameter files scored on their test sets",
+    "intra-inter": "POT and RePOT from simulated town1 atoms into town1 and town2",
+    "real-transfer": "POT and RePOT from freiburg-079 atoms into the other building logs",
+    "instantaneous": "instantaneous maps of dynamic scenes (sliding windows of scans)",
+    "per-time-unit": "every model gets the time POT needs per scan",
+}
+_EXPERIMENT_HELP = ("Re-run one of the paper's experiments: writes a markdown table, figures "
+                    "and JSON.\n\n\b\nNAME is one of:\n" + "\n".join(
+                        f"  {k:15s} {v}" for k, v in EXPERIMENTS.items()) +
+                    "\n\ncarla-parity and real-transfer read ../shared/data (or POTMAP_SHARED_DATA).")
+
+
+@app.command(help=_EXPERIMENT_HELP)
+def experiment(name: str = typer.Argument(..., help="experiment name: " + ", ".join(EXPERIMENTS)),
                out: Path = typer.Option(Path("results"), "--out", help="output folder"),
                tiny: bool = typer.Option(False, help="a tiny configuration (seconds)")) -> None:
-    """Re-run one of the paper's experiments: writes a markdown table, figures and JSON."""
     from .api import run_experiment
 
     _check("experiment", name=name)

@@ -145,11 +145,41 @@ def raster(bounds, resolution: float) -> tuple[np.ndarray, tuple[int, int]]:
     return cell_centres((xmin, ymin), res, nx, ny), (ny, nx)
 
 
+#: cell sizes a default resolution is rounded up to, times a power of ten (0.05, 0.1, 0.2,
+#: 0.25, 0.5, 1, 2, 2.5, 5, 10 ... m)
+READABLE_STEPS = (1.0, 2.0, 2.5, 5.0, 10.0)
+
+
+def readable_step(value: float) -> float:
+    """The smallest of 1, 2, 2.5 and 5 times a power of ten that is >= ``value`` (> 0).
+
+    Examples
+    --------
+    >>> readable_step(0.0880795), readable_step(0.05), readable_step(0.21), readable_step(3)
+    (0.1, 0.05, 0.25, 5.0)
+    """
+    value = check_positive("value", value)
+    exp = math.floor(math.log10(value))
+    for step in READABLE_STEPS:
+        # round() so that 0.05 stays 0.05 (not 0.05000000000000001 -> 0.1)
+        candidate = round(step * 10.0 ** exp, 12 - exp if exp < 0 else 12)
+        if candidate >= value * (1 - 1e-12):
+            return float(candidate)
+    return float(10.0 ** (exp + 1))  # pragma: no cover - 10 * 10^exp is always >= value
+
+
 def default_resolution(bounds, max_cells: int = 1_500_000, finest: float = 0.05) -> float:
-    """The finest cell size (at least ``finest`` m) that keeps ``bounds`` under ``max_cells``."""
+    """The finest readable cell size (:func:`readable_step`: 0.05, 0.1, 0.2, 0.25, 0.5 ... m,
+    at least ``finest`` m) that keeps ``bounds`` under ``max_cells``.
+
+    Examples
+    --------
+    >>> default_resolution((0, 0, 100, 130))       # 0.0931 m would give exactly 1.5 M cells
+    0.1
+    """
     xmin, ymin, xmax, ymax = bounds
     area = max((xmax - xmin) * (ymax - ymin), 1e-9)
-    return max(finest, float(np.sqrt(area / max_cells)))
+    return readable_step(max(finest, float(np.sqrt(area / max_cells))))
 
 
 def model_bounds(model) -> tuple[float, float, float, float]:
