@@ -12,13 +12,25 @@ import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-__all__ = ["shared_data", "log_path", "load_log", "iter_logs", "DEV", "TEST"]
+__all__ = ["shared_data", "log_path", "load_log", "iter_logs", "add_tiny", "DEV", "TEST",
+           "TINY_LOG", "TINY_SCANS"]
 
 #: the logs defaults may be tuned on
 DEV = ["freiburg-079", "csail", "freiburg-campus"]
 #: the logs only reported
 TEST = ["freiburg-101", "acapulco", "belgioioso", "edmonton", "fhw", "infinite-corridor",
         "kitti-0013"]
+#: ``--tiny``: the first few scans of one small dev log (seconds; CI runs every benchmark so)
+TINY_LOG = "csail"
+TINY_SCANS = 6
+
+
+def add_tiny(ap) -> None:
+    """The ``--tiny`` option every benchmark takes: a configuration that runs in seconds (a few
+    scans of :data:`TINY_LOG`, or a small simulated drive), for CI; its figures mean nothing."""
+    ap.add_argument("--tiny", action="store_true",
+                    help=f"a few scans of {TINY_LOG} or a small simulated drive: runs in "
+                         "seconds, checks that the script works (CI); the figures mean nothing")
 
 
 def shared_data() -> Path:

@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from _logs import add_tiny  # noqa: E402
 from potmap.data import ScanSequence
 from potmap.data.splits import make_holdout
 from potmap.errors import ConvergenceWarning
@@ -73,11 +74,12 @@ def data_dir() -> Path:
     return Path(__file__).resolve().parents[2] / "shared" / "data" / "radish-carmen-2d"
 
 
-def load_scans(name: str) -> ScanSequence | None:
+def load_scans(name: str, tiny: bool = False) -> ScanSequence | None:
     if name == "town1":
         from potmap.sim import simulate
 
-        return simulate("town1", n_scans=120, seed=0)
+        return simulate("town1", n_scans=12 if tiny else 120, n_beams=90 if tiny else 360,
+                        seed=0)
     path = data_dir() / f"{name}-corrected.log.gz"
     if not path.exists():
         print(f"skip {name}: {path} not found", file=sys.stderr)
@@ -118,7 +120,8 @@ def score(name, model, kind, test, fit_s, n_kernels, extra=None, proba=None):
 
 
 def run_region(name, scans, args):
-    train, test, box, n_scans = region(scans, args.size, SCANS.get(name, 60), args.seed)
+    n = 3 if args.tiny else SCANS.get(name, 60)
+    train, test, box, n_scans = region(scans, args.size, n, args.seed)
     base = {"n_train": len(train), "n_scans": n_scans,
             "box": [round(float(b), 3) for b in box]}
     rows = []
@@ -272,13 +275,16 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write all figures to this file")
     ap.add_argument("--summarize", type=Path, nargs="+", metavar="JSON",
                     help="print seed means of earlier --json files instead of running")
+    add_tiny(ap)
     args = ap.parse_args(argv)
+    if args.tiny:  # simulated town1 only, 3 scans of a 20 m region, no tiles, no timing
+        args.datasets, args.size, args.tiled, args.timing = ["town1"], 20.0, False, False
     if args.summarize:
         return summarize(args.summarize)
 
     rows, timing, loaded = [], None, {}
     for name in args.datasets:
-        scans = load_scans(name)
+        scans = load_scans(name, args.tiny)
         if scans is None:
             continue
         loaded[name] = scans

@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import torch  # noqa: E402
 
-from bhm_basis import ablate, ablation_parser  # noqa: E402
+from bhm_basis import ablate, ablation_parser, tiny  # noqa: E402
 from potmap.models.abhm import NO_BACKGROUND  # noqa: E402
 
 #: ABHM variants (model parameters); the floor and BHM come first in every run
@@ -48,6 +48,7 @@ def main(argv=None) -> int:
     ap = ablation_parser(__doc__, VARIANTS, 30)
     ap.add_argument("--checkpoints", type=int, default=3, help="forward's checkpoints")
     args = ap.parse_args(argv)
+    tiny(args, ["abhm, bhm background, 20 steps"])
     torch.set_num_threads(1)
     variants = {"knn floor": ("knn", {}), "bhm": ("bhm", {}),
                 **{v: ("abhm", VARIANTS[v]) for v in args.variants}}

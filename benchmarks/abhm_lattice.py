@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from _logs import TINY_LOG, TINY_SCANS, add_tiny, log_path  # noqa: E402
 from potmap.data.raster import raster as raster_points  # noqa: E402
 from potmap.evaluation.runner import evaluate, time_query  # noqa: E402
 from record import load_log  # noqa: E402
@@ -39,11 +40,17 @@ def main(argv=None) -> int:
     ap.add_argument("--max-scans", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path, default=None)
+    add_tiny(ap)
     args = ap.parse_args(argv)
+    if args.tiny:
+        args.logs, args.max_scans, args.repeats = [TINY_LOG], TINY_SCANS, 1
     torch.set_num_threads(1)
     rows = []
     for name in args.logs:
         seq = load_log(name, args.max_scans)
+        if seq is None:
+            print(f"skip {name}: {log_path(name)} not found", file=sys.stderr)
+            continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = evaluate(seq, "abhm", protocol="beams", seed=0, measure_query=False)

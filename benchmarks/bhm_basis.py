@@ -30,6 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _logs import TINY_LOG, TINY_SCANS, add_tiny  # noqa: E402
 from potmap.evaluation.runner import evaluate  # noqa: E402
 from potmap.io.atomic import atomic_write  # noqa: E402
 from potmap.models.bhm import SINGLE_SCALE  # noqa: E402
@@ -57,11 +58,20 @@ def ablation_parser(doc: str, variants, max_scans: int) -> argparse.ArgumentPars
     ap.add_argument("--max-scans", type=int, default=max_scans)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
+    add_tiny(ap)
     return ap
+
+
+def tiny(args, variants: list[str]) -> None:
+    """``--tiny``: a few scans of one log, protocol beams, only ``variants``."""
+    if args.tiny:
+        args.logs, args.protocols, args.max_scans = [TINY_LOG], ["beams"], TINY_SCANS
+        args.variants = variants
 
 
 def main(argv=None) -> int:
     args = ablation_parser(__doc__, VARIANTS, 100).parse_args(argv)
+    tiny(args, ["single lattice", "defaults"])
 
     return ablate(args, {"knn floor": ("knn", {}),
                          **{v: ("bhm", VARIANTS[v]) for v in args.variants}},

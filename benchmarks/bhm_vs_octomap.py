@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _logs import iter_logs
+from _logs import TINY_LOG, TINY_SCANS, add_tiny, iter_logs
 from potmap.evaluation.runner import evaluate
 from potmap.models.bhm import SINGLE_SCALE
 
@@ -38,7 +38,11 @@ def main(argv=None) -> int:
     ap.add_argument("--max-scans", type=int, default=None,
                     help="map only the first N scans of each log")
     ap.add_argument("--json", type=Path, default=None, help="write all figures to this file")
+    add_tiny(ap)
     args = ap.parse_args(argv)
+    if args.tiny:
+        args.datasets, args.seeds, args.max_scans = [TINY_LOG], [0], TINY_SCANS
+        args.protocol = "beams"
 
     rows = []
     for name, scans in iter_logs(args.datasets, args.max_scans):

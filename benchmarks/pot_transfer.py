@@ -229,8 +229,9 @@ def quality(atoms, target, seed, log):
     from potmap.evaluation.runner import evaluate
 
     res = {}
-    for name, model, rp in (("pot", "pot", None), ("repot", "repot", None),
-                            ("repot_fill", "repot", {"fill_spacing": 1.0})):
+    # RePOT here is the batch refinement (fill kernels are one of its options)
+    for name, model, rp in (("pot", "pot", None), ("repot", "repot-batch", None),
+                            ("repot_fill", "repot-batch", {"fill_spacing": 1.0})):
         r = evaluate_transfer(target, atoms, model, "beams", seed, measure_query=False,
                               repot_params=rp)
         res[name] = {k: r[k] for k in ("auc", "acc", "nll", "adapt_ms_per_scan", "refine_s",
@@ -462,7 +463,14 @@ def main(argv=None) -> int:
                     help="issue 14: online RePOT on csail / freiburg-101 and the fusion toy")
     ap.add_argument("--online-scans", type=int, default=100)
     ap.add_argument("--atom-cache", type=Path, default=Path("results/atoms"))
+    ap.add_argument("--tiny", action="store_true",
+                    help="quality only, a 12-scan source and an 8-scan target of 90 beams: "
+                         "runs in seconds (CI)")
     args = ap.parse_args(argv)
+    if args.tiny:
+        args.source_scans, args.target_scans = 12, 8
+        args.no_speed = args.no_real = True
+        args.memory = args.online = False
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore", ConvergenceWarning)
     if args._memory_worker:
@@ -475,8 +483,9 @@ def main(argv=None) -> int:
     from potmap.sim import simulate
 
     t0 = time.perf_counter()
-    src = simulate("town1", n_scans=args.source_scans, n_beams=360, seed=0)
-    tgt = simulate("town2", n_scans=args.target_scans, n_beams=360, seed=1)
+    n_beams = 90 if args.tiny else 360
+    src = simulate("town1", n_scans=args.source_scans, n_beams=n_beams, seed=0)
+    tgt = simulate("town2", n_scans=args.target_scans, n_beams=n_beams, seed=1)
     atoms = build_atoms([src], n_atoms=6, source_model="bhm", hinge_spacing=1.0, random_state=0)
     log(f"atoms: {atoms} ({time.perf_counter() - t0:.1f} s incl. simulation)")
     results = {"benchmark": "pot_transfer", "source": "sim town1", "target": "sim town2",

@@ -33,6 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _logs import TINY_LOG, TINY_SCANS, add_tiny  # noqa: E402
 from potmap.errors import ConvergenceWarning  # noqa: E402
 from potmap.evaluation.runner import evaluate  # noqa: E402
 from potmap.io.atomic import atomic_write  # noqa: E402
@@ -69,9 +70,12 @@ def agreement(a: dict, b: dict) -> float:
     return float(np.mean([a[k] == b[k] for k in common])) if common else float("nan")
 
 
-def run_log(name: str, max_scans: int, cache: Path, log) -> dict:
+def run_log(name: str, max_scans: int, cache: Path, log, tiny: bool = False) -> dict | None:
     seq = load_log(name, max_scans)
-    src, atoms = atoms_for(name, cache)
+    src, atoms = atoms_for(name, cache, tiny)
+    if atoms is None:
+        log(f"skip {name}: no source log {src}")
+        return None
     out = {"atoms": f"{src}, 6 atoms, BHM sources at 0.25 m", "n_scans": len(seq),
            "split": "dev" if name in DEV else "test", "variants": {}}
     full = None
@@ -102,7 +106,10 @@ def main(argv=None) -> int:
     ap.add_argument("--max-scans", type=int, default=100)
     ap.add_argument("--atom-cache", type=Path, default=Path("results/atoms"))
     ap.add_argument("--json", type=Path, default=None)
+    add_tiny(ap)
     args = ap.parse_args(argv)
+    if args.tiny:
+        args.logs, args.max_scans = [TINY_LOG], TINY_SCANS
     warnings.simplefilter("ignore", ConvergenceWarning)
 
     def log(msg):
@@ -116,7 +123,9 @@ def main(argv=None) -> int:
         if not log_path(name).exists():
             log(f"skip {name}: {log_path(name)} not found")
             continue
-        doc["logs"][name] = run_log(name, args.max_scans, args.atom_cache, log)
+        d = run_log(name, args.max_scans, args.atom_cache, log, args.tiny)
+        if d is not None:
+            doc["logs"][name] = d
     doc["total_s"] = time.perf_counter() - t0
     print(f"\n{'log':14s} {'variant':52s} {'AUC':>7s} {'NLL':>7s} {'rank ms':>8s} "
           f"{'agree':>6s} {'persist':>7s}  full/reused/degraded")

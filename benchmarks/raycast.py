@@ -55,7 +55,11 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--cell-size", type=float, default=None,
                     help="grid cell of the potmap caster (default: automatic)")
     ap.add_argument("--json", default=None, help="write the figures to this JSON file")
+    ap.add_argument("--tiny", action="store_true",
+                    help="10 scans of 90 beams, one repeat: runs in seconds (CI)")
     args = ap.parse_args(argv)
+    if args.tiny:
+        args.scans, args.beams, args.subset, args.repeats = 10, 90, 200, 1
 
     import numba
 

@@ -31,7 +31,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
-from _logs import DEV, TEST, load_log, log_path  # noqa: E402
+from _logs import DEV, TEST, TINY_LOG, TINY_SCANS, add_tiny, load_log, log_path  # noqa: E402
 from potmap.evaluation.runner import MODELS, evaluate  # noqa: E402
 from potmap.io.atomic import atomic_write  # noqa: E402
 
@@ -43,10 +43,18 @@ ATOM_SOURCE_FOR_ITSELF = "csail"
 _ATOMS: dict = {}
 
 
-def atoms_for(target: str, cache: Path):
+def atoms_for(target: str, cache: Path, tiny: bool = False):
+    """The atoms a target's POT and RePOT rows transfer (cached in ``cache``); ``tiny``: from
+    the source's first scans, not cached."""
     from potmap.transport import AtomDictionary, build_atoms
 
     src = ATOM_SOURCE_FOR_ITSELF if target == ATOM_SOURCE else ATOM_SOURCE
+    if tiny:
+        seq = load_log(src, 2 * TINY_SCANS)
+        if seq is None:
+            return src, None
+        return src, build_atoms([seq], n_atoms=3, source_model="bhm", hinge_spacing=1.0,
+                                random_state=0)
     if src not in _ATOMS:
         path = cache / f"atoms-{src}-bhm-0.25.npz"
         if path.exists():
@@ -76,7 +84,11 @@ def main(argv=None) -> int:
     ap.add_argument("--redo", action="store_true",
                     help="measure again the rows these --logs / --models / --protocols / --seed "
                          "select (they replace the file's rows; e.g. after a model changed)")
+    add_tiny(ap)
     args = ap.parse_args(argv)
+    if args.tiny:
+        args.logs, args.models, args.protocols = [TINY_LOG], ["knn", "bhm", "pot"], ["beams"]
+        args.max_scans = TINY_SCANS
     torch.set_num_threads(1)
 
     doc = {"rows": []}
@@ -103,7 +115,12 @@ def main(argv=None) -> int:
                 seq = seq if seq is not None else load_log(name, args.max_scans)
                 kw = {}
                 if model in ("pot", "repot", "repot-batch"):
-                    kw["atoms_source"], kw["atoms"] = atoms_for(name, args.atom_cache)
+                    kw["atoms_source"], kw["atoms"] = atoms_for(name, args.atom_cache,
+                                                                args.tiny)
+                    if kw["atoms"] is None:
+                        print(f"skip {model}: no source log {kw['atoms_source']}",
+                              file=sys.stderr)
+                        continue
                 t0 = time.perf_counter()
                 with warnings.catch_warnings(record=True) as caught:
                     warnings.simplefilter("always")

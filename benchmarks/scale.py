@@ -90,10 +90,14 @@ def run_config(cfg: dict) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def build_dictionary(path: Path) -> None:
+def build_dictionary(path: Path, tiny: bool = False) -> None:
     from potmap.sim import simulate
     from potmap.transport import build_atoms
 
+    if tiny:  # 3 atoms of a 10-scan drive
+        src = simulate("town1", n_scans=10, n_beams=90, seed=0)
+        build_atoms([src], n_atoms=3, source_model="bhm", hinge_spacing=1.0).save(path)
+        return
     src = simulate("town1", n_scans=60, n_beams=360, seed=0)   # the demo's source drive
     build_atoms([src], source_model="bhm").save(path)            # default 6 atoms
 
@@ -134,7 +138,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-beams", type=int, default=360)
     ap.add_argument("--json", type=Path, help="write the results here")
     ap.add_argument("--_child", help=argparse.SUPPRESS)
+    ap.add_argument("--tiny", action="store_true",
+                    help="one 20-scan drive of 90 beams, serial: runs in seconds (CI)")
     args = ap.parse_args(argv)
+    if args.tiny:
+        args.sizes, args.workers, args.scheduler, args.n_beams = [20], [1], "sync", 90
     if args._child:
         print(json.dumps(child(json.loads(args._child))))
         return 0
@@ -146,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         atoms = Path(tmp) / "atoms.npz"
         t0 = time.perf_counter()
-        build_dictionary(atoms)
+        build_dictionary(atoms, args.tiny)
         print(f"dictionary: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
         for w, n in grid:
             cfg = {"atoms": str(atoms), "scheduler": args.scheduler if w > 1 or

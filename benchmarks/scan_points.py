@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _logs import DEV, TEST, iter_logs
+from _logs import DEV, TEST, TINY_LOG, TINY_SCANS, add_tiny, iter_logs
 from potmap.data import scan_to_points
 from potmap.io.atomic import atomic_write
 
@@ -57,7 +57,10 @@ def main(argv=None) -> int:
                     help="free length [m] credited to a beam without a return (default: the "
                          "scan's max_range)")
     ap.add_argument("--json", type=Path, default=None, help="write the figures to this file")
+    add_tiny(ap)
     args = ap.parse_args(argv)
+    if args.tiny:
+        args.logs, args.max_scans = [TINY_LOG], TINY_SCANS
     rows = []
     for name, scans in iter_logs(args.logs, args.max_scans):
         rows.append({"dataset": name, "split": "dev" if name in DEV else "test",
