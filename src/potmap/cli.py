@@ -107,6 +107,27 @@ def _progress(total: int, desc: str):
                 disable=total < 20)
 
 
+def _Steps():
+    """One line of progress per step on stderr (spinner, bar, elapsed time)."""
+    from ._steps import Steps
+
+    return Steps()
+
+
+def _table(header: list[str], rows: list[list[str]]) -> None:
+    """An aligned table on stdout (numbers right-aligned)."""
+    from rich import box
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(*header, box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False)
+    for c in t.columns[1:]:
+        c.justify = "right"
+    for r in rows:
+        t.add_row(*r)
+    Console(soft_wrap=True).print(t)
+
+
 def _follow(bar):
     """A ``progress(done, total)`` callback that moves ``bar`` to ``done`` of ``total`` (the
     library's total may differ from the guess the bar was made with: the training scans of a
@@ -139,31 +160,17 @@ def demo(out: Path = typer.Option(Path("potmap-demo"), help="output folder"),
          quick: bool = typer.Option(False, help="a smaller run for a first look (fewer scans, BHM source, no ABHM)"),
          seed: int = typer.Option(0, help="random seed")) -> None:
     """Map simulated town2 from atoms of town1 (POT, RePOT) against BHM and ABHM."""
-    from rich.console import Console
-
     from .api import run_demo
 
-    console = Console(stderr=True)
-    bars: dict = {}
-
-    def stage(name: str) -> None:
-        console.log(f"[bold]{name}[/bold]")
-
-    def progress(name: str, done: int, total: int) -> None:
-        if name not in bars:
-            bars[name] = _progress(total, name)
-        bars[name].update(1)
-        if done == total:
-            bars.pop(name).close()
-
     try:
-        res = run_demo(out, quick=quick, seed=seed, stage=stage, progress=progress)
+        with _Steps() as steps:
+            res = run_demo(out, quick=quick, seed=seed, stage=steps.step,
+                           progress=lambda name, done, total: steps.update(done, total))
     except _ERRORS as exc:
-        for bar in bars.values():
-            bar.close()
         _fail(exc)
-    for name, m in res.metrics.items():
-        typer.echo(f"{name:6s} AUC {m['auc']:.4f}  NLL {m['nll']:.4f}  ACC {m['acc']:.4f}")
+    _table(["model", "AUC", "NLL", "ACC"],
+           [[name, f"{m['auc']:.4f}", f"{m['nll']:.4f}", f"{m['acc']:.4f}"]
+            for name, m in res.metrics.items()])
     typer.echo(f"report:      {res.report}")
     typer.echo(f"metrics:     {res.metrics_json}")
     typer.echo(f"kernel map:  {res.kernel_map}")
@@ -293,9 +300,11 @@ def plot(model_file: Path = typer.Argument(..., help="model file"),
 
     _check("plot", resolution=resolution, area=None if not area or area[0] is None else area)
     try:
-        path = plot_model_file(model_file, out,
-                               area=None if not area or area[0] is None else area,
-                               resolution=resolution, kernels=kernels)
+        with _Steps() as steps:
+            steps.step(f"plot {model_file.name}")
+            path = plot_model_file(model_file, out,
+                                   area=None if not area or area[0] is None else area,
+                                   resolution=resolution, kernels=kernels)
     except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {path}")
@@ -417,10 +426,17 @@ def atoms_build(sources: list[Path] = typer.Argument(..., help="source scan data
 
     _check("atoms build", source_model=source_model, n_atoms=n_atoms, format=fmt)
     try:
-        seqs = [_load(p, fmt, scan_topic, pose_topic, fixed_frame) for p in sources]
-        atoms = build_atom_dictionary(seqs, maps=map_file or None, source_model=source_model,
-                                      n_atoms=n_atoms, random_state=seed)
-        path = atoms.save(out)
+        with _Steps() as steps:
+            seqs = []
+            for p in sources:
+                steps.step(f"load {p.name}")
+                seqs.append(_load(p, fmt, scan_topic, pose_topic, fixed_frame))
+            steps.step("build the dictionary" if map_file else
+                       f"fit {source_model} where atoms need it; build the atoms")
+            atoms = build_atom_dictionary(seqs, maps=map_file or None,
+                                          source_model=source_model, n_atoms=n_atoms,
+                                          random_state=seed)
+            path = atoms.save(out)
     except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {len(atoms)} atoms to {path}")
@@ -524,11 +540,14 @@ _EXPERIMENT_HELP = ("Re-run one of the paper's experiments: writes a markdown ta
 def experiment(name: str = typer.Argument(..., help="experiment name: " + ", ".join(EXPERIMENTS)),
                out: Path = typer.Option(Path("results"), "--out", help="output folder"),
                tiny: bool = typer.Option(False, help="a tiny configuration (seconds)")) -> None:
+    from ._steps import steps_from_log
     from .api import run_experiment
 
     _check("experiment", name=name)
     try:
-        res = run_experiment(name, out, tiny=tiny)
+        with _Steps() as steps, steps_from_log(steps, "potmap.experiments"):
+            steps.step(f"experiment {name}{' (tiny)' if tiny else ''}")
+            res = run_experiment(name, out, tiny=tiny)
     except _ERRORS as exc:
         _fail(exc)
     typer.echo(res.table_md)
