@@ -70,7 +70,14 @@ def test_demo_smoke(tmp_path):
     out = tmp_path / "demo"
     cfg = DemoConfig(source_scans=20, target_scans=4, n_beams=120, source_model="bhm",
                      abhm_target=True)
-    res = run_demo(out, config=cfg)
+    stages, steps = [], []
+    res = run_demo(out, config=cfg, stage=stages.append,
+                   progress=lambda name, done, total: steps.append((stages[-1], name, done,
+                                                                     total)))
+    # the figures report their progress, up to every figure
+    figures = [(d, t) for s, n, d, t in steps if s == "figures"]
+    assert figures == [(i, 8) for i in range(1, 9)]
+    assert stages[-1] == "figures" and len(stages) == len(set(stages))
     for name in ("report.md", "metrics.json", "kernel_map.npz", "kernel_map_fill.npz",
                  "atoms.npz", "town2_world.png", "pot_kernels.png", "pot_map.png",
                  "repot_map.png", "repot_fill_map.png", "bhm_map.png", "abhm_map.png",

@@ -182,25 +182,32 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
 
     res = default_resolution(bounds, max_cells=check_int("figure_cells", cfg.figure_cells,
                                                          minimum=1000))
-    figs = {}
-    figs["town"] = str(plot_world(target, out / "town2_world.png"))
-    figs["kernels"] = str(plot_map(km_pot, out / "pot_kernels.png", area=bounds,
-                                   resolution=res, kernels=True,
-                                   title="POT: transported kernels over town2"))
-    figs["pot"] = str(plot_map(km_pot, out / "pot_map.png", area=bounds, resolution=res,
-                               title="POT occupancy (no training on town2)"))
-    figs["repot"] = str(plot_map(
-        km_repot, out / "repot_map.png", area=bounds, resolution=res,
-        title="RePOT occupancy and uncertainty (its bias paints unobserved space free)"))
-    figs["repot_fill"] = str(plot_map(
-        km_fill, out / "repot_fill_map.png", area=bounds, resolution=res,
-        title=f"RePOT + fill ({FILL_SPACING:g} m): occupancy and uncertainty"))
-    figs["bhm"] = str(plot_map(bhm, out / "bhm_map.png", area=bounds, resolution=res,
-                               title="BHM trained on town2"))
+    todo = {
+        "town": lambda: plot_world(target, out / "town2_world.png"),
+        "kernels": lambda: plot_map(km_pot, out / "pot_kernels.png", area=bounds,
+                                    resolution=res, kernels=True,
+                                    title="POT: transported kernels over town2"),
+        "pot": lambda: plot_map(km_pot, out / "pot_map.png", area=bounds, resolution=res,
+                                title="POT occupancy (no training on town2)"),
+        "repot": lambda: plot_map(
+            km_repot, out / "repot_map.png", area=bounds, resolution=res,
+            title="RePOT occupancy and uncertainty (its bias paints unobserved space free)"),
+        "repot_fill": lambda: plot_map(
+            km_fill, out / "repot_fill_map.png", area=bounds, resolution=res,
+            title=f"RePOT + fill ({FILL_SPACING:g} m): occupancy and uncertainty"),
+        "bhm": lambda: plot_map(bhm, out / "bhm_map.png", area=bounds, resolution=res,
+                                title="BHM trained on town2"),
+    }
     if abhm is not None:
-        figs["abhm"] = str(plot_map(abhm, out / "abhm_map.png", area=bounds,
-                                    resolution=res, title="ABHM trained on town2"))
-    figs["coupling"] = _coupling_figure(atoms, train_scans, pt, out / "coupling.png")
+        todo["abhm"] = lambda: plot_map(abhm, out / "abhm_map.png", area=bounds,
+                                        resolution=res, title="ABHM trained on town2")
+    todo["coupling"] = lambda: _coupling_figure(atoms, train_scans, pt, out / "coupling.png")
+    figs = {}
+    step = bar("figures")
+    for i, (name, draw) in enumerate(todo.items()):
+        figs[name] = str(draw())
+        if step is not None:
+            step(i + 1, len(todo))
     timings["total_s"] = time.perf_counter() - t_all
 
     metrics = {"config": asdict(cfg), "seed": seed, "protocol": "beams",
