@@ -94,8 +94,12 @@ def test_demo_smoke(tmp_path):
     floor = metrics["models"]["kNN floor"]
     below = [k for k, m in metrics["models"].items() if k != "kNN floor"
              and not (m["auc"] >= floor["auc"] and m["nll"] <= floor["nll"])]
-    line = next(x for x in report.splitlines() if x.startswith("Below the kNN floor"))
-    assert line.endswith((", ".join(below) if below else "none") + ".")
+    for model in metrics["models"]:
+        if model == "kNN floor":
+            continue
+        (line,) = [x for x in report.splitlines() if x.startswith(f"- **{model}** ")]
+        assert ("is below the kNN floor" in line) == (model in below), line
+        assert ("beats the kNN floor" in line) == (model not in below), line
     km = load_model(out / "kernel_map.npz")
     assert np.isfinite(km.predict_proba(np.array([[0.0, 0.0]]))).all()
     assert res.report.endswith("report.md")

@@ -221,9 +221,12 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
 
 def _scores(m) -> dict:
     """The metrics every result carries (see ``docs/protocols.md``)."""
-    return {"auc": m.auc, "nll": m.nll, "acc": m.acc, "acc_balanced": m.acc_balanced,
-            "nll_balanced": m.nll_balanced, "n_test_occupied": m.n_occupied,
-            "n_test_free": m.n_free}
+    d = {"auc": m.auc, "nll": m.nll, "acc": m.acc, "acc_balanced": m.acc_balanced,
+         "nll_balanced": m.nll_balanced, "n_test_occupied": m.n_occupied,
+         "n_test_free": m.n_free}
+    if getattr(m, "ece", None) is not None:  # expected calibration error, where computed
+        d["ece"] = float(m.ece)
+    return d
 
 
 def _bounds(scans):
@@ -270,33 +273,129 @@ def _coupling_figure(atoms, scans, pt, path: Path) -> str:
     return _fig(path, fig)
 
 
+#: what each model's time covers (all of the work on town2 that its map needs)
+TIME_INCLUDES = {
+    "POT": "ranking, transport and aggregation of every training scan",
+    "RePOT": "its own transport of keyframe scans and the BHM update of every training scan",
+    "RePOT + fill": "POT's transport (as in the POT row) and the batch refinement with fill "
+                    "kernels",
+    "BHM": "the sequential fit on the training beams",
+    "ABHM": "the fit of every region on the training beams",
+    "kNN floor": "building the KD-tree of the training points",
+}
+
+#: one line per figure, under it in the report
+CAPTIONS = {
+    "town": "The simulated town2: walls and obstacles, the route driven, and a few scans. "
+            "Every map below is of this town.",
+    "kernels": "The POT map's kernels over town2: each dot is a kernel centre moved in from "
+               "a town1 atom, its circle the kernel's width. No town2 label was used.",
+    "pot": "POT: probability of occupancy (left) and its standard deviation (right), from the "
+           "transported kernels alone.",
+    "repot": "RePOT: the transport as the prior of a BHM updated on the training beams. Where "
+             "no beam passed, the bias of the map decides, which paints unobserved space free.",
+    "repot_fill": "RePOT + fill: the batch refinement of the POT map, with plain BHM kernels "
+                  "where the transport left gaps (beyond the 20 m sector radius).",
+    "bhm": "BHM fitted on the town2 training beams: the reference a transferred map is held "
+           "against.",
+    "abhm": "ABHM fitted on the town2 training beams: kernels that move and change width.",
+    "coupling": "One step of the transport: the Sinkhorn coupling between the chosen atom's "
+                "hits (rotated) and one target sector; grey lines join a source point to where "
+                "the coupling sends it.",
+}
+
+#: one line per metric, in the report
+METRICS = [
+    ("AUC", "area under the ROC curve of P(occupied) on the test points: the chance that a "
+            "random occupied point scores above a random free one (1 is perfect, 0.5 is "
+            "chance); higher is better."),
+    ("NLL", "mean negative log-likelihood of the test labels under the map's P(occupied) "
+            "(natural log, probabilities clipped at 1e-15); it punishes confident mistakes; "
+            "lower is better."),
+    ("balanced NLL", "the NLL on a seeded subsample with as many free as occupied test points "
+                     "(a map that says 'free' everywhere no longer scores well); lower is "
+                     "better."),
+    ("ACC", "the share of test points on the right side of P = 0.5; higher is better."),
+    ("ECE", "expected calibration error: the test points binned into 15 equal-width bins of "
+            "P(occupied), the mean |observed occupied fraction - mean P| weighted by the "
+            "bins' sizes (0 is perfectly calibrated); lower is better."),
+    ("time on town2", "wall-clock seconds of all the work on the town2 training data that the "
+                      "model's map needs (per model below); ms per scan is that time over the "
+                      "training scans."),
+]
+
+#: stage names of the timings, for the report
+STAGES = {"simulate_s": "simulate the towns", "atoms_s": "source map and atoms",
+          "pot_s": "POT", "repot_s": "RePOT", "repot_fill_s": "RePOT + fill refinement",
+          "total_s": "total"}
+
+
+def _verdicts(results: dict) -> list[str]:
+    """The verdict on each model in words: against the kNN floor, and the best of the maps."""
+    floor = results.get("kNN floor")
+    maps = {k: v for k, v in results.items() if k != "kNN floor"}
+    best_auc = max(maps, key=lambda k: maps[k]["auc"]) if maps else None
+    best_nll = min(maps, key=lambda k: maps[k]["nll"]) if maps else None
+    out = []
+    for name, v in maps.items():
+        words = []
+        if floor is not None:
+            d_auc, d_nll = v["auc"] - floor["auc"], v["nll"] - floor["nll"]
+            if d_auc >= 0 and d_nll <= 0:
+                words.append(f"beats the kNN floor (AUC {d_auc:+.4f}, NLL {d_nll:+.4f}): it "
+                             "predicts the held-out beams better than a vote of the nearest "
+                             "training points")
+            else:
+                worse = " and ".join(x for x, bad in (("a lower AUC", d_auc < 0),
+                                                       ("a higher NLL", d_nll > 0)) if bad)
+                words.append(f"is below the kNN floor ({worse}: AUC {d_auc:+.4f}, NLL "
+                             f"{d_nll:+.4f}): on these held-out beams it does worse than a "
+                             "vote of the 5 nearest training points, so as a map of what the "
+                             "robot saw it adds nothing over the raw points")
+        if name == best_auc:
+            words.append("has the best AUC of the maps")
+        if name == best_nll:
+            words.append("has the best NLL of the maps")
+        if name == "POT":
+            words.append("it trained nothing on town2")
+        out.append(f"- **{name}** " + "; ".join(words) + ".")
+    if floor is not None:
+        out.append("- **kNN floor** is the reference, not a map: P(occupied) is the mean label "
+                   "of the 5 nearest training points.")
+    return out
+
+
 def _report(out: Path, cfg, results, timings, figs, n_test, n_atoms) -> Path:
+    has_ece = all(v.get("ece") is not None for v in results.values())
+    cols = ["model", "AUC", "NLL", "balanced NLL", "ACC"] + (["ECE"] if has_ece else []) + [
+        "time on town2 (s)", "ms per scan", "kernels"]
     lines = ["# potmap demo: town2 mapped from atoms of town1", "",
              f"{cfg.source_scans} simulated town1 scans give {n_atoms} atoms "
              f"(source model {cfg.source_model}); {cfg.target_scans} town2 scans of "
              f"{cfg.n_beams} beams are the target. 20% of the beams of every target scan are "
-             f"held out ({n_test} test points); every model is scored on them. The kNN floor "
-             "is no map, a vote of the 5 nearest training points: every map must beat it.", "",
-             "| model | AUC | NLL | ACC | balanced NLL | training on town2 (s) | ms per scan | "
-             "kernels |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"held out ({n_test} test points: their hits are occupied, points sampled along "
+             "them free); every model is fitted on the other beams and scored on these. The "
+             "kNN floor is no map, a vote of the 5 nearest training points: a map earns its "
+             "place where it beats it.", "",
+             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for k, v in results.items():
-        lines.append(f"| {k} | {v['auc']:.4f} | {v['nll']:.4f} | {v['acc']:.4f} | "
-                     f"{v['nll_balanced']:.4f} | "
-                     f"{v['train_s']:.1f} | {v['ms_per_scan']:.1f} | {v.get('n_kernels', '')} |")
-    floor = results.get("kNN floor")
-    if floor is not None:
-        below = [k for k, v in results.items() if k != "kNN floor"
-                 and not (v["auc"] >= floor["auc"] and v["nll"] <= floor["nll"])]
-        lines += ["", "Below the kNN floor (AUC lower or NLL higher): "
-                  + (", ".join(below) if below else "none") + "."]
+        cells = [k, f"{v['auc']:.4f}", f"{v['nll']:.4f}", f"{v['nll_balanced']:.4f}",
+                 f"{v['acc']:.4f}"] + ([f"{v['ece']:.4f}"] if has_ece else []) + [
+            f"{v['train_s']:.1f}", f"{v['ms_per_scan']:.1f}", str(v.get("n_kernels", ""))]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "## What the columns mean", ""]
+    lines += [f"- **{name}**: {text}" for name, text in METRICS
+              if name != "ECE" or has_ece]
+    lines += ["", "Time on town2 covers, per model:", ""]
+    lines += [f"- {k}: {TIME_INCLUDES[k]}." for k in results if k in TIME_INCLUDES]
+    lines += ["", "## Verdict", ""] + _verdicts(results)
     pot = results["POT"]
-    lines += ["", f"POT adaptation per scan (ranking + transport + aggregation): median "
-              f"{pot['adapt_ms_per_scan_median']:.0f} ms. POT trains nothing on town2; RePOT "
-              "updates a BHM whose prior is the transport, scan by scan (it transports its "
-              "keyframes itself, in its own time).", "",
-              "Stage times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), ""]
+    lines += ["", f"POT adapts a scan (ranking + transport + aggregation) in "
+              f"{pot['adapt_ms_per_scan_median']:.0f} ms (median).", "",
+              "Stage times: " + "; ".join(f"{STAGES.get(k, k)} {v:.1f} s"
+                                          for k, v in timings.items()) + ".", ""]
     for name, f in figs.items():
-        lines += [f"## {name}", "", f"![{name}]({Path(f).name})", ""]
+        lines += [f"## Figure: {name}", "", f"![{name}]({Path(f).name})", "",
+                  f"*{CAPTIONS.get(name, name)}*", ""]
     text = "\n".join(lines)
     return atomic_write(out / "report.md", lambda t: t.write_text(text))
