@@ -113,3 +113,14 @@ def test_evaluate_bar_ends_at_100_percent_and_json_params_hold_the_defaults(tmp_
                             "--json"])
     d = json.loads(r.stdout.strip().splitlines()[-1])
     assert d["params"]["hinge_spacing"] == 0.5 and d["params"]["lengthscale"] == 0.25
+
+
+def test_info_on_an_online_repot_file(town_transfer, tmp_path):
+    from potmap.transport import OnlineRePOT
+
+    atoms, tgt = town_transfer
+    model = OnlineRePOT(atoms, hinge_spacing=1.0).fit(tgt[:3])
+    d = _info(model.save(tmp_path / "repot.npz"))
+    assert d["kind"] == "online-repot" and d["n_scans"] == 3 == model.n_scans_
+    assert d["n_transported"] == model.n_transported_
+    assert d["hinge_spacing"] == 1.0

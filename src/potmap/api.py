@@ -382,8 +382,8 @@ def plot_model_file(model_file: str | Path, out: str | Path, *, area=None,
 
 def describe_file(model_file: str | Path) -> dict:
     """``potmap info``: what a potmap file holds, for every kind potmap writes: models (BHM,
-    ABHM, kernel maps), atom dictionaries, scan files, tile stores (a folder), exported rasters
-    and occupancy grids.
+    ABHM, tiled ABHM, kernel maps, online RePOT), atom dictionaries, scan files, tile stores (a
+    folder) and their tiles and transfer journal, exported rasters and occupancy grids.
 
     Examples
     --------
@@ -406,10 +406,26 @@ def describe_file(model_file: str | Path) -> dict:
         from .io import load_scans
 
         return describe(load_scans(path))
-    if kind in ("occupancy-raster", "occupancy-grid"):
+    if kind in ("occupancy-raster", "occupancy-grid", "kernel-map-tile"):
         meta = header.get("meta")
         return {"kind": kind, "version": header.get("version"),
                 **(meta if isinstance(meta, dict) else {})}
+    if kind == "online-repot":
+        from .transport import OnlineRePOT
+
+        model = OnlineRePOT.load(path)
+        return {**describe(model.bhm_), "kind": "online-repot",
+                "n_scans": int(model.n_scans_), "n_transported": int(model.n_transported_),
+                "n_primed": int(model.n_primed_)}
+    if kind is None and path.is_file() and path.suffix == ".json":
+        import json
+
+        try:
+            doc = json.loads(path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            doc = None
+        if isinstance(doc, dict) and doc.get("kind") == "potmap-transfer-run":
+            return doc  # the journal of a resumable transfer (potmap transfer --tiles)
     return describe(load_model_file(path))
 
 
