@@ -38,3 +38,23 @@ def test_the_check_catches_drift_and_stray_tables(tmp_path):
     _, problems = report.render_document("<!-- table: no-such-table -->\n<!-- /table -->\n",
                                          figures)
     assert any("unknown table 'no-such-table'" in p for p in problems)
+
+
+def test_cli_reference_page_matches_the_commands():
+    spec = importlib.util.spec_from_file_location("cli_reference",
+                                                  ROOT / "tools" / "cli_reference.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    text = (ROOT / "docs" / "cli.md").read_text()
+    assert mod.updated(text) == text, "run `python tools/cli_reference.py`"
+    for path in mod.commands():  # every command has its section
+        assert f"### `potmap {' '.join(path)}`" in text
+
+
+def test_site_nav_lists_every_page():
+    import re
+
+    nav = set(re.findall(r":\s*(\S+\.md)\s*$", (ROOT / "mkdocs.yml").read_text(), re.M))
+    pages = {p.name for p in (ROOT / "docs").glob("*.md")}
+    assert nav == pages
+
