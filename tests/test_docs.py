@@ -58,3 +58,14 @@ def test_site_nav_lists_every_page():
     pages = {p.name for p in (ROOT / "docs").glob("*.md")}
     assert nav == pages
 
+
+
+def test_docs_speak_to_users_not_of_the_project_history():
+    import re
+
+    # the project's work items and who did them mean nothing to a reader
+    bad = re.compile(r"\bissues? \d+|\bsessions?\b|\bhelpers?'s?\b|\ba helper\b", re.I)
+    hits = [f"{p.name}:{i}: {line.strip()[:100]}"
+            for p in sorted((ROOT / "docs").glob("*.md"))
+            for i, line in enumerate(p.read_text().splitlines(), 1) if bad.search(line)]
+    assert not hits, "\n".join(hits)
