@@ -30,8 +30,9 @@ ig = _load_tool()
 ALLOWED_MODULE_CYCLES: list[frozenset] = []
 ALLOWED_PACKAGE_CYCLES: list[frozenset] = []
 
-#: modules of potmap that cli.py may import besides potmap.api and potmap.errors (none)
-ALLOWED_CLI_IMPORTS: set[str] = set()
+#: modules of potmap that cli.py may import besides potmap.api and potmap.errors: its own
+#: progress display (presentation only, no library code)
+ALLOWED_CLI_IMPORTS: set[str] = {"potmap._steps"}
 
 #: the layers of docs/architecture.md, bottom first: a package may import its own layer and
 #: the layers below it, never a layer above (every top-level package must be listed)
@@ -46,7 +47,7 @@ LAYERS = [
     {"potmap.evaluation", "potmap.plotting", "potmap.export", "potmap.rerun_log"},
     {"potmap.experiments", "potmap.demo"},
     {"potmap.api"},
-    {"potmap.cli"},
+    {"potmap.cli", "potmap._steps"},
     {"potmap"},
 ]
 #: known upward imports (module -> module); every other one fails the test

@@ -47,9 +47,12 @@ app = _App(add_completion=False, no_args_is_help=True,
 
 def _version(value: bool) -> None:
     if value:
-        from . import __version__
+        from importlib.metadata import PackageNotFoundError, version
 
-        typer.echo(f"potmap {__version__}")
+        try:
+            typer.echo(f"potmap {version('potmap')}")
+        except PackageNotFoundError:  # a bare checkout, not installed
+            typer.echo("potmap (not installed: version unknown)")
         raise typer.Exit()
 
 

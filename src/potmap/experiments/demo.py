@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..evaluation.metrics import ECE_BINS
 from ..io.atomic import atomic_write
 
 __all__ = ["DemoResult", "DemoConfig", "run_demo"]
@@ -316,9 +317,9 @@ METRICS = [
                      "(a map that says 'free' everywhere no longer scores well); lower is "
                      "better."),
     ("ACC", "the share of test points on the right side of P = 0.5; higher is better."),
-    ("ECE", "expected calibration error: the test points binned into 15 equal-width bins of "
-            "P(occupied), the mean |observed occupied fraction - mean P| weighted by the "
-            "bins' sizes (0 is perfectly calibrated); lower is better."),
+    ("ECE", f"expected calibration error: the test points binned into {ECE_BINS} equal-width "
+            "bins of P(occupied), the mean |observed occupied fraction - mean P| weighted by "
+            "the bins' sizes (0 is perfectly calibrated); lower is better."),
     ("time on town2", "wall-clock seconds of all the work on the town2 training data that the "
                       "model's map needs (per model below); ms per scan is that time over the "
                       "training scans."),
