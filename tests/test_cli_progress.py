@@ -56,8 +56,11 @@ def test_demo_error_on_its_own_line(monkeypatch, tmp_path):
     monkeypatch.setattr(potmap.api, "run_demo", _fake_demo(fail=True))
     r = runner.invoke(app, ["demo", "--out", str(tmp_path)])
     assert r.exit_code == 2
-    err = r.stderr.splitlines()
-    assert "error: figure_cells must be >= 1000, got 3" in err
+    err = [x for x in r.stderr.splitlines() if x.strip()]
+    # the steps that ended keep their lines; the one that failed gives way to the error
+    assert err[-1] == "error: figure_cells must be >= 1000, got 3"
+    assert [x.split()[0] for x in err[:-1]] == ["✓"] * 3
+    assert not any("figures" in x for x in err[:-1])
 
 
 def _step_line(stderr: str, text: str) -> str:

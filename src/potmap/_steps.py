@@ -70,6 +70,12 @@ class Steps:
                  tb: TracebackType | None) -> None:
         if exc_type is None:
             self._finish()
+        elif self._current is not None:
+            # the step that failed leaves no line: the error the CLI prints stands for it
+            self._progress.remove_task(self._current)
+            self._current = None
+            if not self._progress.tasks:
+                self._progress.live.transient = True
         self._progress.stop()
 
     def _finish(self) -> None:
