@@ -11,7 +11,7 @@ count once the step reports ``done / total``, and a tick with the time it took w
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import TracebackType
 
@@ -100,7 +100,7 @@ class Steps:
             self.step("working")
         self._progress.update(self._current, total=total, completed=done, counted=True)
 
-    def callback(self):
+    def callback(self) -> Callable[[int, int], None]:
         """A ``progress(done, total)`` callback for the library, moving the running step."""
         return self.update
 
