@@ -57,13 +57,17 @@ class Steps:
             TextColumn("{task.description}",
                        table_column=Column(no_wrap=True, overflow="ellipsis", ratio=1)),
             BarColumn(bar_width=12, table_column=Column(**fixed)),
-            _Count(table_column=Column(**fixed)),
+            _Count(table_column=Column(min_width=7, justify="right", **fixed)),
             TimeElapsedColumn(table_column=Column(min_width=7, **fixed)),
             console=self.console, expand=True, redirect_stdout=False, redirect_stderr=False)
         self._current: TaskID | None = None
+        #: on a terminal the lines update in place; elsewhere (a log file, CI) each step's line
+        #: is printed once, when the step ends
+        self._live = self.console.is_terminal
 
     def __enter__(self) -> Steps:
-        self._progress.start()
+        if self._live:
+            self._progress.start()
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -76,7 +80,8 @@ class Steps:
             self._current = None
             if not self._progress.tasks:
                 self._progress.live.transient = True
-        self._progress.stop()
+        if self._live:
+            self._progress.stop()
 
     def _finish(self) -> None:
         if self._current is not None:
@@ -84,6 +89,8 @@ class Steps:
             total = task.total if task.total is not None else 1
             self._progress.update(self._current, total=total, completed=total)
             self._progress.stop_task(self._current)
+            if not self._live:
+                self.console.print(self._progress.make_tasks_table([task]))
             self._current = None
 
     def _index(self, tid: TaskID) -> int:
