@@ -70,7 +70,14 @@ def test_demo_smoke(tmp_path):
     out = tmp_path / "demo"
     cfg = DemoConfig(source_scans=20, target_scans=4, n_beams=120, source_model="bhm",
                      abhm_target=True)
-    res = run_demo(out, config=cfg)
+    stages, steps = [], []
+    res = run_demo(out, config=cfg, stage=stages.append,
+                   progress=lambda name, done, total: steps.append((stages[-1], name, done,
+                                                                     total)))
+    # the figures report their progress, up to every figure
+    figures = [(d, t) for s, n, d, t in steps if s == "figures"]
+    assert figures == [(i, 8) for i in range(1, 9)]
+    assert stages[-1] == "figures" and len(stages) == len(set(stages))
     for name in ("report.md", "metrics.json", "kernel_map.npz", "kernel_map_fill.npz",
                  "atoms.npz", "town2_world.png", "pot_kernels.png", "pot_map.png",
                  "repot_map.png", "repot_fill_map.png", "bhm_map.png", "abhm_map.png",
@@ -87,8 +94,12 @@ def test_demo_smoke(tmp_path):
     floor = metrics["models"]["kNN floor"]
     below = [k for k, m in metrics["models"].items() if k != "kNN floor"
              and not (m["auc"] >= floor["auc"] and m["nll"] <= floor["nll"])]
-    line = next(x for x in report.splitlines() if x.startswith("Below the kNN floor"))
-    assert line.endswith((", ".join(below) if below else "none") + ".")
+    for model in metrics["models"]:
+        if model == "kNN floor":
+            continue
+        (line,) = [x for x in report.splitlines() if x.startswith(f"- **{model}** ")]
+        assert ("is below the kNN floor" in line) == (model in below), line
+        assert ("beats the kNN floor" in line) == (model not in below), line
     km = load_model(out / "kernel_map.npz")
     assert np.isfinite(km.predict_proba(np.array([[0.0, 0.0]]))).all()
     assert res.report.endswith("report.md")

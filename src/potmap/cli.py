@@ -11,11 +11,55 @@ import sys
 from pathlib import Path
 
 import typer
+from typer.core import TyperCommand
 
 from .errors import PotmapError, ValidationError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="potmap: probabilistic occupancy maps from 2-D LIDAR.")
+
+class _Command(TyperCommand):
+    """A command whose usage line names its arguments in capitals (``potmap fit [OPTIONS]
+    DATA``), as click does, instead of typer's ``{data}``."""
+
+    def collect_usage_pieces(self, ctx) -> list[str]:
+        pieces = [self.options_metavar] if self.options_metavar else []
+        for param in self.get_params(ctx):
+            if param.param_type_name == "argument":
+                param.metavar = param.metavar or (param.name or "").upper()
+                name = param.metavar + ("..." if param.nargs != 1 else "")
+                pieces.append(name if param.required else f"[{name}]")
+        return pieces
+
+
+class _App(typer.Typer):
+    """Typer app whose commands use :class:`_Command`. Help is plain text (no rich markup),
+    so that units such as ``[m]`` and extras such as ``potmap[ros]`` print as written."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(rich_markup_mode=None, **kwargs)
+
+    def command(self, *args, cls=None, **kwargs):
+        return super().command(*args, cls=cls or _Command, **kwargs)
+
+
+app = _App(add_completion=False, no_args_is_help=True,
+           help="potmap: probabilistic occupancy maps from 2-D LIDAR.")
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            typer.echo(f"potmap {version('potmap')}")
+        except PackageNotFoundError:  # a bare checkout, not installed
+            typer.echo("potmap (not installed: version unknown)")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="print the version and exit")) -> None:
+    """potmap: probabilistic occupancy maps from 2-D LIDAR."""
 
 FORMAT_HELP = ("input format (default: from the extension): carmen, bhm-csv, kitti, carla, "
                "potmap, rosbag")
@@ -41,6 +85,16 @@ def _fail(exc: Exception) -> None:
     raise typer.Exit(2)
 
 
+def _check(command: str, **options) -> dict:
+    """The command's options checked before any data is read (exit status 2 on a bad one)."""
+    from .api import check_command_options
+
+    try:
+        return check_command_options(command, **options)
+    except _ERRORS as exc:
+        _fail(exc)
+
+
 def _load(path: Path, fmt: str | None, scan_topic: str | None = None,
           pose_topic: str | None = None, fixed_frame: str | None = None):
     from .api import load_dataset
@@ -54,6 +108,41 @@ def _progress(total: int, desc: str):
 
     return tqdm(total=total, desc=desc, unit="scan", leave=False, file=sys.stderr,
                 disable=total < 20)
+
+
+def _Steps():
+    """One line of progress per step on stderr (spinner, bar, elapsed time)."""
+    from ._steps import Steps
+
+    return Steps()
+
+
+def _table(header: list[str], rows: list[list[str]]) -> None:
+    """An aligned table on stdout (numbers right-aligned)."""
+    from rich import box
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(*header, box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False)
+    for c in t.columns[1:]:
+        c.justify = "right"
+    for r in rows:
+        t.add_row(*r)
+    Console(soft_wrap=True).print(t)
+
+
+def _follow(bar):
+    """A ``progress(done, total)`` callback that moves ``bar`` to ``done`` of ``total`` (the
+    library's total may differ from the guess the bar was made with: the training scans of a
+    split, the regions of an ABHM), so that the bar ends at 100 %."""
+    def progress(done: int, total: int) -> None:
+        if bar.total != total:
+            bar.reset(total=total)
+        bar.update(done - bar.n)
+        if done == total:
+            bar.refresh()  # show the 100 % state even when it comes within tqdm's mininterval
+
+    return progress
 
 
 def _params(hinge_spacing, lengthscale, prior_var, resolution=None) -> dict:
@@ -74,29 +163,17 @@ def demo(out: Path = typer.Option(Path("potmap-demo"), help="output folder"),
          quick: bool = typer.Option(False, help="a smaller run for a first look (fewer scans, BHM source, no ABHM)"),
          seed: int = typer.Option(0, help="random seed")) -> None:
     """Map simulated town2 from atoms of town1 (POT, RePOT) against BHM and ABHM."""
-    from rich.console import Console
-
     from .api import run_demo
 
-    console = Console(stderr=True)
-    bars: dict = {}
-
-    def stage(name: str) -> None:
-        console.log(f"[bold]{name}[/bold]")
-
-    def progress(name: str, done: int, total: int) -> None:
-        if name not in bars:
-            bars[name] = _progress(total, name)
-        bars[name].update(1)
-        if done == total:
-            bars.pop(name).close()
-
     try:
-        res = run_demo(out, quick=quick, seed=seed, stage=stage, progress=progress)
+        with _Steps() as steps:
+            res = run_demo(out, quick=quick, seed=seed, stage=steps.step,
+                           progress=lambda name, done, total: steps.update(done, total))
     except _ERRORS as exc:
         _fail(exc)
-    for name, m in res.metrics.items():
-        typer.echo(f"{name:6s} AUC {m['auc']:.4f}  NLL {m['nll']:.4f}  ACC {m['acc']:.4f}")
+    _table(["model", "AUC", "NLL", "ACC"],
+           [[name, f"{m['auc']:.4f}", f"{m['nll']:.4f}", f"{m['acc']:.4f}"]
+            for name, m in res.metrics.items()])
     typer.echo(f"report:      {res.report}")
     typer.echo(f"metrics:     {res.metrics_json}")
     typer.echo(f"kernel map:  {res.kernel_map}")
@@ -112,7 +189,7 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
         hinge_spacing: float = typer.Option(None, help="BHM hinge spacing [m]"),
         lengthscale: float = typer.Option(None, help="BHM RBF lengthscale [m]"),
         prior_var: float = typer.Option(None, help="BHM prior weight variance"),
-        free_density: float = typer.Option(None, help="free points per metre of beam"),
+        free_density: float = typer.Option(None, help="free points per metre of beam [1/m]"),
         free_range: float = typer.Option(
             None, help="free length [m] credited to a beam with no return (default: the "
                        "scan's reach, the 90 % quantile of its hit ranges; capped at the "
@@ -123,14 +200,17 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
     """Fit a map on a whole dataset and save it."""
     from .api import fit_dataset
 
+    params = _params(hinge_spacing, lengthscale, prior_var)
+    if model != "bhm" and params:
+        _fail(ValidationError(
+            f"--hinge-spacing, --lengthscale and --prior-var are BHM options; "
+            f"--model {model} takes none of them (got {params})"))
+    _check("fit", model=model, params=params, format=fmt, free_density=free_density,
+           free_range=free_range)
+    bar = None
     try:
         ds = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
         bar = _progress(len(ds) if hasattr(ds, "scans") else 0, "fit")
-        params = _params(hinge_spacing, lengthscale, prior_var)
-        if model != "bhm" and params:
-            raise ValidationError(
-                f"--hinge-spacing, --lengthscale and --prior-var are BHM options; "
-                f"--model {model} takes none of them (got {params})")
 
         def advance(done: int, total: int) -> None:
             if bar.total != total:  # ABHM counts regions, not scans
@@ -144,6 +224,8 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
         bar.close()
         path = est.save(out)
     except _ERRORS as exc:
+        if bar is not None:
+            bar.close()
         _fail(exc)
     typer.echo(f"wrote {path}")
 
@@ -179,24 +261,27 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
     from .api import plot_calibration as draw_calibration
 
     bar = None
+    params = (_params(hinge_spacing, lengthscale, prior_var,
+                      resolution if model == "octomap" else None)
+              if model in ("bhm", "octomap") else {})
+    used = _check("evaluate", model=model, params=params, format=fmt, atoms=atoms)
     try:
         check_protocol_options(protocol, keep_every=keep_every, horizon=horizon,
                                checkpoints=checkpoints)
         if plot_calibration is not None:
             check_output_file("--plot-calibration", plot_calibration)
         ds = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
-        params = (_params(hinge_spacing, lengthscale, prior_var,
-                          resolution if model == "octomap" else None)
-                  if model in ("bhm", "octomap") else {})
         n = len(ds.scans) if hasattr(ds, "scans") else 0
         bar = _progress(n, f"{model} fit")
         res = run(ds, model, protocol=protocol, seed=seed, params=params,
                   keep_every=keep_every, horizon=horizon, checkpoints=checkpoints,
-                  progress=lambda d, t: bar.update(1), atoms=atoms)
+                  progress=_follow(bar), atoms=atoms)
     except _ERRORS as exc:
         if bar is not None:
             bar.close()
         _fail(exc)
+    if bar.n != bar.total:  # a model fitted without per-scan steps (knn) ends at 100 % too
+        _follow(bar)(bar.total, bar.total)
     bar.close()
     if plot_calibration is not None:
         try:
@@ -204,7 +289,9 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
         except _ERRORS as exc:
             _fail(exc)
     if as_json:
-        typer.echo(json.dumps(res.as_dict()))
+        d = res.as_dict()
+        d["params"] = {**used, **(d.get("params") or {})}  # the defaults it used, not only those given
+        typer.echo(json.dumps(d))
     else:
         typer.echo(f"{res.model} on {data} ({res.protocol}, seed {res.seed}): "
                    f"ACC {res.acc:.4f}  AUC {res.auc:.4f}  NLL {res.nll:.4f}  "
@@ -221,23 +308,28 @@ def plot(model_file: Path = typer.Argument(..., help="model file"),
          out: Path = typer.Option(..., "--out", help="PNG to write"),
          resolution: float = typer.Option(None, help="raster cell size [m]"),
          area: tuple[float, float, float, float] | None = typer.Option(
-             None, help="XMIN YMIN XMAX YMAX [m]"),
+             None, metavar="XMIN YMIN XMAX YMAX", help="area to draw [m]"),
          kernels: bool = typer.Option(False, help="draw kernel centres and widths")) -> None:
     """Plot a model's probability and standard deviation maps."""
     from .api import plot_model_file
 
+    _check("plot", resolution=resolution, area=None if not area or area[0] is None else area)
     try:
-        path = plot_model_file(model_file, out,
-                               area=None if not area or area[0] is None else area,
-                               resolution=resolution, kernels=kernels)
+        with _Steps() as steps:
+            steps.step(f"plot {model_file.name}")
+            path = plot_model_file(model_file, out,
+                                   area=None if not area or area[0] is None else area,
+                                   resolution=resolution, kernels=kernels)
     except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {path}")
 
 
 @app.command()
-def info(model_file: Path = typer.Argument(..., help="model file")) -> None:
-    """Print what a model file holds (JSON)."""
+def info(model_file: Path = typer.Argument(..., help="potmap file or tile-store folder")
+         ) -> None:
+    """Print what a potmap file holds (JSON): a model, an atom dictionary, a scan file, a tile
+    store, an exported raster or occupancy grid."""
     from .api import describe_file
 
     try:
@@ -256,6 +348,7 @@ def simulate(world: str = typer.Option("town1", help="preset: town1, town2 or in
     """Simulate a LIDAR drive through a generated world and save the scans."""
     from .api import simulate_to_file
 
+    _check("simulate", world=world, n_scans=scans, n_beams=beams, dynamic=dynamic)
     try:
         path, seq = simulate_to_file(out, world, n_scans=scans, n_beams=beams, seed=seed,
                                      dynamic=dynamic)
@@ -289,6 +382,7 @@ def convert(data: Path = typer.Argument(..., help="scan dataset (CARMEN log, KIT
     """Convert scans to a ROS bag (LaserScan on /scan, poses on /tf) or a potmap scan file."""
     from .api import convert_dataset
 
+    _check("convert", format=fmt, storage=storage)
     try:
         seq = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
         path = convert_dataset(seq, out, storage=storage)
@@ -306,14 +400,16 @@ def export(map_file: Path = typer.Argument(..., help="model file or tile-store f
                                     "mcap: PATH.mcap)"),
            resolution: float = typer.Option(None, help="cell size [m]"),
            area: tuple[float, float, float, float] | None = typer.Option(
-               None, help="XMIN YMIN XMAX YMAX [m]"),
+               None, metavar="XMIN YMIN XMAX YMAX", help="area to export [m]"),
            mode: str = typer.Option("trinary", help="ROS map mode: trinary or scale"),
-           std_threshold: float = typer.Option(0.2, help="cells with a larger std are unknown")
+           std_threshold: float = typer.Option(0.2, help="cells with a larger std (of the probability) are unknown")
            ) -> None:
     """Export a map for ROS map_server (PGM + YAML), as PNG, npz, an OccupancyGrid array or an
     OccupancyGrid message in an MCAP file (Foxglove, ros2 bag play)."""
     from .api import export_file
 
+    _check("export", format=fmt, resolution=resolution, mode=mode, std_threshold=std_threshold,
+           area=None if not area or area[0] is None else area)
     try:
         files = export_file(map_file, out, fmt, resolution=resolution,
                             area=None if not area or area[0] is None else area, mode=mode,
@@ -324,7 +420,7 @@ def export(map_file: Path = typer.Argument(..., help="model file or tile-store f
         typer.echo(f"wrote {f}")
 
 
-atoms_app = typer.Typer(help="Dictionaries of atoms for parameter transport.",
+atoms_app = _App(help="Dictionaries of atoms for parameter transport.",
                         no_args_is_help=True)
 app.add_typer(atoms_app, name="atoms")
 
@@ -343,11 +439,19 @@ def atoms_build(sources: list[Path] = typer.Argument(..., help="source scan data
     """Build an atom dictionary from source datasets (fits only the regions atoms need)."""
     from .api import build_atom_dictionary
 
+    _check("atoms build", source_model=source_model, n_atoms=n_atoms, format=fmt)
     try:
-        seqs = [_load(p, fmt, scan_topic, pose_topic, fixed_frame) for p in sources]
-        atoms = build_atom_dictionary(seqs, maps=map_file or None, source_model=source_model,
-                                      n_atoms=n_atoms, random_state=seed)
-        path = atoms.save(out)
+        with _Steps() as steps:
+            seqs = []
+            for p in sources:
+                steps.step(f"load {p.name}")
+                seqs.append(_load(p, fmt, scan_topic, pose_topic, fixed_frame))
+            steps.step("build the dictionary" if map_file else
+                       f"fit {source_model} where atoms need it; build the atoms")
+            atoms = build_atom_dictionary(seqs, maps=map_file or None,
+                                          source_model=source_model, n_atoms=n_atoms,
+                                          random_state=seed)
+            path = atoms.save(out)
     except _ERRORS as exc:
         _fail(exc)
     typer.echo(f"wrote {len(atoms)} atoms to {path}")
@@ -363,7 +467,7 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
                                         "RePOT of the whole transported map (repot-batch)"),
              fill_spacing: float = typer.Option(
                  None, help="with --refine (batch): add plain BHM kernels on a lattice of this "
-                 "spacing (m) where the transport left gaps, e.g. beyond the 20 m sector radius"),
+                 "spacing [m] where the transport left gaps, e.g. beyond the 20 m sector radius"),
              fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
              seed: int = typer.Option(0, help="random seed"),
              scheduler: str = typer.Option(
@@ -373,13 +477,13 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
              batch_size: int = typer.Option(8, help="scans per Dask task"),
              tiles: Path = typer.Option(None, help="tile-store folder journalling the "
                                         "transported kernels (resumable; city scale)"),
-             tile_size: float = typer.Option(None, help="tile edge in metres of a new "
+             tile_size: float = typer.Option(None, help="tile edge [m] of a new "
                                              "--tiles store (default 50)"),
              resume: bool = typer.Option(False, help="continue the run already in --tiles"),
              rerun: Path = typer.Option(None, help="also write a rerun recording (.rrd) of "
                                         "scans, kernels and map (needs potmap[rerun])"),
              connect_timeout: float = typer.Option(
-                 10.0, help="seconds to wait for a tcp:// scheduler and its first worker"),
+                 10.0, help="time [s] to wait for a tcp:// scheduler and its first worker"),
              scan_topic: str = SCAN_TOPIC, pose_topic: str = POSE_TOPIC,
              fixed_frame: str = FIXED_FRAME) -> None:
     """Map a target without training: move the atoms' kernels into every scan (POT/RePOT)."""
@@ -387,6 +491,8 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
 
     if (fill_spacing is not None or batch) and not refine:
         _fail(PotmapError("--fill-spacing and --batch apply to the refinement: add --refine"))
+    _check("transfer", format=fmt, scheduler=scheduler, workers=workers, batch_size=batch_size,
+           tile_size=tile_size, fill_spacing=fill_spacing, connect_timeout=connect_timeout)
     repot_params = None if fill_spacing is None else {"fill_spacing": fill_spacing}
     mode = ("batch" if batch or fill_spacing is not None else "online") if refine else False
     # one transfer path: serial is the synchronous scheduler (the same map, tested)
@@ -411,6 +517,8 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
                                repot_params=repot_params)
         path = res.kernel_map.save(out)
     except _ERRORS as exc:
+        if bar is not None:
+            bar.close()  # before the error line, so that it is not glued to the bar
         _fail(exc)
     finally:
         if bar is not None:
@@ -429,15 +537,32 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
     typer.echo(f"wrote {len(res.kernel_map)} kernels to {path}")
 
 
-@app.command()
-def experiment(name: str = typer.Argument(..., help="experiment name"),
+#: ``potmap experiment NAME``: the names (those of potmap.experiments.EXPERIMENTS, tested)
+EXPERIMENTS = {
+    "carla-parity": "the POT authors' CARLA parameter files scored on their test sets",
+    "intra-inter": "POT and RePOT from simulated town1 atoms into town1 and town2",
+    "real-transfer": "POT and RePOT from freiburg-079 atoms into the other building logs",
+    "instantaneous": "instantaneous maps of dynamic scenes (sliding windows of scans)",
+    "per-time-unit": "every model gets the time POT needs per scan",
+}
+_EXPERIMENT_HELP = ("Re-run one of the paper's experiments: writes a markdown table, figures "
+                    "and JSON.\n\n\b\nNAME is one of:\n" + "\n".join(
+                        f"  {k:15s} {v}" for k, v in EXPERIMENTS.items()) +
+                    "\n\ncarla-parity and real-transfer read ../shared/data (or POTMAP_SHARED_DATA).")
+
+
+@app.command(help=_EXPERIMENT_HELP)
+def experiment(name: str = typer.Argument(..., help="experiment name: " + ", ".join(EXPERIMENTS)),
                out: Path = typer.Option(Path("results"), "--out", help="output folder"),
                tiny: bool = typer.Option(False, help="a tiny configuration (seconds)")) -> None:
-    """Re-run one of the paper's experiments: writes a markdown table, figures and JSON."""
+    from ._steps import steps_from_log
     from .api import run_experiment
 
+    _check("experiment", name=name)
     try:
-        res = run_experiment(name, out, tiny=tiny)
+        with _Steps() as steps, steps_from_log(steps, "potmap.experiments"):
+            steps.step(f"experiment {name}{' (tiny)' if tiny else ''}")
+            res = run_experiment(name, out, tiny=tiny)
     except _ERRORS as exc:
         _fail(exc)
     typer.echo(res.table_md)
