@@ -3,9 +3,10 @@ return.
 
 BHM's time per scan grows with the labelled points a scan gives (2.5-5.7 us per point on the
 indoor logs on this machine, ``docs/defaults.md``). A beam with no return is credited with free
-space out to the scan's ``max_range`` (82 m for the SICK logs) at the default ``free_density``
-(0.5 per metre), so it gives about 41 free points while a returned beam gives one hit and a few
-free points. This
+space up to its scan's reach by default (the 90 % quantile of the scan's hit ranges;
+``--free-range inf``: out to the scan's ``max_range``, 82 m for the SICK logs, about 41 free
+points at the default ``free_density`` of 0.5 per metre), while a returned beam gives one hit
+and a few free points. This
 counts, over the first ``--max-scans`` scans of each log (default 100, the table of record's), the
 beams per scan, the share of beams without a return, the labelled points per scan (the default
 sampling, ``potmap.data.scan_to_points``) and the share of them that beams without a return
@@ -55,7 +56,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-scans", type=int, default=100)
     ap.add_argument("--free-range", type=float, default=None,
                     help="free length [m] credited to a beam without a return (default: the "
-                         "scan's max_range)")
+                         "scan's reach; inf: its max_range)")
     ap.add_argument("--json", type=Path, default=None, help="write the figures to this file")
     add_tiny(ap)
     args = ap.parse_args(argv)
