@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import UNSET, renamed_keyword
+from ._validation import UNSET, check_in, renamed_keyword
 from .data.kernels import KernelParams
 from .data.points import LabelledPoints
 from .data.scan import ScanSequence
@@ -176,7 +176,8 @@ def build_atom_dictionary(sources, *, maps=None, source_model: str = "abhm", n_a
 
 
 def describe(model) -> dict:
-    """A JSON-serialisable summary of a fitted model (what ``potmap info`` prints)."""
+    """A JSON-serialisable summary of a fitted model, an atom dictionary, a scan sequence or a
+    tile store (what ``potmap info`` prints)."""
     from .models import BayesianHilbertMap, KernelMap
     from .plotting import model_bounds
 
@@ -201,7 +202,47 @@ def describe(model) -> dict:
                 "gamma_median": float(np.median(km.gammas)) if len(km) else None,
                 "lengthscale_median": float(np.median(1 / np.sqrt(2 * km.gammas)))
                 if len(km) else None}
+    from .mapping.tiles import TileStore
+    from .transport import AtomDictionary
+
+    if isinstance(model, AtomDictionary):
+        return _describe_atoms(model)
+    if isinstance(model, ScanSequence):
+        beams = [s.n_beams for s in model.scans]
+        return {"kind": "scan-sequence", "n_scans": len(model),
+                "beams_per_scan": {"min": min(beams), "max": max(beams)} if beams else None,
+                "max_range_m": max((s.max_range for s in model.scans), default=None),
+                "bounds": list(model.bounds()) if len(model) else None}
+    if isinstance(model, TileStore):
+        return {"kind": "tile-store", "n_tiles": len(model.tiles()),
+                "n_kernels": int(model.n_kernels), "n_scans": len(model.done_scans()),
+                "tile_size_m": model.tile_size,
+                "bounds": list(model.bounds()) if model.n_kernels else None}
     raise ValidationError(f"cannot describe a {type(model).__name__}")
+
+
+def _spread(values) -> dict | None:
+    """min / median / max of ``values`` (None when empty)."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return None
+    return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
+
+
+def _describe_atoms(atoms) -> dict:
+    """An atom dictionary: the number of atoms, and per atom its kernels, its points and the
+    spread of its kernel widths (lengthscale ``1 / sqrt(2 gamma)`` in metres)."""
+    per_atom = []
+    for i, a in enumerate(atoms.atoms):
+        per_atom.append({"atom": i, "source": a.source, "scan": int(a.scan),
+                         "n_kernels": int(a.n_kernels), "n_points": int(len(a.hits) + len(a.free)),
+                         "n_hits": int(len(a.hits)),
+                         "lengthscale_m": _spread(1.0 / np.sqrt(2.0 * np.asarray(a.gammas)))})
+    gammas = np.concatenate([np.asarray(a.gammas, dtype=np.float64) for a in atoms.atoms]) \
+        if atoms.atoms else np.zeros(0)
+    return {"kind": "atom-dictionary", "n_atoms": len(atoms), "n_kernels": int(atoms.n_kernels),
+            "scale_m": float(atoms.scale_m), "radius_m": float(atoms.radius),
+            "lengthscale_m": _spread(1.0 / np.sqrt(2.0 * gammas)), "atoms": per_atom}
 
 
 def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int = 0,
@@ -450,8 +491,52 @@ def plot_model_file(model_file: str | Path, out: str | Path, *, area=None,
 
 
 def describe_file(model_file: str | Path) -> dict:
-    """``potmap info``: :func:`describe` of a model file."""
-    return describe(load_model_file(model_file))
+    """``potmap info``: what a potmap file holds, for every kind potmap writes: models (BHM,
+    ABHM, tiled ABHM, kernel maps, online RePOT), atom dictionaries, scan files, tile stores (a
+    folder) and their tiles and transfer journal, exported rasters and occupancy grids.
+
+    Examples
+    --------
+    >>> describe_file("atoms.npz")["n_atoms"]                     # doctest: +SKIP
+    6
+    """
+    from .io.atomic import read_header
+
+    path = Path(model_file)
+    if path.is_dir():
+        from .mapping.tiles import MANIFEST, TileStore
+
+        if (path / MANIFEST).is_file():
+            return describe(TileStore(path))
+    header = read_header(path) if path.is_file() else None
+    kind = header.get("kind") if header else None
+    if kind == "atom-dictionary":
+        return describe(load_atoms(path))
+    if kind == "scan-sequence":
+        from .io import load_scans
+
+        return describe(load_scans(path))
+    if kind in ("occupancy-raster", "occupancy-grid", "kernel-map-tile"):
+        meta = header.get("meta")
+        return {"kind": kind, "version": header.get("version"),
+                **(meta if isinstance(meta, dict) else {})}
+    if kind == "online-repot":
+        from .transport import OnlineRePOT
+
+        model = OnlineRePOT.load(path)
+        return {**describe(model.bhm_), "kind": "online-repot",
+                "n_scans": int(model.n_scans_), "n_transported": int(model.n_transported_),
+                "n_primed": int(model.n_primed_)}
+    if kind is None and path.is_file() and path.suffix == ".json":
+        import json
+
+        try:
+            doc = json.loads(path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            doc = None
+        if isinstance(doc, dict) and doc.get("kind") == "potmap-transfer-run":
+            return doc  # the journal of a resumable transfer (potmap transfer --tiles)
+    return describe(load_model_file(path))
 
 
 def simulate_to_file(out: str | Path, world: str = "town1", *, n_scans: int = 200,
@@ -515,6 +600,122 @@ def run_experiment(name: str, out: str | Path = "results", *, tiny: bool = False
     return _run(name, out, tiny=tiny)
 
 
-__all__ += ["load_dataset", "load_atoms", "load_model_file", "plot_model_file", "describe_file",
+def check_command_options(command: str, **options: Any) -> dict:
+    """Check the options of ``potmap COMMAND`` before any data is read.
+
+    Every command checks its options first, so that a typo fails at once with one message
+    naming the option, its value and what is allowed, not after minutes of loading. Options
+    left as None are not checked (their defaults are).
+
+    Parameters
+    ----------
+    command : str
+        ``"fit"``, ``"evaluate"``, ``"atoms build"``, ``"transfer"``, ``"export"``, ``"plot"``,
+        ``"convert"``, ``"simulate"`` or ``"experiment"``.
+    **options
+        The command's options by their Python names (``model``, ``params``, ``format``,
+        ``free_density``, ...).
+
+    Returns
+    -------
+    dict
+        ``params`` with the model's defaults filled in (``fit`` and ``evaluate`` of a BHM or
+        OctoMap), else empty: what the run will use.
+
+    Raises
+    ------
+    ValidationError
+        The first bad option.
+
+    Examples
+    --------
+    >>> check_command_options("fit", model="bhm", params={"hinge_spacing": 0.5})["lengthscale"]
+    0.25
+    >>> check_command_options("fit", model="bhm", params={"hinge_spacing": -1.0})
+    Traceback (most recent call last):
+    ...
+    potmap.errors.ValidationError: hinge_spacing must be > 0, got -1.0
+    """
+    from ._validation import check_int, check_positive
+    from .data.raster import check_area
+    from .data.sampling import check_sampling
+    from .evaluation.runner import make_model
+    from .io.formats import check_format
+
+    o = {k: v for k, v in options.items() if v is not None}
+    if "format" in o and command != "export":
+        check_format(o["format"])
+    used: dict = {}
+    if command in ("fit", "evaluate"):
+        models = ("bhm", "abhm") if command == "fit" else MODELS
+        check_in("model", o.get("model", "bhm"), models)
+        check_sampling(o.get("free_density"), None, o.get("free_range"))
+        model, params = o.get("model", "bhm"), dict(o.get("params") or {})
+        if model == "bhm":
+            est = make_model("bhm", **params)
+            p = est._validated()
+            used = {"hinge_spacing": p["spacing"], "lengthscale": _lengthscale(p["gamma"]),
+                    "prior_var": p["prior_var"]}
+        elif model == "knn":
+            used = make_model("knn", **params).get_params()
+        elif model == "octomap":
+            res = make_model("octomap", **params).resolution
+            used = {"resolution": check_positive("resolution", res)}
+        if model in ("pot", "repot", "repot-batch") and o.get("atoms") is None:
+            raise ValidationError(f"model {model!r} needs atoms: pass atoms= (or --atoms FILE)")
+    elif command == "atoms build":
+        from .transport.atoms import SOURCE_MODELS
+
+        check_in("source_model", o.get("source_model", "abhm"), SOURCE_MODELS)
+        check_int("n_atoms", o.get("n_atoms", 6), minimum=1)
+    elif command == "transfer":
+        from .mapping.distributed import check_scheduler
+
+        if "scheduler" in o:
+            check_scheduler(o["scheduler"])
+        for name in ("workers", "batch_size"):
+            if name in o:
+                check_int(name, o[name], minimum=1)
+        for name in ("tile_size", "fill_spacing", "connect_timeout"):
+            if name in o:
+                check_positive(name, o[name])
+    elif command == "export":
+        from .export import check_export_options
+
+        check_export_options(o.get("format", "pgm"), resolution=o.get("resolution"),
+                             area=o.get("area"), std_threshold=o.get("std_threshold"),
+                             mode=o.get("mode", "trinary"))
+    elif command == "plot":
+        if "area" in o:
+            check_area(o["area"])
+        if "resolution" in o:
+            check_positive("resolution", o["resolution"])
+    elif command == "convert":
+        from .io.rosbag import STORAGES
+
+        check_in("storage", o.get("storage", "mcap"), STORAGES)
+    elif command == "simulate":
+        from .sim.presets import PRESETS
+
+        check_in("world", o.get("world", "town1"), tuple(PRESETS))
+        check_int("n_scans", o.get("n_scans", 200), minimum=1)
+        check_int("dynamic", o.get("dynamic", 0), minimum=0)
+        if "n_beams" in o:
+            check_int("n_beams", o["n_beams"], minimum=1)
+    elif command == "experiment":
+        from .experiments import EXPERIMENTS
+
+        check_in("experiment", o.get("name"), EXPERIMENTS)
+    else:
+        raise ValidationError(f"no options to check for command {command!r}")
+    return used
+
+
+def _lengthscale(gamma: float) -> float:
+    """The RBF lengthscale of ``gamma`` (``exp(-gamma d^2)``), rounded to 12 digits."""
+    return float(round(1.0 / np.sqrt(2.0 * gamma), 12))
+
+
+__all__ += ["check_command_options", "load_dataset", "load_atoms", "load_model_file", "plot_model_file", "describe_file",
             "simulate_to_file", "plot_world_file", "convert_dataset", "export_file",
             "run_experiment", "check_live"]
