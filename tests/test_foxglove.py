@@ -406,9 +406,11 @@ class SlowModel:
         return self.inner.predict_std(X)
 
 
-def test_a_slow_prediction_makes_coarser_live_maps_not_a_slower_fit(model, scans, tmp_path):
-    slow = SlowModel(model.to_kernel_map())
-    with LiveMap(port=0, hz=0.5, linger=0, record=tmp_path / "r.mcap") as live:
+def _live_maps(model, scans, tmp_path, cost: float) -> tuple[list[int], list[float]]:
+    """The cells of each map, and the seconds of the live ones after the first, of 4 live maps
+    and the final one of a model whose prediction costs ``cost`` seconds a cell."""
+    slow = SlowModel(model.to_kernel_map(), cost)
+    with LiveMap(port=0, hz=0.5, linger=0, record=tmp_path / f"r{cost}.mcap") as live:
         for i, scan in enumerate(scans):
             live.publish_scan(i, scan)
         spent = []
@@ -418,13 +420,22 @@ def test_a_slow_prediction_makes_coarser_live_maps_not_a_slower_fit(model, scans
             spent.append(time.monotonic() - t0)
             time.sleep(0.05)
         live.finish(slow)
-    first, *later, final = slow.cells
-    assert first <= 11_000  # about 10,000 before the cost of a cell is known
+    return slow.cells, spent[1:]
+
+
+def test_a_slow_prediction_makes_coarser_live_maps_not_a_slower_fit(model, scans, tmp_path):
+    cells, spent = _live_maps(model, scans, tmp_path, 10e-6)
+    first, *later, final = cells
+    assert first <= 11_000  # about 10,000 at most before the cost of a cell is known
     # then each map takes about 5 % of the time between two maps (2 s at 0.5 Hz) ...
-    assert max(spent[1:]) < 0.05 * 2.0 * 1.5, spent
-    assert all(2_000 < c < first for c in later), slow.cells
+    assert max(spent) < 0.05 * 2.0 * 1.5, spent
     # ... and the final map has the full resolution
-    assert final > 5 * max(later)
+    assert final > 5 * max(later), cells
+    # a costlier prediction: coarser live maps, in the same time
+    slow_cells, slow_spent = _live_maps(model, scans, tmp_path, 50e-6)
+    assert max(slow_cells[1:-1]) < min(later), (slow_cells, cells)
+    assert max(slow_spent) < 0.05 * 2.0 * 1.5, slow_spent
+    assert slow_cells[-1] == final
 
 
 def test_the_port_is_free_as_soon_as_the_live_map_is_closed():

@@ -77,10 +77,10 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
         points) after each scan.
     live : dict, optional
         Serve the map to Foxglove while it is fitted (``potmap fit --live``): the keyword
-        arguments of :class:`potmap.export.foxglove_live.LiveMap` (``port``, ``hz``,
-        ``linger``, ``record``, ``host``, ``notify``, ``on_final``). The server starts before the fit (a
-        bad option or a port in use fails first) and returns after the final map has been
-        served for ``linger`` seconds (None: until Ctrl-C). Needs ``potmap[foxglove]``.
+        arguments of :class:`potmap.export.foxglove_live.LiveMap` (``port``, ``hz``, ``linger``,
+        ``record``, ``host``, ``notify``, ``on_final``). The server starts before the fit (a bad
+        option or a port in use fails first) and returns once the final map has been served for
+        ``linger`` seconds (None: until Ctrl-C). Needs ``potmap[foxglove]``.
 
     Examples
     --------
@@ -337,27 +337,20 @@ def transfer_dataset(target, atoms, *, refine: bool | str = False, scheduler="sy
                 "resume=True (--resume) to continue that run, or a new folder")
     rec = pub = None
     on_scan = None
-    if live is not None:
-        from .export.foxglove_live import LiveMap
-
-        pub = LiveMap(**live)
     if rerun is not None:
         from .rerun_log import RerunLog
 
-        try:
-            rec = RerunLog(rerun, seed=int(random_state) if isinstance(random_state, int) else 0)
-        except BaseException:
-            if pub is not None:
-                pub.close()
-            raise
+        rec = RerunLog(rerun, seed=int(random_state) if isinstance(random_state, int) else 0)
 
         def on_scan(i, scan, km):
             rec.log_scan(i, scan)
             rec.log_kernels(i, km)
-    if pub is not None:
-        on_scan = _both(on_scan, pub.transfer_hook(atoms))
-
     try:
+        if live is not None:  # a bad option or a port in use fails here, before the scans
+            from .export.foxglove_live import LiveMap
+
+            pub = LiveMap(**live)
+            on_scan = pub.transfer_hook(atoms, then=on_scan)
         res = distributed_transfer(target, atoms, scheduler=scheduler, n_workers=n_workers,
                                    tiles=tiles, tile_size=tile_size,
                                    batch_size=batch_size, refine=refine,
@@ -380,25 +373,11 @@ def transfer_dataset(target, atoms, *, refine: bool | str = False, scheduler="sy
     return res
 
 
-def _both(first, second):
-    """One ``on_scan`` that calls ``first`` (when set), then ``second``."""
-    if first is None:
-        return second
-
-    def on_scan(i, scan, km):
-        first(i, scan, km)
-        second(i, scan, km)
-    return on_scan
-
-
 def check_live(live: dict | None) -> dict | None:
-    """The options of ``fit --live`` / ``transfer --live`` checked, and the Foxglove SDK
-    found, before anything is loaded (:func:`potmap.export.foxglove_live.check_live`)."""
-    if live is None:
-        return None
+    """``--live`` options checked and the SDK found, before any data is read (None: no live)."""
     from .export.foxglove_live import check_live as _check
 
-    return _check(live)
+    return None if live is None else _check(live)
 
 
 def load_dataset(path: str | Path, format: str | None = None, *, scan_topic: str | None = None,

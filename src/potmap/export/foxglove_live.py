@@ -475,11 +475,14 @@ class LiveMap:
                 self.publish_map(kernel_map, force=True)
         return hook
 
-    def transfer_hook(self, atoms: Sequence | None = None
+    def transfer_hook(self, atoms: Sequence | None = None,
+                      then: Callable[[int, Scan, Any], None] | None = None
                       ) -> Callable[[int, Scan, Any], None]:
-        """An ``on_scan(index, scan, kernels)`` for the transport: the scan, its pose, and
-        the transported kernels so far (fused in cells of the atoms' hinge spacing, as
-        :class:`~potmap.transport.ParameterTransport` fuses them) as the map when one is due."""
+        """An ``on_scan(index, scan, kernels)`` for the transport: ``then(index, scan,
+        kernels)`` first (when given: another ``on_scan``, e.g. the rerun log's), then the
+        scan, its pose, and the transported kernels so far (fused in cells of the atoms'
+        hinge spacing, as :class:`~potmap.transport.ParameterTransport` fuses them) as the
+        map when one is due."""
         from ..transport.aggregate import KernelAggregator, default_delta
 
         try:
@@ -490,6 +493,8 @@ class LiveMap:
         self._agg = agg
 
         def hook(index: int, scan: Scan, km) -> None:
+            if then is not None:
+                then(index, scan, km)
             agg.add(km, scan=int(index), time=float(scan.time))
             self.publish_scan(index, scan)
             if agg.n_kernels and self.map_due():
