@@ -576,6 +576,9 @@ def test_live_fit_serves_scans_poses_and_the_growing_map(scans, tmp_path):
     topics = [c.topic for _, c, _ in read_mcap(tmp_path / "run.mcap")]
     assert topics.count("/scan") >= len(scans) and topics.count("/map_grid") >= 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap"]
+    from potmap.io.atomic import current_umask
+
+    assert (tmp_path / "run.mcap").stat().st_mode & 0o777 == 0o666 & ~current_umask()
     # stopped cleanly: the port is free, no thread is left
     assert port_is_free(port)
     assert set(threading.enumerate()) <= threads0

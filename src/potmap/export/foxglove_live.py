@@ -63,6 +63,7 @@ from .._validation import check_int, check_positive
 from ..data.raster import check_area, default_resolution, model_bounds
 from ..data.scan import Scan
 from ..errors import PotmapError, ValidationError
+from ..io.atomic import current_umask
 from .foxglove_mcap import (
     GRID_TOPIC,
     MAP_FRAME,
@@ -555,6 +556,7 @@ class LiveMap:
             writer.close()
             with open(self._tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
+            os.chmod(self._tmp, 0o666 & ~current_umask())  # as a file written in place
             os.replace(self._tmp, self.record)
         except OSError as exc:
             self._cleanup_record()
