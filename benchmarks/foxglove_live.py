@@ -186,6 +186,12 @@ def main(argv: list[str] | None = None) -> dict:
 
     from potmap.sim import simulate
 
+    try:
+        import foxglove  # noqa: F401
+    except ImportError:
+        print("skip: the live stream needs potmap[foxglove] (pip install 'potmap[foxglove]')")
+        return {}
+
     torch.set_num_threads(1)
     if args.tiny:
         name, scans = "indoor (simulated)", simulate("indoor", n_scans=40, n_beams=180, seed=0)
