@@ -117,7 +117,7 @@ def check_export_options(format: str = "pgm", *, resolution: float | None = None
     >>> check_export_options("tiff")
     Traceback (most recent call last):
     ...
-    potmap.errors.ValidationError: format must be one of ('pgm', 'png', 'npz', 'grid', 'mcap'), got 'tiff'
+    potmap.errors.ValidationError: format must be one of ('pgm', 'png', 'npz', 'grid', 'mcap', 'foxglove'), got 'tiff'
     """
     check_in("format", format, FORMATS)
     check_in("mode", mode, MODES)
