@@ -75,9 +75,10 @@ FIXED_FRAME = typer.Option(None, "--fixed-frame",
 LIVE = typer.Option(False, "--live", help="serve the scans and the growing map to Foxglove "
                     "(WebSocket on 127.0.0.1; needs potmap[foxglove])")
 LIVE_PORT = typer.Option(None, "--port", help="with --live: the port (default 8765; 0: any)")
-LIVE_HZ = typer.Option(None, "--live-hz", help="with --live: maps per second (default 2)")
-LIVE_LINGER = typer.Option(None, "--live-linger", help="with --live: seconds to serve the "
-                           "final map (default: until Ctrl-C)")
+LIVE_HZ = typer.Option(None, "--live-hz", help="with --live: the most maps per second [1/s] "
+                       "(default 2)")
+LIVE_LINGER = typer.Option(None, "--live-linger", help="with --live: how long to serve the "
+                           "final map after the fit [s] (default: until Ctrl-C)")
 LIVE_RECORD = typer.Option(None, "--record", help="with --live: also write the stream to "
                            "FILE.mcap")
 
