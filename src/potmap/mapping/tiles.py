@@ -343,6 +343,13 @@ class TileStore(ProbitPredictions):
     def bias_var(self) -> float:
         return self._state.bias_var
 
+    @property
+    def bias_extent(self) -> tuple[float, float, float, float] | None:
+        """The extent of the data the stored maps' bias was learned on (where it acts; None:
+        everywhere), the stored kernel maps' extents joined."""
+        e = self._state.bias_extent
+        return None if e is None else tuple(float(v) for v in e)
+
     def refresh(self) -> None:
         """Re-read the manifest (to see commits made by another process)."""
         self._state = _read_manifest(self.path / MANIFEST)
