@@ -131,10 +131,20 @@ class Scan:
         """How far this scan sees: the ``NO_RETURN_QUANTILE`` (90 %) quantile of its returned
         beams' ranges (0 without a return). It is the free length credited by default to a
         beam without a return (:func:`potmap.data.sampling.no_return_cap`)."""
+        cached = self.__dict__.get("_reach")
+        if cached is not None:
+            return cached
         r = self.ranges[self.returned]
         if r.size == 0:
-            return 0.0
-        return float(min(np.quantile(r, NO_RETURN_QUANTILE), self.max_range))
+            value = 0.0
+        else:  # np.quantile's linear rule, from a partition (a fraction of its cost per scan)
+            pos = NO_RETURN_QUANTILE * (r.size - 1)
+            lo = int(np.floor(pos))
+            hi = min(lo + 1, r.size - 1)
+            part = np.partition(r, (lo, hi))
+            value = float(min(part[lo] + (pos - lo) * (part[hi] - part[lo]), self.max_range))
+        object.__setattr__(self, "_reach", value)  # the scan is immutable: computed once
+        return value
 
     def observed_endpoints(self) -> np.ndarray:
         """Where each beam's observation ends, ``(n, 2)``: its hit, or for a beam without a

@@ -654,12 +654,7 @@ class TileStore(ProbitPredictions):
         parts = [km.select(_box_dist2(km.hinges, box) <= 0.0)
                  for km in (self._load_tile(t) for t in infos)]
         parts = [p for p in parts if len(p)]
-        if not parts:
-            return _EMPTY
-        return KernelMap(np.concatenate([p.hinges for p in parts]),
-                         np.concatenate([p.gammas for p in parts]),
-                         np.concatenate([p.weight_mean for p in parts]),
-                         np.concatenate([p.weight_var for p in parts]), cutoff=self.cutoff)
+        return KernelMap.concatenate(parts, cutoff=self.cutoff, extra_keys=()) if parts else _EMPTY
 
     def _bias_map(self) -> KernelMap:
         """An empty kernel map with the store's bias (where it acts)."""

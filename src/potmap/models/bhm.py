@@ -351,14 +351,16 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         self.n_scans_ = 0
         self.extent_ = None
 
-    def _grow(self, X: np.ndarray, p: dict) -> None:
-        """Enlarge the lattices (diagonal models only) so that they cover ``X``."""
+    def _grow(self, X: np.ndarray, p: dict) -> tuple[float, float, float, float]:
+        """Enlarge the lattices (diagonal models only) so that they cover ``X``; returns the
+        bounds ``(xmin, ymin, xmax, ymax)`` of ``X``."""
         # the batch's bounds once, from a compiled loop (numpy's X.min(0) on two columns costs
         # more than a scan's design)
-        bounds = _kernels.bounds(np.ascontiguousarray(X, dtype=np.float64))
+        bounds = tuple(float(v) for v in
+                       _kernels.bounds(np.ascontiguousarray(X, dtype=np.float64)))
         grown = [g.grown_to_cover(bounds=bounds) for g, _ in self._blocks()]
         if all(gr is None for gr in grown):
-            return
+            return bounds
         if self._cov is not None:
             raise ValidationError(
                 "data fall outside the area of a full-covariance map; give area= covering all data")
@@ -387,6 +389,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         self.grid_ = grids[0]
         self._coarse = grids[1] if len(grids) > 1 else None
         self.mean_, self._prec = np.concatenate(means), np.concatenate(precs)
+        return bounds
 
     def _design(self, X: np.ndarray) -> sp.csr_matrix:
         F = sp.hstack([g.features(X) for g in self.grids_], format="csr")
@@ -425,8 +428,10 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         if X.shape[0] == 0:
             self.n_scans_ += 1
             return self
-        self._grow(X, p)
-        self.extent_ = extent_of(X, self.extent_)
+        b = self._grow(X, p)
+        e = self.extent_
+        self.extent_ = b if e is None else (min(e[0], b[0]), min(e[1], b[1]),
+                                            max(e[2], b[2]), max(e[3], b[3]))
         self._update(X, y, p, sequential=True)
         self.n_scans_ += 1
         return self
