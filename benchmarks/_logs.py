@@ -12,7 +12,7 @@ import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-__all__ = ["shared_data", "log_path", "load_log", "iter_logs", "add_tiny", "DEV", "TEST",
+__all__ = ["shared_data", "log_path", "load_log", "iter_logs", "add_tiny", "write_json", "DEV", "TEST",
            "TINY_LOG", "TINY_SCANS"]
 
 #: the logs defaults may be tuned on
@@ -65,3 +65,14 @@ def iter_logs(names: Iterable[str], max_scans: int | None = None) -> Iterator[tu
             print(f"skip {name}: {log_path(name)} not found", file=sys.stderr)
             continue
         yield name, scans
+
+
+def write_json(path: Path, doc: dict) -> None:
+    """Write a benchmark's figures to ``path`` atomically (its folder made if needed)."""
+    import json
+
+    from potmap.io.atomic import atomic_write
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(doc, indent=1)
+    atomic_write(path, lambda p: p.write_text(text))

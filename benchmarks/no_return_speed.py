@@ -19,16 +19,14 @@ repeats). The numba kernels are compiled before the first timing.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from _logs import DEV, iter_logs
+from _logs import DEV, iter_logs, write_json
 from potmap.data import scans_to_points
-from potmap.io.atomic import atomic_write
 from potmap.models import BayesianHilbertMap
 from potmap.models.bhm import compile_kernels
 
@@ -79,9 +77,7 @@ def main(argv=None) -> int:
                          for k in VARIANTS)
         print(f"{r['dataset']:16s} {r['split']:5s} {cells}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(doc, indent=1)
-        atomic_write(args.json, lambda p: p.write_text(text))
+        write_json(args.json, doc)
     return 0
 
 

@@ -25,16 +25,14 @@ Three measurements, each a table and a section of ``--json``:
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-from _logs import DEV, iter_logs
+from _logs import DEV, iter_logs, write_json
 from potmap.evaluation.runner import evaluate
-from potmap.io.atomic import atomic_write
 from potmap.models import BayesianHilbertMap
 
 PROTOCOLS = ["beams", "blocks", "sparse", "forward"]
@@ -184,9 +182,7 @@ def main(argv=None) -> int:
                          for q in QUANTILES)
         print(f"{name:16s} {st['no_return_fraction']:9.3f} {cells}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(doc, indent=1)
-        atomic_write(args.json, lambda p: p.write_text(text))
+        write_json(args.json, doc)
     return 0
 
 
