@@ -66,8 +66,8 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
         Free points per metre of beam (scans only).
     free_range : float, optional
         Free length in metres credited to a beam with no return (scans only; default each
-        scan's ``max_range``, 0 drops such beams). Such beams can give half of a scan's points
-        or more (``docs/defaults.md``): a smaller value maps faster and claims less free space.
+        scan's reach, the 90 % quantile of its hit ranges; above the scan's ``max_range`` it
+        is clamped to it; 0 drops such beams; ``docs/defaults.md``, "Beams without a return").
     random_state : None or int, default 0
         Seeds the beam sampling (and ABHM).
     progress : callable, optional

@@ -80,10 +80,9 @@ def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
     free_density, margin : float, optional
         Beam sampling of a point estimator's scans (defaults of :mod:`potmap.data.sampling`).
     free_range : float, optional
-        Free length credited to a beam with no return (default, and at most: the scan's
-        ``max_range``; 0 drops such beams), as in :func:`potmap.data.scan_to_points`. Beams
-        without a return can give half of a scan's points or more (``docs/defaults.md``), so a
-        smaller value maps faster.
+        Free length credited to a beam with no return (default: the scan's reach, the 90 %
+        quantile of its hit ranges; at most the scan's ``max_range``; 0 drops such beams), as
+        in :func:`potmap.data.scan_to_points`.
         Scan estimators and labelled points have nothing to sample: giving any of these three
         is an error (OctoMap has its own ``free_range``).
     random_state : None, int or numpy Generator, optional

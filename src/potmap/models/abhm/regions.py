@@ -265,8 +265,8 @@ class TiledABHM(ParamsMixin):
             Free points per metre of beam and the fraction left out at its ends (defaults of
             :mod:`potmap.data.sampling`).
         free_range : float, optional
-            Free length credited to a beam with no return (default, and at most: the scan's
-            ``max_range``; 0 drops such beams).
+            Free length credited to a beam with no return (default: the scan's reach, the 90 %
+            quantile of its hit ranges; at most the scan's ``max_range``; 0 drops such beams).
         random_state : None or int, optional
             Seeds the sampling (default the map's ``random_state``).
         callback : callable, optional
