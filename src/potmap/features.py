@@ -37,6 +37,7 @@ __all__ = [
     "BIAS_REACH",
     "area_taper",
     "extent_of",
+    "join_extents",
 ]
 
 #: truncation radius in lengthscales
@@ -167,12 +168,25 @@ def extent_of(X, extent=None) -> tuple[float, float, float, float] | None:
     """
     X = np.asarray(X, dtype=np.float64).reshape(-1, 2)
     if X.shape[0] == 0:
-        return None if extent is None else tuple(float(v) for v in extent)
+        return join_extents(None, extent)
     lo, hi = X.min(0), X.max(0)
-    if extent is not None:
-        lo = np.minimum(lo, extent[:2])
-        hi = np.maximum(hi, extent[2:])
-    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+    return join_extents((lo[0], lo[1], hi[0], hi[1]), extent)
+
+
+def join_extents(a, b) -> tuple[float, float, float, float] | None:
+    """The smallest box ``(xmin, ymin, xmax, ymax)`` holding the boxes ``a`` and ``b`` (either
+    may be None).
+
+    Examples
+    --------
+    >>> join_extents((0, 0, 1, 1), (2, -1, 3, 0.5))
+    (0.0, -1.0, 3.0, 1.0)
+    """
+    if a is None or b is None:
+        box = b if a is None else a
+        return None if box is None else tuple(float(v) for v in box)
+    return (float(min(a[0], b[0])), float(min(a[1], b[1])), float(max(a[2], b[2])),
+            float(max(a[3], b[3])))
 
 
 def area_taper(X, extent, reach: float = BIAS_REACH) -> np.ndarray:

@@ -149,11 +149,9 @@ class Scan:
     def observed_endpoints(self) -> np.ndarray:
         """Where each beam's observation ends, ``(n, 2)``: its hit, or for a beam without a
         return the point at the scan's :meth:`reach` (the free space credited to it)."""
-        ends = self.endpoints()
-        blind = ~self.returned
-        if blind.any():
-            ends[blind] = self.endpoints(self.reach())[blind]
-        return ends
+        r = np.where(self.returned, self.ranges, self.reach())
+        a = self.world_angles()
+        return np.column_stack([self.pose[0] + r * np.cos(a), self.pose[1] + r * np.sin(a)])
 
 
 @dataclass(eq=False)

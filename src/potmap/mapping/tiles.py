@@ -52,9 +52,9 @@ import numpy as np
 
 from .._validation import check_int, check_points, check_positive
 from ..errors import FileFormatError, PotmapError, ValidationError
-from ..features import DEFAULT_CUTOFF, extent_of, gamma_to_lengthscale
+from ..features import DEFAULT_CUTOFF, gamma_to_lengthscale, join_extents
 from ..io.atomic import atomic_write, load_npz, remove_quietly, save_npz
-from ..models.kernel_map import KernelMap
+from ..models.kernel_map import BACKGROUND_SPACING, KernelMap
 from ..models.predictive import ProbitPredictions
 
 __all__ = ["TileStore", "TileInfo", "DEFAULT_TILE_SIZE", "MANIFEST"]
@@ -67,6 +67,8 @@ MANIFEST = "manifest.json"
 _KIND = "potmap-tile-store"
 _VERSION = 1
 _EMPTY = KernelMap(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0))
+#: the prior where a store holds no kernel at all
+_PRIOR = _EMPTY.with_background()
 _TILE_KIND = "kernel-map-tile"
 _TILE_VERSION = 1
 _TILE_DIR = "tiles"
@@ -523,8 +525,7 @@ class TileStore(ProbitPredictions):
                                           r)
             new = replace(st, generation=gen, tiles=tiles, scans=st.scans + list(new_ids))
             if len(km) and km.bias_extent is not None:  # the bias acts over every part's data
-                new.bias_extent = list(extent_of(np.reshape(km.bias_extent, (2, 2)),
-                                                 st.bias_extent))
+                new.bias_extent = list(join_extents(km.bias_extent, st.bias_extent))
                 new.bias_reach = km.bias_reach
             if len(km) and st.cutoff is None:
                 new.cutoff = float(km.cutoff)
@@ -633,18 +634,17 @@ class TileStore(ProbitPredictions):
             m, v = self._load_tile(info).predict_logit(X[rows])
             mean[rows] += m
             var[rows] += v
-        # where no kernel reaches, the prior: the background lattice of the whole map
-        # (:meth:`KernelMap.with_background`), built per tile cell of the queries from the
-        # kernels near it: a background hinge within its reach (cutoff lengthscales of 1 m)
-        # of the query, touched by a kernel within the same reach of it, and a spacing of slack
-        T = self._state.tile_size
-        cells, inv = np.unique(np.floor(X / T).astype(np.int64), axis=0, return_inverse=True)
-        for c, (i, j) in enumerate(cells.tolist()):
-            rows = np.flatnonzero(inv.reshape(-1) == c)
-            r = 2.0 * self.cutoff * 1.0 + 2.0
+        if X.shape[0] == 0 or not st.tiles:
+            return mean, var + _PRIOR.lattice_variance(X)
+        # where no kernel reaches, the prior: the whole map's background lattice, built per tile
+        # cell of the queries from the kernels within twice its kernels' reach and a spacing
+        r = 2.0 * self.cutoff * 0.5 * BACKGROUND_SPACING + BACKGROUND_SPACING
+        _, inv = np.unique(np.floor(X / st.tile_size).astype(np.int64), axis=0,
+                           return_inverse=True)
+        order = np.argsort(inv.reshape(-1), kind="stable")
+        for rows in np.split(order, np.flatnonzero(np.diff(inv.reshape(-1)[order])) + 1):
             lo, hi = X[rows].min(0) - r, X[rows].max(0) + r
-            box = (lo[0], lo[1], hi[0], hi[1])
-            near = self._kernels_near(box) if st.tiles else _EMPTY
+            near = self._kernels_near((lo[0], lo[1], hi[0], hi[1]))
             var[rows] += near.with_background().lattice_variance(X[rows])
         return mean, var
 

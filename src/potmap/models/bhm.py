@@ -52,6 +52,7 @@ from ..features import (
     HingeGrid,
     area_taper,
     extent_of,
+    join_extents,
     lengthscale_to_gamma,
 )
 from . import _bhm_kernels as _kernels
@@ -428,10 +429,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         if X.shape[0] == 0:
             self.n_scans_ += 1
             return self
-        b = self._grow(X, p)
-        e = self.extent_
-        self.extent_ = b if e is None else (min(e[0], b[0]), min(e[1], b[1]),
-                                            max(e[2], b[2]), max(e[3], b[3]))
+        self.extent_ = join_extents(self._grow(X, p), self.extent_)
         self._update(X, y, p, sequential=True)
         self.n_scans_ += 1
         return self

@@ -139,12 +139,8 @@ class KernelMap(ProbitPredictions):
                           BIAS_REACH if self.bias_reach is None else self.bias_reach)
 
     def _kernel_logit(self, X: np.ndarray, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
-        if self.bias_extent is None:
-            mean = np.full(X.shape[0], self.bias_mean)
-            var = np.full(X.shape[0], self.bias_var)
-        else:
-            t = self.bias_taper(X)
-            mean, var = t * self.bias_mean, t * t * self.bias_var
+        t = self.bias_taper(X)
+        mean, var = t * self.bias_mean, t * t * self.bias_var
         if len(self) == 0:
             return mean, var
         tree = self._get_tree()

@@ -323,9 +323,10 @@ class TiledABHM(ParamsMixin):
             return probability_mean_std(*self.predict_logit(X))
         km = self.to_kernel_map()
         X = check_points("X", X)
+        t = km.bias_taper(X)  # where the bias acts
         return mc_predict(X, km.hinges, km.extra["hinge_scale"], km.extra["log_gamma_loc"],
                           km.extra["log_gamma_scale"], km.weight_mean, km.weight_var,
-                          km.bias_mean * km.bias_taper(X), km.bias_var * km.bias_taper(X) ** 2,
+                          km.bias_mean * t, km.bias_var * t * t,
                           cutoff=km.cutoff,
                           n_samples=check_int("n_samples", n_samples, minimum=1),
                           rng=check_random_state(self.random_state),
