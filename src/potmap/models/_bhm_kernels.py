@@ -356,3 +356,22 @@ def warm_up() -> None:
         np.full(9, -1, dtype=np.int32))
     em_update(indptr, indices, data, np.array([1.0, 0.0]), np.zeros(active.size),
               np.ones(active.size), 2, 1e-2, 1e-5, 50)
+
+
+def lattice_arrays(blocks, n_lattice: int, bias: bool) -> tuple:
+    """The lattices ``blocks`` (``(HingeGrid, first weight index)`` pairs) as the arguments of
+    :func:`local_design` after ``X``, a bias column when ``bias``."""
+    sts = [g.stencil() for g, _ in blocks]
+    return (
+        np.array([g.origin for g, _ in blocks], dtype=np.float64),
+        np.array([g.spacing for g, _ in blocks], dtype=np.float64),
+        np.array([g.shape for g, _ in blocks], dtype=np.int64),
+        np.array([g.gamma * g.spacing ** 2 for g, _ in blocks], dtype=np.float64),
+        np.array([(g.radius / g.spacing) ** 2 for g, _ in blocks], dtype=np.float64),
+        np.ascontiguousarray(np.vstack(sts), dtype=np.int64),
+        np.concatenate([[0], np.cumsum([st.shape[0] for st in sts])]).astype(np.int64),
+        np.array([start for _, start in blocks], dtype=np.int64),
+        int(n_lattice) if bias else -1,
+        # the kernel's scratch map of weights to columns (all -1 between calls)
+        np.full(n_lattice, -1, dtype=np.int32),
+    )

@@ -57,9 +57,11 @@ from ..features import (
 )
 from . import _bhm_kernels as _kernels
 from .bhm_files import load_bhm, save_bhm
+from .bhm_full import update_full
 from .bhm_kernel_map import kernel_map_of
 from .jj import jj_lambda
 from .kernel_map import KernelMap
+from .placed_kernels import PlacedKernels
 from .predictive import ProbitPredictions
 
 __all__ = ["BayesianHilbertMap", "jj_lambda", "FitInfo", "SINGLE_SCALE", "COARSE_FACTOR",
@@ -409,6 +411,8 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         X, y = self._check_Xy(X, y)
         p = self._validated()
         self._init_state(X, p)
+        if getattr(self, "placed_", None) is not None:
+            self.placed_.reset_to_prior()
         self.extent_ = extent_of(X)
         info = self._update(X, y, p, sequential=False)
         if not info.converged:
@@ -475,6 +479,38 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         self._prec[:nh][node[free]] = 1.0 / v[free]
         return int(free.sum())
 
+    def add_kernels(self, hinges, gammas, mean, var, *, cell: float | None = None) -> int:
+        """Add free-form RBF kernels as basis functions, each with its own prior
+        ``N(mean, var)`` (:mod:`potmap.models.placed_kernels`).
+
+        From then on they are weights of the map like the lattice's: ``partial_fit`` updates
+        them with the lattice weights, and predictions, :meth:`to_kernel_map` and files
+        include them (:attr:`placed_`). Kernels are held one per cell of side ``cell``
+        (default: ``hinge_spacing``): a call's kernels in one cell are fused, and a cell that
+        holds a kernel keeps it. Diagonal covariance only. Returns the number of kernels
+        added.
+
+        Examples
+        --------
+        >>> m = BayesianHilbertMap(hinge_spacing=0.5)
+        >>> m.add_kernels([[1.0, 1.0]], [2.0], [4.0], [0.5])
+        1
+        >>> m.fit([[0.0, 0.0], [3.0, 3.0]], [0, 0]).placed_.mean.round(1).tolist()
+        [4.0]
+        """
+        p = self._validated()
+        if p["covariance"] != "diag":
+            raise ValidationError(f"add_kernels needs covariance='diag', got "
+                                  f"{self.covariance!r}")
+        pk = getattr(self, "placed_", None)
+        if pk is None:
+            c = p["spacing"] if cell is None else check_positive("cell", cell)
+            pk = self.placed_ = PlacedKernels(c, p["cutoff"])
+        elif cell is not None and float(cell) != pk.cell:
+            raise ValidationError(f"cell={cell!r} differs from the cell of the kernels already "
+                                  f"placed ({pk.cell}); one map has one cell")
+        return pk.add(hinges, gammas, mean, var)
+
     def _check_Xy(self, X, y, allow_empty: bool = False):
         X = check_points("X", X, allow_empty=allow_empty)
         y = check_labels("y", y, X.shape[0])
@@ -484,7 +520,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         if sequential:
             p = dict(p, n_iter=p["scan_n_iter"])
         if self._cov is not None:
-            info = self._update_full(self._design(X), y, p)
+            info = FitInfo(*update_full(self, self._design(X), y, p))
         else:
             info = self._update_diag(X, y, p, sequential)
         self.fit_info_ = info
@@ -499,20 +535,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         if (cached is not None and len(cached[0]) == len(key)
                 and all(a is b for a, b in zip(cached[0], key, strict=True))):
             return cached[1]
-        sts = [g.stencil() for g, _ in blocks]
-        arrays = (
-            np.array([g.origin for g, _ in blocks], dtype=np.float64),
-            np.array([g.spacing for g, _ in blocks], dtype=np.float64),
-            np.array([g.shape for g, _ in blocks], dtype=np.int64),
-            np.array([g.gamma * g.spacing ** 2 for g, _ in blocks], dtype=np.float64),
-            np.array([(g.radius / g.spacing) ** 2 for g, _ in blocks], dtype=np.float64),
-            np.ascontiguousarray(np.vstack(sts), dtype=np.int64),
-            np.concatenate([[0], np.cumsum([st.shape[0] for st in sts])]).astype(np.int64),
-            np.array([start for _, start in blocks], dtype=np.int64),
-            int(self._n_lattice) if self.bias else -1,
-            # the kernel's scratch map of weights to columns (all -1 between calls)
-            np.full(self._n_lattice, -1, dtype=np.int32),
-        )
+        arrays = _kernels.lattice_arrays(blocks, self._n_lattice, bool(self.bias))
         self._lattice_cache = (key, arrays)
         return arrays
 
@@ -536,52 +559,37 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
 
     def _update_diag(self, X: np.ndarray, y: np.ndarray, p: dict, sequential: bool
                      ) -> FitInfo:
-        # restrict to the weights this batch touches; the EM loop is compiled
-        # (:func:`~._bhm_kernels.em_update`)
+        # restrict to the weights this batch touches, placed kernels included; the EM loop is
+        # compiled (:func:`~._bhm_kernels.em_update`)
         active, indptr, indices, data = self._local_design(X)
-        p0 = self._prec[active]
+        m0, p0 = self.mean_[active], self._prec[active]
+        pk, cols = getattr(self, "placed_", None), None
+        if pk is not None and len(pk):
+            Fp = pk.features(X)
+            cols = np.unique(Fp.indices)
+            if cols.size:
+                C = sp.hstack([sp.csr_matrix((data, indices.astype(np.int64), indptr),
+                                             shape=(X.shape[0], active.size)), Fp[:, cols]],
+                              format="csr")
+                indptr, indices, data = (C.indptr.astype(indptr.dtype),
+                                         C.indices.astype(indices.dtype), C.data)
+                m0 = np.concatenate([m0, pk.mean[cols]])
+                p0 = np.concatenate([p0, pk.prec[cols]])
         m, diag, it, converged, change, _ = _kernels.em_update(
             indptr, indices, data, np.ascontiguousarray(y, dtype=np.float64),
-            self.mean_[active], p0, int(p["n_iter"]), float(p["tol"]),
+            m0, p0, int(p["n_iter"]), float(p["tol"]),
             _PCG_RTOL if sequential else 1e-10, 200 if sequential else 2000)
         if sequential and p["discount"] != 1.0:
             diag = p0 + (diag - p0) / p["discount"]
         if sequential and p["max_precision"] is not None:
             diag = np.minimum(diag, np.maximum(p["max_precision"], p0))
-        self.mean_[active] = m
-        self._prec[active] = diag
-        return FitInfo(int(it), bool(converged), float(change), X.shape[0], int(active.size))
-
-    def _update_full(self, F: sp.csr_matrix, y: np.ndarray, p: dict) -> FitInfo:
-        Fd = F.toarray()
-        P0 = self._full_prec
-        b = P0 @ self.mean_ + Fd.T @ (y - 0.5)
-        S0 = self._cov
-        xi = np.sqrt((Fd @ self.mean_) ** 2 + np.einsum("ij,jk,ik->i", Fd, S0, Fd))
-        converged, change, it = False, np.inf, 0
-
-        def estep(xi):
-            P = P0 + 2.0 * (Fd.T * jj_lambda(xi)) @ Fd
-            L = np.linalg.cholesky(P)
-            mu = np.linalg.solve(L.T, np.linalg.solve(L, b))
-            Linv_F = np.linalg.solve(L, Fd.T)  # L^-1 phi_n as columns
-            return P, L, mu, Linv_F
-
-        for it in range(1, p["n_iter"] + 1):
-            P, L, mu, LF = estep(xi)
-            xi_new = np.sqrt((Fd @ mu) ** 2 + (LF ** 2).sum(0))
-            change = float(np.max(np.abs(xi_new - xi) / (1.0 + xi_new)))
-            xi = xi_new
-            if change <= p["tol"]:
-                converged = True
-                break
-        P, L, mu, _ = estep(xi)
-        Linv = np.linalg.solve(L, np.eye(L.shape[0]))
-        self._full_prec = P
-        self._cov = Linv.T @ Linv
-        self.mean_ = mu
-        self._prec = np.diag(P).copy()
-        return FitInfo(it, converged, change, Fd.shape[0], Fd.shape[1])
+        na = active.size
+        self.mean_[active] = m[:na]
+        self._prec[active] = diag[:na]
+        if cols is not None and cols.size:
+            pk.mean[cols] = m[na:]
+            pk.prec[cols] = diag[na:]
+        return FitInfo(int(it), bool(converged), float(change), X.shape[0], int(m.size))
 
     def fit_scans(self, scans, *, free_density: float | None = None, margin: float | None = None,
                   free_range: float | None = None, random_state=None,
@@ -634,6 +642,10 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
             t = self.bias_taper(X)
             mean += t * self.mean_[-1]
             var += t * t / self._prec[-1]
+        if getattr(self, "placed_", None) is not None and len(self.placed_):
+            pm, pv = self.placed_.logit(X)
+            mean += pm
+            var += pv
         var += self._exterior_var(X)
         return mean, var
 

@@ -4,6 +4,8 @@ Version 2 adds the optional coarse lattice; version-1 files (a single lattice, f
 ``coarse_spacing`` and ``precision_discount`` existed) read back as that single-lattice model.
 Version 3 adds the data's extent, where the bias acts (``extent``); files before it read back
 with their bias acting everywhere, as they were fitted and predicted.
+Version 4 adds the placed kernels (:mod:`potmap.models.placed_kernels`: ``placed_*`` arrays and
+their cell); files before it hold none.
 """
 
 from __future__ import annotations
@@ -15,9 +17,10 @@ import numpy as np
 from ..errors import FileFormatError
 from ..features import HingeGrid
 from ..io.atomic import load_npz, save_npz
+from .placed_kernels import PlacedKernels
 
 KIND = "bhm"
-VERSION = 3
+VERSION = 4
 
 
 def _grid_meta(g: HingeGrid) -> dict:
@@ -43,6 +46,10 @@ def save_bhm(model, path: str | Path) -> Path:
     if meta["params"]["area"] is not None:
         meta["params"]["area"] = [float(a) for a in meta["params"]["area"]]
     arrays = {"mean": model.mean_, "prec": model._prec}
+    pk = getattr(model, "placed_", None)
+    if pk is not None:
+        meta["placed_cell"] = float(pk.cell)
+        arrays.update(pk.to_arrays())
     if model._cov is not None:
         arrays["full_prec"] = model._full_prec
         arrays["cov"] = model._cov
@@ -51,7 +58,7 @@ def save_bhm(model, path: str | Path) -> Path:
 
 def load_bhm(cls, path: str | Path):
     """Read a file written by :func:`save_bhm` as an instance of ``cls``."""
-    meta, arr = load_npz(path, kind=KIND, versions=(1, 2, VERSION))
+    meta, arr = load_npz(path, kind=KIND, versions=(1, 2, 3, VERSION))
     try:
         # files from before the coarse lattice (version 1) hold a single-lattice model whose
         # parameters did not exist yet: read them as that model
@@ -68,6 +75,8 @@ def load_bhm(cls, path: str | Path):
             model._cov = np.asarray(arr["cov"], dtype=np.float64)
         else:
             model._full_prec = model._cov = None
+        model.placed_ = (PlacedKernels.from_arrays(meta["placed_cell"], model.grid_.cutoff, arr)
+                         if "placed_cell" in meta else None)
         model.n_scans_ = int(meta.get("n_scans", 0))
         ext = meta.get("extent")
         model.extent_ = None if ext is None else tuple(float(v) for v in ext)

@@ -1,6 +1,6 @@
 """A fitted BHM as a :class:`~potmap.models.kernel_map.KernelMap`: its touched lattice hinges
-as kernels, the untouched ones left out, or kept as kernels, or kept as lattices
-(:meth:`~potmap.models.bhm.BayesianHilbertMap.to_kernel_map`)."""
+as kernels, the untouched ones left out, or kept as kernels, or kept as lattices, and its
+placed kernels (:meth:`~potmap.models.bhm.BayesianHilbertMap.to_kernel_map`)."""
 
 from __future__ import annotations
 
@@ -39,6 +39,12 @@ def kernel_map_of(model, untouched: bool | str = False):
         G.append(np.full(int(touched.sum()), g.gamma))
         M.append(model.mean_[sl][touched])
         V.append(var[sl][touched])
+    pk = getattr(model, "placed_", None)
+    if pk is not None and len(pk):  # placed kernels are kernels of the map as they are
+        H.append(pk.hinges)
+        G.append(pk.gammas)
+        M.append(pk.mean)
+        V.append(1.0 / pk.prec)
     bm, bv = (model.mean_[-1], var[-1]) if model.bias else (0.0, 0.0)
     # the bias acts where the BHM's does: over its data's extent, fading beyond
     ext = getattr(model, "extent_", None) if model.bias else None
