@@ -1,4 +1,4 @@
-"""Online RePOT: transported weights as the prior of a sequentially updated BHM.
+"""Online RePOT: the transported kernels as basis functions of a sequentially updated BHM.
 
 RePOT, as the paper defines it, uses the transported parameters as the prior of a Bayesian
 Hilbert map whose weights are then updated with the sequential variational (Jaakkola-Jordan)
@@ -8,19 +8,26 @@ update. :class:`OnlineRePOT` does exactly that, one scan at a time, with no batc
    ParameterTransport` (POT, calibrated by its sector's match, ``calibrate="self"``); scans
    that see only space earlier transports covered are not transported (keyframes,
    ``keyframe_novelty``, :mod:`potmap.transport.keyframes`).
-2. **Projection onto the lattice.** The scan's transported kernels are projected onto the
-   hinge lattice of a :class:`~potmap.models.bhm.BayesianHilbertMap` (one lattice node holds
-   one weight): ``projection="snap"`` adds each kernel's weight, scaled by ``gamma_lattice /
-   gamma_kernel`` (the same mass), to its nearest node; ``"sample"`` sets each node near a
-   transported kernel to the transported logit there divided by the lattice's sum of kernel
-   values (a quasi-interpolant). The prior variance of a node is ``var_scale`` times the
-   transported variance, clipped to ``[min_var, prior_var]``. Only nodes that are still at the
-   plain BHM prior get this prior (:meth:`BayesianHilbertMap.set_prior`): neither data nor an
-   earlier transport is ever overwritten, so overlapping scans do not stack their copies of
-   one source kernel. Wherever no transported kernel reaches, a node keeps the plain BHM prior
-   ``N(0, prior_var)``.
+2. **Placing the kernels** (``projection="kernels"``, the default). The kernels POT placed,
+   with their transported positions and widths, become basis functions of the target map
+   beside BHM's own lattices (:meth:`BayesianHilbertMap.add_kernels`): each with the prior
+   ``N(transported mean, var_scale x transported variance)`` (floored at ``min_var``, not
+   clipped to the lattice's prior). The kernels of one scan are fused per cell of the
+   transport's fusion cell, and a cell already held keeps its kernel: overlapping keyframes do
+   not stack copies of one source kernel, and a kernel that has seen data is not reset.
+   BHM's fine lattice (prior ``N(0, prior_var)``), its coarse lattice and its bias absorb what
+   the transported kernels do not explain; where no transported kernel reaches, the map is
+   BHM's, whose background returns to the prior away from its data.
+
+   The lattice projections of earlier releases stay for comparison: ``"snap"`` adds each
+   kernel's weight, scaled by ``gamma_lattice / gamma_kernel`` (the same mass), to its
+   nearest fine-lattice node; ``"sample"`` sets each node near a transported kernel to the
+   transported logit there divided by the lattice's sum of kernel values. Their prior
+   variance is ``var_scale`` times the transported one, clipped to ``[min_var, prior_var]``,
+   and only nodes still at the plain prior get it (:meth:`BayesianHilbertMap.set_prior`).
 3. **Update.** The scan's training points are absorbed by ``BayesianHilbertMap.partial_fit``
-   (the posterior after scan ``t`` is the prior of scan ``t + 1``).
+   (the posterior after scan ``t`` is the prior of scan ``t + 1``), the placed kernels'
+   weights with the lattice's, in one compiled EM.
 
 Its time per scan is the transport (keyframes only) plus BHM's own update.
 
@@ -35,6 +42,7 @@ from __future__ import annotations
 
 import tempfile
 import time as _time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +80,7 @@ __all__ = ["OnlineRePOT", "PROJECTIONS", "transfer"]
 
 _KIND = "online-repot"
 _VERSION = 1
-PROJECTIONS = ("snap", "sample")
+PROJECTIONS = ("kernels", "sample", "snap")
 
 
 class OnlineRePOT(ProbitPredictions, ParamsMixin):
@@ -82,23 +90,18 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
     ----------
     atoms : AtomDictionary
         The source dictionary (may be None for a model loaded only to predict).
-    hinge_spacing, lengthscale, prior_var, scan_n_iter, area
-        Of the :class:`~potmap.models.bhm.BayesianHilbertMap` (its defaults: 0.25 m, half the
-        spacing, 10, 3 EM iterations per scan, grown from the data).
-    bias : bool, default True
-        BHM's bias weight (BHM's default is none): unobserved space then predicts what the
-        data say there mostly is (free); chosen on csail (dev), where it mattered more than
-        anything else for NLL (the ``BHM + bias`` rows of ``docs/transport.md``).
-    var_scale : float, default 100
-        Multiplies the transported variances in the prior (a source posterior is certain
-        about the source, not about this place; the batch RePOT's value).
+    hinge_spacing, lengthscale, prior_var, scan_n_iter, area, bias
+        Of the :class:`~potmap.models.bhm.BayesianHilbertMap`, with its defaults (0.25 m, half
+        the spacing, 30, 3 EM iterations per scan, grown from the data, a bias): without
+        transported kernels the map is BHM's, so RePOT's gain over BHM is the transport's.
+    var_scale : float, default 1
+        Multiplies the transported variances in the prior of the placed kernels (chosen on the
+        dev logs, ``docs/transport.md``).
     min_var : float, default 0.01
-        Floor of the projected prior variances (a transported weight is never certain).
-    projection : {"sample", "snap"}, default "sample"
-        ``"snap"`` is exact only for kernels as wide as the lattice's: a source kernel four
-        times wider put into one node is a spike (simulated town1 -> town2, 1 m sources on the
-        0.25 m lattice, ``sparse``: clearly lower AUC than ``"sample"`` in a one-off run; on
-        csail both gave the same).
+        Floor of the transported prior variances (a transported weight is never certain).
+    projection : {"kernels", "sample", "snap"}, default "kernels"
+        How the transported kernels enter the map (module docstring): as basis functions of
+        their own, or projected onto the fine lattice (the earlier design, for comparison).
     min_coverage : float, default 0.1
         ``"sample"``: nodes where the transported kernels' values sum below this get no prior.
     keyframe_novelty : float or None, default 0.5
@@ -123,14 +126,14 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
     bhm_ : BayesianHilbertMap, the map
     transport_ : ParameterTransport (None after :meth:`load` without atoms)
     n_scans_, n_transported_ : int
-    n_primed_ : int, lattice weights that got a transported prior
+    n_primed_ : int, weights that got a transported prior (placed kernels, or lattice nodes)
     fit_ms_per_scan_ : list of float, transport + update per scan
     """
 
     def __init__(self, atoms: AtomDictionary | None = None, *, hinge_spacing: float = 0.25,
-                 lengthscale: float | None = None, prior_var: float = 10.0, bias: bool = True,
-                 scan_n_iter: int = 3, area=None, var_scale: float = 100.0,
-                 min_var: float = 1e-2, projection: str = "sample", min_coverage: float = 0.1,
+                 lengthscale: float | None = None, prior_var: float = 30.0, bias: bool = True,
+                 scan_n_iter: int = 3, area=None, var_scale: float = 1.0,
+                 min_var: float = 1e-2, projection: str = "kernels", min_coverage: float = 0.1,
                  keyframe_novelty: float | None = 0.5, transport_params: dict | None = None,
                  free_density: float = DEFAULT_FREE_DENSITY, margin: float = DEFAULT_MARGIN,
                  random_state=0) -> None:
@@ -188,6 +191,8 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         self.transport_ = None
         if self.atoms is not None:
             check_instance("atoms", self.atoms, AtomDictionary)
+            if self.projection == "kernels":
+                _warn_single_width(self.atoms)
             self.transport_ = ParameterTransport(self.atoms, **self._transport_params()
                                                  ).prepare()
         self._rng = np.random.default_rng([int(self.random_state or 0), 53])
@@ -263,6 +268,11 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         if len(km) == 0:
             return 0
         bhm = self.bhm_
+        if self.projection == "kernels":
+            cell = (self.transport_.fusion_cell_ if self.transport_ is not None
+                    else float(bhm.hinge_spacing))
+            var = np.maximum(self._vs * km.weight_var, self._mv)
+            return bhm.add_kernels(km.hinges, km.gammas, km.weight_mean, var, cell=cell)
         if not hasattr(bhm, "grid_"):
             # initialise the lattice on this scan's data and kernels (a plain-prior node:
             # set_prior leaves it at the prior, so it stays free for the projection below)
@@ -360,6 +370,19 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         model.bhm_ = bhm
         model.n_scans_, model.n_transported_, model.n_primed_ = counts
         return model
+
+
+def _warn_single_width(atoms: AtomDictionary) -> None:
+    """RePOT places the transported kernels with their widths: atoms whose kernels all have
+    one width (BHM sources) carry no geometry beyond their weights."""
+    g = np.concatenate([a.gammas for a in atoms]) if len(atoms) else np.zeros(0)
+    if g.size > 1 and float(g.max()) <= float(g.min()) * (1 + 1e-9):
+        warnings.warn(
+            f"every kernel of these atoms has one width (lengthscale "
+            f"{float(gamma_to_lengthscale(g[:1])[0]):.3g} m, e.g. atoms built from BHM "
+            "sources): RePOT then transports weights but no geometry; build the atoms from "
+            "ABHM sources (potmap atoms build --source-model abhm, the default)", UserWarning,
+            stacklevel=4)
 
 
 def transfer(target, atoms: AtomDictionary, refine: bool = False, *, points=None,

@@ -386,6 +386,13 @@ class ParameterTransport(_SectorRanking, ParamsMixin):
         # where no kernel landed, the prior (not a confident 0.5 with a std of 0)
         return self._agg.kernel_map().with_background()
 
+    @property
+    def fusion_cell_(self) -> float:
+        """Side of the cells in which transported kernels are fused [m] (``delta``)."""
+        if not hasattr(self, "_agg"):
+            raise NotFittedError("this ParameterTransport is not set up yet; call prepare()")
+        return float(self._agg.delta)
+
     def predict_proba(self, X) -> np.ndarray:
         """``[P(free), P(occupied)]`` of the aggregated map at ``X``."""
         return self.kernel_map_.predict_proba(X)
