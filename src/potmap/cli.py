@@ -179,6 +179,18 @@ def _follow(bar):
     return progress
 
 
+def _int_list(option: str, text: str) -> list[int]:
+    """``"1,2,4"`` as ``[1, 2, 4]``; anything else is a ValidationError naming ``option``."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        return [int(p) for p in parts]
+    except ValueError:
+        bad = next((p for p in parts if not p.lstrip("+-").isdigit()), text)
+        what = "an empty entry" if not bad else f"{bad!r} is not an integer"
+        raise ValidationError(f"{option} takes comma-separated integers (e.g. 1,2,4,8), got "
+                              f"{text!r} ({what})") from None
+
+
 def _params(hinge_spacing, lengthscale, prior_var, resolution=None) -> dict:
     p = {}
     if hinge_spacing is not None:
@@ -289,6 +301,10 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
                  None, help="forward: scans scored after each checkpoint (default 10)"),
              checkpoints: int = typer.Option(
                  None, help="forward: number of checkpoints (default 10)"),
+             at: str = typer.Option(
+                 None, "--at", metavar="N,N,...", help="forward: score the map after exactly "
+                 "these numbers of scans seen, comma-separated and increasing (e.g. 1,2,4,8); "
+                 "instead of --checkpoints"),
              seed: int = typer.Option(0, help="seed of the split"),
              fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
              hinge_spacing: float = typer.Option(None, help="BHM hinge spacing [m]"),
@@ -311,8 +327,9 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
               if model in ("bhm", "octomap") else {})
     used = _check("evaluate", model=model, params=params, format=fmt, atoms=atoms)
     try:
+        at_list = None if at is None else _int_list("--at", at)
         check_protocol_options(protocol, keep_every=keep_every, horizon=horizon,
-                               checkpoints=checkpoints)
+                               checkpoints=checkpoints, at=at_list)
         if plot_calibration is not None:
             check_output_file("--plot-calibration", plot_calibration)
         ds = _load(data, fmt, scan_topic, pose_topic, fixed_frame)
@@ -320,7 +337,7 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
         bar = _progress(n, f"{model} fit")
         res = run(ds, model, protocol=protocol, seed=seed, params=params,
                   keep_every=keep_every, horizon=horizon, checkpoints=checkpoints,
-                  progress=_follow(bar), atoms=atoms)
+                  at=at_list, progress=_follow(bar), atoms=atoms)
     except _ERRORS as exc:
         if bar is not None:
             bar.close()
@@ -346,6 +363,11 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
                    f"distance {res.test_train_distance_median_m:.3f} m; "
                    f"{res.fit_ms_per_scan_median:.2f} ms per scan median, "
                    f"{res.query_us_per_point:.2f} us per query point)")
+        if res.protocol == "forward":
+            for c in res.per_checkpoint:
+                auc = "n/a (one class)" if c["auc"] is None else f"{c['auc']:.4f}"
+                typer.echo(f"  after {c['at']} scans: ACC {c['acc']:.4f}  AUC {auc}  "
+                           f"NLL {c['nll']:.4f}  ECE {c['ece']:.4f}  ({c['n_test']} test points)")
 
 
 @app.command()

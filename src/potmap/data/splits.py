@@ -14,7 +14,9 @@
     Online prediction. At ``checkpoints`` (default 10) scan indices ``t`` evenly spaced over
     the log, the map built from scans ``[0, t)`` (all their beams) is scored on all beams of
     scans ``[t, t + horizon)`` (default 10) before it sees them; test points are pooled over
-    the checkpoints. See :func:`make_forward`.
+    the checkpoints. ``at`` replaces the evenly spaced checkpoints by explicit numbers of scans
+    seen (``at=[1, 2, 4]``: the map after 1, 2 and 4 scans, for a cold start). See
+    :func:`make_forward`.
 
 A :class:`HoldOut` stores, per scan, which beams are test beams (and, for ``sparse``, which
 are training beams). Test points are sampled with their own seeded generator, so every model
@@ -36,19 +38,69 @@ from .sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, check_has_returns, s
 from .scan import Scan, ScanSequence
 
 __all__ = ["HoldOut", "EvaluationPlan", "make_holdout", "make_forward", "make_plan",
-           "split_points", "check_protocol_options", "PROTOCOLS", "PROTOCOL_DEFAULTS"]
+           "split_points", "check_protocol_options", "check_at", "forward_checkpoints",
+           "PROTOCOLS", "PROTOCOL_DEFAULTS"]
 
 PROTOCOLS = ("beams", "blocks", "sparse", "forward")
 _DEFAULT_FRACTION = {"beams": 0.2, "blocks": 0.1, "sparse": 0.2}
-#: the protocol options and their defaults, per protocol
+#: the protocol options and their defaults, per protocol (``forward`` also takes ``at``, which
+#: has no default and replaces ``checkpoints``)
 PROTOCOL_DEFAULTS = {"beams": {}, "blocks": {}, "sparse": {"keep_every": 8},
                      "forward": {"horizon": 10, "checkpoints": 10}}
+_OPTION_PROTOCOL = {"keep_every": "sparse", "horizon": "forward", "checkpoints": "forward",
+                    "at": "forward"}
+
+
+def _is_int(value) -> bool:
+    return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, np.integer))
+
+
+def check_at(at) -> list[int]:
+    """``at`` (the numbers of scans seen at the checkpoints of ``forward``) as a list of ints:
+    a non-empty, strictly increasing sequence of integers >= 1, else
+    :class:`~potmap.errors.ValidationError`.
+
+    Examples
+    --------
+    >>> check_at((1, 2, 4))
+    [1, 2, 4]
+    >>> check_at([2, 1])
+    Traceback (most recent call last):
+    ...
+    potmap.errors.ValidationError: at must be strictly increasing, got [2, 1] (2 then 1)
+    """
+    if isinstance(at, (str, bytes)) or not hasattr(at, "__len__") or \
+            getattr(at, "ndim", 1) != 1:
+        raise ValidationError(
+            f"at must be a sequence of integers >= 1 (numbers of scans seen, e.g. [1, 2, 4]), "
+            f"got {at!r}")
+    values = list(at)
+    if not values:
+        raise ValidationError("at must name at least one checkpoint (numbers of scans seen, "
+                              "e.g. [1, 2, 4]), got an empty sequence")
+    for v in values:
+        if not _is_int(v):
+            raise ValidationError(f"at must hold integers (numbers of scans seen), got {v!r} "
+                                  f"in {values!r}")
+    out = [int(v) for v in values]
+    for v in out:
+        if v < 1:
+            raise ValidationError(f"at must hold integers >= 1 (a map is scored after it has "
+                                  f"seen at least one scan), got {v} in {out}")
+    for a, b in zip(out[:-1], out[1:], strict=True):
+        if b <= a:
+            raise ValidationError(f"at must be strictly increasing, got {out} ({a} then {b})")
+    return out
 
 
 def check_protocol_options(protocol: str, *, keep_every: int | None = None,
-                           horizon: int | None = None, checkpoints: int | None = None) -> dict:
-    """The options of ``protocol`` with defaults filled in; an option of another protocol, or a
-    value below 1, raises :class:`~potmap.errors.ValidationError`.
+                           horizon: int | None = None, checkpoints: int | None = None,
+                           at=None) -> dict:
+    """The options of ``protocol`` with defaults filled in; an option of another protocol, a
+    value below 1, a bad ``at`` (:func:`check_at`) or ``at`` together with ``checkpoints``
+    raises :class:`~potmap.errors.ValidationError`.
+
+    ``at`` replaces ``checkpoints``: the options of ``forward`` are then ``horizon`` and ``at``.
 
     Examples
     --------
@@ -56,21 +108,31 @@ def check_protocol_options(protocol: str, *, keep_every: int | None = None,
     {'keep_every': 8}
     >>> check_protocol_options("forward", horizon=5)
     {'horizon': 5, 'checkpoints': 10}
+    >>> check_protocol_options("forward", at=[1, 2, 4])
+    {'horizon': 10, 'at': [1, 2, 4]}
     """
     check_in("protocol", protocol, PROTOCOLS)
-    given = {"keep_every": keep_every, "horizon": horizon, "checkpoints": checkpoints}
-    allowed = PROTOCOL_DEFAULTS[protocol]
-    out = dict(allowed)
+    given = {"keep_every": keep_every, "horizon": horizon, "checkpoints": checkpoints, "at": at}
+    out = dict(PROTOCOL_DEFAULTS[protocol])
     for name, value in given.items():
         if value is None:
             continue
-        if name not in allowed:
-            owner = next(p for p, o in PROTOCOL_DEFAULTS.items() if name in o)
+        owner = _OPTION_PROTOCOL[name]
+        if owner != protocol:
             raise ValidationError(
                 f"{name} applies to protocol {owner!r} only, not to protocol {protocol!r}")
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        if name == "at":
+            continue
+        if not _is_int(value) or value < 1:
             raise ValidationError(f"{name} must be an integer >= 1, got {value!r}")
         out[name] = int(value)
+    if at is not None:
+        if checkpoints is not None:
+            raise ValidationError(
+                f"at and checkpoints are exclusive: at={at!r} names the checkpoints itself, "
+                f"checkpoints={checkpoints!r} spaces them evenly; give one of them")
+        del out["checkpoints"]
+        out["at"] = check_at(at)
     return out
 
 
@@ -164,6 +226,17 @@ def _block_scans(n_scans: int, fraction: float, block_length: int, rng) -> np.nd
     return np.concatenate([np.arange(c * block_length, (c + 1) * block_length) for c in chosen])
 
 
+def _check_keep_every(k: int, per_scan, what: str) -> None:
+    """``keep_every`` above the most beams (points) in a scan keeps one per scan: refused."""
+    most = int(max(per_scan))
+    if k > most:
+        per = (f"the {most} {what} per scan" if min(per_scan) == most else
+               f"the most {what} in one scan ({most})")
+        raise ValidationError(
+            f"keep_every={k} is above {per} of the data: training would keep only the first "
+            f"non-test one of every scan; use 1 <= keep_every <= {most}")
+
+
 def _every_kth_of_rest(test: np.ndarray, k: int) -> np.ndarray:
     """Training mask: every ``k``-th beam (in beam order) of the beams that are not test beams."""
     train = np.zeros(test.size, dtype=bool)
@@ -196,6 +269,8 @@ def make_holdout(scans: ScanSequence, protocol: str = "beams", seed: int = 0, *,
     opts = check_protocol_options(protocol, keep_every=keep_every)
     seed = check_int("seed", seed)
     block_length = check_int("block_length", block_length, minimum=1)
+    if protocol == "sparse" and len(scans):
+        _check_keep_every(opts["keep_every"], [int(s.n_beams) for s in scans], "beams")
     frac = _DEFAULT_FRACTION[protocol] if test_fraction is None else float(test_fraction)
     if not 0.0 < frac < 1.0:
         raise ValidationError(f"test_fraction must be in (0, 1), got {test_fraction!r}")
@@ -240,6 +315,9 @@ def split_points(points: LabelledPoints, protocol: str = "beams", seed: int = 0,
     frac = _DEFAULT_FRACTION[protocol] if test_fraction is None else float(test_fraction)
     if not 0.0 < frac < 1.0:
         raise ValidationError(f"test_fraction must be in (0, 1), got {test_fraction!r}")
+    if protocol == "sparse" and len(points):
+        _check_keep_every(opts["keep_every"], np.unique(points.scan, return_counts=True)[1],
+                          "points")
     rng = np.random.default_rng(seed)
     if protocol in ("beams", "sparse"):
         test = rng.random(len(points)) < frac
@@ -260,18 +338,43 @@ def split_points(points: LabelledPoints, protocol: str = "beams", seed: int = 0,
     return points.select(train), points.select(test)
 
 
-def forward_checkpoints(n_scans: int, horizon: int = 10, checkpoints: int = 10) -> np.ndarray:
-    """Checkpoint scan indices ``t_c = floor(c (n - H) / C)``, ``c = 1..C`` (the last is
-    ``n - H``, so every window ``[t, t + H)`` lies inside the log and every map has seen at
-    least one scan).
+def forward_checkpoints(n_scans: int, horizon: int = 10, checkpoints: int | None = None, *,
+                        at=None) -> np.ndarray:
+    """Checkpoint scan indices: the number of scans each checkpoint's map has seen.
+
+    Without ``at``: ``t_c = floor(c (n - H) / C)``, ``c = 1..C`` (``C = checkpoints``, default
+    10; the last is ``n - H``, so every window ``[t, t + H)`` lies inside the log and every map
+    has seen at least one scan). With ``at``: exactly ``at``, checked by :func:`check_at`, and
+    its last window must end inside the log (``at[-1] + horizon <= n_scans``). ``at`` and
+    ``checkpoints`` are exclusive.
 
     Examples
     --------
     >>> forward_checkpoints(120, horizon=10, checkpoints=5).tolist()
     [22, 44, 66, 88, 110]
+    >>> forward_checkpoints(120, horizon=10, at=[1, 2, 4]).tolist()
+    [1, 2, 4]
     """
     horizon = check_int("horizon", horizon, minimum=1)
-    checkpoints = check_int("checkpoints", checkpoints, minimum=1)
+    if at is not None:
+        if checkpoints is not None:
+            raise ValidationError(
+                f"at and checkpoints are exclusive: at={at!r} names the checkpoints itself, "
+                f"checkpoints={checkpoints!r} spaces them evenly; give one of them")
+        ts = check_at(at)
+        if ts[-1] + horizon > n_scans:
+            last = n_scans - horizon
+            fit = [t for t in ts if t <= last]
+            fix = (f"drop the checkpoints above {last} (keeping {fit}) or lower horizon" if fit
+                   else f"use checkpoints <= {last} or lower horizon" if last >= 1
+                   else f"lower horizon below {n_scans}")
+            raise ValidationError(
+                f"at={ts} reaches beyond the log: the last checkpoint {ts[-1]} is scored on "
+                f"scans [{ts[-1]}, {ts[-1] + horizon}) (horizon {horizon}), the data has "
+                f"{n_scans} scans; every checkpoint needs at + horizon <= {n_scans}: {fix}")
+        return np.asarray(ts, dtype=np.int64)
+    checkpoints = check_int("checkpoints", 10 if checkpoints is None else checkpoints,
+                            minimum=1)
     if n_scans - horizon < checkpoints:
         raise ValidationError(
             f"protocol 'forward' with checkpoints={checkpoints} and horizon={horizon} needs at "
@@ -293,9 +396,11 @@ class EvaluationPlan:
     Attributes
     ----------
     protocol, seed : str, int
-    options : dict, the protocol's options (``keep_every``, ``horizon``, ``checkpoints``)
+    options : dict, the protocol's options (``keep_every``; ``horizon`` and ``checkpoints``
+        or ``at``)
     train_index : (n_stream,) int, the original scan index (or scan id) of each stream element
-    stream_lengths : list of int, the number of stream elements seen at each checkpoint
+    stream_lengths : list of int, the number of stream elements seen at each checkpoint (for
+        ``forward``, the number of scans seen: ``at`` when given)
     tests : list of LabelledPoints, the test points of each checkpoint
     train_scans : ScanSequence or None, the stream as scans (restricted to training beams)
     """
@@ -349,12 +454,16 @@ class EvaluationPlan:
 
 
 def make_forward(scans: ScanSequence, seed: int = 0, *, horizon: int = 10,
-                 checkpoints: int = 10, free_density: float = DEFAULT_FREE_DENSITY,
+                 checkpoints: int | None = None, at=None,
+                 free_density: float = DEFAULT_FREE_DENSITY,
                  margin: float = DEFAULT_MARGIN) -> EvaluationPlan:
     """The ``forward`` protocol: train on scans ``[0, t)``, test on all beams of
-    ``[t, t + horizon)`` at each checkpoint ``t`` of :func:`forward_checkpoints`."""
+    ``[t, t + horizon)`` at each checkpoint ``t`` of :func:`forward_checkpoints` (``checkpoints``
+    evenly spaced, default 10, or exactly ``at``: the map has seen ``t`` scans when scored)."""
     seed = check_int("seed", seed)
-    ts = forward_checkpoints(len(scans), horizon, checkpoints)
+    ts = forward_checkpoints(len(scans), horizon, checkpoints, at=at)
+    options = ({"horizon": horizon, "at": [int(t) for t in ts]} if at is not None else
+               {"horizon": horizon, "checkpoints": 10 if checkpoints is None else checkpoints})
     tests = []
     for c, t in enumerate(ts):
         rng = np.random.default_rng([seed, 7919, c])
@@ -363,16 +472,19 @@ def make_forward(scans: ScanSequence, seed: int = 0, *, horizon: int = 10,
                            random_state=rng) for i in range(t, t + horizon)]))
     n = int(ts[-1])
     stream = ScanSequence([scans[i] for i in range(n)], scans.source, dict(scans.metadata))
-    return EvaluationPlan("forward", seed, {"horizon": horizon, "checkpoints": checkpoints},
-                          np.arange(n, dtype=np.int64), [int(t) for t in ts], tests, stream,
-                          free_density, margin)
+    return EvaluationPlan("forward", seed, options, np.arange(n, dtype=np.int64),
+                          [int(t) for t in ts], tests, stream, free_density, margin)
 
 
 def make_plan(data: ScanSequence | LabelledPoints, protocol: str = "beams", seed: int = 0, *,
               keep_every: int | None = None, horizon: int | None = None,
-              checkpoints: int | None = None, free_density: float = DEFAULT_FREE_DENSITY,
+              checkpoints: int | None = None, at=None,
+              free_density: float = DEFAULT_FREE_DENSITY,
               margin: float = DEFAULT_MARGIN) -> EvaluationPlan:
     """The :class:`EvaluationPlan` of any protocol, for scans or for point data.
+
+    Every option is checked (:func:`check_protocol_options`; ``at`` and ``keep_every`` also
+    against the data) before any point is sampled.
 
     Examples
     --------
@@ -383,12 +495,14 @@ def make_plan(data: ScanSequence | LabelledPoints, protocol: str = "beams", seed
     >>> plan = make_plan(seq, "forward", horizon=5, checkpoints=5)
     >>> plan.stream_lengths
     [5, 10, 15, 20, 25]
+    >>> make_plan(seq, "forward", horizon=5, at=[1, 2, 4]).stream_lengths
+    [1, 2, 4]
     >>> sparse, beams = make_plan(seq, "sparse"), make_plan(seq, "beams")
     >>> bool(np.array_equal(sparse.tests[0].X, beams.tests[0].X))
     True
     """
     opts = check_protocol_options(protocol, keep_every=keep_every, horizon=horizon,
-                                  checkpoints=checkpoints)
+                                  checkpoints=checkpoints, at=at)
     seed = check_int("seed", seed)
     if isinstance(data, LabelledPoints):
         return _points_plan(data, protocol, seed, opts)

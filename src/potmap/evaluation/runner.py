@@ -50,6 +50,13 @@ class EvaluationResult:
     free as occupied test points; ``ece`` is the expected calibration error over 15 equal-width
     probability bins; ``test_train_distance_median_m`` is the median distance from
     a test point to the nearest training point the model had seen when it was scored.
+
+    ``per_checkpoint`` scores each checkpoint on its own test points: one dict per checkpoint,
+    in order, with ``at`` (the number of training scans the map had seen when it was scored),
+    ``n_test``, ``n_test_occupied``, ``n_test_free``, ``acc``, ``auc``, ``nll`` and ``ece``.
+    ``forward`` has one entry per checkpoint; ``beams``, ``blocks`` and ``sparse`` have one
+    entry, after the whole training stream, equal to the pooled scores. ``auc`` is None (JSON
+    ``null``) where a checkpoint's test points are all of one class (AUC is undefined there).
     """
 
     model: str
@@ -78,8 +85,9 @@ class EvaluationResult:
     n_test_occupied: int = 0
     n_test_free: int = 0
     test_train_distance_median_m: float = float("nan")
-    protocol_options: dict[str, int] = field(default_factory=dict)
+    protocol_options: dict[str, Any] = field(default_factory=dict)
     n_checkpoints: int = 1
+    per_checkpoint: list[dict[str, Any]] = field(default_factory=list)
     n_fits: int = 1
     refine_s: float | None = None
     adapt_ms_per_scan_mean: float | None = None
@@ -93,9 +101,13 @@ class EvaluationResult:
 
     def as_dict(self) -> dict:
         """The JSON-able fields (everything but ``estimator``)."""
-        return {f.name: (dict(getattr(self, f.name)) if isinstance(getattr(self, f.name), dict)
-                         else getattr(self, f.name))
-                for f in fields(self) if f.name != "estimator"}
+        def copy(v):
+            if isinstance(v, dict):
+                return {k: copy(e) for k, e in v.items()}
+            return [copy(e) for e in v] if isinstance(v, list) else v
+
+        return {f.name: copy(getattr(self, f.name)) for f in fields(self)
+                if f.name != "estimator"}
 
     @property
     def metrics(self) -> Metrics:
@@ -196,6 +208,7 @@ def _run_abhm(plan: EvaluationPlan, params: dict, seed: int) -> Run:
 def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protocol: str = "beams",
              seed: int = 0, params: dict | None = None, keep_every: int | None = None,
              horizon: int | None = None, checkpoints: int | None = None,
+             at: list[int] | None = None,
              free_density: float = DEFAULT_FREE_DENSITY, margin: float = DEFAULT_MARGIN,
              measure_query: bool = True, progress: Callable[[int, int], None] | None = None,
              atoms=None) -> EvaluationResult:
@@ -222,7 +235,12 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
         ``sparse`` only: training keeps every ``keep_every``-th non-test beam (default 8).
     horizon, checkpoints : int, optional
         ``forward`` only: scans scored after each checkpoint (default 10) and the number of
-        checkpoints (default 10).
+        evenly spaced checkpoints (default 10).
+    at : list of int, optional
+        ``forward`` only, instead of ``checkpoints``: the numbers of scans seen at which the map
+        is scored (strictly increasing, >= 1, ``at[-1] + horizon`` at most the number of scans),
+        e.g. ``[1, 2, 4, 8]`` for a cold start. Each checkpoint's scores are in
+        ``per_checkpoint``.
     progress : callable, optional
         ``progress(done, total)`` after each training scan.
 
@@ -234,11 +252,15 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
     ...              measure_query=False)
     >>> r.n_checkpoints, r.auc > 0.5
     (3, True)
+    >>> r = evaluate(seq, "knn", protocol="forward", horizon=5, at=[1, 2, 4],
+    ...              measure_query=False)
+    >>> [c["at"] for c in r.per_checkpoint]
+    [1, 2, 4]
     """
     params = dict(params or {})
     check_in("model", model, MODELS)
     plan = make_plan(data, protocol, seed, keep_every=keep_every, horizon=horizon,
-                     checkpoints=checkpoints, free_density=free_density, margin=margin)
+                     checkpoints=checkpoints, at=at, free_density=free_density, margin=margin)
     if model in _NEEDS_SCANS and plan.train_scans is None:
         raise ValidationError(f"model {model!r} needs scans (poses and beams), got point data")
     if len(plan) == 0:
@@ -281,6 +303,17 @@ def _reliability(y: np.ndarray, p: np.ndarray) -> dict:
             "frequency": as_list(freq)}
 
 
+def _per_checkpoint(plan: EvaluationPlan, run: Run) -> list[dict[str, Any]]:
+    """The scores of each checkpoint on its own test points (``auc`` None where undefined)."""
+    out = []
+    for k, test, p in zip(plan.stream_lengths, plan.tests, run.p, strict=True):
+        m = compute_metrics(test.y, p, balance_seed=plan.seed)
+        out.append({"at": int(k), "n_test": m.n, "n_test_occupied": m.n_occupied,
+                    "n_test_free": m.n_free, "acc": m.acc,
+                    "auc": m.auc if np.isfinite(m.auc) else None, "nll": m.nll, "ece": m.ece})
+    return out
+
+
 def _result(plan: EvaluationPlan, model: str, run: Run, data, params: dict,
             measure_query: bool) -> EvaluationResult:
     y = np.concatenate([t.y for t in plan.tests])
@@ -308,7 +341,7 @@ def _result(plan: EvaluationPlan, model: str, run: Run, data, params: dict,
         reliability=_reliability(y, p), n_test_occupied=m.n_occupied,
         n_test_free=m.n_free, test_train_distance_median_m=float(np.median(dist)),
         protocol_options=dict(plan.options), n_checkpoints=plan.n_checkpoints,
-        estimator=run.model, **extra)
+        per_checkpoint=_per_checkpoint(plan, run), estimator=run.model, **extra)
 
 
 def evaluate_transfer(target, atoms, model: str = "pot", protocol: str = "beams",
@@ -338,7 +371,8 @@ def evaluate_transfer(target, atoms, model: str = "pot", protocol: str = "beams"
     repot_params : dict, optional
         Keyword parameters of :class:`~potmap.transport.repot.RePOT`.
     **protocol_options
-        ``keep_every``, ``horizon``, ``checkpoints`` (see :func:`potmap.data.splits.make_plan`).
+        ``keep_every``, ``horizon``, ``checkpoints``, ``at`` (see
+        :func:`potmap.data.splits.make_plan`).
 
     Examples
     --------
