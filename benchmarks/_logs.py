@@ -12,7 +12,8 @@ import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-__all__ = ["shared_data", "log_path", "load_log", "iter_logs", "add_tiny", "write_json", "DEV", "TEST",
+__all__ = ["shared_data", "log_path", "load_log", "iter_logs", "add_tiny", "write_json", "atoms_for",
+           "DEV", "TEST",
            "TINY_LOG", "TINY_SCANS"]
 
 #: the logs defaults may be tuned on
@@ -76,3 +77,36 @@ def write_json(path: Path, doc: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(doc, indent=1)
     atomic_write(path, lambda p: p.write_text(text))
+
+
+#: the source of the atoms every benchmark transfers, and the one freiburg-079 itself uses
+ATOM_SOURCE = "freiburg-079"
+ATOM_SOURCE_FOR_ITSELF = "csail"
+#: the atoms are built from the source's first scans, with ``potmap atoms build``'s defaults
+ATOM_SCANS = 100
+_ATOMS: dict = {}
+
+
+def atoms_for(target: str, cache: Path, tiny: bool = False):
+    """``(source log, AtomDictionary or None)`` that a target's POT and RePOT rows transfer: 6
+    atoms from ABHM sources (the defaults of ``potmap atoms build``) on the first
+    :data:`ATOM_SCANS` scans of :data:`ATOM_SOURCE` (of csail for freiburg-079 itself), cached
+    in ``cache``; ``tiny``: 2 atoms from a few scans, not cached. None without the source."""
+    from potmap.transport import AtomDictionary, build_atoms
+
+    src = ATOM_SOURCE_FOR_ITSELF if target == ATOM_SOURCE else ATOM_SOURCE
+    if tiny:
+        seq = load_log(src, 2 * TINY_SCANS)
+        return src, None if seq is None else build_atoms([seq], n_atoms=2, random_state=0)
+    if src not in _ATOMS:
+        path = Path(cache) / f"atoms-{src}-abhm.npz"
+        if path.exists():
+            _ATOMS[src] = AtomDictionary.load(path)
+        else:
+            seq = load_log(src, ATOM_SCANS)
+            if seq is None:
+                return src, None
+            _ATOMS[src] = build_atoms([seq], random_state=0)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            _ATOMS[src].save(path)
+    return src, _ATOMS[src]

@@ -6,7 +6,7 @@ forward (``--checkpoints`` = 3 checkpoints of horizon 10, so ABHM is refitted 3 
 10), seed 0. Each log and protocol is scored for the kNN floor, BHM (its defaults, sequential)
 and ABHM variants, in the same run so that the fit times per scan compare:
 
-    no background (``NO_BACKGROUND``: the defaults before issue 13) -> BHM background
+    no background (``NO_BACKGROUND``: the defaults of earlier releases) -> BHM background
     (``background="bhm"``, still 500 steps with the early stop)
     -> BHM background, 100, 50 and 20 steps; a coarse background (100 steps)
 

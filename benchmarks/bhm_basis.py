@@ -3,7 +3,7 @@
 Runs with no arguments on the defaults: the dev logs (freiburg-079, csail, freiburg-campus;
 their first ``--max-scans`` = 100 scans), protocols beams, blocks, sparse and forward, seed 0.
 Each log and protocol is scored for the kNN floor and for a cumulative ablation of BHM, from the
-single-lattice model of Senanayake and Ramos (the defaults before issue 13,
+single-lattice model of Senanayake and Ramos (the defaults of earlier releases,
 ``potmap.models.bhm.SINGLE_SCALE``) to today's defaults, one change at a time:
 
     single lattice -> + bias -> + coarse lattice (8 x spacing) -> + prior_var 30

@@ -2,7 +2,7 @@
 
 Runs with no arguments on the defaults (freiburg-079, csail, freiburg-campus; seeds 0, 1, 2;
 protocol ``blocks``, or ``--protocol beams|sparse|forward``; models knn, bhm, octomap, and on
-request ``bhm-single``, BHM with the single lattice of before issue 13,
+request ``bhm-single``, BHM with the single lattice of earlier releases,
 ``potmap.models.bhm.SINGLE_SCALE``),
 prints a table and, with ``--json PATH``, writes every figure. A dataset that is absent is skipped
 with a message. Both models see exactly the same split for each seed.

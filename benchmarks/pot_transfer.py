@@ -1,4 +1,4 @@
-"""Parameter optimal transport benchmark: speed, quality and memory (issue 5).
+"""Parameter optimal transport benchmark: speed, quality and memory.
 
 Run with no arguments for the default table (about 10-20 minutes on 2 cores)::
 
@@ -29,8 +29,9 @@ Quality
 Memory
     Peak resident memory (``ru_maxrss``) of a 2,000-scan simulated target transfer, in a fresh
     subprocess (``POTMAP_TRACEMALLOC=1`` adds peak Python allocations, 4x slower).
-Online RePOT (``--online``, issue 14)
-    Atoms from freiburg-079 (BHM sources, 0.25 m; cached in ``--atom-cache``) into the first
+Online RePOT (``--online``)
+    Atoms from freiburg-079 (ABHM sources, the defaults of ``potmap atoms build``; cached in
+    ``--atom-cache``) into the first
     ``--online-scans`` scans of csail (dev) and freiburg-101 (test, report only), protocols
     ``beams``, ``sparse`` and ``forward``: every model of a (log, protocol) side by side in one
     process (``knn``, ``bhm``, ``bhm`` with a bias: online RePOT without its transport, ``pot``,
@@ -187,7 +188,7 @@ def speed(atoms, target, n_scans, n_pot_scans, log):
     out["speedup_vs_pot_library_at_potmap_settings"] = (
         out["pot_library"]["ms_per_scan"] / out["potmap"]["ms_per_scan"])
     log(f"  POT library, potmap settings: {out['pot_library']['ms_per_scan']:.1f} ms/scan")
-    # the comparison the issue asks for: both pipelines at the authors' eps and tolerance
+    # the comparison that matters: both pipelines at the authors' eps and tolerance
     pa, auth = _run(ParameterTransport, atoms, scans, **AUTHORS)
     pb, auth_lib = _run(POTLibraryTransport, atoms, scans[:n_pot_scans], **AUTHORS)
     auth_lib["same_choices_as_potmap"] = _agree(pb, pa)
@@ -220,7 +221,7 @@ def speed(atoms, target, n_scans, n_pot_scans, log):
     return out
 
 
-#: the protocol fields every result carries beside AUC / NLL / ACC (issue 12)
+#: the protocol fields every result carries beside AUC / NLL / ACC
 BALANCED = ("acc_balanced", "nll_balanced", "n_test_occupied", "n_test_free",
             "test_train_distance_median_m")
 
@@ -258,9 +259,9 @@ def real(seed, log, max_scans):
         return {"skipped": f"{src_path} not found"}
     src = load_carmen(src_path)
     t0 = time.perf_counter()
-    # indoor: source kernels at the core BHM's default spacing (0.25 m); fusion cells 0.125 m
-    atoms = build_atoms([src], n_atoms=6, source_model="bhm", hinge_spacing=0.25, random_state=0)
-    out = {"atoms_build_s": time.perf_counter() - t0, "source_hinge_spacing": 0.25}
+    # the defaults of potmap atoms build: 6 atoms from ABHM sources
+    atoms = build_atoms([src[:100]], random_state=0)
+    out = {"atoms_build_s": time.perf_counter() - t0, "source_model": "abhm"}
     for name in ("csail", "freiburg-101"):
         path = CARMEN / f"{name}-corrected.log.gz"
         if not path.exists():
@@ -316,15 +317,14 @@ def online(log, max_scans: int, cache: Path) -> dict:
     src_path = CARMEN / "freiburg-079-corrected.log.gz"
     if not src_path.exists():
         return {"skipped": f"{src_path} not found"}
-    apath = cache / "atoms-freiburg-079-bhm-0.25.npz"
+    apath = cache / "atoms-freiburg-079-abhm.npz"
     if apath.exists():
         atoms = AtomDictionary.load(apath)
     else:
-        atoms = build_atoms([load_carmen(src_path)], n_atoms=6, source_model="bhm",
-                            hinge_spacing=0.25, random_state=0)
+        atoms = build_atoms([load_carmen(src_path)[:100]], random_state=0)
         cache.mkdir(parents=True, exist_ok=True)
         atoms.save(apath)
-    out = {"atoms": "freiburg-079, 6 atoms, BHM sources at 0.25 m", "n_scans": max_scans,
+    out = {"atoms": "freiburg-079 (first 100 scans), 6 atoms, ABHM sources", "n_scans": max_scans,
            "split": {"csail": "dev", "freiburg-101": "test"}}
     for name in ("csail", "freiburg-101"):
         path = CARMEN / f"{name}-corrected.log.gz"
@@ -412,7 +412,7 @@ def memory(atoms, n_scans, log):
 
 
 def online_rows(results: dict) -> list[tuple[str, str, str]]:
-    """The issue-14 targets, judged on ``results["online"]`` and ``results["fusion"]``."""
+    """The online RePOT targets, judged on ``results["online"]`` and ``results["fusion"]``."""
     rows = []
     fu = results.get("fusion")
     if fu:
@@ -460,7 +460,7 @@ def main(argv=None) -> int:
     ap.add_argument("--memory-scans", type=int, default=2000)
     ap.add_argument("--_memory-worker", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--online", action="store_true",
-                    help="issue 14: online RePOT on csail / freiburg-101 and the fusion toy")
+                    help="online RePOT on csail / freiburg-101 and the fusion toy")
     ap.add_argument("--online-scans", type=int, default=100)
     ap.add_argument("--atom-cache", type=Path, default=Path("results/atoms"))
     ap.add_argument("--tiny", action="store_true",
@@ -486,7 +486,10 @@ def main(argv=None) -> int:
     n_beams = 90 if args.tiny else 360
     src = simulate("town1", n_scans=args.source_scans, n_beams=n_beams, seed=0)
     tgt = simulate("town2", n_scans=args.target_scans, n_beams=n_beams, seed=1)
-    atoms = build_atoms([src], n_atoms=6, source_model="bhm", hinge_spacing=1.0, random_state=0)
+    # ABHM sources (the default of potmap atoms build); BHM ones for --tiny, whose figures
+    # mean nothing
+    atoms = build_atoms([src], n_atoms=6, source_model="bhm" if args.tiny else "abhm",
+                        hinge_spacing=1.0, random_state=0)
     log(f"atoms: {atoms} ({time.perf_counter() - t0:.1f} s incl. simulation)")
     results = {"benchmark": "pot_transfer", "source": "sim town1", "target": "sim town2",
                "n_source_scans": args.source_scans, "n_target_scans": args.target_scans}

@@ -1,6 +1,6 @@
 """Incremental ranking (``RankReuse``) against the full ranking, side by side in one run.
 
-Runs with no arguments on the defaults: atoms from freiburg-079 (BHM sources at 0.25 m, the
+Runs with no arguments on the defaults: atoms from freiburg-079 (ABHM sources, the
 table of record's), transferred into the first ``--max-scans`` (100) scans of csail (dev) and
 freiburg-101 (test), protocol ``beams``, seed 0. For each log and each ranking variant it
 reports:
@@ -76,7 +76,7 @@ def run_log(name: str, max_scans: int, cache: Path, log, tiny: bool = False) -> 
     if atoms is None:
         log(f"skip {name}: no source log {src}")
         return None
-    out = {"atoms": f"{src}, 6 atoms, BHM sources at 0.25 m", "n_scans": len(seq),
+    out = {"atoms": f"{src}, 6 atoms, ABHM sources", "n_scans": len(seq),
            "split": "dev" if name in DEV else "test", "variants": {}}
     full = None
     for variant, kw in VARIANTS.items():

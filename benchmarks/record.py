@@ -5,9 +5,9 @@ Runs with no arguments on the defaults: models knn (the floor), octomap, bhm, ab
 protocols beams, blocks, sparse (keep every 8th beam) and forward (horizon 10, 10
 checkpoints); the first ``--max-scans`` (default 100) scans of every shared CARMEN log and of
 KITTI 0013, seed 0. Each row is labelled ``dev`` (freiburg-079, csail, freiburg-campus: defaults
-may be tuned on them) or ``test`` (only reported). POT and RePOT transfer atoms built from
-freiburg-079 (BHM source kernels, hinge spacing 0.25 m); freiburg-079's own rows use atoms from
-csail. Every row is written to ``--json`` as soon as it is measured, and a rerun with the same
+may be tuned on them) or ``test`` (only reported). POT and RePOT transfer 6 atoms built with the
+defaults of ``potmap atoms build`` (ABHM sources) from the first 100 scans of freiburg-079;
+freiburg-079's own rows use atoms from csail (``_logs.atoms_for``). Every row is written to ``--json`` as soon as it is measured, and a rerun with the same
 file skips the rows it already holds, so a long run can be resumed or split across processes
 (``--logs``). ``python benchmarks/report.py`` renders the JSON into ``docs/results.md``.
 
@@ -31,43 +31,11 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
-from _logs import DEV, TEST, TINY_LOG, TINY_SCANS, add_tiny, load_log, log_path  # noqa: E402
+from _logs import DEV, TEST, TINY_LOG, TINY_SCANS, add_tiny, atoms_for, load_log, log_path  # noqa: E402,E501
 from potmap.evaluation.runner import MODELS, evaluate  # noqa: E402
 from potmap.io.atomic import atomic_write  # noqa: E402
 
 PROTOCOLS = ["beams", "blocks", "sparse", "forward"]
-ATOM_SOURCE = "freiburg-079"
-ATOM_SOURCE_FOR_ITSELF = "csail"
-
-
-_ATOMS: dict = {}
-
-
-def atoms_for(target: str, cache: Path, tiny: bool = False):
-    """The atoms a target's POT and RePOT rows transfer (cached in ``cache``); ``tiny``: from
-    the source's first scans, not cached."""
-    from potmap.transport import AtomDictionary, build_atoms
-
-    src = ATOM_SOURCE_FOR_ITSELF if target == ATOM_SOURCE else ATOM_SOURCE
-    if tiny:
-        seq = load_log(src, 2 * TINY_SCANS)
-        if seq is None:
-            return src, None
-        return src, build_atoms([seq], n_atoms=3, source_model="bhm", hinge_spacing=1.0,
-                                random_state=0)
-    if src not in _ATOMS:
-        path = cache / f"atoms-{src}-bhm-0.25.npz"
-        if path.exists():
-            _ATOMS[src] = AtomDictionary.load(path)
-        else:
-            seq = load_log(src)
-            _ATOMS[src] = build_atoms([seq], n_atoms=6, source_model="bhm", hinge_spacing=0.25,
-                                      random_state=0)
-            cache.mkdir(parents=True, exist_ok=True)
-            _ATOMS[src].save(path)
-    return src, _ATOMS[src]
-
-
 def key(row: dict) -> tuple:
     return (row["dataset"], row["model"], row["protocol"], row["seed"])
 

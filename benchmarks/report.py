@@ -441,7 +441,7 @@ def render_pot_speed_authors(figures: Path) -> list[str]:
 
 
 def render_pot_targets(figures: Path) -> list[str]:
-    """The issue's targets for POT / RePOT, judged on ``pot_speed.json`` and
+    """The targets for POT / RePOT, judged on ``pot_speed.json`` and
     ``pot_transfer.json`` (the same checks ``benchmarks/pot_transfer.py`` prints)."""
     sp = _load(figures, "pot_speed.json")["speed"]
     tr = _load(figures, "pot_transfer.json")

@@ -99,7 +99,7 @@ def build_dictionary(path: Path, tiny: bool = False) -> None:
         build_atoms([src], n_atoms=3, source_model="bhm", hinge_spacing=1.0).save(path)
         return
     src = simulate("town1", n_scans=60, n_beams=360, seed=0)   # the demo's source drive
-    build_atoms([src], source_model="bhm").save(path)            # default 6 atoms
+    build_atoms([src]).save(path)            # the defaults: 6 atoms, ABHM sources
 
 
 def table(rows: list[dict]) -> str:

@@ -40,12 +40,19 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from _logs import DEV, TEST, TINY_LOG, TINY_SCANS, add_tiny, load_log, log_path, write_json  # noqa: E402,E501
+from _logs import (  # noqa: E402
+    DEV,
+    TEST,
+    TINY_LOG,
+    TINY_SCANS,
+    add_tiny,
+    atoms_for,
+    load_log,
+    log_path,
+    write_json,
+)
 from potmap.evaluation.runner import evaluate  # noqa: E402
 
-ATOM_SOURCE = "freiburg-079"
-ATOM_SOURCE_FOR_ITSELF = "csail"
-ATOM_SCANS = 100
 #: label -> (evaluate's model, its params)
 MODELS = {
     "knn": ("knn", {}),
@@ -58,31 +65,6 @@ MODELS = {
 }
 LABELS = {"knn": "kNN floor", "bhm": "BHM (= RePOT without transport)", "repot": "RePOT",
           "repot-lattice": "RePOT, lattice projection", "pot": "POT", "abhm": "ABHM"}
-_ATOMS: dict = {}
-
-
-def atoms_for(target: str, cache: Path, tiny: bool = False):
-    """``(source log, AtomDictionary)`` a target transfers (cached in ``cache``)."""
-    from potmap.transport import AtomDictionary, build_atoms
-
-    src = ATOM_SOURCE_FOR_ITSELF if target == ATOM_SOURCE else ATOM_SOURCE
-    if tiny:
-        seq = load_log(src, 2 * TINY_SCANS)
-        return src, None if seq is None else build_atoms([seq], n_atoms=2, random_state=0)
-    if src not in _ATOMS:
-        path = cache / f"atoms-{src}-abhm.npz"
-        if path.exists():
-            _ATOMS[src] = AtomDictionary.load(path)
-        else:
-            seq = load_log(src, ATOM_SCANS)
-            if seq is None:
-                return src, None
-            _ATOMS[src] = build_atoms([seq], random_state=0)
-            cache.mkdir(parents=True, exist_ok=True)
-            _ATOMS[src].save(path)
-    return src, _ATOMS[src]
-
-
 def _row(r, label: str, name: str, regime: str, value: int, wall: float, caught) -> dict:
     pc = r.per_checkpoint
     return {"dataset": name, "split": "dev" if name in DEV else "test", "model": label,

@@ -1,4 +1,4 @@
-"""ABHM over a BHM background (issue 13): bad values, the joined map, files old and new, and
+"""ABHM over a BHM background: bad values, the joined map, files old and new, and
 accuracy against the kNN floor and BHM on a simulated dev seed."""
 
 import json

@@ -1,4 +1,4 @@
-"""Incremental ranking (issue 14): re-score a sector's previous best candidates, fall back to
+"""Incremental ranking: re-score a sector's previous best candidates, fall back to
 the full ranking on schedule, on a new sector or when the score degrades."""
 
 from __future__ import annotations

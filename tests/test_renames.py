@@ -1,4 +1,4 @@
-"""Renamed keywords and modules (issue 15) keep working for one release, with a
+"""Renamed keywords and modules keep working for one release, with a
 DeprecationWarning that names the new name, and give the same results as the new names."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The helpers that each numeric idea now has once (issue 15)."""
+"""The helpers that each numeric idea now has once."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """POT that does not inflate, is calibrated by its match, skips seen views, and takes bad
-input without NaN (issue 14)."""
+input without NaN."""
 
 from __future__ import annotations
 

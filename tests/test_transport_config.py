@@ -1,4 +1,4 @@
-"""ParameterTransport's configuration objects (issue 15): one frozen dataclass per step, the flat
+"""ParameterTransport's configuration objects: one frozen dataclass per step, the flat
 keywords of earlier releases still working (with a warning) and giving the same maps, nested
 get_params / set_params, errors that name ``config.field``, JSON; and ``Atom.scale_m`` (the
 50 m normaliser, ``length_scale`` before)."""

@@ -139,7 +139,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     map_path = km_repot.save(out / "kernel_map.npz")
     say("RePOT + fill: plain BHM kernels where the transport left gaps (beyond 20 m)")
     t0 = time.perf_counter()
-    # the batch EM needs 18 iterations here (its default cap of 10 warned, issue 14)
+    # the batch EM needs 18 iterations here (its default cap of 10 warned)
     km_fill = RePOT(km_pot, fill_spacing=FILL_SPACING, n_iter=20).fit(train_pts).kernel_map_
     timings["repot_fill_s"] = time.perf_counter() - t0
     km_fill.save(out / "kernel_map_fill.npz")

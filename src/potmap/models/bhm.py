@@ -73,7 +73,7 @@ _MAX_FULL = 6000
 #: ``coarse_spacing="auto"`` is this many fine hinge spacings (2 m at the default 0.25 m)
 COARSE_FACTOR = 8.0
 #: the single-lattice model of Senanayake and Ramos (2017): no bias, no coarse lattice, no
-#: precision discount (the defaults before issue 13; ``BayesianHilbertMap(**SINGLE_SCALE)``)
+#: precision discount (the defaults of earlier releases; ``BayesianHilbertMap(**SINGLE_SCALE)``)
 SINGLE_SCALE = {"bias": False, "coarse_spacing": None, "prior_var": 10.0,
                 "precision_discount": 1.0}
 _PCG_RTOL = 1e-5  # relative residual of the CG solve in partial_fit (fit uses 1e-10)

@@ -55,7 +55,7 @@ __all__ = ["AutomorphingHilbertMap", "initial_hinges", "hit_hinges", "mc_predict
 
 log = logging.getLogger(__name__)
 
-#: ABHM without a background, as before issue 13 (``AutomorphingHilbertMap(**NO_BACKGROUND)``):
+#: ABHM without a background, as in earlier releases (``AutomorphingHilbertMap(**NO_BACKGROUND)``):
 #: no BHM under the kernels, up to 500 steps with the early stop (the transport's source maps
 #: and the paper experiments keep it)
 NO_BACKGROUND = {"background": None, "n_steps": 500, "tol": 0.01}
@@ -125,7 +125,7 @@ class AutomorphingHilbertMap(ParamsMixin):
         ``s_w`` of the kernel weights; default 3.0 over a background, 10.0 without one. Without
         a background the authors' 900 makes maps over-confident and 3 under-fits; over the
         BHM background, which carries most of the map, the kernels only correct it, and 3 keeps
-        the correction from growing confident where held-out scans look (issue 13, dev logs,
+        the correction from growing confident where held-out scans look (dev logs,
         ``docs/defaults.md``).
     prior_bias_std : float, default 0.3
         ``s_b`` of the bias weight. A loose prior (10) lets the bias run to -10: the map then
