@@ -25,6 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from report_transfer import RENDERERS as TRANSFER_RENDERERS  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ["knn", "octomap", "bhm", "abhm", "pot", "repot-batch", "repot"]
 MARK = re.compile(r"^<!-- table: (?P<spec>[^>]*?) -->\s*$")
@@ -588,7 +591,7 @@ def render_pot_fusion(figures: Path) -> list[str]:
 
 
 def render_pot_online_targets(figures: Path) -> list[str]:
-    """Issue 14's targets, judged on ``pot_online.json`` (side by side in one run)."""
+    """Online RePOT's targets, judged on ``pot_online.json`` (side by side in one run)."""
     on = _load(figures, "pot_online.json")["online"]
 
     def met(ok: bool) -> str:
@@ -699,6 +702,7 @@ RENDERERS = {
     "scan-points": render_scan_points, "unknown-bias": render_unknown_bias,
     "unknown-levers": render_unknown_levers, "unknown-far": render_unknown_far,
     "no-return-speed": render_no_return_speed,
+    **TRANSFER_RENDERERS,
 }
 
 

@@ -1,0 +1,101 @@
+"""Renderers of ``benchmarks/transfer_curve.py``'s figures (``transfer_curve_<split>.json``),
+used by ``benchmarks/report.py``: where transfer pays, per log, and its targets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+LABELS = {"knn": "kNN floor", "bhm": "BHM (= RePOT without transport)", "repot": "RePOT",
+          "repot-lattice": "RePOT, lattice projection", "pot": "POT", "abhm": "ABHM"}
+ORDER = ["knn", "bhm", "repot", "repot-lattice", "pot", "abhm"]
+
+
+def _doc(figures: Path, split: str) -> dict:
+    return json.loads((figures / f"transfer_curve_{split}.json").read_text())
+
+
+def _f(x, nd: int = 3) -> str:
+    return "n/a" if x is None else f"{x:.{nd}f}"
+
+
+def _rows(doc: dict) -> list[dict]:
+    return [r for r in doc["rows"] if r["model"] in ORDER]
+
+
+def _logs(rows: list[dict]) -> list[str]:
+    return list(dict.fromkeys(r["dataset"] for r in rows))
+
+
+def _get(rows, log, model, regime, value=0):
+    for r in rows:
+        if (r["dataset"], r["model"], r["regime"], r["value"]) == (log, model, regime, value):
+            return r
+    return None
+
+
+def render_transfer_cold(figures: Path, split: str) -> list[str]:
+    """AUC / NLL after 1, 2, 4, ... scans seen (each on the next scans), every log and model."""
+    doc = _doc(figures, split)
+    rows = _rows(doc)
+    at = doc["at"]
+    out = ["| log | model | " + " | ".join(f"{a} scan{'s' if a > 1 else ''}" for a in at) + " |",
+           "|---|---|" + "---|" * len(at)]
+    for log in _logs(rows):
+        for m in ORDER:
+            r = _get(rows, log, m, "forward")
+            if r is None:
+                continue
+            cells = [f"{_f(c['auc'])} / {_f(c['nll'])}" for c in r["per_checkpoint"]]
+            out.append(f"| {log} | {LABELS[m]} | " + " | ".join(cells) + " |")
+    return out
+
+
+def render_transfer_sparse(figures: Path, split: str) -> list[str]:
+    """AUC / NLL keeping 1 of 32 and 1 of 64 beams, and the whole time per scan (ms)."""
+    doc = _doc(figures, split)
+    rows = _rows(doc)
+    ks = doc["keep_every"]
+    out = ["| log | model | " + " | ".join(f"1 of {k} beams" for k in ks)
+           + f" | ms per scan (1 of {ks[0]}) |",
+           "|---|---|" + "---|" * (len(ks) + 1)]
+    for log in _logs(rows):
+        for m in ORDER:
+            rs = [_get(rows, log, m, "sparse", k) for k in ks]
+            if all(r is None for r in rs):
+                continue
+            cells = ["not run" if r is None else f"{_f(r['auc'])} / {_f(r['nll'])}" for r in rs]
+            ms = "" if rs[0] is None else f"{rs[0]['fit_ms_per_scan']:.1f}"
+            out.append(f"| {log} | {LABELS[m]} | " + " | ".join(cells) + f" | {ms} |")
+    return out
+
+
+def render_transfer_targets(figures: Path, split: str = "dev") -> list[str]:
+    """RePOT against BHM (its no-transport ablation) where the target has little data:
+    ΔAUC and ΔNLL (RePOT minus BHM) after 1, 2 and 4 scans and at 1 of 32 beams, and the
+    time per scan against BHM's, per log."""
+    doc = _doc(figures, split)
+    rows = _rows(doc)
+    at = [a for a in doc["at"] if a <= 4]
+    head = [f"{a} scan{'s' if a > 1 else ''}" for a in at] + ["1 of 32 beams"]
+    out = ["| log | " + " | ".join(f"ΔAUC / ΔNLL, {h}" for h in head)
+           + " | RePOT / BHM time per scan |", "|---|" + "---|" * (len(head) + 1)]
+    for log in _logs(rows):
+        rep, bhm = _get(rows, log, "repot", "forward"), _get(rows, log, "bhm", "forward")
+        rs, bs = _get(rows, log, "repot", "sparse", 32), _get(rows, log, "bhm", "sparse", 32)
+        if None in (rep, bhm, rs, bs):
+            continue
+        cells = []
+        for a in at:
+            c = next(x for x in rep["per_checkpoint"] if x["at"] == a)
+            d = next(x for x in bhm["per_checkpoint"] if x["at"] == a)
+            da = None if None in (c["auc"], d["auc"]) else c["auc"] - d["auc"]
+            cells.append(f"{'n/a' if da is None else f'{da:+.3f}'} / {c['nll'] - d['nll']:+.3f}")
+        cells.append(f"{rs['auc'] - bs['auc']:+.3f} / {rs['nll'] - bs['nll']:+.3f}")
+        ratio = rs["fit_ms_per_scan"] / max(bs["fit_ms_per_scan"], 1e-9)
+        out.append(f"| {log} | " + " | ".join(cells) + f" | {ratio:.0f}x |")
+    return out
+
+
+RENDERERS = {"transfer-cold": render_transfer_cold, "transfer-sparse": render_transfer_sparse,
+             "transfer-targets": render_transfer_targets}
