@@ -34,13 +34,23 @@ from .data.points import LabelledPoints
 from .data.scan import ScanSequence
 from .data.splits import PROTOCOLS, check_protocol_options
 from .errors import ValidationError
+from .evaluation.registry import (
+    ModelSpec,
+    check_model_params,
+    model_names,
+    model_options,
+    model_spec,
+    register_model,
+    unregister_model,
+)
 from .evaluation.runner import MODELS, EvaluationResult, evaluate
 from .experiments.common import write_json
 
 __all__ = ["fit_dataset", "describe", "run_demo", "write_json",
            "build_atom_dictionary", "transfer_dataset", "evaluate", "EvaluationResult",
            "check_protocol_options", "check_output_file", "plot_calibration", "MODELS",
-           "PROTOCOLS"]
+           "PROTOCOLS", "ModelSpec", "register_model", "unregister_model", "model_names",
+           "model_options", "model_spec"]
 
 log = logging.getLogger(__name__)
 
@@ -54,12 +64,13 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
     """Fit a model on a whole dataset, scan by scan (point data: grouped by scan id).
 
     BHM goes through :func:`potmap.models.pipeline.map_scans`; ABHM is fitted by regions
-    (:func:`potmap.models.abhm.fit_abhm_scans`).
+    (:func:`potmap.models.abhm.fit_abhm_scans`); a registered model as its registration says
+    (``model_names(fittable=True)``).
 
     Parameters
     ----------
     data : ScanSequence or LabelledPoints
-    model : {"bhm", "abhm"}
+    model : {"bhm", "abhm"} or another registered model that fit takes
     params : dict, optional
         The model's constructor parameters.
     free_density : float, optional
@@ -107,56 +118,30 @@ def fit_dataset(data: ScanSequence | LabelledPoints, model: str = "bhm", *,
 
 def _fit_dataset(data, model, params, free_density, free_range, random_state, progress,
                  callback, pub):
-    from .evaluation.runner import make_model
-    from .models.pipeline import map_scans
-
     if isinstance(data, LabelledPoints) and (free_density is not None or free_range is not None):
         raise ValidationError(
             f"free_density and free_range apply to scans; these are labelled points (sampled "
             f"already), got free_density={free_density!r}, free_range={free_range!r}")
-    if model == "abhm":
-        from .models.abhm import TiledABHM, fit_abhm_scans
-
-        if isinstance(data, ScanSequence):
-            return fit_abhm_scans(data, free_density=free_density, free_range=free_range,
-                                  random_state=random_state, **(params or {}),
-                                  callback=progress,
-                                  on_region=None if pub is None else pub.region_hook(data))
-        from .models.abhm import AutomorphingHilbertMap
-
-        return TiledABHM(AutomorphingHilbertMap(random_state=random_state, **(params or {})),
-                         random_state=random_state).fit(data.X, data.y)
-    if model != "bhm":
-        raise ValidationError(f"model must be 'bhm' or 'abhm' for fit (got {model!r}); "
-                              "OctoMap is available as a baseline in evaluate")
-    est = make_model(model, **(params or {}))
-    if isinstance(data, ScanSequence):
-        if len(data) == 0:
-            raise ValidationError("the dataset has no scans")
-        if est.area is None:
-            est.area = data.bounds()
-        items = data
-        kw = {"free_density": free_density, "free_range": free_range,
-              "random_state": random_state}
-    elif isinstance(data, LabelledPoints):
-        if len(data) == 0:
-            raise ValidationError("the dataset has no points")
-        if est.area is None:
-            est.area = (*data.X.min(0), *data.X.max(0))
-        items = np.unique(data.scan).tolist()
-        kw = {}
-    else:
+    fittable = model_names(fittable=True)
+    if model not in fittable:
+        raise ValidationError(f"model must be one of {fittable} for fit, got {model!r}"
+                              + ("; the others are scored by evaluate"
+                                 if model in model_names() else ""))
+    spec = model_spec(model)
+    params = check_model_params(model, params)
+    if not isinstance(data, (ScanSequence, LabelledPoints)):
         raise ValidationError(
             f"data must be scans or labelled points, got {type(data).__name__}")
     report = progress
-    if callback is not None:
+    if callback is not None and spec.sequential:  # called per scan (or per scan id)
+        items = data if isinstance(data, ScanSequence) else np.unique(data.scan).tolist()
+
         def report(done: int, total: int) -> None:
             callback(done - 1, items[done - 1])
             if progress is not None:
                 progress(done, total)
-    if pub is not None and isinstance(data, ScanSequence):
-        report = pub.scan_hook(est, data, report)
-    return map_scans(est, data, progress=report, **kw)
+    return spec.fit_data(data, params, free_density=free_density, free_range=free_range,
+                         random_state=random_state, progress=report, live=pub)
 
 
 def build_atom_dictionary(sources, *, maps=None, source_model: str = "abhm", n_atoms: int = 6,
@@ -178,30 +163,14 @@ def build_atom_dictionary(sources, *, maps=None, source_model: str = "abhm", n_a
 def describe(model) -> dict:
     """A JSON-serialisable summary of a fitted model, an atom dictionary, a scan sequence or a
     tile store (what ``potmap info`` prints)."""
-    from .models import BayesianHilbertMap, KernelMap
-    from .plotting import model_bounds
+    from .evaluation.builtin_models import describe_kernels
+    from .evaluation.registry import describe_model
 
-    if isinstance(model, BayesianHilbertMap):
-        g = model.grid_
-        return {"kind": "bhm", "params": {k: v for k, v in model.get_params().items()},
-                "n_weights": int(model.n_weights_), "grid_shape": list(g.shape),
-                "hinge_spacing": g.spacing, "gamma": g.gamma, "lengthscale": g.lengthscale,
-                "coarse_grid": None if len(model.grids_) == 1 else {
-                    "shape": list(model.grids_[1].shape), "spacing": model.grids_[1].spacing,
-                    "lengthscale": model.grids_[1].lengthscale},
-                "bounds": list(model_bounds(model)), "n_scans": int(model.n_scans_)}
-    if isinstance(model, KernelMap):
-        return {"kind": "kernel-map", "n_kernels": len(model),
-                "bounds": list(model.bounds()) if len(model) else None,
-                "gamma_median": float(np.median(model.gammas)) if len(model) else None,
-                "bias": [model.bias_mean, model.bias_var], "extra": sorted(model.extra)}
-    if hasattr(model, "to_kernel_map"):  # ABHM and tiled ABHM
-        km = model.to_kernel_map()
-        return {"kind": type(model).__name__, "n_kernels": len(km),
-                "bounds": list(km.bounds()) if len(km) else None,
-                "gamma_median": float(np.median(km.gammas)) if len(km) else None,
-                "lengthscale_median": float(np.median(1 / np.sqrt(2 * km.gammas)))
-                if len(km) else None}
+    d = describe_model(model)  # a registered model's own description
+    if d is not None:
+        return d
+    if hasattr(model, "to_kernel_map"):  # any other model that exports its kernels
+        return describe_kernels(model)
     from .mapping.tiles import TileStore
     from .transport import AtomDictionary
 
@@ -499,13 +468,6 @@ def describe_file(model_file: str | Path) -> dict:
         meta = header.get("meta")
         return {"kind": kind, "version": header.get("version"),
                 **(meta if isinstance(meta, dict) else {})}
-    if kind == "online-repot":
-        from .transport import OnlineRePOT
-
-        model = OnlineRePOT.load(path)
-        return {**describe(model.bhm_), "kind": "online-repot",
-                "n_scans": int(model.n_scans_), "n_transported": int(model.n_transported_),
-                "n_primed": int(model.n_primed_)}
     if kind is None and path.is_file() and path.suffix == ".json":
         import json
 
@@ -618,7 +580,6 @@ def check_command_options(command: str, **options: Any) -> dict:
     from ._validation import check_int, check_positive
     from .data.raster import check_area
     from .data.sampling import check_sampling
-    from .evaluation.runner import make_model
     from .io.formats import check_format
 
     o = {k: v for k, v in options.items() if v is not None}
@@ -626,21 +587,14 @@ def check_command_options(command: str, **options: Any) -> dict:
         check_format(o["format"])
     used: dict = {}
     if command in ("fit", "evaluate"):
-        models = ("bhm", "abhm") if command == "fit" else MODELS
-        check_in("model", o.get("model", "bhm"), models)
+        model = o.get("model", "bhm")
+        check_in("model", model, model_names(fittable=command == "fit"))
         check_sampling(o.get("free_density"), None, o.get("free_range"))
-        model, params = o.get("model", "bhm"), dict(o.get("params") or {})
-        if model == "bhm":
-            est = make_model("bhm", **params)
-            p = est._validated()
-            used = {"hinge_spacing": p["spacing"], "lengthscale": _lengthscale(p["gamma"]),
-                    "prior_var": p["prior_var"]}
-        elif model == "knn":
-            used = make_model("knn", **params).get_params()
-        elif model == "octomap":
-            res = make_model("octomap", **params).resolution
-            used = {"resolution": check_positive("resolution", res)}
-        if model in ("pot", "repot", "repot-batch") and o.get("atoms") is None:
+        spec = model_spec(model)
+        params = check_model_params(model, o.get("params"))
+        if spec.used_params is not None:
+            used = spec.used_params(params)
+        if spec.needs_atoms and o.get("atoms") is None:
             raise ValidationError(f"model {model!r} needs atoms: pass atoms= (or --atoms FILE)")
     elif command == "atoms build":
         from .transport.atoms import SOURCE_MODELS
@@ -688,11 +642,6 @@ def check_command_options(command: str, **options: Any) -> dict:
     else:
         raise ValidationError(f"no options to check for command {command!r}")
     return used
-
-
-def _lengthscale(gamma: float) -> float:
-    """The RBF lengthscale of ``gamma`` (``exp(-gamma d^2)``), rounded to 12 digits."""
-    return float(round(1.0 / np.sqrt(2.0 * gamma), 12))
 
 
 __all__ += ["check_command_options", "load_dataset", "load_atoms", "load_model_file", "plot_model_file", "describe_file",

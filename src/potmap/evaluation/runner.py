@@ -9,6 +9,7 @@ training stream once, in order, and are scored at each checkpoint of the protoco
 
 from __future__ import annotations
 
+import inspect
 import logging
 import time
 from collections.abc import Callable
@@ -24,21 +25,21 @@ from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN
 from ..data.scan import ScanSequence
 from ..data.splits import EvaluationPlan, make_plan
 from ..errors import ValidationError
-from ..models.bhm import compile_kernels
 from .metrics import Metrics, compute_metrics, reliability
 from .pipeline import Run, run_sequential, test_train_distances
-from .transfer import TRANSFER_MODELS, run_transfer
+from .registry import ModelSpec, check_model_params, make_model, model_names, model_spec
+from .transfer import TRANSFER_MODELS
 
 __all__ = ["EvaluationResult", "evaluate", "evaluate_transfer", "make_model", "MODELS",
            "SEQUENTIAL", "raster", "time_query", "test_train_distances"]
 
 log = logging.getLogger(__name__)
 
-MODELS = ("knn", "bhm", "octomap", "abhm", "pot", "repot", "repot-batch")
-TRANSFER = TRANSFER_MODELS
+#: potmap's own models (:mod:`potmap.evaluation.builtin_models`); ``model_names()`` of
+#: :mod:`potmap.evaluation.registry` has every registered one
+MODELS = model_names()
 #: models that absorb the training stream once, in order (the others are refitted per checkpoint)
-SEQUENTIAL = ("knn", "bhm", "octomap", "pot", "repot")
-_NEEDS_SCANS = ("octomap", "pot", "repot", "repot-batch")
+SEQUENTIAL = tuple(n for n in MODELS if model_spec(n).sequential)
 
 
 @dataclass
@@ -115,35 +116,6 @@ class EvaluationResult:
                        self.n_test_free, self.acc_balanced, self.nll_balanced, self.ece)
 
 
-def make_model(name: str, **params):
-    """A fresh, unfitted model by name (``knn``, ``bhm``, ``octomap`` or ``abhm``) with keyword
-    parameters. ``pot`` and ``repot`` are built from atoms (:func:`evaluate` with ``atoms=``).
-
-    Examples
-    --------
-    >>> make_model("knn", n_neighbors=3).n_neighbors
-    3
-    """
-    check_in("model", name, MODELS)
-    if name in TRANSFER:
-        raise ValidationError(f"model {name!r} is built from atoms: use evaluate(..., atoms=...)")
-    if name == "knn":
-        from ..models.knn import KNNVote
-
-        return KNNVote(**params)
-    if name == "abhm":
-        from ..models.abhm import AutomorphingHilbertMap
-
-        return AutomorphingHilbertMap(**params)
-    if name == "bhm":
-        from ..models.bhm import BayesianHilbertMap
-
-        return BayesianHilbertMap(**params)
-    from ..models.octomap import OctoMapBaseline
-
-    return OctoMapBaseline(**params)
-
-
 def time_query(model, bounds, *, max_points: int = 1_000_000, resolution: float = 0.1) -> float:
     """Microseconds per point to predict a full map raster (at most ``max_points`` points)."""
     xmin, ymin, xmax, ymax = bounds
@@ -172,7 +144,8 @@ def _run_points_model(est, plan: EvaluationPlan, progress) -> Run:
     return Run(p, times, fit_s, n_train, est)
 
 
-def _run_octomap(est, plan: EvaluationPlan, progress) -> Run:
+def _run_scans_model(est, plan: EvaluationPlan, progress) -> Run:
+    """octomap: the training scans, one at a time."""
     scans = plan.train_scans
 
     def absorb(i: int) -> int:
@@ -184,25 +157,42 @@ def _run_octomap(est, plan: EvaluationPlan, progress) -> Run:
     return Run(p, times, fit_s, n_train, est)
 
 
-def _run_abhm(plan: EvaluationPlan, params: dict, seed: int) -> Run:
-    from ..models.abhm import AutomorphingHilbertMap, TiledABHM
-
-    tile_kw = {k: params.pop(k) for k in ("region_size", "border") if k in params}
-    out, fit_s, n_train, km = [], 0.0, 0, None
+def _run_batch(spec: ModelSpec, plan: EvaluationPlan, params: dict, seed: int) -> Run:
+    """A batch points model: built and fitted afresh on all the training points at every
+    checkpoint (``fit(X, y, groups=scan_ids)`` where its ``fit`` takes ``groups``)."""
+    out, fit_s, n_train, est = [], 0.0, 0, None
     for k, test in zip(plan.stream_lengths, plan.tests, strict=True):
         train = plan.train_points(k)
         if len(train) == 0:
             raise ValidationError("the split left no training points")
         t0 = time.perf_counter()
-        km = TiledABHM(AutomorphingHilbertMap(random_state=seed, **params), random_state=seed,
-                       **tile_kw).fit(train.X, train.y, groups=train.scan)
+        est = spec.factory(**params, **({"random_state": seed} if spec.seeded else {}))
+        groups = "groups" in inspect.signature(est.fit).parameters
+        est.fit(train.X, train.y, **({"groups": train.scan} if groups else {}))
         fit_s += time.perf_counter() - t0
-        out.append(km.predict_proba(test.X)[:, 1])
+        out.append(est.predict_proba(test.X)[:, 1])
         n_train = len(train)
     n_scans = max(plan.stream_lengths[-1], 1)
-    times = np.full(n_scans, fit_s * 1e3 / n_scans)
-    return Run(out, times, fit_s, n_train, km, {"n_kernels": int(km.n_kernels_),
-                                                 "n_fits": len(plan.tests)})
+    extra = {"n_fits": len(plan.tests)}
+    if getattr(est, "n_kernels_", None) is not None:
+        extra["n_kernels"] = int(est.n_kernels_)
+    return Run(out, np.full(n_scans, fit_s * 1e3 / n_scans), fit_s, n_train, est, extra)
+
+
+def _run(spec: ModelSpec, plan: EvaluationPlan, data, params: dict, seed: int, progress,
+         atoms) -> Run:
+    """Run ``spec``'s model over ``plan``: its own ``run``, else by its input and whether it
+    is sequential."""
+    if spec.run is not None:
+        return spec.run(plan, params, seed=seed, progress=progress, atoms=atoms)
+    if not spec.sequential:
+        return _run_batch(spec, plan, params, seed)
+    est = spec.factory(**params, **({"random_state": seed} if spec.seeded else {}))
+    if spec.area and est.area is None:
+        est.area = (tuple(np.r_[data.X.min(0), data.X.max(0)])
+                    if isinstance(data, LabelledPoints) else plan.train_scans.bounds())
+    run = _run_scans_model if spec.input == "scans" else _run_points_model
+    return run(est, plan, progress)
 
 
 def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protocol: str = "beams",
@@ -225,12 +215,14 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
         ``knn`` is the floor (a vote of the 5 nearest training points, no map); ``pot``,
         ``repot`` (online RePOT) and ``repot-batch`` (the batch refinement) transfer ``atoms``
         (an AtomDictionary or its file) into the training scans;
-        ``abhm`` fits the automorphing map by regions on the training points.
+        ``abhm`` fits the automorphing map by regions on the training points. Any model
+        registered with :func:`potmap.evaluation.registry.register_model` too.
     protocol : {"beams", "blocks", "sparse", "forward"}
         See :mod:`potmap.data.splits`.
     seed : int
     params : dict, optional
-        Keyword parameters of the model.
+        Keyword parameters of the model; one it does not take is a ValidationError naming
+        what it takes (:func:`potmap.evaluation.registry.model_options`).
     keep_every : int, optional
         ``sparse`` only: training keeps every ``keep_every``-th non-test beam (default 8).
     horizon, checkpoints : int, optional
@@ -257,29 +249,20 @@ def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protoco
     >>> [c["at"] for c in r.per_checkpoint]
     [1, 2, 4]
     """
-    params = dict(params or {})
-    check_in("model", model, MODELS)
+    spec = model_spec(model)
+    params = check_model_params(model, params)
     plan = make_plan(data, protocol, seed, keep_every=keep_every, horizon=horizon,
                      checkpoints=checkpoints, at=at, free_density=free_density, margin=margin)
-    if model in _NEEDS_SCANS and plan.train_scans is None:
+    if spec.needs_scans and plan.train_scans is None:
         raise ValidationError(f"model {model!r} needs scans (poses and beams), got point data")
     if len(plan) == 0:
         raise ValidationError("the split left no training scans")
     if any(len(t) == 0 for t in plan.tests):
         raise ValidationError("the hold-out has no test points")
-    if model in ("bhm", "abhm", "repot"):
-        compile_kernels()  # BHM's compiled update: its JIT (or cache load) is not timed
-    if model in TRANSFER:
-        run = run_transfer(plan, model, atoms, params, seed, progress)
-    elif model == "abhm":
-        run = _run_abhm(plan, params, seed)
-    else:
-        est = make_model(model, **params)
-        if model == "bhm" and est.area is None:
-            est.area = (tuple(np.r_[data.X.min(0), data.X.max(0)])
-                        if isinstance(data, LabelledPoints) else plan.train_scans.bounds())
-        run = (_run_octomap if model == "octomap" else _run_points_model)(est, plan, progress)
-    return _result(plan, model, run, data, params, measure_query)
+    if spec.warm_up is not None:
+        spec.warm_up()  # e.g. BHM's compiled update: its JIT (or cache load) is not timed
+    run = _run(spec, plan, data, params, seed, progress, atoms)
+    return _result(plan, spec, run, data, params, measure_query)
 
 
 def _recorded_params(params: dict) -> dict:
@@ -314,7 +297,7 @@ def _per_checkpoint(plan: EvaluationPlan, run: Run) -> list[dict[str, Any]]:
     return out
 
 
-def _result(plan: EvaluationPlan, model: str, run: Run, data, params: dict,
+def _result(plan: EvaluationPlan, spec: ModelSpec, run: Run, data, params: dict,
             measure_query: bool) -> EvaluationResult:
     y = np.concatenate([t.y for t in plan.tests])
     p = np.concatenate(run.p)
@@ -323,14 +306,14 @@ def _result(plan: EvaluationPlan, model: str, run: Run, data, params: dict,
     bounds = (*data.X.min(0), *data.X.max(0)) if isinstance(data, LabelledPoints) \
         else data.bounds()
     q_us = float("nan")
-    if measure_query and (model not in TRANSFER or run.extra.get("n_kernels", 1)):
+    if measure_query and (not spec.needs_atoms or run.extra.get("n_kernels", 1)):
         q_us = time_query(run.model, bounds)
     times = run.times_ms if run.times_ms.size else np.zeros(1)
     n_scans = plan.stream_lengths[-1]
     extra = dict(run.extra)
     median = extra.pop("fit_ms_per_scan_median", float(np.median(times)))
     return EvaluationResult(
-        model=model, protocol=plan.protocol, seed=int(plan.seed), acc=m.acc, auc=m.auc,
+        model=spec.name, protocol=plan.protocol, seed=int(plan.seed), acc=m.acc, auc=m.auc,
         nll=m.nll, n_train=int(run.n_train), n_test=m.n, n_train_scans=int(n_scans),
         fit_s=float(run.fit_s), fit_ms_per_scan=float(extra.pop("fit_ms_per_scan",
                                                                 times.mean())),
