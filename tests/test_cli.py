@@ -144,10 +144,11 @@ def test_fit_free_range_reaches_the_map(tmp_path):
     assert r.exit_code != 0 and "free_range" in r.output
 
 
-def test_fit_abhm_refuses_bhm_options(tmp_path):
+def test_fit_abhm_refuses_an_option_it_does_not_take(tmp_path):
     scans = tmp_path / "s.npz"
     assert runner.invoke(app, ["simulate", "--world", "indoor", "--scans", "3", "--seed", "0",
                                "--out", str(scans)]).exit_code == 0
     r = runner.invoke(app, ["fit", str(scans), "--model", "abhm", "--out",
                             str(tmp_path / "a.npz"), "--prior-var", "5"])
-    assert r.exit_code != 0 and "BHM options" in r.output and "prior_var" in r.output
+    assert r.exit_code == 2 and "--model abhm does not take --prior-var" in r.output
+    assert "prior_weight_std" in r.output and not (tmp_path / "a.npz").exists()

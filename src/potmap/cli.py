@@ -18,7 +18,15 @@ from .errors import PotmapError, ValidationError
 
 class _Command(TyperCommand):
     """A command whose usage line names its arguments in capitals (``potmap fit [OPTIONS]
-    DATA``), as click does, instead of typer's ``{data}``."""
+    DATA``), as click does, instead of typer's ``{data}``, and whose help names the models
+    registered when it is shown (``{models}``: see :func:`_model_help`)."""
+
+    def format_help(self, ctx, formatter) -> None:
+        for param in self.get_params(ctx):
+            text = getattr(param, "help", None)
+            if text and "{" in text:
+                param.help = _model_help(text, self.name or "")
+        super().format_help(ctx, formatter)
 
     def collect_usage_pieces(self, ctx) -> list[str]:
         pieces = [self.options_metavar] if self.options_metavar else []
@@ -191,17 +199,46 @@ def _int_list(option: str, text: str) -> list[int]:
                               f"{text!r} ({what})") from None
 
 
-def _params(hinge_spacing, lengthscale, prior_var, resolution=None) -> dict:
-    p = {}
-    if hinge_spacing is not None:
-        p["hinge_spacing"] = hinge_spacing
-    if lengthscale is not None:
-        p["lengthscale"] = lengthscale
-    if prior_var is not None:
-        p["prior_var"] = prior_var
-    if resolution is not None:
-        p["resolution"] = resolution
-    return p
+#: the model options the command line sets (fit and evaluate), by their flags
+_MODEL_FLAGS = {"hinge_spacing": "--hinge-spacing", "lengthscale": "--lengthscale",
+                "prior_var": "--prior-var", "resolution": "--resolution"}
+
+
+def _model_choices(command: str) -> tuple[str, ...]:
+    """What ``--model`` of ``command`` takes: the registered models (fit: those it fits)."""
+    from .api import model_names
+
+    return model_names(fittable=command == "fit")
+
+
+def _model_help(text: str, command: str) -> str:
+    """``text`` with ``{models}`` filled in: the models ``--model`` of ``command`` takes, each
+    with its few words, from the model registry (so the help lists what is registered)."""
+    from .api import model_spec
+
+    models = [n + (f" ({model_spec(n).help})" if model_spec(n).help else "")
+              for n in _model_choices(command)]
+    listed = models[0] if len(models) == 1 else f"{', '.join(models[:-1])} or {models[-1]}"
+    return text.format(models=listed)
+
+
+def _model_params(command: str, model: str, **given) -> dict:
+    """The model options given on the command line, routed to ``model`` by its registration:
+    one it does not take ends the command with an error naming the flag, the model and what
+    it takes (an unknown model is left to the command's own check, which names it)."""
+    params = {k: v for k, v in given.items() if v is not None}
+    if not params or model not in _model_choices(command):
+        return params
+    from .api import model_options
+
+    takes = model_options(model)
+    bad = [_MODEL_FLAGS[k] for k in params if k not in takes]
+    if bad:
+        here = [_MODEL_FLAGS[k] for k in given if k in takes]
+        _fail(ValidationError(
+            f"--model {model} does not take {', '.join(bad)} ({model}'s options: "
+            f"{', '.join(takes) or 'none'}; on the command line: {', '.join(here) or 'none'})"))
+    return params
 
 
 @app.command()
@@ -230,7 +267,7 @@ def demo(out: Path = typer.Option(Path("potmap-demo"), help="output folder"),
 @app.command()
 def fit(data: Path = typer.Argument(..., help="dataset file"),
         out: Path = typer.Option(..., "--out", help="model file to write (.npz)"),
-        model: str = typer.Option("bhm", help="model: bhm or abhm"),
+        model: str = typer.Option("bhm", help="model: {models}"),
         fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
         hinge_spacing: float = typer.Option(None, help="BHM hinge spacing [m]"),
         lengthscale: float = typer.Option(None, help="BHM RBF lengthscale [m]"),
@@ -248,11 +285,8 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
     """Fit a map on a whole dataset and save it."""
     from .api import fit_dataset
 
-    params = _params(hinge_spacing, lengthscale, prior_var)
-    if model != "bhm" and params:
-        _fail(ValidationError(
-            f"--hinge-spacing, --lengthscale and --prior-var are BHM options; "
-            f"--model {model} takes none of them (got {params})"))
+    params = _model_params("fit", model, hinge_spacing=hinge_spacing, lengthscale=lengthscale,
+                           prior_var=prior_var)
     _check("fit", model=model, params=params, format=fmt, free_density=free_density,
            free_range=free_range)
     bar = None
@@ -289,9 +323,7 @@ def fit(data: Path = typer.Argument(..., help="dataset file"),
 
 @app.command()
 def evaluate(data: Path = typer.Argument(..., help="dataset file"),
-             model: str = typer.Option(
-                 "bhm", help="model: knn (the floor), bhm, octomap, abhm, pot, repot (online) or "
-                 "repot-batch"),
+             model: str = typer.Option("bhm", help="model: {models}"),
              atoms: Path = typer.Option(None, help="atom dictionary file (pot, repot)"),
              protocol: str = typer.Option(
                  "beams", help="held-out protocol: beams, blocks, sparse or forward"),
@@ -322,9 +354,8 @@ def evaluate(data: Path = typer.Argument(..., help="dataset file"),
     from .api import plot_calibration as draw_calibration
 
     bar = None
-    params = (_params(hinge_spacing, lengthscale, prior_var,
-                      resolution if model == "octomap" else None)
-              if model in ("bhm", "octomap") else {})
+    params = _model_params("evaluate", model, hinge_spacing=hinge_spacing,
+                           lengthscale=lengthscale, prior_var=prior_var, resolution=resolution)
     used = _check("evaluate", model=model, params=params, format=fmt, atoms=atoms)
     try:
         at_list = None if at is None else _int_list("--at", at)
