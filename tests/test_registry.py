@@ -6,6 +6,7 @@ from __future__ import annotations
 import inspect
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -282,3 +283,19 @@ def test_cli_model_help_is_unchanged_for_the_builtin_models():
     r = runner.invoke(app, ["evaluate", "--help"], terminal_width=100)
     assert ("model: knn (the floor), bhm, octomap, abhm, pot, repot (online) or repot-batch"
             in " ".join(r.output.split()))
+
+
+def test_the_adding_a_model_example_of_the_docs_runs():
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "architecture.md").read_text()
+    section = doc[doc.index("## Adding a model"):]
+    code = section[section.index("```python\n") + 10:section.index("```\n", 10)]
+    scope: dict = {}
+    try:
+        exec(compile(code, "architecture.md", "exec"), scope)
+        assert scope["r"].model == "constant" and scope["r"].n_checkpoints == 2
+        assert model_options("constant") == ("p",) and "constant" in model_names(fittable=True)
+        with pytest.raises(ValidationError, match="q is not an option of model 'constant'"):
+            api.evaluate(simulate("indoor", n_scans=5, seed=0), "constant", params={"q": 1})
+    finally:
+        if "constant" in model_names():
+            unregister_model("constant")
