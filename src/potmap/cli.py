@@ -24,7 +24,7 @@ class _Command(TyperCommand):
     def format_help(self, ctx, formatter) -> None:
         for param in self.get_params(ctx):
             text = getattr(param, "help", None)
-            if text and "{" in text:
+            if text and "{models}" in text:
                 param.help = _model_help(text, self.name or "")
         super().format_help(ctx, formatter)
 
