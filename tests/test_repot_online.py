@@ -73,11 +73,12 @@ def test_estimator_conventions_and_files(town_transfer, tmp_path):
         OnlineRePOT("atoms.npz").fit(tgt[:2])
 
 
-def test_the_transported_prior_pays_where_the_map_has_not_looked_yet(town_transfer):
-    """``forward`` (the next scans, before the map sees them): online RePOT beats BHM fitted on
-    the same points with its own lattice and prior (online RePOT without the transport), and
-    the single-lattice BHM. Measured, not a law: on ``sparse`` the prior costs AUC here, and
-    BHM at its own defaults (``prior_var=30``) is ahead of both (docs/transport.md)."""
+def test_the_transported_kernels_cost_little_where_the_map_has_not_looked_yet(town_transfer):
+    """``forward`` (the next scans, before the map sees them): online RePOT is BHM (its own
+    lattices, prior and points) plus the transported kernels, and those kernels cost the map
+    little AUC and NLL there, where a wrong prior would show; the single-lattice BHM is below
+    both on NLL. Measured, not a law: on the shared logs RePOT is about BHM's equal, not above
+    it (docs/transport.md)."""
     from potmap.models.bhm import SINGLE_SCALE
 
     atoms, tgt = town_transfer
@@ -89,8 +90,9 @@ def test_the_transported_prior_pays_where_the_map_has_not_looked_yet(town_transf
     single = evaluate(tgt, "bhm", protocol="forward", seed=0, measure_query=False,
                       params={**SINGLE_SCALE, "hinge_spacing": 1.0}, **kw)
     assert rep["n_train"] == same.n_train          # exactly BHM's training points
-    assert rep["auc"] >= single.auc - 0.002, rep["auc"]
-    assert rep["nll"] < same.nll < single.nll, (rep["nll"], same.nll)
+    assert rep["auc"] >= same.auc - 0.002, (rep["auc"], same.auc)
+    assert rep["nll"] <= same.nll + 0.005, (rep["nll"], same.nll)
+    assert max(rep["nll"], same.nll) < single.nll
     assert 0 < rep["n_transported_scans"] < len(tgt) and rep["n_primed"] > 0
 
 
