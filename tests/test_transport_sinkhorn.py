@@ -190,3 +190,20 @@ def test_sqeuclidean_cost_normalisations():
     assert float(s[0]) == pytest.approx(4.5)
     C, s = sqeuclidean_cost(X, Y, cost_norm=2.0)
     np.testing.assert_allclose(C.numpy(), [[2.0], [2.5]])
+
+
+def test_newton_polishes_a_batch_of_scan_sector_sizes_with_several_threads():
+    # five problems of two 144-beam sectors each (n + m = 288), the batch a 360-beam scan's
+    # couplings make, solved with two intra-op threads: Newton's systems are solved correctly
+    # (torch's batched LU is not, there) and every problem reaches a tight tolerance
+    rng = np.random.default_rng(3)
+    X = np.stack([np.c_[rng.uniform(0, 4, 144), rng.choice([0.0, 2.0], 144)] for _ in range(5)])
+    Y = X + rng.normal(scale=0.02, size=X.shape) + [0.3, 0.1]
+    old = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        r = sinkhorn_points(X, Y, eps=0.01, tol=1e-9, max_iter=300, warn=False)
+    finally:
+        torch.set_num_threads(old)
+    assert r.all_converged, r.marginal_error
+    assert float(r.marginal_error.max()) <= 1e-9

@@ -30,10 +30,11 @@ from ._sinkhorn_newton import (
 _OMEGA_MAX = 1.9
 #: marginal error at which an intermediate eps level stops (capped by iters_per_level)
 _LEVEL_TOL = 1e-3
-#: problems with n + m at most this get Sinkhorn-Newton polishing (method="auto", float64)
-_NEWTON_MAX = 256
-#: ... and batches whose Newton systems cost at most this (B (n + m)^3)
-_NEWTON_FLOPS = 4e7
+#: problems with n + m at most this get Sinkhorn-Newton polishing (method="auto", float64):
+#: two sectors of a 360-beam scan (144 beams each) and a margin
+_NEWTON_MAX = 320
+#: ... and batches whose Newton systems cost at most this (B (n + m)^3: five such sectors)
+_NEWTON_FLOPS = 2e8
 #: ... once Sinkhorn has brought the marginal error below this
 _NEWTON_SWITCH = 1e-2
 
@@ -293,11 +294,14 @@ def _dense_solve(C, la, lb, levels, max_iter, tol, ce, ipl, method, relax=True,
     if out is None:
         out = (*_dense_loop(C, la, lb, levels, max_iter, tol_s, ce, ipl, relax, level_tol), None)
     if use_newton and float(out[2].max()) > tol:
-        f, g, err, steps = _newton_polish(C, la, lb, out[0], out[1], levels[-1], tol)
-        if torch.isfinite(err).all():
-            better = err < out[2]
-            f = torch.where(better[:, None], f, out[0])
-            g = torch.where(better[:, None], g, out[1])
-            err = torch.where(better, err, out[2])
-            out = (f, g, err, out[3] + steps, None)
+        # only the problems Sinkhorn left above tol; each keeps Newton's result where it is
+        # finite and better (one problem's failure does not discard the others')
+        idx = torch.nonzero(out[2] > tol)[:, 0]
+        f, g, err, steps = _newton_polish(C[idx], la[idx], lb[idx], out[0][idx], out[1][idx],
+                                          levels[-1], tol)
+        better = (torch.isfinite(err) & (err < out[2][idx]) & torch.isfinite(f).all(1)
+                  & torch.isfinite(g).all(1))
+        F, G, E = out[0].clone(), out[1].clone(), out[2].clone()
+        F[idx[better]], G[idx[better]], E[idx[better]] = f[better], g[better], err[better]
+        out = (F, G, E, out[3] + steps, None)
     return out

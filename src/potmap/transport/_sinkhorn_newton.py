@@ -4,6 +4,20 @@ from __future__ import annotations
 
 import torch
 
+#: the longest Newton step, in eps, of any potential (a trust region; see the loop)
+_MAX_STEP = 100.0
+
+
+def _solve_spd(H: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """``H x = rhs`` for a batch of symmetric positive definite systems: batched Cholesky, and
+    LU one problem at a time where Cholesky fails (torch's *batched* LU solve returns wrong
+    results with several intra-op threads on CPU for systems of a few hundred unknowns)."""
+    L, info = torch.linalg.cholesky_ex(H)
+    x = torch.cholesky_solve(rhs, L)
+    for i in torch.nonzero(info != 0)[:, 0].tolist():
+        x[i] = torch.linalg.solve(H[i], rhs[i])
+    return x
+
 
 def _newton_polish(C, la, lb, f, g, eps, tol, max_steps: int = 30):
     """Sinkhorn-Newton steps on the dual (Brauer, Clason, Lorenz & Wirth 2017), batched.
@@ -46,9 +60,14 @@ def _newton_polish(C, la, lb, f, g, eps, tol, max_steps: int = 30):
         H = H + eye * (1e-12 * scale[:, None, None] + pad[:, :, None])
         grad = torch.cat([torch.where(mx, a - r, 0.0), torch.where(my, b - c, 0.0)], 1)
         try:
-            delta = eps * torch.linalg.solve(H, grad[:, :, None])[:, :, 0]
+            delta = eps * _solve_spd(H, grad[:, :, None])[:, :, 0]
         except RuntimeError:
             break
+        # a trust region of _MAX_STEP eps per potential: where the plan falls apart into
+        # blocks with (numerically) no mass between them, the Hessian is near-singular along
+        # the shift of one block against the other, and the full step is astronomically long
+        big = delta.abs().amax(1, keepdim=True) / (_MAX_STEP * eps)
+        delta = delta / big.clamp(min=1.0)
         df, dg = delta[:, :n], delta[:, n:]
         t = torch.ones(B, 1, dtype=dt)
         for _ in range(30):
