@@ -48,6 +48,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # no spinning OpenMP threads on shared cores
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -113,9 +114,14 @@ class POTLibraryTransport(ParameterTransport):
 
         T, conv, err = [], [], []
         it_max = 0
+        # the same problem: eps in m^2 on the normalised points is eps / scale_m^2 on their
+        # cost; eps_units="max-cost" is the authors' norm="max"
+        relative = self._p["eps_units"] == "max-cost"
+        reg = eps if relative else eps / self.atoms.scale_m ** 2
         for xs, xt in zip(src, tgt, strict=True):
-            st = ot.da.SinkhornTransport(reg_e=eps, method=self.METHOD,
-                                         max_iter=self._p["hq_max_iter"], tol=tol, norm="max",
+            st = ot.da.SinkhornTransport(reg_e=reg, method=self.METHOD,
+                                         max_iter=self._p["hq_max_iter"], tol=tol,
+                                         norm="max" if relative else None,
                                          out_of_sample_map="ferradans", log=True)
             st.fit(Xs=xs, Xt=xt)
             T.append(st.transform(Xs=xs))
@@ -144,6 +150,8 @@ AUTHORS_SETTINGS = dict(rank_eps=5e-3, hq_eps=5e-4, tol=1e-7, hq_tol=1e-7, rank_
                         hq_max_iter=2000, oos_points="hits", anchor_radius=None, debias=False,
                         rank_dtype=torch.float64)
 AUTHORS = fold_flat("AUTHORS", {}, AUTHORS_SETTINGS, warn=False)
+#: ... their hq_eps is a fraction of each problem's largest cost (norm="max")
+AUTHORS["coupling"] = dataclasses.replace(AUTHORS["coupling"], eps_units="max-cost")
 
 
 def _run(cls, atoms, scans, **kw):
@@ -209,7 +217,7 @@ def speed(atoms, target, n_scans, n_pot_scans, log):
         f"{auth_lib['ms_per_scan']:.1f} (sinkhorn) / {auth_log['ms_per_scan']:.1f} "
         "(sinkhorn_log) ms/scan")
     p = pt._p
-    out["settings"] = {k: p[k] for k in ("rank_eps", "hq_eps", "hq_free_eps", "tol", "hq_tol",
+    out["settings"] = {k: p[k] for k in ("rank_eps", "hq_eps", "hq_free_eps", "eps_units", "tol", "hq_tol",
                                          "hq_free_tol", "rank_max_iter", "hq_max_iter",
                                          "rank_hits", "rank_free", "hq_samples",
                                          "hq_free_samples", "n_sectors", "radius")}

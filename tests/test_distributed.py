@@ -221,6 +221,25 @@ def test_resume_refuses_another_target_or_parameters(atoms, target, tmp_path):
         distributed_transfer(target[:4], atoms, scheduler="sync", tiles=other, **CHEAP)
 
 
+def test_a_journal_of_an_earlier_release_resumes_only_at_its_relative_eps(atoms, target,
+                                                                          tmp_path):
+    from potmap.transport.config import legacy_coupling
+
+    path = tmp_path / "journal"
+    distributed_transfer(target[:4], atoms, scheduler="sync", tiles=path, **CHEAP)
+    rec_path = path / "transfer.json"
+    rec = json.loads(rec_path.read_text())
+    assert rec["version"] == 2
+    # the record an earlier release wrote: version 1, its coupling eps relative and unnamed
+    rec_path.write_text(json.dumps({**rec, "version": 1}))
+    with pytest.raises(ValidationError, match=r"another transport parameters.*an earlier "
+                                              r"release.*eps_units='max-cost'"):
+        distributed_transfer(target[:4], atoms, scheduler="sync", tiles=path, **CHEAP)
+    old = {**CHEAP, "coupling": legacy_coupling(CHEAP["coupling"])}
+    again = distributed_transfer(target[:4], atoms, scheduler="sync", tiles=path, **old)
+    assert again.n_skipped == 4 and again.n_done == 0
+
+
 def test_fused_map_tile_by_tile_equals_the_map_in_memory(atoms, target, serial, tmp_path):
     res = distributed_transfer(target, atoms, scheduler="sync", tiles=tmp_path / "j",
                                tile_size=20.0, aggregate=False, **CHEAP)

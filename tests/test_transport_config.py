@@ -111,7 +111,7 @@ def test_get_params_set_params_nested(no_warnings):
     assert ParameterTransport(**shallow).get_params() == deep       # clone
     cfg = pt.coupling
     pt.set_params(coupling__hq_eps=1e-3, ranking__rank_keep=None, n_sectors=6)
-    assert pt.coupling == dataclasses.replace(cfg, hq_eps=1e-3) and cfg.hq_eps == 2e-3
+    assert pt.coupling == dataclasses.replace(cfg, hq_eps=1e-3) and cfg.hq_eps == "auto"
     assert pt.ranking.rank_keep is None and pt.n_sectors == 6
     # a whole config and one of its fields: the field wins (scikit-learn's order)
     pt.set_params(**{"hinge_map": HingeMapConfig(oos_map="knn"), "hinge_map__anchor_radius": 3.0})
@@ -134,7 +134,7 @@ def test_get_params_set_params_nested(no_warnings):
     (dict(ranking=RankingConfig(rank_dtype=torch.int8)),
      r"ranking\.rank_dtype must be one of torch\.float32, torch\.float64 .*got torch\.int8"),
     (dict(coupling=CouplingConfig(hq_free_eps="x")),
-     r"coupling\.hq_free_eps must be a number, got 'x'"),
+     r"coupling\.hq_free_eps must be 'auto' or a finite number > 0 \(squared metres.*got 'x'"),
     (dict(coupling=CouplingConfig(hq_max_iter=1.5)),
      r"coupling\.hq_max_iter must be an integer, got 1\.5"),
     (dict(hinge_map=HingeMapConfig(oos_map="nearest")),
@@ -196,7 +196,7 @@ def test_online_repot_transport_params(town_transfer, tmp_path):
                                   new.to_kernel_map().weight_mean)
     # saved as JSON, loaded back as configs
     path = new.save(tmp_path / "rep.npz")
-    meta, _ = load_npz(path, kind="online-repot", versions=(1,))
+    meta, _ = load_npz(path, kind="online-repot", versions=(2,))
     assert meta["transport_params"]["coupling"]["hq_samples"] == 1500
     back = OnlineRePOT.load(path, atoms)
     assert back.transport_params == new.transport_params
@@ -207,13 +207,15 @@ def test_online_repot_transport_params(town_transfer, tmp_path):
     meta["params"]["keyframe_novelty"] = 0.5
     old_path = tmp_path / "old.npz"
     save_npz(old_path, kind="online-repot", version=1, meta=meta,
-             arrays={"bhm": load_npz(path, kind="online-repot", versions=(1,))[1]["bhm"]})
+             arrays={"bhm": load_npz(path, kind="online-repot", versions=(2,))[1]["bhm"]})
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         old_back = OnlineRePOT.load(old_path, atoms)
     tp = old_back.transport_.get_params(deep=False)
     assert tp["ranking"] == RankingConfig(rank_keep=4, rank_eps=1e-2)
     assert tp["keyframes"] == KeyframeConfig(keyframe_novelty=0.5, keyframe_cell=2.0)
+    # ... and its coupling keeps the relative eps it ran with (version 1)
+    assert tp["coupling"] == CouplingConfig(hq_samples=400, hq_eps=2e-3, eps_units="max-cost")
 
 
 # ---------------------------------------------------------------------------- Atom.scale_m

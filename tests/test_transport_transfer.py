@@ -227,7 +227,8 @@ def test_bad_input_errors_and_fallbacks(source):
     for cfg in (RankingConfig(rank_eps=0.0), CouplingConfig(hq_eps=0.0),
                 CouplingConfig(hq_free_eps=0.0)):
         name = next(k for k, v in cfg.to_dict().items() if v == 0.0)
-        with pytest.raises(ValidationError, match=rf"{cfg.group}\.{name} must be > 0, got 0\.0"):
+        with pytest.raises(ValidationError,
+                           match=rf"{cfg.group}\.{name} must be (.* )?> 0.*got 0\.0"):
             ParameterTransport(atoms, **{cfg.group: cfg}).fit([scan])
     with pytest.raises(ValidationError, match="n_threads"):
         ParameterTransport(atoms, n_threads=0).fit([scan])

@@ -21,6 +21,7 @@ from ..errors import PotmapError, ValidationError
 from ..features import DEFAULT_CUTOFF
 from ..io.atomic import atomic_write
 from ..models.kernel_map import KernelMap
+from ..transport.config import LEGACY_HQ_EPS
 from .tiles import TileStore
 
 __all__ = ["aggregate_store", "RUN_FILE"]
@@ -28,7 +29,9 @@ __all__ = ["aggregate_store", "RUN_FILE"]
 #: the file, next to a tile store's manifest, that records what the store is a transfer of
 RUN_FILE = "transfer.json"
 _RUN_KIND = "potmap-transfer-run"
-_RUN_VERSION = 1
+#: 2: the coupling eps in m^2; a version-1 record is of a run at the relative eps of earlier
+#: releases (:func:`_legacy_params`)
+_RUN_VERSION = 2
 # parameters that only change how kernels are reduced, not the transported kernels themselves
 _REDUCE_PARAMS = ("aggregation", "delta", "precision", "window")
 
@@ -73,6 +76,15 @@ def _run_record(target, atoms, seed: int, params: dict) -> dict:
             "random_state": seed, "params": kept}
 
 
+def _legacy_params(params: dict) -> dict:
+    """The parameters of a version-1 record as this release names that run: its coupling eps
+    was relative to each problem's largest cost (``eps_units="max-cost"``), at the default
+    of then where it named none."""
+    out = {"eps_units": repr("max-cost"), **params}
+    out.setdefault("hq_eps", repr(LEGACY_HQ_EPS))
+    return dict(sorted(out.items()))
+
+
 def _check_run_record(store: TileStore, record: dict,
                       default_reprs: dict[str, str] | None = None) -> None:
     """Write the run record into a new store, or check that a resumed store matches it.
@@ -87,9 +99,12 @@ def _check_run_record(store: TileStore, record: dict,
             raise PotmapError(f"{path}: corrupt or unreadable transfer record ({exc})") from None
         if not isinstance(have, dict) or have.get("kind") != _RUN_KIND:
             raise PotmapError(f"{path}: not a potmap transfer record")
-        if have.get("version") != _RUN_VERSION:
+        if have.get("version") not in (1, _RUN_VERSION):
             raise PotmapError(f"{path}: transfer record version {have.get('version')!r} is not "
-                              f"supported (this potmap reads [{_RUN_VERSION}])")
+                              f"supported (this potmap reads [1, {_RUN_VERSION}])")
+        legacy = have.get("version") == 1 and isinstance(have.get("params"), dict)
+        if legacy:
+            have = {**have, "params": _legacy_params(have["params"])}
         if default_reprs and isinstance(have.get("params"), dict):
             have = {**have, "params": {k: v for k, v in have["params"].items()
                                        if default_reprs.get(k) != v}}
@@ -97,11 +112,14 @@ def _check_run_record(store: TileStore, record: dict,
                           ("atoms_sha256", "atom dictionary"), ("random_state", "random_state"),
                           ("params", "transport parameters")):
             if have.get(key) != record[key]:
+                hint = (" (a run of an earlier release, at its relative coupling eps: resume "
+                        "with coupling=CouplingConfig(hq_eps=0.002, eps_units='max-cost'))"
+                        if legacy and key == "params" else "")
                 raise ValidationError(
                     f"tiles={str(store.path)!r} holds a transfer with another {what} "
-                    f"({key}: {have.get(key)!r}, this run: {record[key]!r}); allowed: resume "
-                    "with the same target, dictionary, random_state and parameters, or give a "
-                    "new folder")
+                    f"({key}: {have.get(key)!r}, this run: {record[key]!r}){hint}; allowed: "
+                    "resume with the same target, dictionary, random_state and parameters, or "
+                    "give a new folder")
         return
     if store.done_scans():
         raise ValidationError(

@@ -31,6 +31,7 @@ from .._validation import (
 from ..data.sampling import DEFAULT_FREE_DENSITY, scan_to_points
 from ..data.scan import Scan, ScanSequence
 from ..errors import FileFormatError, ValidationError
+from ..features import gamma_to_lengthscale
 from ..io.atomic import load_npz, save_npz
 from ..models.kernel_map import KernelMap
 from .sectors import (
@@ -80,6 +81,11 @@ SOURCE_MODELS = ("auto", "bhm", "abhm")
 
 
 # ---------------------------------------------------------------------------- atoms
+
+
+def _lengthscales(atom: Atom) -> np.ndarray:
+    """An atom's kernel lengthscales ``1 / sqrt(2 gamma)``, metres."""
+    return gamma_to_lengthscale(atom.gammas)
 
 
 @dataclass(eq=False)
@@ -236,6 +242,22 @@ class AtomDictionary(Sequence):
     @property
     def radius(self) -> float:
         return max((a.radius for a in self.atoms), default=DEFAULT_RADIUS)
+
+    def lengthscales(self) -> np.ndarray:
+        """Every kernel's lengthscale ``1 / sqrt(2 gamma)`` in metres, atom after atom."""
+        parts = [_lengthscales(a) for a in self.atoms]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    @property
+    def median_lengthscale(self) -> float:
+        """The median kernel lengthscale of the dictionary, in metres (what
+        ``CouplingConfig(hq_eps="auto")`` ties the coupling's eps to); a dictionary without
+        kernels raises ``ValidationError``."""
+        ls = self.lengthscales()
+        if ls.size == 0:
+            raise ValidationError("the atom dictionary has no kernels, so no median kernel "
+                                  "lengthscale")
+        return float(np.median(ls))
 
     def check_nonempty(self) -> None:
         if len(self) == 0:

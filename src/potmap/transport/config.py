@@ -52,7 +52,8 @@ from .aggregate import AGGREGATIONS
 from .mapping import OOS_MAPS
 
 __all__ = ["AggregatorConfig", "CouplingConfig", "HingeMapConfig", "KeyframeConfig",
-           "RankReuse", "RankingConfig", "CONFIGS", "fold_flat", "settings_from_json", "settings_to_json"]
+           "RankReuse", "RankingConfig", "CONFIGS", "fold_flat", "settings_from_json", "settings_to_json",
+           "AUTO_EPS_FACTOR", "EPS_UNITS", "LEGACY_HQ_EPS", "auto_eps", "legacy_coupling"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -175,7 +176,10 @@ class RankingConfig(_Config):
     rank_coarse_hits : int, default 24
         Hit points per side in the first round (a nested, fixed subsample of the full one).
     rank_eps : float, default 0.005
-        Ranking regularisation (normalised units, no cost normalisation).
+        Ranking regularisation, in squared normalised units: the cost is the squared distance
+        between points in metres / ``scale_m`` (1/50), not normalised per problem, so this is
+        an absolute eps of ``rank_eps * scale_m**2`` = 12.5 m^2 at the default 50 m (the
+        authors' value; a coarse matching that only has to rank candidates).
     tol : float, default 1e-3
         L1 marginal error of the ranking solves (their decisions are identical to those at
         1e-9 on town1 -> town2, costs within 3e-4 relative; ``docs/transport.md``).
@@ -242,17 +246,64 @@ def _check_reuse(name: str, value) -> RankReuse | None:
     return value.validated(name)
 
 
+#: ``hq_eps="auto"``: eps = (AUTO_EPS_FACTOR x the dictionary's median kernel lengthscale)^2
+#: in m^2 (:meth:`CouplingConfig.eps_for`; chosen on the dev logs, ``docs/transport.md``)
+AUTO_EPS_FACTOR = 1.0
+#: the units of the coupling eps: squared metres, or (files of earlier releases) a fraction of
+#: each problem's largest squared distance
+EPS_UNITS = ("m2", "max-cost")
+#: the relative ``hq_eps`` default of earlier releases (``eps_units="max-cost"``)
+LEGACY_HQ_EPS = 2e-3
+
+
+def auto_eps(lengthscale_m: float, factor: float = AUTO_EPS_FACTOR) -> float:
+    """The coupling eps (m^2) of ``hq_eps="auto"`` for kernels of median lengthscale
+    ``lengthscale_m`` metres: ``(factor * lengthscale_m) ** 2``.
+
+    Examples
+    --------
+    >>> round(auto_eps(0.2, factor=2.0), 6)
+    0.16
+    """
+    ls = check_positive("lengthscale_m", lengthscale_m)
+    return (check_positive("factor", factor) * ls) ** 2
+
+
+def _check_eps_value(name: str, value, units: str, *, auto: bool = True) -> float | str:
+    """``value`` checked: "auto" (m2 units only) or a finite number > 0."""
+    allowed = ("'auto' or " if units == "m2" else "") + "a finite number > 0"
+    what = "squared metres" if units == "m2" else "a fraction of each problem's largest cost"
+    if isinstance(value, str) and value == "auto" and units == "m2" and auto:
+        return "auto"
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise ValidationError(f"{name} must be {allowed} ({what}, eps_units={units!r}), got "
+                              f"{value!r}")
+    v = float(value)
+    if not (np.isfinite(v) and v > 0):
+        raise ValidationError(f"{name} must be {allowed} ({what}, eps_units={units!r}), got "
+                              f"{value!r}")
+    return v
+
+
 @dataclass(frozen=True)
 class CouplingConfig(_Config):
     """Step 3: the high-quality transport of the chosen atom onto its sector.
+
+    The coupling's entropic regularisation eps is in **squared metres** of the squared
+    Euclidean cost between the points (``eps_units="m2"``): the entropic plan spreads each
+    point's mass over a Gaussian neighbourhood of variance ``eps / 2``, so the barycentric map
+    smooths the displacement field over about ``sqrt(eps)`` metres, whatever the size of the
+    sector. ``"auto"`` ties it to the width of the kernels it moves.
 
     Parameters
     ----------
     hq_samples : int, default 1500
         Hit points per side (the authors').
-    hq_eps : float, default 2e-3
-        Regularisation on the max-normalised cost (the authors use 5e-4; 2e-3 gives the same
-        AUC and converges, ``docs/transport.md``).
+    hq_eps : "auto" or float, default "auto"
+        Regularisation of the hit solves, m^2. ``"auto"``: ``(AUTO_EPS_FACTOR x median kernel
+        lengthscale of the dictionary)^2`` (:meth:`eps_for`, :func:`auto_eps`), chosen by the
+        displacement error of known rigid motions on the dev logs (``docs/transport.md``). A
+        number is an explicit eps in m^2.
     hq_tol : float, default 1e-7
         L1 marginal error (the authors' tolerance; reached by Sinkhorn followed by
         Sinkhorn-Newton polishing, :mod:`~potmap.transport.sinkhorn`).
@@ -261,8 +312,8 @@ class CouplingConfig(_Config):
     hq_free_samples : int, default 200
         Free points per side of the free-point solves (free-only sectors, and the free points
         of ``oos_points="all"``), solved in their own batch.
-    hq_free_eps : float, optional
-        Their regularisation (default ``hq_eps``).
+    hq_free_eps : "auto", float or None, default None
+        Their regularisation, in the same units (None: the same as ``hq_eps``).
     hq_free_tol : float, default 1e-2
         Their L1 marginal error (too large for Newton polishing; 1e-2 gives the maps of 1e-3
         in fewer iterations, ``docs/architecture.md``).
@@ -273,29 +324,40 @@ class CouplingConfig(_Config):
         barycentric map of a cloud onto itself pulls points towards their local mean by about
         ``sqrt(eps)``; subtracting each atom's self-map (computed once per dictionary) leaves
         the hinges exactly in place for an identical target.
+    eps_units : {"m2", "max-cost"}, default "m2"
+        The units of ``hq_eps`` and ``hq_free_eps``: squared metres, or ``"max-cost"``, the
+        meaning of earlier releases: a fraction of each problem's largest squared distance
+        (the cost divided by its maximum, the authors' ``norm="max"``; there the default was
+        :data:`LEGACY_HQ_EPS` = 2e-3, about 0.01-0.6 m^2 on the dev logs' sectors). Settings
+        saved before this field existed are read with ``"max-cost"`` (:meth:`from_dict`,
+        :func:`settings_from_json`).
 
     Examples
     --------
     >>> c = CouplingConfig(hq_samples=400).check()
-    >>> c["hq_samples"], c["hq_free_eps"] == c["hq_eps"]
-    (400, True)
+    >>> c["hq_samples"], c["hq_eps"], c["hq_free_eps"]
+    (400, 'auto', 'auto')
+    >>> CouplingConfig(hq_eps=0.01).check()["hq_eps"]
+    0.01
     """
 
     group: ClassVar[str] = "coupling"
 
     hq_samples: int = 1500
-    hq_eps: float = 2e-3
+    hq_eps: float | str = "auto"
     hq_tol: float = 1e-7
     hq_max_iter: int = 2000
     hq_free_samples: int = 200
-    hq_free_eps: float | None = None
+    hq_free_eps: float | str | None = None
     hq_free_tol: float = 1e-2
     dtype: torch.dtype = torch.float64
     debias: bool = True
+    eps_units: str = "m2"
 
     def check(self) -> dict[str, Any]:
         n = self._name
-        eps = check_positive(n("hq_eps"), self.hq_eps)
+        units = check_in(n("eps_units"), self.eps_units, EPS_UNITS)
+        eps = _check_eps_value(n("hq_eps"), self.hq_eps, units)
         return dict(
             hq_samples=check_int(n("hq_samples"), self.hq_samples, minimum=1),
             hq_eps=eps,
@@ -303,11 +365,75 @@ class CouplingConfig(_Config):
             hq_max_iter=check_int(n("hq_max_iter"), self.hq_max_iter, minimum=1),
             hq_free_samples=check_int(n("hq_free_samples"), self.hq_free_samples, minimum=1),
             hq_free_eps=(eps if self.hq_free_eps is None
-                         else check_positive(n("hq_free_eps"), self.hq_free_eps)),
+                         else _check_eps_value(n("hq_free_eps"), self.hq_free_eps, units)),
             hq_free_tol=check_positive(n("hq_free_tol"), self.hq_free_tol),
             dtype=self._dtype("dtype"),
             debias=bool(self.debias),
+            eps_units=units,
         )
+
+    def eps_for(self, atoms) -> tuple[float, float]:
+        """The eps of the hit and of the free-point solves for ``atoms`` (an
+        :class:`~potmap.transport.atoms.AtomDictionary`), in :attr:`eps_units`: ``"auto"``
+        resolved with the dictionary's median kernel lengthscale (:func:`auto_eps`).
+
+        Examples
+        --------
+        >>> class Atoms:  # anything with a median_lengthscale in metres
+        ...     median_lengthscale = 0.15
+        >>> [round(e, 6) for e in CouplingConfig().eps_for(Atoms())]
+        [0.0225, 0.0225]
+        >>> CouplingConfig(hq_eps=0.01, hq_free_eps=0.04).eps_for(Atoms())
+        (0.01, 0.04)
+        """
+        c = self.check()
+        if "auto" not in (c["hq_eps"], c["hq_free_eps"]):
+            return c["hq_eps"], c["hq_free_eps"]
+        try:
+            ls = atoms.median_lengthscale
+        except ValidationError as exc:
+            raise ValidationError(f"{self._name('hq_eps')}='auto' needs kernels to take their "
+                                  f"width from ({exc}); give an eps in m^2 instead") from None
+        auto = auto_eps(ls)
+        return tuple(auto if e == "auto" else e for e in (c["hq_eps"], c["hq_free_eps"]))
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CouplingConfig:
+        """The config of :meth:`to_dict`'s dict. A dict without ``eps_units`` that names an
+        eps was written by an earlier release, where eps was relative to each problem's
+        largest cost: it is read so (``eps_units="max-cost"``, see :func:`legacy_coupling`).
+
+        Examples
+        --------
+        >>> CouplingConfig.from_dict({"hq_eps": 0.002}).eps_units
+        'max-cost'
+        >>> CouplingConfig.from_dict({"hq_samples": 400}).hq_eps
+        'auto'
+        """
+        cfg = super().from_dict(d)
+        if "eps_units" not in d and ("hq_eps" in d or "hq_free_eps" in d):
+            return legacy_coupling(cfg)
+        return cfg
+
+
+def legacy_coupling(cfg: CouplingConfig | None = None) -> CouplingConfig:
+    """``cfg`` (default: the class default) as settings of earlier releases meant it: eps
+    relative to each problem's largest cost (``eps_units="max-cost"``), an ``"auto"`` eps
+    (what those releases did not have) their default :data:`LEGACY_HQ_EPS`.
+
+    Examples
+    --------
+    >>> c = legacy_coupling()
+    >>> c.hq_eps, c.hq_free_eps, c.eps_units
+    (0.002, None, 'max-cost')
+    """
+    cfg = CouplingConfig() if cfg is None else cfg
+    if cfg.eps_units == "max-cost":
+        return cfg
+    def old(v):
+        return LEGACY_HQ_EPS if isinstance(v, str) and v == "auto" else v
+    return replace(cfg, hq_eps=old(cfg.hq_eps), hq_free_eps=old(cfg.hq_free_eps),
+                   eps_units="max-cost")
 
 
 @dataclass(frozen=True)
@@ -422,9 +548,10 @@ class KeyframeConfig(_Config):
 CONFIGS: dict[str, type] = {c.group: c for c in (RankingConfig, CouplingConfig, HingeMapConfig,
                                                  AggregatorConfig, KeyframeConfig)}
 #: deprecated flat keyword -> the config keyword it belongs to
-#: the flat keywords of earlier releases -> their config (rank_reuse came with the configs)
+#: the flat keywords of earlier releases -> their config (rank_reuse came with the configs,
+#: eps_units later)
 FLAT: dict[str, str] = {f.name: g for g, c in CONFIGS.items() for f in fields(c)
-                        if f.name != "rank_reuse"}
+                        if f.name not in ("rank_reuse", "eps_units")}
 
 
 def fold_flat(func: str, configs: dict[str, Any], flat: dict[str, Any], *, warn: bool = True,
@@ -480,15 +607,24 @@ def settings_to_json(params: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def settings_from_json(d: dict[str, Any], *, base: dict[str, Any] | None = None
-                       ) -> dict[str, Any]:
+def settings_from_json(d: dict[str, Any], *, base: dict[str, Any] | None = None,
+                       legacy_eps: bool = False) -> dict[str, Any]:
     """The inverse of :func:`settings_to_json`; flat keywords of files written before the
     configs existed are put into their configs (no warning: the caller did not write them),
-    over ``base``'s configs where given (the owner's own defaults, as :func:`fold_flat`)."""
+    over ``base``'s configs where given (the owner's own defaults, as :func:`fold_flat`).
+
+    Settings written before the coupling eps was in m^2 keep their meaning: a ``coupling``
+    dict without ``eps_units`` that names an eps (:meth:`CouplingConfig.from_dict`), a flat
+    ``hq_eps=`` / ``hq_free_eps=``, or every coupling with ``legacy_eps=True`` (a file whose
+    version predates the change, e.g. one that stored no coupling and ran the default) is
+    read with ``eps_units="max-cost"`` (:func:`legacy_coupling`)."""
     configs = {k: CONFIGS[k].from_dict(v) for k, v in d.items() if k in CONFIGS}
     flat = {k: v for k, v in d.items() if k in FLAT}
     rest = {k: v for k, v in d.items() if k not in CONFIGS and k not in FLAT}
-    return {**rest, **fold_flat("settings_from_json", configs, flat, warn=False, base=base)}
+    out = {**rest, **fold_flat("settings_from_json", configs, flat, warn=False, base=base)}
+    if legacy_eps or "hq_eps" in flat or "hq_free_eps" in flat:
+        out["coupling"] = legacy_coupling(out.get("coupling") or (base or {}).get("coupling"))
+    return out
 
 
 def changed_settings(params: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:

@@ -2,9 +2,9 @@
 
 :class:`_SectorRanking` is the part of :class:`potmap.transport.ParameterTransport` that cuts a
 target scan into normalised sectors, scores every atom x rotation against each sector with one
-batched Sinkhorn (successive halving) and runs the high-quality solves; :class:`_Bank` holds
-the fixed, rotated subsamples of every atom. The pipeline is described in
-:mod:`potmap.transport.transfer`.
+batched Sinkhorn (successive halving); :class:`_Bank` holds the fixed, rotated subsamples of
+every atom. The high-quality couplings are in :mod:`potmap.transport.coupling`; the pipeline is
+described in :mod:`potmap.transport.transfer`.
 """
 
 from __future__ import annotations
@@ -296,7 +296,7 @@ class _SectorRanking:
         div = self._divisors(d_hit, d_free, hit_scale=fin_c * ratio)
         return self._scores(d_hit, d_free, div), d_hit, d_free, div
 
-    # ------------------------------------------------------------------ solver hooks
+    # ------------------------------------------------------------------ solver hook
     def _solve_rank(self, X: torch.Tensor, Y: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
                     init: torch.Tensor | None = None, tol: float | None = None
                     ) -> tuple[np.ndarray, bool, int, torch.Tensor | None]:
@@ -307,18 +307,3 @@ class _SectorRanking:
                               tol=self._p["tol"] if tol is None else tol,
                               eps_scaling=False, dtype=self._p["rank_dtype"], init=init, warn=False)
         return res.cost.double().numpy(), res.all_converged, res.n_iter, res.f
-
-    def _solve_hq(self, src: list[np.ndarray], tgt: list[np.ndarray], eps: float, tol: float,
-                  dtype=None) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, int]:
-        """High-quality solves (one batch): barycentric images of every source sample,
-        converged flags, marginal errors and iterations."""
-        Xp, wx = _pad(src)
-        Yp, wy = _pad(tgt)
-        res = sinkhorn_points(Xp, Yp, wx, wy, eps=eps, cost_norm="max",
-                              max_iter=self._p["hq_max_iter"], tol=tol,
-                              eps_scaling=True, eps_decay=0.25, iters_per_level=30,
-                              level_tol=1e-2, dtype=self._p["dtype"] if dtype is None else dtype,
-                              warn=False)
-        T = res.barycentric_map().double().numpy()
-        return ([T[j, : src[j].shape[0]] for j in range(len(src))], res.converged.numpy(),
-                res.marginal_error.double().numpy(), res.n_iter)

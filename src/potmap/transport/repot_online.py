@@ -52,7 +52,7 @@ from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, scan_to_points
 from ..data.scan import Scan
 from ..errors import FileFormatError, NotFittedError, ValidationError
 from ..features import gamma_to_lengthscale, rbf_features
-from ..io.atomic import load_npz, save_npz
+from ..io.atomic import load_npz, read_header, save_npz
 from ..models.bhm import BayesianHilbertMap
 from ..models.kernel_map import KernelMap
 from ..models.predictive import ProbitPredictions
@@ -71,7 +71,9 @@ from .transfer import ParameterTransport, _check_target
 __all__ = ["OnlineRePOT", "PROJECTIONS", "transfer"]
 
 _KIND = "online-repot"
-_VERSION = 1
+#: 2: the coupling eps in m^2 (CouplingConfig.eps_units); version 1 files are read with the
+#: relative eps they were written with
+_VERSION = 2
 PROJECTIONS = ("snap", "sample")
 
 
@@ -342,12 +344,14 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
     def load(cls, path: str | Path, atoms: AtomDictionary | None = None) -> OnlineRePOT:
         """Read a file written by :meth:`save`; with ``atoms`` it can go on transporting
         (its keyframe coverage starts afresh)."""
-        meta, arr = load_npz(path, kind=_KIND, versions=(_VERSION,))
+        meta, arr = load_npz(path, kind=_KIND, versions=(1, _VERSION))
         try:
             params = dict(meta["params"])
             model = cls(atoms, **params)
-            # flat keywords of older files replace one field of this model's own defaults
-            tp = settings_from_json(meta["transport_params"] or {}, base=model._own_transport())
+            # flat keywords of older files replace one field of this model's own defaults;
+            # version 1 files ran the coupling at eps relative to each problem's largest cost
+            tp = settings_from_json(meta["transport_params"] or {}, base=model._own_transport(),
+                                    legacy_eps=read_header(path).get("version") == 1)
             model.transport_params = tp or None
             with tempfile.TemporaryDirectory() as d:
                 p = Path(d) / "bhm.npz"

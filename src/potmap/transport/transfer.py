@@ -20,9 +20,11 @@ Per target scan (:meth:`ParameterTransport.partial_fit`):
    sector without hits is ranked on free points alone (the documented fallback for a target
    with no hits); likewise for free points.
 3. **High-quality transport.** The best atom's hits (``hq_samples`` = 1500 at most) are
-   transported onto the sector's hits with eps scaling down to ``hq_eps`` = 2e-3 on the
-   max-normalised cost (the authors': 5e-4), until the marginal error is below ``hq_tol``
-   (converged; the authors' 2000-iteration plain solve does not converge at their eps). Free points are used instead
+   transported onto the sector's hits, on the squared distance in metres, with eps scaling
+   down to ``hq_eps`` (m^2; ``"auto"``: the square of the dictionary's median kernel
+   lengthscale times ``AUTO_EPS_FACTOR``, :class:`~potmap.transport.config.CouplingConfig`;
+   the authors: 5e-4 of each problem's largest cost), until the marginal error is below
+   ``hq_tol`` (the authors' 2000-iteration plain solve does not converge at their eps). Free points are used instead
    when either side has no hits, with the free-point settings (``hq_free_samples`` = 200,
    ``hq_free_tol``) in the free-point batch (padded into the hit batch, one large free-only
    sector would make every hit problem of its scan that size). All hit problems of a scan
@@ -55,7 +57,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
 from .._base import ParamsMixin
 from .._threads import set_torch_threads, torch_threads
@@ -85,8 +86,8 @@ from .config import (
     RankingConfig,
     fold_flat,
 )
+from .coupling import _UNITS, _CouplingSteps
 from .keyframes import Coverage
-from .mapping import knn_displacement, nearest_displacement
 from .ranking import _COARSE_TOL, _Bank, _SectorRanking, _subsample, default_rotations
 
 __all__ = ["ParameterTransport", "SectorChoice", "default_rotations"]
@@ -110,7 +111,7 @@ class SectorChoice:
 
 
 
-class ParameterTransport(_SectorRanking, ParamsMixin):
+class ParameterTransport(_SectorRanking, _CouplingSteps, ParamsMixin):
     """Transfer a dictionary of source kernels into target scans (POT), ``ot.da`` style.
 
     Parameters
@@ -122,7 +123,8 @@ class ParameterTransport(_SectorRanking, ParamsMixin):
         precision, warm start).
     coupling : CouplingConfig, optional
         Step 3, the high-quality transport (:class:`~potmap.transport.config.CouplingConfig`:
-        sizes, eps, tolerances and precision of the hit and free-point solves, debiasing).
+        sizes, eps in m^2 (default ``"auto"``, from the atoms' kernel widths), tolerances and
+        precision of the hit and free-point solves, debiasing).
     hinge_map : HingeMapConfig, optional
         Step 4, how the transport moves the hinges (:class:`~potmap.transport.config.
         HingeMapConfig`: out-of-sample map, which samples, anchor radius).
@@ -173,6 +175,9 @@ class ParameterTransport(_SectorRanking, ParamsMixin):
     last_scan_map_ : KernelMap, the kernels of the last scan (empty if it was skipped)
     ranking_stats_ : dict, rankings run in full and re-scored, and the fallbacks
         (:class:`~potmap.transport.config.RankReuse`)
+    coupling_eps_ : (float, float), the eps of the hit and of the free-point couplings in
+        ``coupling.eps_units`` (m^2 by default; ``"auto"`` resolved from the atoms' kernel
+        widths, :meth:`~potmap.transport.config.CouplingConfig.eps_for`)
 
     Examples
     --------
@@ -246,6 +251,12 @@ class ParameterTransport(_SectorRanking, ParamsMixin):
             free_density=check_positive("free_density", self.free_density),
             calibrate=check_in("calibrate", self.calibrate, CALIBRATIONS),
         )
+        # eps in m^2 ("auto" from the kernels' widths): the solves' cost is the squared
+        # distance in metres, the normalised coordinates times scale_m; "max-cost" (settings
+        # of earlier releases) divides each problem's cost by its largest entry instead
+        p["hq_eps"], p["hq_free_eps"] = self.coupling_eps_ = self.coupling.eps_for(self.atoms)
+        self._cost_norm = ("max" if p["eps_units"] == "max-cost"
+                           else 1.0 / self.atoms.scale_m ** 2)
         self._p = p
         self._novelty = p["keyframe_novelty"]
         self._coverage = Coverage(p["keyframe_cell"])
@@ -323,8 +334,10 @@ class ParameterTransport(_SectorRanking, ParamsMixin):
             warnings.warn(
                 f"{self._n_hq_unconverged} high-quality Sinkhorn solves did not converge to "
                 f"coupling.hq_tol={self._p['hq_tol']:g} (free-point solves: coupling.hq_free_tol="
-                f"{self._p['hq_free_tol']:g}) in coupling.hq_max_iter={self._p['hq_max_iter']}; "
-                "increase hq_max_iter or hq_eps, or raise hq_tol", ConvergenceWarning,
+                f"{self._p['hq_free_tol']:g}) in coupling.hq_max_iter={self._p['hq_max_iter']} at "
+                f"eps {self._p['hq_eps']:.3g} (free points: {self._p['hq_free_eps']:.3g}) "
+                f"{_UNITS[self._p['eps_units']]}; increase hq_max_iter, or hq_eps (a larger "
+                "number, e.g. twice this), or raise hq_tol", ConvergenceWarning,
                 stacklevel=3)
         if self._n_rank_unconverged:
             warnings.warn(
@@ -500,18 +513,10 @@ class ParameterTransport(_SectorRanking, ParamsMixin):
             atom = self.atoms[a]
             H = bank.rotate(atom.hinges, r)
             if H.shape[0]:
-                Xs, Ts = anchors[j]
-                tree = cKDTree(Xs)
-                if p["oos_map"] == "ferradans":
-                    Hm = nearest_displacement(H, Xs, Ts, tree=tree)
-                else:
-                    Hm = knn_displacement(H, Xs, Ts, tree=tree)
+                Hm, keep = self._hinge_map(H, *anchors[j])
                 Hw = _denormalise(Hm, s["c"], s["psi"], ls)
                 d = Hw - scan.pose[:2]
-                keep = (d * d).sum(1) <= r2
-                if p["anchor_radius"] is not None:
-                    dist, _ = tree.query(H, k=1)
-                    keep &= dist * ls <= p["anchor_radius"]
+                keep &= (d * d).sum(1) <= r2
             else:
                 Hw, keep = np.zeros((0, 2)), np.zeros(0, dtype=bool)
             nk = int(keep.sum())
@@ -552,18 +557,6 @@ class ParameterTransport(_SectorRanking, ParamsMixin):
                               hits=at.hits * ls, free=at.free * ls, variances=at.weight_var)
             self._tau_cache[a] = max(t, 0.1)
         return self._tau_cache[a]
-
-    def _debiased(self, kind: str, X: np.ndarray, T: np.ndarray, atom: int, rot: int
-                  ) -> np.ndarray:
-        """The barycentric images ``T`` of the rotated atom samples ``X``, debiased (when
-        ``debias``) to ``X + T_st(X) - T_ss(X)``: an identical target moves nothing."""
-        p = self._p
-        if not p["debias"]:
-            return T
-        eps, tol, dt = ((p["hq_eps"], p["hq_tol"], None) if kind == "hits" else
-                        (p["hq_free_eps"], p["hq_free_tol"], p["rank_dtype"]))
-        own = self._bank.self_map(kind, atom, self._solve_hq, eps, tol, dt)
-        return X + T - self._bank.rotate(own, rot)
 
     def _both(self, first, second):
         """Run two independent solves, concurrently when ``n_jobs >= 2`` (torch releases the
