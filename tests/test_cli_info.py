@@ -1,6 +1,7 @@
 """``potmap --version``, ``potmap info`` on every file kind, ``experiment --help``, the
 default export resolution, the evaluate bar and ``--json`` params."""
 
+import dataclasses
 import json
 from importlib.metadata import version
 
@@ -9,10 +10,13 @@ import pytest
 from typer.testing import CliRunner
 
 import potmap
-from potmap import cli
+from potmap import api, cli
 from potmap.cli import app
 from potmap.data.raster import default_resolution, readable_step
+from potmap.errors import FileFormatError
 from potmap.experiments import EXPERIMENTS
+from potmap.io.atomic import load_npz, save_npz
+from potmap.transport import AtomDictionary, CouplingConfig
 
 runner = CliRunner()
 
@@ -34,16 +38,49 @@ def test_info_on_an_atom_dictionary(town_transfer, tmp_path):
     atoms, _ = town_transfer
     path = atoms.save(tmp_path / "atoms.npz")
     d = _info(path)
-    assert d["kind"] == "atom-dictionary" and d["n_atoms"] == len(atoms) == len(d["atoms"])
+    assert d == json.loads(json.dumps(api.describe(atoms))) == json.loads(
+        json.dumps(atoms.summary()))                     # the CLI prints the API's summary
+    assert d["kind"] == "atom-dictionary" and d["version"] == 1
+    assert d["n_atoms"] == len(atoms) == len(d["atoms"])
     assert d["n_kernels"] == atoms.n_kernels == sum(a["n_kernels"] for a in d["atoms"])
+    assert d["n_hits"] == sum(len(a.hits) for a in atoms)
+    assert d["n_free"] == sum(len(a.free) for a in atoms)
     for a, atom in zip(d["atoms"], atoms.atoms, strict=True):
-        assert a["n_kernels"] == atom.n_kernels
+        assert (a["n_hits"], a["n_free"], a["n_kernels"]) == (len(atom.hits), len(atom.free),
+                                                             atom.n_kernels)
         assert a["n_points"] == len(atom.hits) + len(atom.free)
+        assert (a["scan"], a["sector"]) == (atom.scan, atom.sector)
         ls = 1 / np.sqrt(2 * atom.gammas)
         assert a["lengthscale_m"]["min"] == pytest.approx(ls.min())
         assert a["lengthscale_m"]["median"] == pytest.approx(np.median(ls))
         assert a["lengthscale_m"]["max"] == pytest.approx(ls.max())
-    assert d["lengthscale_m"]["min"] <= d["lengthscale_m"]["median"] <= d["lengthscale_m"]["max"]
+    # the dictionary-wide spread, over every kernel, and the coupling eps "auto" takes from it
+    every = np.concatenate([1 / np.sqrt(2 * a.gammas) for a in atoms])
+    assert d["lengthscale_m"] == pytest.approx(
+        {"min": every.min(), "median": np.median(every), "max": every.max()})
+    assert d["auto_hq_eps_m2"] == pytest.approx((d["auto_eps_factor"] * np.median(every)) ** 2)
+    assert d["auto_hq_eps_m2"] == pytest.approx(CouplingConfig().eps_for(atoms)[0])
+
+
+def test_info_on_an_atom_dictionary_of_another_format_version(town_transfer, tmp_path):
+    atoms, _ = town_transfer
+    meta, arrays = load_npz(atoms.save(tmp_path / "atoms.npz"), kind="atom-dictionary",
+                            versions=(1,))
+    other = save_npz(tmp_path / "v2.npz", kind="atom-dictionary", version=2, meta=meta,
+                     arrays=arrays)
+    with pytest.raises(FileFormatError, match=r"v2\.npz: atom-dictionary format version 2 is "
+                                              r"not supported \(this potmap reads versions \[1\]\)"):
+        AtomDictionary.load(other)
+    r = runner.invoke(app, ["info", str(other)])
+    assert r.exit_code == 2
+    assert "atom-dictionary format version 2 is not supported" in r.output
+    # an atom without kernels has no width spread
+    a = atoms[0]
+    bare = dataclasses.replace(a, hinges=np.zeros((0, 2)), gammas=np.zeros(0),
+                               weight_mean=np.zeros(0), weight_var=np.zeros(0))
+    s = AtomDictionary([bare]).summary()
+    assert s["lengthscale_m"] is None and s["auto_hq_eps_m2"] is None
+    assert s["atoms"][0]["n_kernels"] == 0 and s["atoms"][0]["lengthscale_m"] is None
 
 
 def test_info_on_every_other_file_kind(tmp_path):

@@ -122,6 +122,7 @@ def test_auto_eps_is_the_squared_kernel_width_times_the_factor():
     assert eps == free_eps == pytest.approx((AUTO_EPS_FACTOR * 0.1) ** 2)
     assert CouplingConfig().eps_for(wide)[0] == pytest.approx(4.0 * eps)
     assert atoms.median_lengthscale == pytest.approx(0.1)
+    assert atoms.summary()["auto_hq_eps_m2"] == pytest.approx(eps)
     assert auto_eps(0.2, factor=3.0) == pytest.approx(0.36)
     # the transport uses it, hits and free points alike
     pt = ParameterTransport(wide).prepare()

@@ -205,8 +205,8 @@ def describe(model) -> dict:
     from .mapping.tiles import TileStore
     from .transport import AtomDictionary
 
-    if isinstance(model, AtomDictionary):
-        return _describe_atoms(model)
+    if isinstance(model, AtomDictionary):  # sizes and kernel widths, per atom too
+        return model.summary()
     if isinstance(model, ScanSequence):
         beams = [s.n_beams for s in model.scans]
         return {"kind": "scan-sequence", "n_scans": len(model),
@@ -219,30 +219,6 @@ def describe(model) -> dict:
                 "tile_size_m": model.tile_size,
                 "bounds": list(model.bounds()) if model.n_kernels else None}
     raise ValidationError(f"cannot describe a {type(model).__name__}")
-
-
-def _spread(values) -> dict | None:
-    """min / median / max of ``values`` (None when empty)."""
-    v = np.asarray(values, dtype=np.float64)
-    if v.size == 0:
-        return None
-    return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
-
-
-def _describe_atoms(atoms) -> dict:
-    """An atom dictionary: the number of atoms, and per atom its kernels, its points and the
-    spread of its kernel widths (lengthscale ``1 / sqrt(2 gamma)`` in metres)."""
-    per_atom = []
-    for i, a in enumerate(atoms.atoms):
-        per_atom.append({"atom": i, "source": a.source, "scan": int(a.scan),
-                         "n_kernels": int(a.n_kernels), "n_points": int(len(a.hits) + len(a.free)),
-                         "n_hits": int(len(a.hits)),
-                         "lengthscale_m": _spread(1.0 / np.sqrt(2.0 * np.asarray(a.gammas)))})
-    gammas = np.concatenate([np.asarray(a.gammas, dtype=np.float64) for a in atoms.atoms]) \
-        if atoms.atoms else np.zeros(0)
-    return {"kind": "atom-dictionary", "n_atoms": len(atoms), "n_kernels": int(atoms.n_kernels),
-            "scale_m": float(atoms.scale_m), "radius_m": float(atoms.radius),
-            "lengthscale_m": _spread(1.0 / np.sqrt(2.0 * gammas)), "atoms": per_atom}
 
 
 def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int = 0,

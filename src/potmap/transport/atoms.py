@@ -88,6 +88,14 @@ def _lengthscales(atom: Atom) -> np.ndarray:
     return gamma_to_lengthscale(atom.gammas)
 
 
+def _spread(values: np.ndarray) -> dict | None:
+    """min / median / max of ``values`` (None when empty)."""
+    if values.size == 0:
+        return None
+    return {"min": float(values.min()), "median": float(np.median(values)),
+            "max": float(values.max())}
+
+
 @dataclass(eq=False)
 class Atom:
     """A normalised sector of a source scan with the source map's kernels inside it.
@@ -258,6 +266,40 @@ class AtomDictionary(Sequence):
             raise ValidationError("the atom dictionary has no kernels, so no median kernel "
                                   "lengthscale")
         return float(np.median(ls))
+
+    def summary(self) -> dict:
+        """What ``potmap info`` reports: the dictionary's sizes, its kernels' width spread
+        (min / median / max lengthscale in metres) and the coupling eps that ``hq_eps="auto"``
+        gives (m^2), and per atom its provenance, sizes (hits, free points, kernels) and width
+        spread. JSON-serialisable; a spread is None where there are no kernels.
+
+        Examples
+        --------
+        >>> a = Atom(np.zeros((3, 2)), np.ones((2, 2)), np.zeros((2, 2)), [2.0, 8.0], [1, 1],
+        ...          [0.5, 0.5], [0, 0], 0.0, 50.0, 20.0, (0.0, 1.0), [0, 0, 0], "demo", 0, 0)
+        >>> s = AtomDictionary([a]).summary()
+        >>> s["atoms"][0]["n_hits"], s["atoms"][0]["n_free"], s["atoms"][0]["n_kernels"]
+        (3, 2, 2)
+        >>> s["lengthscale_m"]
+        {'min': 0.25, 'median': 0.375, 'max': 0.5}
+        """
+        from .config import AUTO_EPS_FACTOR, auto_eps
+
+        per_atom = [{"atom": i, "source": a.source, "scan": int(a.scan), "sector": int(a.sector),
+                     "n_hits": int(a.hits.shape[0]), "n_free": int(a.free.shape[0]),
+                     "n_points": int(a.hits.shape[0] + a.free.shape[0]),
+                     "n_kernels": a.n_kernels, "lengthscale_m": _spread(_lengthscales(a))}
+                    for i, a in enumerate(self.atoms)]
+        ls = self.lengthscales()
+        return {"kind": _KIND, "version": _VERSION, "n_atoms": len(self),
+                "n_kernels": int(self.n_kernels),
+                "n_hits": sum(a["n_hits"] for a in per_atom),
+                "n_free": sum(a["n_free"] for a in per_atom),
+                "scale_m": float(self.scale_m), "radius_m": float(self.radius),
+                "lengthscale_m": _spread(ls),
+                "auto_hq_eps_m2": auto_eps(float(np.median(ls))) if ls.size else None,
+                "auto_eps_factor": AUTO_EPS_FACTOR, "params": dict(self.params),
+                "atoms": per_atom}
 
     def check_nonempty(self) -> None:
         if len(self) == 0:
