@@ -685,6 +685,27 @@ def render_scan_points(figures: Path, name: str = "scan_points.json") -> list[st
     return out
 
 
+def render_displacement_error(figures: Path, name: str = "displacement_error.json") -> list[str]:
+    """Hinge displacement error under known rigid motions, per coupling eps
+    (``benchmarks/displacement_error.py``)."""
+    d = _load(figures, name)
+    out = ["| log (median kernel lengthscale) | coupling eps | eps of the hit couplings, m^2: "
+           "median (10-90 %) | RMS error, median / 90 % (m) | wall hinges: median / 90 % (m) "
+           "| hinges kept | pairs converged | s per pair |", "|---|---|---|---|---|---|---|---|"]
+    for log, r in d["logs"].items():
+        for label, v in r["variants"].items():
+            e = v["hit_eps_m2"]
+            eps = (f"{e['median']:.3f} ({e['q10']:.3f}-{e['q90']:.3f})" if e["q90"] > e["q10"]
+                   else f"{e['median']:.4f}")
+            out.append(f"| {log} ({r['median_lengthscale_m']:.3f} m) | {label} | {eps} | "
+                       f"{_fmt(v['rms_median_m'], 3)} / {_fmt(v['rms_q90_m'], 3)} | "
+                       f"{_fmt(v['wall_rms_median_m'], 3)} / {_fmt(v['wall_rms_q90_m'], 3)} | "
+                       f"{100 * v['kept_fraction']:.0f} % | "
+                       f"{100 * v['converged_fraction']:.0f} % | "
+                       f"{_fmt(v['s_per_pair_median'], 2)} |")
+    return out
+
+
 RENDERERS = {
     "record": render_record, "record-floor": render_floor, "record-time": render_record_time,
     "record-distance": render_distance, "bhm-octomap": render_bhm_octomap,
@@ -698,7 +719,7 @@ RENDERERS = {
     "record-seeds": render_record_seeds, "record-ece": render_record_ece,
     "scan-points": render_scan_points, "unknown-bias": render_unknown_bias,
     "unknown-levers": render_unknown_levers, "unknown-far": render_unknown_far,
-    "no-return-speed": render_no_return_speed,
+    "no-return-speed": render_no_return_speed, "displacement-error": render_displacement_error,
 }
 
 
