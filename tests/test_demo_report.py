@@ -50,3 +50,14 @@ def test_report_captions_metrics_and_verdicts(tmp_path):
 def test_report_without_ece_has_no_ece_column(tmp_path):
     lines = _write(tmp_path, _results(ece=False))
     assert not any("ECE" in x for x in lines)
+
+
+def test_report_says_where_transfer_pays(tmp_path):
+    from potmap.experiments.demo import TRANSFER_VERDICT
+
+    lines = _write(tmp_path, _results(ece=True))
+    i = lines.index("## Where transfer pays")
+    # this run's RePOT and POT against BHM, then the verdict of the shared logs
+    assert "RePOT's AUC is +0.0010 and its NLL -0.0200 against BHM's, at 1x" in lines[i + 2]
+    assert "POT's AUC is -0.0640" in lines[i + 2]
+    assert lines[i + 4] == TRANSFER_VERDICT

@@ -366,6 +366,32 @@ def _verdicts(results: dict) -> list[str]:
     return out
 
 
+#: where transfer pays on the shared logs (docs/transport.md, "Where transfer pays": the
+#: curves of ``benchmarks/transfer_curve.py``); the demo's own run is one simulated case
+TRANSFER_VERDICT = (
+    "On the shared building logs (docs/transport.md, \"Where transfer pays\", from "
+    "benchmarks/transfer_curve.py) transfer does not pay yet: RePOT, BHM plus the transported "
+    "kernels, is BHM's equal within a few thousandths of AUC after 1 to 32 scans seen and below "
+    "it with 1 of 32 or 64 beams kept, at several times BHM's time per scan; POT alone is far "
+    "below both. Use BHM when the target's own scans are there; POT and RePOT are for studying "
+    "transfer.")
+
+
+def _transfer_lines(results: dict) -> list[str]:
+    """This run's RePOT and POT against BHM, and the verdict of the shared logs."""
+    bhm, rep, pot = results.get("BHM"), results.get("RePOT"), results.get("POT")
+    if bhm is None or rep is None:
+        return []
+    lines = ["", "## Where transfer pays", "",
+             f"In this run RePOT's AUC is {rep['auc'] - bhm['auc']:+.4f} and its NLL "
+             f"{rep['nll'] - bhm['nll']:+.4f} against BHM's, at "
+             f"{rep['ms_per_scan'] / max(bhm['ms_per_scan'], 1e-9):.0f}x BHM's time per scan"
+             + ("" if pot is None else
+                f"; POT's AUC is {pot['auc'] - bhm['auc']:+.4f} against BHM's") + ".", "",
+             TRANSFER_VERDICT]
+    return lines
+
+
 def _report(out: Path, cfg, results, timings, figs, n_test, n_atoms) -> Path:
     has_ece = all(v.get("ece") is not None for v in results.values())
     cols = ["model", "AUC", "NLL", "balanced NLL", "ACC"] + (["ECE"] if has_ece else []) + [
@@ -389,7 +415,7 @@ def _report(out: Path, cfg, results, timings, figs, n_test, n_atoms) -> Path:
               if name != "ECE" or has_ece]
     lines += ["", "Time on town2 covers, per model:", ""]
     lines += [f"- {k}: {TIME_INCLUDES[k]}." for k in results if k in TIME_INCLUDES]
-    lines += ["", "## Verdict", ""] + _verdicts(results)
+    lines += ["", "## Verdict", ""] + _verdicts(results) + _transfer_lines(results)
     pot = results["POT"]
     lines += ["", f"POT adapts a scan (ranking + transport + aggregation) in "
               f"{pot['adapt_ms_per_scan_median']:.0f} ms (median).", "",
