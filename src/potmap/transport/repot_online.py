@@ -96,9 +96,10 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         Of the :class:`~potmap.models.bhm.BayesianHilbertMap`, with its defaults (0.25 m, half
         the spacing, 30, 3 EM iterations per scan, grown from the data, a bias): without
         transported kernels the map is BHM's, so RePOT's gain over BHM is the transport's.
-    var_scale : float, default 1
+    var_scale : float, default 10
         Multiplies the transported variances in the prior of the placed kernels (chosen on the
-        dev logs, ``docs/transport.md``).
+        dev logs among 1, 10 and 100: 1 costs up to 0.055 AUC with 1 of 64 beams kept, 100 up
+        to 0.017 NLL at the cold start; ``docs/transport.md``).
     min_var : float, default 0.01
         Floor of the transported prior variances (a transported weight is never certain).
     projection : {"kernels", "sample", "snap"}, default "kernels"
@@ -134,7 +135,7 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
 
     def __init__(self, atoms: AtomDictionary | None = None, *, hinge_spacing: float = 0.25,
                  lengthscale: float | None = None, prior_var: float = 30.0, bias: bool = True,
-                 scan_n_iter: int = 3, area=None, var_scale: float = 1.0,
+                 scan_n_iter: int = 3, area=None, var_scale: float = 10.0,
                  min_var: float = 1e-2, projection: str = "kernels", min_coverage: float = 0.1,
                  keyframe_novelty: float | None = 0.5, transport_params: dict | None = None,
                  free_density: float = DEFAULT_FREE_DENSITY, margin: float = DEFAULT_MARGIN,
