@@ -104,6 +104,39 @@ def test_keyframes_skip_a_view_already_transported(town_transfer):
         ParameterTransport(atoms, calibrate="platt").fit([tgt[0]])
 
 
+def test_sector_keyframes_transport_only_the_sectors_that_see_new_space(town_transfer):
+    atoms, tgt = town_transfer
+    full = tgt[5]
+    width = 2 * np.pi / 5
+    a0 = full.angles.min()
+    # the first two of the full scan's five sectors only: same sector boundaries (same a0)
+    part = full.angles < a0 + 2 * width - 1e-6
+    wedge = Scan(full.pose, full.angles[part], full.ranges[part], full.max_range)
+    kf = KeyframeConfig(keyframe_novelty=0.5, keyframe_unit="sector")
+    pt = ParameterTransport(atoms, keyframes=kf).fit([wedge, full, full])
+    by_scan = {i: {c.sector for c in pt.choices_ if c.scan == i} for i in range(3)}
+    assert by_scan[0] == {0, 1}
+    # the full scan: its sectors 0 and 1 see only covered cells, the other three new space
+    assert by_scan[1] and by_scan[1] <= {2, 3, 4} and len(by_scan[1]) >= 2, by_scan
+    assert by_scan[2] == set()                        # all of it covered now: not transported
+    assert pt.n_scans_ == 3 and pt.n_transported_ == 2 and len(pt.adapt_ms_per_scan_) == 3
+    assert pt.keyframe_stats_["transported"] == 2 + len(by_scan[1])
+    assert len(pt.last_scan_map_) == 0
+    # a transported sector gets the atom, rotation and kernels of the whole scan's transport
+    every = ParameterTransport(atoms).fit([full])
+    ref = {c.sector: (c.atom, c.rotation, c.n_kernels) for c in every.choices_}
+    for c in pt.choices_:
+        if c.scan == 1:
+            assert (c.atom, c.rotation, c.n_kernels) == ref[c.sector]
+    # the whole-scan rule transports the full scan with all its sectors, or not at all
+    pt_scan = ParameterTransport(atoms, keyframes=KeyframeConfig(keyframe_novelty=0.5)).fit(
+        [wedge, full])
+    assert {c.sector for c in pt_scan.choices_ if c.scan == 1} in (set(), {0, 1, 2, 3, 4})
+    with pytest.raises(ValidationError, match="keyframe_unit"):
+        ParameterTransport(atoms, keyframes=KeyframeConfig(keyframe_novelty=0.5,
+                                                           keyframe_unit="beam")).fit([full])
+
+
 def test_bad_input_is_an_error_or_a_map_never_nan(town_transfer, tmp_path):
     atoms, tgt = town_transfer
     # an atom dictionary from another version: a clear error naming the version

@@ -525,33 +525,46 @@ class KeyframeConfig(_Config):
         (refused by :func:`~potmap.mapping.distributed.distributed_transfer`).
     keyframe_cell : float, default 1.0
         Cell size (m) of the coverage grid.
+    keyframe_unit : {"scan", "sector"}, default "scan"
+        What the novelty rule keeps or drops: a whole scan (the fraction is over all its hits
+        within the sector radius), or each sector of a scan on its own (the fraction over the
+        sector's hits, or its free points where it has no hits): a scan that sees new space in
+        one sector transports that sector only, and a scan none of whose sectors is novel is
+        not transported.
 
     Examples
     --------
     >>> KeyframeConfig(keyframe_novelty=0.5).check()
-    {'keyframe_novelty': 0.5, 'keyframe_cell': 1.0}
+    {'keyframe_novelty': 0.5, 'keyframe_cell': 1.0, 'keyframe_unit': 'scan'}
     """
 
     group: ClassVar[str] = "keyframes"
 
     keyframe_novelty: float | None = None
     keyframe_cell: float = 1.0
+    keyframe_unit: str = "scan"
 
     def check(self) -> dict[str, Any]:
         n = self._name
         return dict(keyframe_novelty=check_optional(check_fraction, n("keyframe_novelty"),
                                                     self.keyframe_novelty),
-                    keyframe_cell=check_positive(n("keyframe_cell"), self.keyframe_cell))
+                    keyframe_cell=check_positive(n("keyframe_cell"), self.keyframe_cell),
+                    keyframe_unit=check_in(n("keyframe_unit"), self.keyframe_unit,
+                                           KEYFRAME_UNITS))
 
+
+#: what :class:`KeyframeConfig`'s novelty rule keeps or drops
+KEYFRAME_UNITS = ("scan", "sector")
 
 #: ParameterTransport's keyword -> its config class
 CONFIGS: dict[str, type] = {c.group: c for c in (RankingConfig, CouplingConfig, HingeMapConfig,
                                                  AggregatorConfig, KeyframeConfig)}
 #: deprecated flat keyword -> the config keyword it belongs to
 #: the flat keywords of earlier releases -> their config (rank_reuse came with the configs,
-#: eps_units later)
+#: the others named here later)
+_NOT_FLAT = ("rank_reuse", "eps_units", "keyframe_unit")
 FLAT: dict[str, str] = {f.name: g for g, c in CONFIGS.items() for f in fields(c)
-                        if f.name not in ("rank_reuse", "eps_units")}
+                        if f.name not in _NOT_FLAT}
 
 
 def fold_flat(func: str, configs: dict[str, Any], flat: dict[str, Any], *, warn: bool = True,

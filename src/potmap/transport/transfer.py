@@ -171,7 +171,10 @@ class ParameterTransport(_SectorRanking, _CouplingSteps, ParamsMixin):
     adapt_ms_per_scan_ : list of float, adaptation time per scan (ranking + transport +
         aggregation, including sector extraction)
     n_scans_ : int
-    n_transported_ : int, scans actually transported (keyframes)
+    n_transported_ : int, scans actually transported (keyframes; with
+        ``keyframe_unit="sector"``, scans of which at least one sector was)
+    keyframe_stats_ : dict, ``keyframe_unit="sector"``: the non-empty sectors seen
+        (``sectors``) and transported (``transported``)
     last_scan_map_ : KernelMap, the kernels of the last scan (empty if it was skipped)
     ranking_stats_ : dict, rankings run in full and re-scored, and the fallbacks
         (:class:`~potmap.transport.config.RankReuse`)
@@ -260,6 +263,8 @@ class ParameterTransport(_SectorRanking, _CouplingSteps, ParamsMixin):
         self._p = p
         self._novelty = p["keyframe_novelty"]
         self._coverage = Coverage(p["keyframe_cell"])
+        self._no_novel_sector = False
+        self.keyframe_stats_ = {"sectors": 0, "transported": 0}
         self._rng = check_random_state(self.random_state)
         # per-scan draws: default_rng([seed, scan_index]), independent of the scan order
         self._seed = (int(self.random_state) if isinstance(self.random_state, (int, np.integer))
@@ -351,7 +356,7 @@ class ParameterTransport(_SectorRanking, _CouplingSteps, ParamsMixin):
         if not isinstance(scan, Scan):
             raise ValidationError(f"target scans must be Scan objects, got {type(scan).__name__}")
         t0 = _time.perf_counter()
-        if self._novelty is not None:
+        if self._novelty is not None and self._p["keyframe_unit"] == "scan":
             # keyframes: a scan whose hits lie in cells earlier transports covered, all but a
             # fraction keyframe_novelty of them, is not transported (keyframes.py)
             hits = scan.hits()
@@ -363,8 +368,14 @@ class ParameterTransport(_SectorRanking, _CouplingSteps, ParamsMixin):
                 self.n_scans_ += 1
                 return
             self._coverage.add(hits)
-        km, choices = self._transfer_scan(scan, scan_index)
+        self._no_novel_sector = False
+        km, choices = self._transfer_scan(scan, scan_index, keyframes=True)
         t1 = _time.perf_counter()
+        if self._no_novel_sector:  # keyframe_unit="sector": no sector saw new space
+            self.last_scan_map_ = _empty_scan_map()
+            self.adapt_ms_per_scan_.append((t1 - t0) * 1e3)
+            self.n_scans_ += 1
+            return
         self._agg.add(km, scan=scan_index, time=scan.time)
         t2 = _time.perf_counter()
         self.stage_ms_["aggregate"] += (t2 - t1) * 1e3
@@ -416,11 +427,12 @@ class ParameterTransport(_SectorRanking, _CouplingSteps, ParamsMixin):
             raise NotFittedError("no scan has been transferred yet")
         return float(np.median(self.adapt_ms_per_scan_))
 
-    def _transfer_scan(self, scan: Scan, scan_index: int) -> tuple[KernelMap, list[SectorChoice]]:
+    def _transfer_scan(self, scan: Scan, scan_index: int, keyframes: bool = False
+                       ) -> tuple[KernelMap, list[SectorChoice]]:
         # no autograd bookkeeping: every tensor here is internal and leaves as numpy (the
         # solves are thousands of tiny operations, where that bookkeeping is a visible cost)
         with self._torch_scope():
-            return self._transfer_scan_impl(scan, scan_index)
+            return self._transfer_scan_impl(scan, scan_index, keyframes)
 
     @contextlib.contextmanager
     def _torch_scope(self):
@@ -428,7 +440,7 @@ class ParameterTransport(_SectorRanking, _CouplingSteps, ParamsMixin):
         with torch_threads(self._threads), torch.inference_mode():
             yield
 
-    def _transfer_scan_impl(self, scan: Scan, scan_index: int
+    def _transfer_scan_impl(self, scan: Scan, scan_index: int, keyframes: bool = False
                             ) -> tuple[KernelMap, list[SectorChoice]]:
         p = self._p
         bank = self._bank
@@ -439,6 +451,11 @@ class ParameterTransport(_SectorRanking, _CouplingSteps, ParamsMixin):
         if scan.n_beams == 0:
             return _empty_scan_map(), []   # a scan without beams adds nothing
         secs, sectors = self._target_sectors(scan, rng)
+        if (keyframes and sectors and self._novelty is not None
+                and p["keyframe_unit"] == "sector"):
+            sectors = self._novel_sectors(sectors)
+            if not sectors:
+                self._no_novel_sector = True
         tick = self._tick("sectors", tick)
         if not sectors:
             return _empty_scan_map(), []
@@ -553,6 +570,20 @@ class ParameterTransport(_SectorRanking, _CouplingSteps, ParamsMixin):
                               "rotation": cat["rot"]})
         self._tick("map", tick)
         return km, choices
+
+    def _novel_sectors(self, sectors: list[dict]) -> list[dict]:
+        """The sectors (``keyframe_unit="sector"``) with at least a fraction
+        ``keyframe_novelty`` of their hits (free points where they have no hits) in cells no
+        earlier transport covered; their cells are then marked covered (keyframes.py)."""
+        cov = self._coverage
+        pts = [s["world"][0] if s["world"][0].shape[0] else s["world"][1] for s in sectors]
+        keep = [cov.novelty(P) >= self._novelty for P in pts]
+        for P, k in zip(pts, keep, strict=True):
+            if k:
+                cov.add(P)
+        self.keyframe_stats_["sectors"] += len(sectors)
+        self.keyframe_stats_["transported"] += int(sum(keep))
+        return [s for s, k in zip(sectors, keep, strict=True) if k]
 
     def _tau_self(self, a: int) -> float:
         """The shrink factor of atom ``a`` on its own source points (calibrate.py): how well
