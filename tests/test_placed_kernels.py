@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
-from potmap.errors import ValidationError
+from potmap.errors import ConvergenceWarning, ValidationError
 from potmap.features import lengthscale_to_gamma
 from potmap.models.bhm import BayesianHilbertMap
 from potmap.models.kernel_map import KernelMap
@@ -129,3 +131,13 @@ def test_repot_places_transported_kernels_with_their_widths():
     # the same kernels again (an overlapping keyframe) add nothing
     rep.absorb(km, np.zeros((0, 2)), np.zeros(0))
     assert rep.n_primed_ == 2 and len(rep.bhm_.placed_) == 2
+
+
+def test_repot_warns_when_the_atoms_carry_one_kernel_width(town_transfer):
+    atoms, tgt = town_transfer  # BHM sources: every kernel one width
+    with pytest.warns(UserWarning, match="build the atoms from ABHM sources"):
+        OnlineRePOT(atoms).fit(tgt[:1])
+    with warnings.catch_warnings():  # the lattice projections do not use the widths
+        warnings.simplefilter("error", UserWarning)
+        warnings.filterwarnings("ignore", category=ConvergenceWarning)
+        OnlineRePOT(atoms, projection="sample", prior_var=10.0, var_scale=100.0).fit(tgt[:1])

@@ -180,6 +180,8 @@ def test_online_repot_transport_params(town_transfer, tmp_path):
     atoms, tgt = town_transfer
     with warnings.catch_warnings():
         warnings.simplefilter("error")
+        # these are BHM atoms (one kernel width): that warning is not what this test is about
+        warnings.filterwarnings("ignore", message="every kernel of these atoms")
         new = OnlineRePOT(atoms, transport_params={"coupling": CouplingConfig(hq_samples=1500),
                                                    "n_sectors": 4})
         new.fit(tgt[:2])
@@ -210,6 +212,7 @@ def test_online_repot_transport_params(town_transfer, tmp_path):
              arrays={"bhm": load_npz(path, kind="online-repot", versions=(2,))[1]["bhm"]})
     with warnings.catch_warnings():
         warnings.simplefilter("error")
+        warnings.filterwarnings("ignore", message="every kernel of these atoms")
         old_back = OnlineRePOT.load(old_path, atoms)
     tp = old_back.transport_.get_params(deep=False)
     assert tp["ranking"] == RankingConfig(rank_keep=4, rank_eps=1e-2)
