@@ -19,6 +19,10 @@ def _f(x, nd: int = 3) -> str:
     return "n/a" if x is None else f"{x:.{nd}f}"
 
 
+def _ms(x) -> str:
+    return "" if x is None else f"{x:.0f}"
+
+
 def _rows(doc: dict) -> list[dict]:
     return [r for r in doc["rows"] if r["model"] in ORDER]
 
@@ -97,5 +101,42 @@ def render_transfer_targets(figures: Path, split: str = "dev") -> list[str]:
     return out
 
 
-RENDERERS = {"transfer-cold": render_transfer_cold, "transfer-sparse": render_transfer_sparse,
+SPEED_LABELS = {"bhm": "BHM", "repot": "RePOT (online, keyframes at 0.5)",
+                "pot": "POT, every scan", "pot-keyframes": "POT, scan keyframes at 0.5",
+                "pot-sector-keyframes": "POT, sector keyframes at 0.3",
+                "pot-tol1e-3": "POT, `hq_tol=1e-3`, `rank_keep=4`",
+                "pot-float32": "POT, the same in float32", "abhm": "ABHM"}
+
+
+def render_transfer_speed(figures: Path, name: str = "transfer_speed.json") -> list[str]:
+    """Time per scan of BHM, RePOT, POT (and its levers) and ABHM, side by side."""
+    doc = json.loads((figures / name).read_text())
+    out = ["| log | model | AUC / NLL (`beams`) | whole fit ms per scan | adaptation ms per scan "
+           "(amortised) | slowest scan ms | scans transported |", "|---|---|---|---|---|---|---|"]
+    for row in doc["rows"]:
+        for m, label in SPEED_LABELS.items():
+            r = row.get(m)
+            if r is None:
+                continue
+            ad = r.get("adapt_ms_per_scan_mean")
+            out.append(f"| {row['dataset']} | {label} | {_f(r['auc'])} / {_f(r['nll'])} | "
+                       f"{r['fit_ms_per_scan']:.1f} | {'' if ad is None else f'{ad:.1f}'} | "
+                       f"{_ms(r.get('keyframe_ms_max'))} | "
+                       f"{r.get('n_transported', '')} |")
+    return out
+
+
+def render_transfer_speed_targets(figures: Path, name: str = "transfer_speed.json") -> list[str]:
+    """The speed targets judged on ``transfer_speed.json``."""
+    doc = json.loads((figures / name).read_text())
+    out = ["| log | figure | value | target | |", "|---|---|---|---|---|"]
+    for row in doc["rows"]:
+        for what, v, target, ok in row["checks"]:
+            out.append(f"| {row['dataset']} | {what} | {v:.1f} | {target} | "
+                       f"{'met' if ok else '**not met**'} |")
+    return out
+
+
+RENDERERS = {"transfer-speed": render_transfer_speed,
+             "transfer-speed-targets": render_transfer_speed_targets,"transfer-cold": render_transfer_cold, "transfer-sparse": render_transfer_sparse,
              "transfer-targets": render_transfer_targets}

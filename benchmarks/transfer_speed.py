@@ -6,8 +6,10 @@ training beams of every scan), after a warm-up that compiles BHM's kernels:
 * **BHM**: its whole fit per scan (sampling excluded, as ``evaluate`` times it);
 * **RePOT** (online, its defaults: keyframes at novelty 0.5): its whole time per scan, the
   transport of its keyframes included, and the time of its slowest keyframe;
-* **POT**, every scan transported (its default) and with keyframes (novelty 0.5): the
-  adaptation per scan, amortised (the mean over all scans), and the slowest scan;
+* **POT**, every scan transported (its default), and the levers: keyframes (whole scans at
+  novelty 0.5; sectors at 0.3), the couplings at ``hq_tol=1e-3`` with ``rank_keep=4``, and
+  the same in float32: the adaptation per scan, amortised (the mean over all scans), the
+  slowest scan, and AUC / NLL on the held-out beams;
 * **ABHM**: its fit per scan.
 
 The targets it judges: RePOT's time per scan at most 3x BHM's; POT's adaptation, amortised, at
@@ -36,18 +38,36 @@ import torch  # noqa: E402
 from _logs import DEV, TINY_LOG, TINY_SCANS, add_tiny, atoms_for, load_log, write_json  # noqa: E402,E501
 
 
+def _variants() -> dict:
+    from potmap.transport import CouplingConfig, KeyframeConfig, RankingConfig
+
+    return {
+        "pot-keyframes": lambda: {"keyframes": KeyframeConfig(keyframe_novelty=0.5)},
+        "pot-sector-keyframes": lambda: {"keyframes": KeyframeConfig(
+            keyframe_novelty=0.3, keyframe_unit="sector")},
+        "pot-tol1e-3": lambda: {"coupling": CouplingConfig(hq_tol=1e-3),
+                                "ranking": RankingConfig(rank_keep=4)},
+        "pot-float32": lambda: {"coupling": CouplingConfig(hq_tol=1e-3, dtype=torch.float32),
+                                "ranking": RankingConfig(rank_keep=4)},
+    }
+
+
+POT_VARIANTS: dict = {}
+
+
 def measure(name: str, seq, atoms, models: list[str]) -> dict:
     from potmap.evaluation.runner import evaluate
-    from potmap.transport import KeyframeConfig
+
+    POT_VARIANTS.update(_variants())
 
     out: dict = {"dataset": name, "n_scans": len(seq)}
     for label in models:
         kw: dict = {"protocol": "beams", "seed": 0, "measure_query": False}
-        model = {"pot-keyframes": "pot"}.get(label, label)
+        model = "pot" if label.startswith("pot") else label
         if model in ("pot", "repot"):
             kw["atoms"] = atoms
-        if label == "pot-keyframes":
-            kw["params"] = {"keyframes": KeyframeConfig(keyframe_novelty=0.5)}
+        if label in POT_VARIANTS:
+            kw["params"] = POT_VARIANTS[label]()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             r = evaluate(seq, model, **kw)
@@ -79,7 +99,7 @@ def judge(row: dict) -> list[tuple[str, float, str, bool]]:
     if "repot" in row:
         v = row["repot"]["fit_ms_per_scan"] / b
         checks.append(("RePOT time per scan / BHM's", v, "<= 3", v <= 3))
-    for label in ("pot", "pot-keyframes"):
+    for label in [m for m in row if isinstance(row[m], dict) and m.startswith("pot")]:
         if label in row and row[label].get("adapt_ms_per_scan_mean") is not None:
             v = row[label]["adapt_ms_per_scan_mean"] / b
             checks.append((f"{label} adaptation (amortised) / BHM's fit", v, "<= 5", v <= 5))
@@ -88,8 +108,8 @@ def judge(row: dict) -> list[tuple[str, float, str, bool]]:
                 checks.append((f"{label} adaptation (amortised) / ABHM's fit",
                                row[label]["adapt_ms_per_scan_mean"] / a, "< 1",
                                row[label]["adapt_ms_per_scan_mean"] < a))
-    for label in ("repot", "pot-keyframes"):
-        if label in row and "keyframe_ms_max" in row[label]:
+    for label in [m for m in row if isinstance(row[m], dict) and m not in ("bhm", "abhm")]:
+        if "keyframe_ms_max" in row[label]:
             v = row[label]["keyframe_ms_max"]
             checks.append((f"{label} slowest keyframe (ms)", v, "<= 100", v <= 100))
     return checks
@@ -101,8 +121,9 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--logs", nargs="+", default=["dev"])
     ap.add_argument("--max-scans", type=int, default=100)
-    ap.add_argument("--models", nargs="+", default=["bhm", "repot", "pot", "pot-keyframes",
-                                                     "abhm"])
+    ap.add_argument("--models", nargs="+", default=[
+        "bhm", "repot", "pot", "pot-keyframes", "pot-sector-keyframes", "pot-tol1e-3",
+        "pot-float32", "abhm"])
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--atom-cache", type=Path, default=Path("results/atoms"))
     add_tiny(ap)
