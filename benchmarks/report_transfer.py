@@ -56,34 +56,32 @@ def render_transfer_cold(figures: Path, split: str) -> list[str]:
 
 
 def render_transfer_sparse(figures: Path, split: str) -> list[str]:
-    """AUC / NLL keeping 1 of 32 and 1 of 64 beams, and the whole time per scan (ms)."""
+    """AUC / NLL keeping 1 of 32 and 1 of 64 beams."""
     doc = _doc(figures, split)
     rows = _rows(doc)
     ks = doc["keep_every"]
-    out = ["| log | model | " + " | ".join(f"1 of {k} beams" for k in ks)
-           + f" | ms per scan (1 of {ks[0]}) |",
-           "|---|---|" + "---|" * (len(ks) + 1)]
+    out = ["| log | model | " + " | ".join(f"1 of {k} beams" for k in ks) + " |",
+           "|---|---|" + "---|" * len(ks)]
     for log in _logs(rows):
         for m in ORDER:
             rs = [_get(rows, log, m, "sparse", k) for k in ks]
             if all(r is None for r in rs):
                 continue
             cells = ["not run" if r is None else f"{_f(r['auc'])} / {_f(r['nll'])}" for r in rs]
-            ms = "" if rs[0] is None else f"{rs[0]['fit_ms_per_scan']:.1f}"
-            out.append(f"| {log} | {LABELS[m]} | " + " | ".join(cells) + f" | {ms} |")
+            out.append(f"| {log} | {LABELS[m]} | " + " | ".join(cells) + " |")
     return out
 
 
 def render_transfer_targets(figures: Path, split: str = "dev") -> list[str]:
     """RePOT against BHM (its no-transport ablation) where the target has little data:
-    ΔAUC and ΔNLL (RePOT minus BHM) after 1, 2 and 4 scans and at 1 of 32 beams, and the
-    time per scan against BHM's, per log."""
+    ΔAUC and ΔNLL (RePOT minus BHM) after 1, 2 and 4 scans and at 1 of 32 beams, per log (the
+    times are ``transfer_speed.json``'s, taken on a quiet machine)."""
     doc = _doc(figures, split)
     rows = _rows(doc)
     at = [a for a in doc["at"] if a <= 4]
     head = [f"{a} scan{'s' if a > 1 else ''}" for a in at] + ["1 of 32 beams"]
-    out = ["| log | " + " | ".join(f"ΔAUC / ΔNLL, {h}" for h in head)
-           + " | RePOT / BHM time per scan |", "|---|" + "---|" * (len(head) + 1)]
+    out = ["| log | " + " | ".join(f"ΔAUC / ΔNLL, {h}" for h in head) + " |",
+           "|---|" + "---|" * len(head)]
     for log in _logs(rows):
         rep, bhm = _get(rows, log, "repot", "forward"), _get(rows, log, "bhm", "forward")
         rs, bs = _get(rows, log, "repot", "sparse", 32), _get(rows, log, "bhm", "sparse", 32)
@@ -96,8 +94,7 @@ def render_transfer_targets(figures: Path, split: str = "dev") -> list[str]:
             da = None if None in (c["auc"], d["auc"]) else c["auc"] - d["auc"]
             cells.append(f"{'n/a' if da is None else f'{da:+.3f}'} / {c['nll'] - d['nll']:+.3f}")
         cells.append(f"{rs['auc'] - bs['auc']:+.3f} / {rs['nll'] - bs['nll']:+.3f}")
-        ratio = rs["fit_ms_per_scan"] / max(bs["fit_ms_per_scan"], 1e-9)
-        out.append(f"| {log} | " + " | ".join(cells) + f" | {ratio:.0f}x |")
+        out.append(f"| {log} | " + " | ".join(cells) + " |")
     return out
 
 
@@ -137,6 +134,37 @@ def render_transfer_speed_targets(figures: Path, name: str = "transfer_speed.jso
     return out
 
 
-RENDERERS = {"transfer-speed": render_transfer_speed,
+def render_transfer_var_scale(figures: Path, name: str = "transfer_var_scale.json"
+                              ) -> list[str]:
+    """RePOT at each ``var_scale`` against BHM: ΔAUC / ΔNLL after 1, 2 and 4 scans seen and
+    with 1 of 32 and 64 beams, per dev log (``--variant repot-vsK=...`` rows)."""
+    doc = json.loads((figures / name).read_text())
+    rows = doc["rows"]
+    variants = sorted({r["model"] for r in rows if r["model"].startswith("repot-vs")},
+                      key=lambda m: float(m.removeprefix("repot-vs")))
+    at = [a for a in doc["at"] if a <= 4]
+    head = [f"{a} scan{'s' if a > 1 else ''}" for a in at] + [f"1 of {k} beams"
+                                                              for k in doc["keep_every"]]
+    out = ["| log | `var_scale` | " + " | ".join(head) + " |", "|---|---|" + "---|" * len(head)]
+    for log in _logs(rows):
+        b = _get(rows, log, "bhm", "forward")
+        for v in variants:
+            r = _get(rows, log, v, "forward")
+            if r is None or b is None:
+                continue
+            cells = []
+            for a in at:
+                c = next(x for x in r["per_checkpoint"] if x["at"] == a)
+                d = next(x for x in b["per_checkpoint"] if x["at"] == a)
+                cells.append(f"{c['auc'] - d['auc']:+.3f} / {c['nll'] - d['nll']:+.3f}")
+            for k in doc["keep_every"]:
+                rs, bs = _get(rows, log, v, "sparse", k), _get(rows, log, "bhm", "sparse", k)
+                cells.append("not run" if None in (rs, bs) else
+                             f"{rs['auc'] - bs['auc']:+.3f} / {rs['nll'] - bs['nll']:+.3f}")
+            out.append(f"| {log} | {v.removeprefix('repot-vs')} | " + " | ".join(cells) + " |")
+    return out
+
+
+RENDERERS = {"transfer-var-scale": render_transfer_var_scale, "transfer-speed": render_transfer_speed,
              "transfer-speed-targets": render_transfer_speed_targets,"transfer-cold": render_transfer_cold, "transfer-sparse": render_transfer_sparse,
              "transfer-targets": render_transfer_targets}

@@ -99,7 +99,7 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
     var_scale : float, default 10
         Multiplies the transported variances in the prior of the placed kernels (chosen on the
         dev logs among 1, 10 and 100: 1 costs up to 0.055 AUC with 1 of 64 beams kept, 100 up
-        to 0.017 NLL at the cold start; ``docs/transport.md``).
+        to 0.039 NLL at the cold start; ``docs/transport.md``).
     min_var : float, default 0.01
         Floor of the transported prior variances (a transported weight is never certain).
     projection : {"kernels", "sample", "snap"}, default "kernels"
