@@ -108,5 +108,5 @@ def test_validation_helpers_read_name_must_be_got_value():
     with pytest.raises(ValidationError, match=r"prior must be a KernelMap \(the transported "
                                               r"map\), got str"):
         RePOT("km").fit(X, y)
-    with pytest.raises(ValidationError, match=r"min_var must be <= prior_var \(10\), got 20"):
-        OnlineRePOT(min_var=20).absorb(km, X, y)
+    with pytest.raises(ValidationError, match=r"min_var must be <= prior_var \(30\), got 40"):
+        OnlineRePOT(min_var=40).absorb(km, X, y)
