@@ -117,3 +117,47 @@ def test_no_source_file_over_700_lines():
     long = {p: n for p, n in ig.line_counts().items()
             if n > MAX_LINES and p not in ALLOWED_LONG_FILES}
     assert not long, f"files over {MAX_LINES} lines: {long}"
+
+
+def _private_imports_across_packages(root: Path) -> list[str]:
+    """``module: name`` for every private name (one leading underscore, not a dunder) that a
+    module imports from another package of ``root`` (a top-level module counts as its own
+    package; private *modules* such as ``_validation`` are shared infrastructure, the rule is
+    about names)."""
+    import ast
+
+    found = []
+    for f in sorted(root.rglob("*.py")):
+        rel = f.relative_to(root).parts
+        own = rel[0] if len(rel) > 1 else rel[0].removesuffix(".py")
+        for node in ast.walk(ast.parse(f.read_text())):
+            if not isinstance(node, ast.ImportFrom):
+                continue
+            mod = (node.module or "").split(".") if node.module else []
+            if node.level:
+                base = list(rel[:-1])[:len(rel) - node.level] if node.level > 1 else list(rel[:-1])
+                full = base + mod
+            elif mod and mod[0] == root.name:
+                full = mod[1:]
+            else:
+                continue
+            if not full:
+                continue
+            target = full[0].removesuffix(".py")
+            for alias in node.names:
+                n = alias.name
+                if n.startswith("_") and not n.startswith("__") and target != own:
+                    found.append(f"{'/'.join(rel)}: {n} from {'.'.join(full)}")
+    return found
+
+
+def test_no_private_name_crosses_a_package(tmp_path):
+    found = _private_imports_across_packages(ROOT / "src" / "potmap")
+    assert not found, f"private names imported across packages: {found}"
+    # the check finds one when it is there
+    pkg = tmp_path / "potmap"
+    (pkg / "a").mkdir(parents=True)
+    (pkg / "b").mkdir()
+    (pkg / "a" / "x.py").write_text("def _secret():\n    return 1\n")
+    (pkg / "b" / "y.py").write_text("from ..a.x import _secret\nfrom . import _z\n")
+    assert _private_imports_across_packages(pkg) == ["b/y.py: _secret from a.x"]

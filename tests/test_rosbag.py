@@ -14,7 +14,7 @@ from potmap.cli import app  # noqa: E402
 from potmap.data.scan import Scan, ScanSequence  # noqa: E402
 from potmap.errors import FileFormatError, PotmapError, ValidationError  # noqa: E402
 from potmap.io import detect_format, load, load_carmen, load_rosbag, save_rosbag  # noqa: E402
-from potmap.io.rosbag_write import _BagWriter, _header, _transform  # noqa: E402
+from potmap.io.rosbag_write import BagWriter, _transform, ros_header  # noqa: E402
 
 runner = CliRunner()
 CARMEN = "radish-carmen-2d/csail-corrected.log.gz"
@@ -79,7 +79,7 @@ def test_folder_is_never_overwritten_and_failed_write_leaves_nothing(tmp_path):
 def laserscan(store, t, frame, ranges, *, amin=-1.0, ainc=0.5, rmin=0.1, rmax=30.0):
     r = np.asarray(ranges, dtype=np.float32)
     return store.types["sensor_msgs/msg/LaserScan"](
-        header=_header(store, False, t, frame), angle_min=amin,
+        header=ros_header(store, False, t, frame), angle_min=amin,
         angle_max=amin + (r.size - 1) * ainc, angle_increment=ainc, time_increment=0.0,
         scan_time=0.0, range_min=rmin, range_max=rmax, ranges=r,
         intensities=np.zeros(0, np.float32))
@@ -99,7 +99,7 @@ def flipped_tf(store, t, parent, child):
 
 
 def write_bag(path, build):
-    bw = _BagWriter(path, ros1=False, storage="mcap")
+    bw = BagWriter(path, ros1=False, storage="mcap")
     build(bw, bw.store)
     bw.close()
     return path
@@ -169,7 +169,7 @@ def test_pose_topics(tmp_path):
                 orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0))
             cov = np.zeros(36)
             bw.write(co, t, T["nav_msgs/msg/Odometry"](
-                header=_header(st, False, t, "odom"), child_frame_id="base_link",
+                header=ros_header(st, False, t, "odom"), child_frame_id="base_link",
                 pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
                 twist=T["geometry_msgs/msg/TwistWithCovariance"](
                     twist=T["geometry_msgs/msg/Twist"](
@@ -177,7 +177,7 @@ def test_pose_topics(tmp_path):
                         angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)),
                     covariance=cov)))
             bw.write(cp, t, T["geometry_msgs/msg/PoseStamped"](
-                header=_header(st, False, t, "world"), pose=pose))
+                header=ros_header(st, False, t, "world"), pose=pose))
         bw.write(c, 1.0, laserscan(st, 1.0, "laser", [1.0, 2.0]))
 
     path = write_bag(tmp_path / "odom", build)

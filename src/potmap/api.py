@@ -498,9 +498,9 @@ def export_file(map_file: str | Path, out: str | Path, fmt: str = "pgm", *,
     from .mapping.tiles import MANIFEST
 
     if fmt == "foxglove":  # the missing extra is said before the map is read
-        from .export.foxglove_mcap import _import_foxglove
+        from .export.foxglove_mcap import import_foxglove
 
-        _import_foxglove("--format foxglove")
+        import_foxglove("--format foxglove")
     map_file = Path(map_file)
     if map_file.is_dir() and not (map_file / MANIFEST).is_file():
         raise FileFormatError(f"{map_file}: a folder without {MANIFEST}, so not a tile store "

@@ -52,7 +52,7 @@ def map_raster(model, bounds, resolution: float):
     return p.reshape(shape), sd.reshape(shape)
 
 
-def _savefig(fig, out: str | Path) -> Path:
+def write_figure(fig, out: str | Path) -> Path:
     out = Path(out)
     fmt = out.suffix.lstrip(".") or "png"
     return atomic_write(out, lambda tmp: fig.savefig(tmp, format=fmt, dpi=110,
@@ -121,7 +121,7 @@ def plot_map(model, out: str | Path, *, area=None, resolution: float | None = No
         axes[0].plot(pts[:, 0], pts[:, 1], ",", color="k", alpha=0.3)
     if title:
         fig.suptitle(title)
-    return _savefig(fig, out)
+    return write_figure(fig, out)
 
 
 def plot_reliability(counts, confidence, frequency, out: str | Path, *, title: str = "",
@@ -151,4 +151,4 @@ def plot_reliability(counts, confidence, frequency, out: str | Path, *, title: s
     bottom.set_yscale("log")
     bottom.set_xlabel("predicted P(occupied)")
     bottom.set_ylabel("points")
-    return _savefig(fig, out)
+    return write_figure(fig, out)

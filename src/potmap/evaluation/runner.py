@@ -362,10 +362,10 @@ def evaluate_transfer(target, atoms, model: str = "pot", protocol: str = "beams"
     >>> r = evaluate_transfer(simulate("town2", n_scans=50), atoms, "repot")  # doctest: +SKIP
     >>> r["auc"], r["adapt_ms_per_scan"]                                       # doctest: +SKIP
     """
-    from ..transport.transfer import _check_target
+    from ..transport.transfer import check_target
 
     check_in("model", model, TRANSFER_MODELS)
-    target = _check_target(target)
+    target = check_target(target)
     params = dict(params or {})
     if repot_params:
         params["repot_params"] = repot_params

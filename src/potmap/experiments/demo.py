@@ -67,9 +67,9 @@ class DemoResult:
 
 
 def _fig(path: Path, fig) -> str:
-    from ..plotting import _savefig
+    from ..plotting import write_figure
 
-    _savefig(fig, path)
+    write_figure(fig, path)
     return str(path)
 
 

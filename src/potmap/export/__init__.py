@@ -185,9 +185,9 @@ def export_map(model, path: str | os.PathLike, format: str = "pgm", *,
     if not isinstance(negate, (bool, np.bool_, int)):
         raise ValidationError(f"negate must be a bool, got {negate!r}")
     if format == "foxglove":
-        from .foxglove_mcap import _import_foxglove
+        from .foxglove_mcap import import_foxglove
 
-        _import_foxglove("--format foxglove")  # before the raster is predicted
+        import_foxglove("--format foxglove")  # before the raster is predicted
     if isinstance(model, MapRaster):
         if resolution is not None or area is not None:
             raise ValidationError("resolution and area must be None when model is a MapRaster")

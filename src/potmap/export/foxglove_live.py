@@ -67,9 +67,9 @@ from ..io.atomic import current_umask
 from .foxglove_mcap import (
     GRID_TOPIC,
     MAP_FRAME,
-    _import_foxglove,
     _kernel_map_of,
     grid_message,
+    import_foxglove,
     kernels_message,
 )
 from .raster import rasterize
@@ -160,7 +160,7 @@ def check_live(options: dict) -> dict:
         raise ValidationError(f"live must be a dict of LiveMap options, got "
                               f"{type(options).__name__}")
     opts = check_live_options(**options)
-    _import_foxglove("--live")
+    import_foxglove("--live")
     if opts["port"]:
         _probe_port(opts["host"], opts["port"])
     return opts
@@ -280,7 +280,7 @@ class LiveMap:
         if on_final is not None and not callable(on_final):
             raise ValidationError(f"on_final must be callable, got {on_final!r}")
         self._on_final = on_final
-        fg = self._fg = _import_foxglove("--live")
+        fg = self._fg = import_foxglove("--live")
         self._tmp: Path | None = None
         self._writer = None
         self._server = None

@@ -47,7 +47,7 @@ _CELL_STRIDE = 4 * len(GRID_FIELDS)
 _KERNEL_FIELDS = ("x", "y", "z", "weight_mean", "weight_std", "lengthscale")
 
 
-def _import_foxglove(what: str = "Foxglove output"):
+def import_foxglove(what: str = "Foxglove output"):
     """The Foxglove SDK, or a :class:`PotmapError` that says how to install it."""
     try:
         import foxglove
@@ -156,7 +156,7 @@ def write_foxglove_mcap(raster: MapRaster, path: str | os.PathLike, *, kernels=N
     """
     from ._files import _write_files
 
-    fg = _import_foxglove("--format foxglove")
+    fg = import_foxglove("--format foxglove")
     if not isinstance(raster, MapRaster):
         raise ValidationError(f"raster must be a MapRaster, got {type(raster).__name__}")
     if not isinstance(topic, str) or not topic.startswith("/"):
@@ -193,7 +193,7 @@ def foxglove_layout() -> str:
     >>> layout["content"]["type"]                                    # doctest: +SKIP
     'split'
     """
-    _import_foxglove("a Foxglove layout")
+    import_foxglove("a Foxglove layout")
     import foxglove.layouts as fl
 
     def panel(title: str, field: str, vmax: float, color_map: str):

@@ -71,21 +71,21 @@ def write_occupancy_mcap(raster: MapRaster, path: str | os.PathLike, *, mode: st
     >>> write_occupancy_mcap(r, "maps/floor1.mcap")          # doctest: +SKIP
     PosixPath('maps/floor1.mcap')
     """
-    from ..io.rosbag import _import_rosbags
-    from ..io.rosbag_write import _BagWriter, _header, _latched_qos, _write_output
+    from ..io.rosbag import import_rosbags
+    from ..io.rosbag_write import BagWriter, latched_qos, ros_header, write_output
 
     data = occupancy_values(raster, mode=mode, occupied_thresh=occupied_thresh,
                             free_thresh=free_thresh, std_threshold=std_threshold)
-    _import_rosbags()
+    import_rosbags()
     path = Path(path)
     if path.suffix.lower() != ".mcap":
         path = path.with_name(path.name + ".mcap")
 
     def write(tmp: Path) -> None:
-        bw = _BagWriter(tmp, ros1=False, storage="mcap")
+        bw = BagWriter(tmp, ros1=False, storage="mcap")
         T = bw.store.types
         conn = bw.w.add_connection(topic, _GRID, typestore=bw.store,
-                                   offered_qos_profiles=_latched_qos())
+                                   offered_qos_profiles=latched_qos())
         ox, oy = (float(v) for v in raster.origin[:2])
         info = T["nav_msgs/msg/MapMetaData"](
             map_load_time=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0),
@@ -94,8 +94,8 @@ def write_occupancy_mcap(raster: MapRaster, path: str | os.PathLike, *, mode: st
             origin=T["geometry_msgs/msg/Pose"](
                 position=T["geometry_msgs/msg/Point"](x=ox, y=oy, z=0.0),
                 orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
-        msg = T[_GRID](header=_header(bw.store, False, 0.0, frame_id), info=info, data=data)
+        msg = T[_GRID](header=ros_header(bw.store, False, 0.0, frame_id), info=info, data=data)
         bw.write(conn, 0.0, msg)
         bw.close()
 
-    return _write_output(path, write)
+    return write_output(path, write)

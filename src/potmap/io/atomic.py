@@ -122,7 +122,7 @@ def save_npz(path: str | os.PathLike, *, kind: str, version: int, meta: dict[str
     return atomic_write(path, _write)
 
 
-def _foreign(path: Path) -> str:
+def foreign_hint(path: Path) -> str:
     """``" (it is a <format> file)"`` when ``path`` is a dataset potmap can read, else ``""``."""
     try:
         from .formats import detect_format  # lazily: formats imports the loaders
@@ -133,14 +133,14 @@ def _foreign(path: Path) -> str:
     return "" if fmt == "potmap" else f" (it is a {fmt} dataset file)"
 
 
-def _read_npz(path: Path, what: str) -> tuple[Any, dict[str, np.ndarray]]:
+def read_npz(path: Path, what: str) -> tuple[Any, dict[str, np.ndarray]]:
     """``(header or None, arrays)`` of an npz; FileFormatError for anything else."""
     if not path.exists():
         raise FileFormatError(f"{path}: no such file (expected {what})")
     if not path.is_file():
         raise FileFormatError(f"{path}: not a regular file (expected {what})")
     if not zipfile.is_zipfile(path):
-        foreign = _foreign(path)
+        foreign = foreign_hint(path)
         if foreign:
             raise FileFormatError(f"{path}: not an npz file{foreign}; expected {what}")
         raise FileFormatError(f"{path}: not an npz file (not a zip archive, or a corrupt or "
@@ -176,10 +176,10 @@ def load_npz(path: str | os.PathLike, *, kind: str, versions: tuple[int, ...]
     corrupt, foreign or wrong-version file.
     """
     path = Path(path)
-    header, arrays = _read_npz(path, f"a potmap {kind} file")
+    header, arrays = read_npz(path, f"a potmap {kind} file")
     if header is None:
         raise FileFormatError(
-            f"{path}: not a potmap {kind} file (no '__format__' header key){_foreign(path)}")
+            f"{path}: not a potmap {kind} file (no '__format__' header key){foreign_hint(path)}")
     if header.get("kind") != kind:
         raise FileFormatError(
             f"{path}: holds a {header.get('kind')!r} file, expected a potmap {kind!r} file")

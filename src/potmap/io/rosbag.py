@@ -83,7 +83,7 @@ _MAX_TILT_COS = 0.5  # |z axis . world z| below this: the scanner is tilted > 60
 STORAGES = ("mcap", "sqlite3")
 
 
-def _import_rosbags():
+def import_rosbags():
     try:
         import rosbags.highlevel  # noqa: F401
         import rosbags.rosbag1  # noqa: F401
@@ -402,7 +402,7 @@ def load_rosbag(path: str | os.PathLike, *, scan_topic: str | None = None,
 
         max_range = check_positive("max_range", max_range)
     _check_bag_path(path)
-    _import_rosbags()
+    import_rosbags()
     try:
         topic, raw_scans, tree, poses, ros1 = _read_bag(path, scan_topic, pose_topic)
     except PotmapError:

@@ -23,8 +23,8 @@ from .rosbag import (
     _TFMESSAGE,
     STORAGES,
     _frame,
-    _import_rosbags,
     _typestore,
+    import_rosbags,
 )
 
 __all__ = ["save_rosbag"]
@@ -101,7 +101,7 @@ def _ros_time(store, t: float):
     return store.types["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
 
 
-def _header(store, ros1: bool, t: float, frame: str, seq: int = 0):
+def ros_header(store, ros1: bool, t: float, frame: str, seq: int = 0):
     H = store.types["std_msgs/msg/Header"]
     if ros1:
         return H(seq=seq, stamp=_ros_time(store, t), frame_id=frame)
@@ -112,14 +112,14 @@ def _transform(store, ros1: bool, t: float, parent: str, child: str, x: float, y
                yaw: float):
     T = store.types
     return T["geometry_msgs/msg/TransformStamped"](
-        header=_header(store, ros1, t, parent), child_frame_id=child,
+        header=ros_header(store, ros1, t, parent), child_frame_id=child,
         transform=T["geometry_msgs/msg/Transform"](
             translation=T["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=0.0),
             rotation=T["geometry_msgs/msg/Quaternion"](
                 x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))))
 
 
-def _latched_qos():
+def latched_qos():
     from rosbags.interfaces import (
         Qos,
         QosDurability,
@@ -134,7 +134,7 @@ def _latched_qos():
                 zero, zero, QosLiveliness.AUTOMATIC, zero, False)]
 
 
-class _BagWriter:
+class BagWriter:
     """One interface over the ROS 1 and ROS 2 writers of rosbags."""
 
     def __init__(self, tmp: Path, ros1: bool, storage: str) -> None:
@@ -155,7 +155,7 @@ class _BagWriter:
         if self.ros1:
             return self.w.add_connection(topic, msgtype, typestore=self.store,
                                          latching=1 if latched else None)
-        qos = _latched_qos() if latched else ()
+        qos = latched_qos() if latched else ()
         return self.w.add_connection(topic, msgtype, typestore=self.store,
                                      offered_qos_profiles=qos)
 
@@ -210,7 +210,7 @@ def save_rosbag(path: str | os.PathLike, scans: ScanSequence, *, storage: str = 
     if not isinstance(scans, ScanSequence) or len(scans) == 0:
         raise ValidationError("scans must be a non-empty ScanSequence")
     spacing = [_even_spacing(s, i) for i, s in enumerate(scans)]
-    _import_rosbags()
+    import_rosbags()
     stamps = _stamps(scans)
     ros1 = path.suffix.lower() == ".bag"
     if not ros1 and path.suffix.lower() != ".mcap" and path.exists():
@@ -219,7 +219,7 @@ def save_rosbag(path: str | os.PathLike, scans: ScanSequence, *, storage: str = 
     fr = [_frame(f) for f in (fixed_frame, base_frame, laser_frame)]
 
     def write(tmp: Path) -> None:
-        bw = _BagWriter(tmp, ros1, "mcap" if path.suffix.lower() == ".mcap" else storage)
+        bw = BagWriter(tmp, ros1, "mcap" if path.suffix.lower() == ".mcap" else storage)
         try:
             T = bw.store.types
             c_static = bw.connection("/tf_static", _TFMESSAGE, latched=True)
@@ -233,7 +233,7 @@ def save_rosbag(path: str | os.PathLike, scans: ScanSequence, *, storage: str = 
                     transforms=[_transform(bw.store, ros1, t, fr[0], fr[1], x, y, yaw)]))
                 n = s.n_beams
                 msg = T[_LASERSCAN](
-                    header=_header(bw.store, ros1, t, fr[2], seq=i),
+                    header=ros_header(bw.store, ros1, t, fr[2], seq=i),
                     angle_min=amin, angle_max=amin + (n - 1) * ainc, angle_increment=ainc,
                     time_increment=0.0, scan_time=0.0, range_min=0.0,
                     range_max=float(s.max_range),
@@ -248,10 +248,10 @@ def save_rosbag(path: str | os.PathLike, scans: ScanSequence, *, storage: str = 
             raise
         bw.close()
 
-    return _write_output(path, write, "the bag ")
+    return write_output(path, write, "the bag ")
 
 
-def _write_output(path: Path, write: Callable[[Path], None], what: str = "") -> Path:
+def write_output(path: Path, write: Callable[[Path], None], what: str = "") -> Path:
     """:func:`_atomic_output`, with rosbags' own errors turned into one PotmapError."""
     try:
         return _atomic_output(path, write)

@@ -200,8 +200,8 @@ def check_scheduler(scheduler) -> str | Any:
 _check_scheduler = check_scheduler
 
 
-def _check_target(target) -> ScanSequence:
-    from ..transport.transfer import _check_target as check
+def check_target(target) -> ScanSequence:
+    from ..transport.transfer import check_target as check
 
     return check(target)
 
@@ -346,7 +346,7 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     # the workers get the configs (flat keywords of earlier releases warn once, here)
     params = {k: v for k, v in ref.get_params(deep=False).items()
               if k not in ("atoms", "random_state")}
-    target = _check_target(target)
+    target = check_target(target)
     for i, s in enumerate(target):
         if not isinstance(s, Scan):
             raise ValidationError(f"target scans must be Scan objects, got {type(s).__name__} "

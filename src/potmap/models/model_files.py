@@ -68,14 +68,14 @@ def load_model(path):
     --------
     >>> model = load_model("map.npz")  # doctest: +SKIP
     """
-    from ..io.atomic import _foreign, _read_npz, read_header
+    from ..io.atomic import foreign_hint, read_header, read_npz
 
     path = Path(path)
     header = read_header(path)
     what = _expected()
     if header is None:  # say why: missing, a folder, not an npz, a bad header, ...
         try:
-            header, _ = _read_npz(path, what)
+            header, _ = read_npz(path, what)
         except FileFormatError as exc:
             reason = str(exc).removeprefix(f"{path}: ").split("; expected")[0]
             reason = reason.split(" (expected")[0]
@@ -86,7 +86,7 @@ def load_model(path):
     if load is not None:
         return load(path)
     holds = (f"a potmap {kind!r} file" if header is not None
-             else f"an npz without a potmap '__format__' header{_foreign(path)}")
+             else f"an npz without a potmap '__format__' header{foreign_hint(path)}")
     raise FileFormatError(f"{path}: {holds}, not a potmap model file; expected {what}")
 
 

@@ -74,7 +74,7 @@ from .config import (
     settings_from_json,
     settings_to_json,
 )
-from .transfer import ParameterTransport, _check_target
+from .transfer import ParameterTransport, check_target
 
 __all__ = ["OnlineRePOT", "PROJECTIONS", "transfer"]
 
@@ -209,7 +209,7 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         """Reset, then :meth:`partial_fit` every scan in order (``points``: optional list of
         ``LabelledPoints``, one per scan; default: sampled from each scan's beams;
         ``progress(done, total)`` after each scan)."""
-        scans = _check_target(scans)
+        scans = check_target(scans)
         if points is not None and len(points) != len(scans):
             raise ValidationError(f"points must have one entry per scan ({len(scans)}), got "
                                   f"{len(points)}")
@@ -416,7 +416,7 @@ def transfer(target, atoms: AtomDictionary, refine: bool = False, *, points=None
     KernelMap
         POT: ``extra["time"]`` and ``extra["scan"]`` per kernel; RePOT: the lattice weights.
     """
-    target = _check_target(target)
+    target = check_target(target)
     if refine:
         rp = dict(repot_params or {})
         rp.setdefault("transport_params", params)

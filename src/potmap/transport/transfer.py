@@ -633,7 +633,7 @@ def _empty_scan_map() -> KernelMap:
         "time": z, "scan": z, "sector": z, "atom": z, "rotation": z})
 
 
-def _check_target(target) -> ScanSequence:
+def check_target(target) -> ScanSequence:
     if isinstance(target, Scan):
         return ScanSequence([target])
     if not isinstance(target, ScanSequence):
