@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from report_transfer import RENDERERS as TRANSFER_RENDERERS  # noqa: E402
+from _report_transfer import RENDERERS as TRANSFER_RENDERERS  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ["knn", "octomap", "bhm", "abhm", "pot", "repot-batch", "repot"]
