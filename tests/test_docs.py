@@ -63,10 +63,12 @@ def test_site_nav_lists_every_page():
 def test_docs_speak_to_users_not_of_the_project_history():
     import re
 
-    # the project's work items and who did them mean nothing to a reader
+    # the project's work items and who did them mean nothing to a reader (the figures' JSON,
+    # whose notes and commands a reader opens, included)
     bad = re.compile(r"\bissues? ?\d+|\bthe issue\b|\bissue's|\bsessions?\b|\bhelpers?'s?\b"
                      r"|\ba helper\b", re.I)
     hits = [f"{p.name}:{i}: {line.strip()[:100]}"
-            for p in [*sorted((ROOT / "docs").glob("*.md")), ROOT / "README.md"]
+            for p in [*sorted((ROOT / "docs").glob("*.md")), ROOT / "README.md",
+                      *sorted((ROOT / "docs" / "figures").glob("*.json"))]
             for i, line in enumerate(p.read_text().splitlines(), 1) if bad.search(line)]
     assert not hits, "\n".join(hits)
