@@ -38,37 +38,88 @@ def _get(rows, log, model, regime, value=0):
     return None
 
 
+def _model_table(doc: dict, head: list[str], cells_of) -> list[str]:
+    """One row per log and model: ``cells_of(rows, log, model)`` gives its cells, or None
+    where the model was not run on that log."""
+    rows = _rows(doc)
+    out = ["| log | model | " + " | ".join(head) + " |", "|---|---|" + "---|" * len(head)]
+    for log in _logs(rows):
+        for m in ORDER:
+            cells = cells_of(rows, log, m)
+            if cells is not None:
+                out.append(f"| {log} | {LABELS[m]} | " + " | ".join(cells) + " |")
+    return out
+
+
 def render_transfer_cold(figures: Path, split: str) -> list[str]:
     """AUC / NLL after 1, 2, 4, ... scans seen (each on the next scans), every log and model."""
     doc = _doc(figures, split)
-    rows = _rows(doc)
-    at = doc["at"]
-    out = ["| log | model | " + " | ".join(f"{a} scan{'s' if a > 1 else ''}" for a in at) + " |",
-           "|---|---|" + "---|" * len(at)]
-    for log in _logs(rows):
-        for m in ORDER:
-            r = _get(rows, log, m, "forward")
-            if r is None:
-                continue
-            cells = [f"{_f(c['auc'])} / {_f(c['nll'])}" for c in r["per_checkpoint"]]
-            out.append(f"| {log} | {LABELS[m]} | " + " | ".join(cells) + " |")
-    return out
+
+    def cells(rows, log, m):
+        r = _get(rows, log, m, "forward")
+        return None if r is None else [f"{_f(c['auc'])} / {_f(c['nll'])}"
+                                       for c in r["per_checkpoint"]]
+
+    return _model_table(doc, [f"{a} scan{'s' if a > 1 else ''}" for a in doc["at"]], cells)
 
 
 def render_transfer_sparse(figures: Path, split: str) -> list[str]:
     """AUC / NLL keeping 1 of 32 and 1 of 64 beams."""
     doc = _doc(figures, split)
-    rows = _rows(doc)
     ks = doc["keep_every"]
-    out = ["| log | model | " + " | ".join(f"1 of {k} beams" for k in ks) + " |",
-           "|---|---|" + "---|" * len(ks)]
-    for log in _logs(rows):
-        for m in ORDER:
-            rs = [_get(rows, log, m, "sparse", k) for k in ks]
-            if all(r is None for r in rs):
-                continue
-            cells = ["not run" if r is None else f"{_f(r['auc'])} / {_f(r['nll'])}" for r in rs]
-            out.append(f"| {log} | {LABELS[m]} | " + " | ".join(cells) + " |")
+
+    def cells(rows, log, m):
+        rs = [_get(rows, log, m, "sparse", k) for k in ks]
+        if all(r is None for r in rs):
+            return None
+        return ["not run" if r is None else f"{_f(r['auc'])} / {_f(r['nll'])}" for r in rs]
+
+    return _model_table(doc, [f"1 of {k} beams" for k in ks], cells)
+
+
+def _cells_against_floor(rows, log, m):
+    """``(cell name, beats the floor)`` of every checkpoint and beam budget of one model on
+    one log: at least the kNN floor's AUC and at most its NLL."""
+    out = []
+    for r in rows:
+        if (r["dataset"], r["model"]) != (log, m):
+            continue
+        f = _get(rows, log, "knn", r["regime"], r["value"])
+        if f is None:
+            continue
+        if r["regime"] == "forward":
+            for c, e in zip(r["per_checkpoint"], f["per_checkpoint"], strict=True):
+                ok = c["auc"] is not None and e["auc"] is not None and c["auc"] >= e["auc"]
+                out.append((f"{c['at']} scan{'s' if c['at'] > 1 else ''}",
+                            ok and c["nll"] <= e["nll"]))
+        else:
+            out.append((f"1 of {r['value']} beams", r["auc"] >= f["auc"] and r["nll"] <= f["nll"]))
+    return out
+
+
+def render_transfer_floor(figures: Path, split: str) -> list[str]:
+    """For each model: in how many cells (log x checkpoint or beam budget) it beats the kNN
+    floor in both AUC and NLL, and the cells where it does not."""
+    rows = _rows(_doc(figures, split))
+    out = ["| model | cells beating the floor | cells below it |", "|---|---|---|"]
+    for m in ORDER:
+        if m == "knn":
+            continue
+        cells = [(log, name, ok) for log in _logs(rows)
+                 for name, ok in _cells_against_floor(rows, log, m)]
+        if not cells:
+            continue
+        below = [f"{log} {name}" for log, name, ok in cells if not ok]
+        above = [f"{log} {name}" for log, name, ok in cells if ok]
+        if not above:
+            shown = "all"
+        elif len(below) > len(above):
+            shown = "all but " + ", ".join(above)
+        else:
+            shown = ", ".join(below[:12]) + (f", and {len(below) - 12} more"
+                                             if len(below) > 12 else "")
+        out.append(f"| {LABELS[m]} | {len(cells) - len(below)} of {len(cells)} | "
+                   f"{shown or 'none'} |")
     return out
 
 
@@ -165,6 +216,6 @@ def render_transfer_var_scale(figures: Path, name: str = "transfer_var_scale.jso
     return out
 
 
-RENDERERS = {"transfer-var-scale": render_transfer_var_scale, "transfer-speed": render_transfer_speed,
+RENDERERS = {"transfer-floor": render_transfer_floor, "transfer-var-scale": render_transfer_var_scale, "transfer-speed": render_transfer_speed,
              "transfer-speed-targets": render_transfer_speed_targets,"transfer-cold": render_transfer_cold, "transfer-sparse": render_transfer_sparse,
              "transfer-targets": render_transfer_targets}

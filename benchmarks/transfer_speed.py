@@ -52,22 +52,18 @@ def _variants() -> dict:
     }
 
 
-POT_VARIANTS: dict = {}
-
-
 def measure(name: str, seq, atoms, models: list[str]) -> dict:
     from potmap.evaluation.runner import evaluate
 
-    POT_VARIANTS.update(_variants())
-
+    variants = _variants()
     out: dict = {"dataset": name, "n_scans": len(seq)}
     for label in models:
         kw: dict = {"protocol": "beams", "seed": 0, "measure_query": False}
         model = "pot" if label.startswith("pot") else label
         if model in ("pot", "repot"):
             kw["atoms"] = atoms
-        if label in POT_VARIANTS:
-            kw["params"] = POT_VARIANTS[label]()
+        if label in variants:
+            kw["params"] = variants[label]()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             r = evaluate(seq, model, **kw)
@@ -88,7 +84,7 @@ def measure(name: str, seq, atoms, models: list[str]) -> dict:
         if times is not None and times.size:
             row["adapt_ms_per_scan_mean"] = float(times.mean())
             row["keyframe_ms_max"] = float(times.max())
-            row["n_transported"] = int((times > 2.0).sum())
+            row["n_transported"] = int(pt.n_transported_)
         out[label] = row
     return out
 

@@ -32,6 +32,7 @@ __all__ = [
     "gamma_to_lengthscale",
     "lengthscale_to_gamma",
     "rbf_features",
+    "RBFIndex",
     "dense_rbf_features",
     "HingeGrid",
     "BIAS_REACH",
@@ -110,45 +111,67 @@ def rbf_features(X, hinges, gammas, *, cutoff: float = DEFAULT_CUTOFF, tree: cKD
     ((1, 3), 2)
     """
     X = check_points("X", X)
-    H = check_points("hinges", hinges)
-    m = H.shape[0]
-    g = _check_gammas(gammas, m)
-    cutoff = check_positive("cutoff", cutoff)
-    n = X.shape[0]
-    if n == 0 or m == 0:
-        return sp.csr_matrix((n, m))
-    radius = cutoff * gamma_to_lengthscale(g)  # per kernel
-    # Kernels are grouped by radius (a factor of 2 per group) and each group is searched with
-    # its own widest radius, points in chunks: a few very wide (learned) kernels no longer make
-    # every point a candidate of every kernel, and memory stays bounded by the chunk.
-    bucket = np.floor(np.log2(radius / radius.min())).astype(np.int64)
-    groups = np.unique(bucket)
-    R, C, V = [], [], []
-    for k in groups:
-        idx = np.flatnonzero(bucket == k) if groups.size > 1 else None
-        if idx is None:
-            t = cKDTree(H) if tree is None else tree
-            r_search = float(radius.max())
+    return RBFIndex(hinges, gammas, cutoff=cutoff, tree=tree).features(X)
+
+
+class RBFIndex:
+    """Kernels (hinges with per-kernel gammas) indexed for :func:`rbf_features`: grouped by
+    radius (a factor of 2 per group), one tree per group, built once, so that a set of kernels
+    queried again and again (a map's placed kernels, scan after scan) is not re-indexed.
+
+    Examples
+    --------
+    >>> idx = RBFIndex([[0.0, 0.0], [1.0, 0.0], [50.0, 0.0]], 2.0)
+    >>> idx.features(np.array([[0.0, 0.0]])).nnz
+    2
+    """
+
+    def __init__(self, hinges, gammas, *, cutoff: float = DEFAULT_CUTOFF,
+                 tree: cKDTree | None = None) -> None:
+        self.hinges = check_points("hinges", hinges)
+        self.gammas = _check_gammas(gammas, self.hinges.shape[0])
+        self.cutoff = check_positive("cutoff", cutoff)
+        self.groups: list[tuple[np.ndarray | None, cKDTree, float]] = []
+        if self.hinges.shape[0] == 0:
+            return
+        radius = self.cutoff * gamma_to_lengthscale(self.gammas)  # per kernel
+        self._r2 = radius ** 2
+        # Kernels are grouped by radius (a factor of 2 per group) and each group is searched
+        # with its own widest radius, points in chunks: a few very wide (learned) kernels no
+        # longer make every point a candidate of every kernel, and memory stays bounded.
+        bucket = np.floor(np.log2(radius / radius.min())).astype(np.int64)
+        buckets = np.unique(bucket)
+        if buckets.size == 1:
+            t = cKDTree(self.hinges) if tree is None else tree
+            self.groups.append((None, t, float(radius.max())))
         else:
-            t = cKDTree(H[idx])
-            r_search = float(radius[idx].max())
+            for k in buckets:
+                idx = np.flatnonzero(bucket == k)
+                self.groups.append((idx, cKDTree(self.hinges[idx]), float(radius[idx].max())))
+
+    def features(self, X: np.ndarray) -> sp.csr_matrix:
+        """Sparse truncated RBF features ``(n, M)`` at the points ``X`` (n, 2)."""
+        n, m = X.shape[0], self.hinges.shape[0]
+        if n == 0 or m == 0:
+            return sp.csr_matrix((n, m))
+        R, C, V = [], [], []
         for start in range(0, n, _CHUNK_POINTS):
-            Xc = X[start:start + _CHUNK_POINTS]
             # all (point, kernel) pairs within the search radius, found in C by a dual-tree
-            # search (not a Python list per point)
-            pairs = cKDTree(Xc).sparse_distance_matrix(t, r_search, output_type="ndarray")
-            rows = pairs["i"].astype(np.int64) + start
-            cols = pairs["j"].astype(np.int64)
-            if idx is not None:
-                cols = idx[cols]
-            d2 = pairs["v"] ** 2
-            keep = d2 <= radius[cols] ** 2
-            rows, cols, d2 = rows[keep], cols[keep], d2[keep]
-            R.append(rows)
-            C.append(cols)
-            V.append(np.exp(-g[cols] * d2))
-    return sp.csr_matrix((np.concatenate(V), (np.concatenate(R), np.concatenate(C))),
-                         shape=(n, m))
+            # search (not a Python list per point), the chunk's tree built once
+            tx = cKDTree(X[start:start + _CHUNK_POINTS])
+            for idx, t, r_search in self.groups:
+                pairs = tx.sparse_distance_matrix(t, r_search, output_type="ndarray")
+                cols = pairs["j"].astype(np.int64)
+                if idx is not None:
+                    cols = idx[cols]
+                d2 = pairs["v"] ** 2
+                keep = d2 <= self._r2[cols]
+                cols = cols[keep]
+                R.append(pairs["i"].astype(np.int64)[keep] + start)
+                C.append(cols)
+                V.append(np.exp(-self.gammas[cols] * d2[keep]))
+        return sp.csr_matrix((np.concatenate(V), (np.concatenate(R), np.concatenate(C))),
+                             shape=(n, m))
 
 
 #: how far beyond its data's extent a map's bias (its learned background) acts [m]: the

@@ -9,11 +9,9 @@ estimator is imported when it is first used, so importing this module stays chea
 from __future__ import annotations
 
 import sys
-import time
 
 import numpy as np
 
-from ..errors import ValidationError
 from ..models.model_files import LOADERS
 from .pipeline import Run
 from .registry import register_model, signature_options
@@ -135,28 +133,6 @@ def _abhm(random_state=None, **params):
                      random_state=random_state, **tile_kw)
 
 
-def _run_abhm(plan, params: dict, *, seed: int, progress=None, atoms=None) -> Run:
-    """Refitted on all the training points at every checkpoint, by regions."""
-    from ..models.abhm import AutomorphingHilbertMap, TiledABHM
-
-    tile_kw = {k: params.pop(k) for k in _TILE_OPTIONS if k in params}
-    out, fit_s, n_train, km = [], 0.0, 0, None
-    for k, test in zip(plan.stream_lengths, plan.tests, strict=True):
-        train = plan.train_points(k)
-        if len(train) == 0:
-            raise ValidationError("the split left no training points")
-        t0 = time.perf_counter()
-        km = TiledABHM(AutomorphingHilbertMap(random_state=seed, **params), random_state=seed,
-                       **tile_kw).fit(train.X, train.y, groups=train.scan)
-        fit_s += time.perf_counter() - t0
-        out.append(km.predict_proba(test.X)[:, 1])
-        n_train = len(train)
-    n_scans = max(plan.stream_lengths[-1], 1)
-    times = np.full(n_scans, fit_s * 1e3 / n_scans)
-    return Run(out, times, fit_s, n_train, km, {"n_kernels": int(km.n_kernels_),
-                                                 "n_fits": len(plan.tests)})
-
-
 def _fit_abhm(data, params: dict, *, free_density=None, free_range=None, random_state=0,
               progress=None, live=None):
     """Scans: :func:`~potmap.models.abhm.fit_abhm_scans` (``progress`` counts regions);
@@ -183,7 +159,7 @@ def describe_kernels(model) -> dict:
 
 
 register_model("abhm", _abhm, input="points", sequential=False, options=_abhm_options,
-               seeded=True, warm_up=_warm_up, run=_run_abhm, fit=_fit_abhm,
+               seeded=True, warm_up=_warm_up, fit=_fit_abhm,
                file_kinds=("abhm", "abhm-tiled"), load=LOADERS["abhm"],
                describe=describe_kernels,
                types=lambda: _loaded("potmap.models.abhm", "AutomorphingHilbertMap",

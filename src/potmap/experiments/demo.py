@@ -373,7 +373,7 @@ TRANSFER_VERDICT = (
     "benchmarks/transfer_curve.py) transfer does not pay yet: RePOT, BHM plus the transported "
     "kernels, is BHM's equal within a few thousandths of AUC after 1 to 32 scans seen and below "
     "it with 1 of 32 or 64 beams kept, at several times BHM's time per scan; POT alone is far "
-    "below both. Use BHM when the target's own scans are there; POT and RePOT are for studying "
+    "below both and below the kNN floor. Use BHM when the target's own scans are there; POT and RePOT are for studying "
     "transfer.")
 
 

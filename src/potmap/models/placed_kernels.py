@@ -32,16 +32,14 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.spatial import cKDTree
 
 from .._validation import check_points, check_positive
 from ..errors import ValidationError
-from ..features import DEFAULT_CUTOFF, gamma_to_lengthscale
+from ..features import DEFAULT_CUTOFF, RBFIndex
 
 __all__ = ["PlacedKernels"]
 
 _OFF = np.int64(2 ** 31)
-_CHUNK = 20_000
 
 
 class PlacedKernels:
@@ -69,7 +67,7 @@ class PlacedKernels:
         self.gammas, self.mean, self.prec = z, z.copy(), z.copy()
         self.prior_mean, self.prior_prec = z.copy(), z.copy()
         self._keys = np.zeros(0, dtype=np.int64)  # sorted cell keys of the held kernels
-        self._tree: list | None = None  # the groups of :meth:`_groups`
+        self._index: RBFIndex | None = None  # built on first use after a change
 
     def __len__(self) -> int:
         return int(self.hinges.shape[0])
@@ -119,7 +117,7 @@ class PlacedKernels:
         self.prior_mean = np.concatenate([self.prior_mean, fused_m[new]])
         self.prior_prec = np.concatenate([self.prior_prec, fused_p[new]])
         self._keys = np.sort(np.concatenate([self._keys, ukeys[new]]))
-        self._tree = None
+        self._index = None
         return int(new.sum())
 
     def reset_to_prior(self) -> None:
@@ -127,36 +125,12 @@ class PlacedKernels:
         self.mean = self.prior_mean.copy()
         self.prec = self.prior_prec.copy()
 
-    def _groups(self) -> list[tuple[np.ndarray, cKDTree, float]]:
-        """Kernels grouped by radius (a factor of 2 per group, as
-        :func:`~potmap.features.rbf_features` does), each with its tree, built once per set."""
-        if self._tree is None:
-            radius = self.cutoff * gamma_to_lengthscale(self.gammas)
-            bucket = np.floor(np.log2(radius / radius.min())).astype(np.int64)
-            self._tree = [(idx, cKDTree(self.hinges[idx]), float(radius[idx].max()))
-                          for idx in (np.flatnonzero(bucket == b) for b in np.unique(bucket))]
-        return self._tree
-
     def features(self, X: np.ndarray) -> sp.csr_matrix:
-        """Design ``(n, k)`` of the placed kernels at ``X`` (the values of
-        :func:`~potmap.features.rbf_features`, with the kernels' trees kept between calls)."""
-        n, k = X.shape[0], len(self)
-        if k == 0 or n == 0:
-            return sp.csr_matrix((n, k))
-        R, C, V = [], [], []
-        for start in range(0, n, _CHUNK):  # points in chunks: memory bounded by the chunk
-            tx = cKDTree(X[start:start + _CHUNK])
-            for idx, tree, r in self._groups():
-                pairs = tx.sparse_distance_matrix(tree, r, output_type="ndarray")
-                cols = idx[pairs["j"].astype(np.int64)]
-                d2 = pairs["v"] ** 2
-                keep = d2 <= (self.cutoff ** 2) / (2.0 * self.gammas[cols])
-                cols = cols[keep]
-                R.append(pairs["i"].astype(np.int64)[keep] + start)
-                C.append(cols)
-                V.append(np.exp(-self.gammas[cols] * d2[keep]))
-        return sp.csr_matrix((np.concatenate(V), (np.concatenate(R), np.concatenate(C))),
-                             shape=(n, k))
+        """Design ``(n, k)`` of the placed kernels at ``X`` (:func:`~potmap.features.
+        rbf_features`, the kernels indexed once per set, not once per call)."""
+        if self._index is None:
+            self._index = RBFIndex(self.hinges, self.gammas, cutoff=self.cutoff)
+        return self._index.features(X)
 
     def logit(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Their contribution to the logit's mean and variance at ``X``."""
