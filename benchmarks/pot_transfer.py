@@ -73,55 +73,60 @@ from potmap.transport import (  # noqa: E402
     RankingConfig,
     build_atoms,
 )
-from potmap.transport.config import fold_flat  # noqa: E402
+from potmap.transport.coupling import Coupler  # noqa: E402
+from potmap.transport.ranking import Ranker  # noqa: E402
+from potmap.transport.settings import fold_flat  # noqa: E402
 
 DATA = Path(os.environ.get("POTMAP_SHARED_DATA",
                            Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 CARMEN = DATA / "radish-carmen-2d"
 
 
-class POTLibraryTransport(ParameterTransport):
-    """The same pipeline, every Sinkhorn solve done by one ``ot.da.SinkhornTransport`` call.
-
-    ``METHOD = "sinkhorn"`` is the authors' 2020 behaviour (plain Sinkhorn-Knopp, POT's default
-    then); :class:`POTLibraryLogTransport` runs the authors' calls with today's POT default
-    (``sinkhorn_log``). ``out_of_sample_map="ferradans"`` in both (the 0.9.7 default,
-    ``"continuous"``, gives NaN at these eps).
-    """
+class POTLibraryRanker(Ranker):
+    """The ranking step with every Sinkhorn solve done by one ``ot.da.SinkhornTransport``
+    call (``method`` of its transport's ``METHOD``)."""
 
     METHOD = "sinkhorn"
 
     def _solve_rank(self, X, Y, a, b, init=None, tol=None):
         import ot
 
-        tol = self._p["tol"] if tol is None else tol
+        c = self.config
+        tol = c.tol if tol is None else tol
         X, Y, a, b = (t.double().numpy() for t in (X, Y, a, b))
         costs = np.zeros(X.shape[0])
         it_max, ok = 0, True
         for k in range(X.shape[0]):
             xs, xt = X[k][a[k] > 0], Y[k][b[k] > 0]
-            st = ot.da.SinkhornTransport(reg_e=self._p["rank_eps"], method=self.METHOD,
-                                         max_iter=self._p["rank_max_iter"], tol=tol,
+            st = ot.da.SinkhornTransport(reg_e=c.rank_eps, method=self.METHOD,
+                                         max_iter=c.rank_max_iter, tol=tol,
                                          norm=None, out_of_sample_map="ferradans", log=True)
             st.fit(Xs=xs, Xt=xt)
             costs[k] = float(np.sum(st.cost_ * st.coupling_))
             n_it = int(st.log_.get("niter", 0) or 0)
             it_max = max(it_max, n_it)
-            ok &= n_it < self._p["rank_max_iter"]
+            ok &= n_it < c.rank_max_iter
         return costs, ok, it_max, None
 
-    def _solve_hq(self, src, tgt, eps, tol, dtype=None):
+
+class POTLibraryCoupler(Coupler):
+    """The coupling step by ``ot.da.SinkhornTransport``, one call per problem."""
+
+    METHOD = "sinkhorn"
+
+    def _solve(self, kind, src, tgt):
         import ot
 
+        eps, tol, _ = self._settings(kind)
         T, conv, err = [], [], []
         it_max = 0
         # the same problem: eps in m^2 on the normalised points is eps / scale_m^2 on their
         # cost; eps_units="max-cost" is the authors' norm="max"
-        relative = self._p["eps_units"] == "max-cost"
-        reg = eps if relative else eps / self.atoms.scale_m ** 2
+        relative = self.config.eps_units == "max-cost"
+        reg = eps if relative else eps * self._cost_norm
         for xs, xt in zip(src, tgt, strict=True):
             st = ot.da.SinkhornTransport(reg_e=reg, method=self.METHOD,
-                                         max_iter=self._p["hq_max_iter"], tol=tol,
+                                         max_iter=self.config.hq_max_iter, tol=tol,
                                          norm="max" if relative else None,
                                          out_of_sample_map="ferradans", log=True)
             st.fit(Xs=xs, Xt=xt)
@@ -134,10 +139,32 @@ class POTLibraryTransport(ParameterTransport):
         return T, np.array(conv), np.array(err), it_max
 
 
+class POTLibraryTransport(ParameterTransport):
+    """The same pipeline, every Sinkhorn solve done by one ``ot.da.SinkhornTransport`` call.
+
+    ``METHOD = "sinkhorn"`` is the authors' 2020 behaviour (plain Sinkhorn-Knopp, POT's default
+    then); :class:`POTLibraryLogTransport` runs the authors' calls with today's POT default
+    (``sinkhorn_log``). ``out_of_sample_map="ferradans"`` in both (the 0.9.7 default,
+    ``"continuous"``, gives NaN at these eps).
+    """
+
+    ranker = POTLibraryRanker
+    coupler = POTLibraryCoupler
+
+
+class _LogRanker(POTLibraryRanker):
+    METHOD = "sinkhorn_log"
+
+
+class _LogCoupler(POTLibraryCoupler):
+    METHOD = "sinkhorn_log"
+
+
 class POTLibraryLogTransport(POTLibraryTransport):
     """The authors' calls as they run with the installed POT (default ``method="sinkhorn_log"``)."""
 
-    METHOD = "sinkhorn_log"
+    ranker = _LogRanker
+    coupler = _LogCoupler
 
 
 def _median(x):

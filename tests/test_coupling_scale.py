@@ -34,9 +34,8 @@ from potmap.transport.config import (
     LEGACY_HQ_EPS,
     auto_eps,
     legacy_coupling,
-    settings_from_json,
-    settings_to_json,
 )
+from potmap.transport.settings import settings_from_json, settings_to_json
 
 #: an open patch of walls (an L-shaped corner and a separate wall), metres, seen from SENSOR
 SEGMENTS = [((0.0, 0.0), (6.0, 0.0)), ((0.0, 0.0), (0.0, 4.0)), ((3.0, 5.5), (6.0, 6.5))]
@@ -201,7 +200,7 @@ def test_settings_of_earlier_releases_keep_their_relative_eps():
     # flat keywords (files from before the configs): the relative eps they meant
     got = settings_from_json({"hq_eps": 5e-4, "calibrate": "walls"})
     assert got["coupling"] == CouplingConfig(hq_eps=5e-4, eps_units="max-cost")
-    assert got["calibrate"] == "walls"
+    assert got["hinge_map"].calibrate == "walls"
     # a file known to predate the change: its unnamed eps is the default of then
     got = settings_from_json({"coupling": {"hq_samples": 400}}, legacy_eps=True)
     assert got["coupling"] == CouplingConfig(hq_samples=400, hq_eps=LEGACY_HQ_EPS,

@@ -26,8 +26,11 @@ from potmap.transport import (
     AggregatorConfig,
     CouplingConfig,
     HingeMapConfig,
+    KeyframeConfig,
+    OnlineRePOT,
     ParameterTransport,
     RankingConfig,
+    SectorConfig,
     build_atoms,
     transfer,
 )
@@ -35,7 +38,7 @@ from potmap.transport import (
 # cheap transport settings (about 4x faster than the defaults; the code paths are the same)
 CHEAP = dict(ranking=RankingConfig(n_rotations=3, rank_hits=50, rank_free=20),
              coupling=CouplingConfig(hq_samples=200, hq_tol=1e-3),
-             hinge_map=HingeMapConfig(oos_points="hits"), n_sectors=3)
+             hinge_map=HingeMapConfig(oos_points="hits"), sectors=SectorConfig(n_sectors=3))
 N_SCANS = 10
 
 
@@ -244,9 +247,8 @@ def test_fused_map_tile_by_tile_equals_the_map_in_memory(atoms, target, serial, 
     res = distributed_transfer(target, atoms, scheduler="sync", tiles=tmp_path / "j",
                                tile_size=20.0, aggregate=False, **CHEAP)
     assert res.kernel_map is None
-    pt = ParameterTransport(atoms, **CHEAP)
-    pt._setup()
-    delta = pt._agg.delta  # the fusion cell the transport used (half the hinge spacing)
+    # the fusion cell the transport used (half the hinge spacing)
+    delta = ParameterTransport(atoms, **CHEAP).prepare().fusion_cell_
     fused = aggregate_store(res.tiles, delta=delta, out=tmp_path / "fused")
     assert isinstance(fused, TileStore) and fused.n_kernels == len(serial)
     assert fused.done_scans() == frozenset(range(N_SCANS))
@@ -419,3 +421,48 @@ def test_cli_transfer_refine_with_fill(atoms, target, tmp_path):
     assert len(online["serial"]) > 0 and np.isfinite(online["serial"].weight_mean).all()
     assert "fill" not in online["serial"].extra
     assert_same_map(online["sync"], online["serial"])
+
+
+def _same_map(a: KernelMap, b: KernelMap) -> None:
+    assert len(a) == len(b) > 0
+    for name in ("hinges", "gammas", "weight_mean", "weight_var"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+@pytest.mark.parametrize("refine", ["none", "online", "batch"])
+def test_serial_transfer_equals_dask_sync_and_local(atoms, target, refine):
+    """One transfer code path: the serial function, the synchronous scheduler and a thread
+    cluster give the same map for the same seed, for POT and both refinements (online RePOT
+    draws scan i's points from (seed, 31, i) whatever ran before)."""
+    scans = target[:6]
+    kw = dict(CHEAP, random_state=5, refine=refine)
+    serial = transfer(scans, atoms, batch_size=4, **kw)
+    sync = distributed_transfer(scans, atoms, scheduler="sync", batch_size=2, **kw)
+    local = distributed_transfer(scans, atoms, scheduler="local", n_workers=2, batch_size=1,
+                                 **kw)
+    _same_map(serial, sync.kernel_map)
+    _same_map(serial, local.kernel_map)
+    assert sync.refined is (refine != "none")
+    if refine == "online":
+        # the serial class: OnlineRePOT.fit on its own transport settings gives the same map
+        rp = OnlineRePOT(atoms, random_state=5, transport_params=CHEAP).fit(scans)
+        _same_map(serial, rp.to_kernel_map())
+
+
+def test_keyframes_by_scan_are_decided_in_the_client(atoms, target):
+    """Keyframes by scan depend on the scans before, but only through their hits: the
+    client decides them in scan order, so serial and Dask agree and skip the same scans."""
+    scans = target[:6]
+    kw = dict(CHEAP, keyframes=KeyframeConfig(keyframe_novelty=0.6), random_state=2)
+    serial = transfer(scans, atoms, **kw)
+    res = distributed_transfer(scans, atoms, scheduler="local", n_workers=2, batch_size=2, **kw)
+    _same_map(serial, res.kernel_map)
+    pt = ParameterTransport(atoms, random_state=2, **{k: v for k, v in kw.items()
+                                                      if k != "random_state"}).fit(scans)
+    assert 0 < pt.n_transported_ < len(scans)       # some scans were skipped
+    _same_map(serial, pt.kernel_map_)               # the sequential transport agrees
+    with pytest.raises(ValidationError, match="keyframe_unit='sector'"):
+        transfer(scans, atoms, keyframes=KeyframeConfig(keyframe_novelty=0.5,
+                                                         keyframe_unit="sector"))
+    with pytest.raises(ValidationError, match="refine must be one of"):
+        transfer(scans, atoms, refine="sometimes")

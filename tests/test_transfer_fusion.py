@@ -13,6 +13,7 @@ from potmap.io.atomic import load_npz, save_npz
 from potmap.transport import (
     AggregatorConfig,
     AtomDictionary,
+    HingeMapConfig,
     KeyframeConfig,
     OnlineRePOT,
     ParameterTransport,
@@ -77,7 +78,7 @@ def test_calibration_turns_a_wrong_wall_into_one_half(town_transfer):
     # every beam ends at the range limit, beyond the sectors' radius: free space only
     blind = Scan(s.pose, s.angles, np.full(s.n_beams, 0.999 * s.max_range), s.max_range)
     raw = ParameterTransport(atoms).fit([blind]).kernel_map_
-    cal = ParameterTransport(atoms, calibrate="walls").fit([blind]).kernel_map_
+    cal = ParameterTransport(atoms, hinge_map=HingeMapConfig(calibrate="walls")).fit([blind]).kernel_map_
     Q = raw.hinges[raw.weight_mean > 0]       # every wall here is a wrong one
     assert len(Q) > 10
     p_raw, p_cal = raw.predict_proba(Q)[:, 1], cal.predict_proba(Q)[:, 1]
@@ -101,7 +102,7 @@ def test_keyframes_skip_a_view_already_transported(town_transfer):
             ParameterTransport(atoms, keyframes=KeyframeConfig(keyframe_novelty=bad)).fit(
                 [tgt[0]])
     with pytest.raises(ValidationError, match="calibrate"):
-        ParameterTransport(atoms, calibrate="platt").fit([tgt[0]])
+        ParameterTransport(atoms, hinge_map=HingeMapConfig(calibrate="platt")).fit([tgt[0]])
 
 
 def test_sector_keyframes_transport_only_the_sectors_that_see_new_space(town_transfer):

@@ -23,10 +23,11 @@ from potmap.transport import (
     OnlineRePOT,
     ParameterTransport,
     RankingConfig,
+    SectorConfig,
     build_atoms,
 )
 from potmap.transport.atoms import Atom
-from potmap.transport.config import (
+from potmap.transport.settings import (
     changed_settings,
     fold_flat,
     settings_from_json,
@@ -59,9 +60,9 @@ def test_flat_keywords_warn_and_give_identical_maps(town_transfer):
     atoms, tgt = town_transfer
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        new = ParameterTransport(atoms, random_state=4, n_sectors=4, **CONFIGS).fit(tgt[:3])
+        new = ParameterTransport(atoms, random_state=4, sectors=SectorConfig(n_sectors=4), **CONFIGS).fit(tgt[:3])
     with pytest.warns(DeprecationWarning) as rec:
-        old = ParameterTransport(atoms, random_state=4, n_sectors=4, **FLAT)
+        old = ParameterTransport(atoms, random_state=4, sectors=SectorConfig(n_sectors=4), **FLAT)
     msg = str(rec[0].message)
     assert "ParameterTransport(n_rotations=" in msg and "next release" in msg
     for spelled in ("ranking=RankingConfig(rank_keep=...)", "coupling=CouplingConfig(hq_tol=...)",
@@ -77,7 +78,7 @@ def test_flat_keywords_warn_and_give_identical_maps(town_transfer):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert old.choices_ == new.choices_
     # the settings differ from the defaults: the same map would be a vacuous comparison
-    default = ParameterTransport(atoms, random_state=4, n_sectors=4).fit(tgt[:3]).kernel_map_
+    default = ParameterTransport(atoms, random_state=4, sectors=SectorConfig(n_sectors=4)).fit(tgt[:3]).kernel_map_
     assert len(default) != len(new.kernel_map_) or not np.array_equal(default.hinges,
                                                                        new.kernel_map_.hinges)
 
@@ -101,29 +102,31 @@ def test_flat_keywords_conflicts_unknown_and_attributes():
 
 
 def test_get_params_set_params_nested(no_warnings):
-    pt = ParameterTransport(None, coupling=CouplingConfig(hq_samples=400), n_sectors=4)
+    pt = ParameterTransport(None, coupling=CouplingConfig(hq_samples=400),
+                            sectors=SectorConfig(n_sectors=4))
     shallow = pt.get_params(deep=False)
-    assert list(shallow)[:6] == ["atoms", "ranking", "coupling", "hinge_map", "aggregator",
-                                 "keyframes"]
-    assert shallow["coupling"].hq_samples == 400 and shallow["n_sectors"] == 4
+    assert list(shallow) == ["atoms", "config", "n_jobs", "n_threads", "random_state"]
+    assert shallow["config"].coupling.hq_samples == 400 and pt.sectors.n_sectors == 4
     deep = pt.get_params()
-    assert deep["coupling__hq_samples"] == 400 and deep["ranking__rank_eps"] == 5e-3
+    assert deep["config__coupling__hq_samples"] == 400
+    assert deep["config__ranking__rank_eps"] == 5e-3
     assert ParameterTransport(**shallow).get_params() == deep       # clone
     cfg = pt.coupling
-    pt.set_params(coupling__hq_eps=1e-3, ranking__rank_keep=None, n_sectors=6)
+    # a step's fields by the step's name, or by their full path
+    pt.set_params(coupling__hq_eps=1e-3, ranking__rank_keep=None,
+                  config__sectors__n_sectors=6)
     assert pt.coupling == dataclasses.replace(cfg, hq_eps=1e-3) and cfg.hq_eps == "auto"
-    assert pt.ranking.rank_keep is None and pt.n_sectors == 6
+    assert pt.ranking.rank_keep is None and pt.sectors.n_sectors == 6
     # a whole config and one of its fields: the field wins (scikit-learn's order)
     pt.set_params(**{"hinge_map": HingeMapConfig(oos_map="knn"), "hinge_map__anchor_radius": 3.0})
     assert pt.hinge_map == HingeMapConfig(oos_map="knn", anchor_radius=3.0)
-    before = pt.get_params()
-    assert before["hinge_map__anchor_radius"] == 3.0 and before["n_sectors"] == 6
+    before = pt.get_params(deep=False)
     pt.set_params(**before)                                         # a round trip changes nothing
-    assert pt.get_params() == before
+    assert pt.get_params() == {**deep, **pt.get_params()} and pt.get_params(deep=False) == before
     with pytest.raises(ValidationError, match="ranking allows: n_rotations"):
         pt.set_params(ranking__rank_kep=1)
-    with pytest.raises(ValidationError, match="'n_sectors' is not a configuration"):
-        pt.set_params(n_sectors__x=1)
+    with pytest.raises(ValidationError, match="'n_jobs' is not a configuration"):
+        pt.set_params(n_jobs__x=1)
     with pytest.raises(dataclasses.FrozenInstanceError):
         pt.ranking.rank_keep = 2  # type: ignore[misc]
 
@@ -145,7 +148,10 @@ def test_get_params_set_params_nested(no_warnings):
     (dict(keyframes=KeyframeConfig(keyframe_novelty=1.5)),
      r"keyframes\.keyframe_novelty must be in \[0, 1\], got 1\.5"),
     (dict(ranking={"rank_eps": 1e-3}), r"ranking must be a RankingConfig, got dict"),
-    (dict(calibrate="platt"), r"calibrate must be one of .*got 'platt'"),
+    (dict(hinge_map=HingeMapConfig(calibrate="platt")),
+     r"hinge_map\.calibrate must be one of .*got 'platt'"),
+    (dict(sectors=SectorConfig(n_sectors=0)), r"sectors\.n_sectors must be >= 1, got 0"),
+    (dict(config={"ranking": RankingConfig()}), r"config must be a TransportConfig, got dict"),
 ])
 def test_bad_settings_name_the_field_value_and_what_is_allowed(town_transfer, kw, message):
     atoms, tgt = town_transfer
@@ -154,20 +160,22 @@ def test_bad_settings_name_the_field_value_and_what_is_allowed(town_transfer, kw
 
 
 def test_configs_to_json_and_back(no_warnings):
-    params = {**CONFIGS, "ranking": RankingConfig(rank_dtype=torch.float64), "calibrate": "self",
-              "n_sectors": 4}
+    params = {**CONFIGS, "ranking": RankingConfig(rank_dtype=torch.float64),
+              "hinge_map": HingeMapConfig(calibrate="self"), "sectors": SectorConfig(n_sectors=4),
+              "n_jobs": 2}
     js = settings_to_json(params)
     assert js["ranking"]["rank_dtype"] == "float64" and js["coupling"]["dtype"] == "float64"
     import json
 
     assert settings_from_json(json.loads(json.dumps(js))) == params
     with pytest.raises(ValidationError, match="cannot be saved as JSON"):
-        settings_to_json({"n_sectors": object()})
+        settings_to_json({"n_jobs": object()})
     with pytest.raises(ValidationError, match=r"unknown ranking settings \['x'\]"):
         RankingConfig.from_dict({"x": 1})
     # what files written before the configs hold: flat names, read without a warning
-    assert settings_from_json({"hq_samples": 900, "calibrate": "walls"}) == {
-        "coupling": CouplingConfig(hq_samples=900), "calibrate": "walls"}
+    assert settings_from_json({"hq_samples": 900, "calibrate": "walls", "n_sectors": 4}) == {
+        "coupling": CouplingConfig(hq_samples=900), "hinge_map": HingeMapConfig(calibrate="walls"),
+        "sectors": SectorConfig(n_sectors=4)}
     # what a run record names: the settings that differ from the defaults, by flat name
     assert changed_settings({**CONFIGS, "n_sectors": 5}, {"n_sectors": 5}) == {
         "n_rotations": 3, "rank_hits": 60, "rank_free": 20, "rank_keep": 4, "hq_samples": 150,
@@ -183,15 +191,17 @@ def test_online_repot_transport_params(town_transfer, tmp_path):
         # these are BHM atoms (one kernel width): that warning is not what this test is about
         warnings.filterwarnings("ignore", message="every kernel of these atoms")
         new = OnlineRePOT(atoms, transport_params={"coupling": CouplingConfig(hq_samples=1500),
-                                                   "n_sectors": 4})
+                                                   "sectors": SectorConfig(n_sectors=4)})
         new.fit(tgt[:2])
     # its own defaults for the transport, and a config given replaces one whole
-    tp = new.transport_.get_params(deep=False)
-    assert tp["coupling"] == CouplingConfig() and tp["ranking"] == RankingConfig(rank_keep=4)
-    assert tp["keyframes"] == KeyframeConfig(keyframe_novelty=0.5) and tp["calibrate"] == "self"
+    tp = new.transport_.config
+    assert tp.coupling == CouplingConfig() and tp.ranking == RankingConfig(rank_keep=4)
+    assert tp.keyframes == KeyframeConfig(keyframe_novelty=0.5)
+    assert tp.hinge_map.calibrate == "self" and tp.sectors.n_sectors == 4
     # the old flat spelling replaces the one field of the model's default, with the warning
     with pytest.warns(DeprecationWarning, match=r"OnlineRePOT\(transport_params\)\(hq_samples=\)"):
-        old = OnlineRePOT(atoms, transport_params={"hq_samples": 1500, "n_sectors": 4})
+        old = OnlineRePOT(atoms, transport_params={"hq_samples": 1500,
+                                                   "sectors": SectorConfig(n_sectors=4)})
         old.fit(tgt[:2])
     assert old.transport_.get_params() == new.transport_.get_params()
     np.testing.assert_array_equal(old.to_kernel_map().weight_mean,
@@ -214,11 +224,11 @@ def test_online_repot_transport_params(town_transfer, tmp_path):
         warnings.simplefilter("error")
         warnings.filterwarnings("ignore", message="every kernel of these atoms")
         old_back = OnlineRePOT.load(old_path, atoms)
-    tp = old_back.transport_.get_params(deep=False)
-    assert tp["ranking"] == RankingConfig(rank_keep=4, rank_eps=1e-2)
-    assert tp["keyframes"] == KeyframeConfig(keyframe_novelty=0.5, keyframe_cell=2.0)
+    tp = old_back.transport_.config
+    assert tp.ranking == RankingConfig(rank_keep=4, rank_eps=1e-2)
+    assert tp.keyframes == KeyframeConfig(keyframe_novelty=0.5, keyframe_cell=2.0)
     # ... and its coupling keeps the relative eps it ran with (version 1)
-    assert tp["coupling"] == CouplingConfig(hq_samples=400, hq_eps=2e-3, eps_units="max-cost")
+    assert tp.coupling == CouplingConfig(hq_samples=400, hq_eps=2e-3, eps_units="max-cost")
 
 
 # ---------------------------------------------------------------------------- Atom.scale_m
@@ -303,7 +313,7 @@ def test_distributed_names_a_config_of_the_wrong_type(town_transfer):
 def test_numpy_scalars_in_a_config_save_as_json():
     import json
 
-    from potmap.transport.config import settings_from_json, settings_to_json
+    from potmap.transport.settings import settings_from_json, settings_to_json
 
     text = json.dumps(settings_to_json({"ranking": RankingConfig(rank_keep=np.int64(4))}))
     assert settings_from_json(json.loads(text))["ranking"] == RankingConfig(rank_keep=4)

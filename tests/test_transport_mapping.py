@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from potmap.errors import NotFittedError, ValidationError
-from potmap.transport.mapping import (
+from potmap.transport.displacement import (
     SinkhornTransport,
     knn_displacement,
     nearest_displacement,

@@ -105,11 +105,12 @@ def test_ranking_picks_the_right_atom_among_decoys(source):
     assert [(c.atom, c.rotation) for c in full.choices_] == \
         [(c.atom, c.rotation) for c in pt.choices_]
     assert pt.stage_iters_["rank_hits_coarse"] > 0 and full.stage_iters_["rank_hits_coarse"] == 0
-    sectors = pt._target_sectors(jitter, np.random.default_rng(0))[1]
-    scores, d_hit, _ = pt._rank(sectors)
+    sectors = [pt._ranker.subsample(s)
+               for s in pt._sectors.cut(jitter, np.random.default_rng(0))]
+    scores, d_hit, _ = pt._ranker.rank(sectors)
     kept = np.isfinite(d_hit).reshape(len(sectors), -1).sum(1)
     assert (kept <= pt.ranking.rank_keep).all() and (kept > 0).all()
-    _, d_full, _ = full._rank(sectors)
+    _, d_full, _ = full._ranker.rank(sectors)
     ok = np.isfinite(d_hit)
     np.testing.assert_allclose(d_hit[ok], d_full[ok], rtol=1e-2)  # both solved to tol 1e-3
     with pytest.raises(ValidationError, match="rank_keep"):

@@ -43,8 +43,7 @@ def jobs(shared: Path | None) -> dict:
     from potmap.evaluation.runner import evaluate
     from potmap.mapping.distributed import distributed_transfer
     from potmap.sim import simulate
-    from potmap.transport import AtomDictionary, build_atoms
-    from potmap.transport.repot_online import transfer
+    from potmap.transport import AtomDictionary, build_atoms, transfer
 
     out: dict = {}
     src = simulate("indoor", n_scans=30, seed=5)

@@ -51,9 +51,8 @@ class ParamsMixin:
         for k in self._param_names():
             v = getattr(self, k)
             out[k] = v
-            if deep and dataclasses.is_dataclass(v) and not isinstance(v, type):
-                out.update({f"{k}__{f.name}": getattr(v, f.name)
-                            for f in dataclasses.fields(v)})
+            if deep:
+                out.update(_fields_of(k, v))
         return out
 
     def set_params(self, **params):
@@ -69,14 +68,41 @@ class ParamsMixin:
                                       f"allowed: {', '.join(names)}")
             setattr(self, k, v)
         for k, v in nested.items():  # after the whole objects, as scikit-learn does
-            head, field = k.split("__", 1)
+            head, *path = k.split("__")
             sub = getattr(self, head) if head in names else None
-            if not (dataclasses.is_dataclass(sub) and not isinstance(sub, type)):
+            if not _is_config(sub):
                 raise ValidationError(f"unknown parameter {k!r} for {type(self).__name__}: "
                                       f"{head!r} is not a configuration parameter")
-            allowed = [f.name for f in dataclasses.fields(sub)]
-            if field not in allowed:
-                raise ValidationError(f"unknown parameter {k!r} for {type(self).__name__}; "
-                                      f"{head} allows: {', '.join(allowed)}")
-            setattr(self, head, dataclasses.replace(sub, **{field: v}))
+            setattr(self, head, _replace_path(sub, path, v, k, type(self).__name__, [head]))
         return self
+
+
+def _is_config(v) -> bool:
+    return dataclasses.is_dataclass(v) and not isinstance(v, type)
+
+
+def _fields_of(prefix: str, v) -> dict[str, Any]:
+    """The fields of a configuration object as ``prefix__field`` (nested ones too)."""
+    out: dict[str, Any] = {}
+    if _is_config(v):
+        for f in dataclasses.fields(v):
+            sub = getattr(v, f.name)
+            out[f"{prefix}__{f.name}"] = sub
+            out.update(_fields_of(f"{prefix}__{f.name}", sub))
+    return out
+
+
+def _replace_path(cfg, path: list[str], value, key: str, owner: str, seen: list[str]):
+    """``cfg`` with the field at ``path`` (nested configs) set to ``value``."""
+    allowed = [f.name for f in dataclasses.fields(cfg)]
+    field = path[0]
+    if field not in allowed:
+        raise ValidationError(f"unknown parameter {key!r} for {owner}; {seen[-1]} allows: "
+                              f"{', '.join(allowed)}")
+    if len(path) > 1:
+        sub = getattr(cfg, field)
+        if not _is_config(sub):
+            raise ValidationError(f"unknown parameter {key!r} for {owner}: {field!r} is not a "
+                                  "configuration parameter")
+        value = _replace_path(sub, path[1:], value, key, owner, [*seen, field])
+    return dataclasses.replace(cfg, **{field: value})

@@ -168,12 +168,12 @@ register_model("abhm", _abhm, input="points", sequential=False, options=_abhm_op
 
 # -- the transport: pot, repot, repot-batch ---------------------------------------------------
 def _transport_options() -> tuple[str, ...]:
-    """ParameterTransport's keywords, its configs' flat (deprecated) field names, and
+    """ParameterTransport's keywords, its steps' names, their flat (deprecated) field names, and
     ``repot_params`` (the refinement's: RePOT's, or online RePOT's)."""
-    from ..transport.config import FLAT
-    from ..transport.transfer import ParameterTransport
+    from ..transport.config import CONFIGS, FLAT
+    from ..transport.pot import ParameterTransport
 
-    return (*signature_options(ParameterTransport), *FLAT, "repot_params")
+    return (*signature_options(ParameterTransport), *CONFIGS, *FLAT, "repot_params")
 
 
 def _pot(atoms, **params):

@@ -269,7 +269,7 @@ def _recorded_params(params: dict) -> dict:
     """The scalar parameters of a result; a transport's configs give the fields that differ
     from their defaults, by their flat names (``{"delta": 0.125}``, as before the configs)."""
     if any(is_dataclass(v) for v in params.values()):
-        from ..transport.config import changed_settings
+        from ..transport.settings import changed_settings
 
         params = changed_settings(params, {})
     return {k: v for k, v in params.items() if isinstance(v, (int, float, str, bool,
@@ -350,7 +350,7 @@ def evaluate_transfer(target, atoms, model: str = "pot", protocol: str = "beams"
     protocol : {"beams", "blocks", "sparse", "forward"}
     seed : int
     params : dict, optional
-        Keyword parameters of :class:`~potmap.transport.transfer.ParameterTransport`.
+        Keyword parameters of :class:`~potmap.transport.pot.ParameterTransport`.
     repot_params : dict, optional
         Keyword parameters of :class:`~potmap.transport.repot.RePOT`.
     **protocol_options
@@ -362,7 +362,7 @@ def evaluate_transfer(target, atoms, model: str = "pot", protocol: str = "beams"
     >>> r = evaluate_transfer(simulate("town2", n_scans=50), atoms, "repot")  # doctest: +SKIP
     >>> r["auc"], r["adapt_ms_per_scan"]                                       # doctest: +SKIP
     """
-    from ..transport.transfer import check_target
+    from ..transport.pot import check_target
 
     check_in("model", model, TRANSFER_MODELS)
     target = check_target(target)

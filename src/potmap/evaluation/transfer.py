@@ -29,6 +29,8 @@ def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: in
                  progress=None):
     """Run POT or RePOT over ``plan``; returns a :class:`~potmap.evaluation.pipeline.Run`."""
     from ..transport import AtomDictionary, ParameterTransport, RePOT
+    from ..transport.config import SectorConfig, TransportConfig
+    from ..transport.settings import resolve_config
 
     check_in("model", model, TRANSFER_MODELS)
     if atoms is None:
@@ -39,11 +41,13 @@ def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: in
     repot_params = params.pop("repot_params", None) or {}
     if model == "repot":
         return _run_online(plan, atoms, params, repot_params, seed, progress)
-    params.setdefault("free_density", plan.free_density)
-    params.setdefault("random_state", seed)
+    # the plan's free-point density, as every other model gets it
+    cfg, run = resolve_config(params, TransportConfig(
+        sectors=SectorConfig(free_density=plan.free_density)), func="evaluate", stacklevel=6)
+    run.setdefault("random_state", seed)
     scans, idx = plan.train_scans, plan.train_index
     t_all = time.perf_counter()
-    pt = ParameterTransport(atoms, **params).prepare()
+    pt = ParameterTransport(atoms, cfg, **run).prepare()
     state = {"refine_s": 0.0, "n_train": 0, "km": None}
 
     def absorb(i: int) -> int:
@@ -65,7 +69,7 @@ def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: in
         return km.predict_proba(test.X)[:, 1] if len(km) else np.full(len(test), 0.5)
 
     p, _, _, n_beams = run_sequential(plan, absorb, predict, progress)
-    pt._warn()
+    pt.warn_unconverged()
     fit_s = time.perf_counter() - t_all
     n_scans = max(1, len(plan))
     adapt = float(np.median(pt.adapt_ms_per_scan_)) if pt.adapt_ms_per_scan_ else 0.0
@@ -97,8 +101,7 @@ def _run_online(plan: EvaluationPlan, atoms, params: dict, repot_params: dict, s
     rp.setdefault("random_state", seed)
     rp.setdefault("free_density", plan.free_density)
     t0 = time.perf_counter()
-    est = OnlineRePOT(atoms, transport_params=tp, **rp)
-    est._setup()
+    est = OnlineRePOT(atoms, transport_params=tp, **rp).prepare()
     setup_s = time.perf_counter() - t0
     scans, idx = plan.train_scans, plan.train_index
     it = plan.iter_train_points()
@@ -113,7 +116,7 @@ def _run_online(plan: EvaluationPlan, atoms, params: dict, repot_params: dict, s
 
     p, times, fit_s, n_train = run_sequential(plan, absorb, predict, progress)
     pt = est.transport_
-    pt._warn()
+    pt.warn_unconverged()
     ch = pt.choices_
     adapt = np.asarray(pt.adapt_ms_per_scan_) if pt.adapt_ms_per_scan_ else np.zeros(1)
     extra = {"adapt_ms_per_scan": float(np.median(adapt)),

@@ -18,10 +18,12 @@ _CACHE: dict[tuple[str, int], Any] = {}
 _CACHE_LOCK = threading.Lock()
 
 
-def _run_batch(atoms, spec: dict, batch_id: int, items: list[tuple[int, Scan]]) -> dict:
-    """Transport one batch of ``(scan index, scan)`` on a worker (or in the client for
-    ``"sync"``). One :class:`ParameterTransport` per (run, thread), built on first use."""
-    from ..transport.transfer import ParameterTransport
+def _run_batch(atoms, spec: dict, batch_id: int, items: list[tuple[int, Scan, bool]]) -> dict:
+    """Transport one batch of ``(scan index, scan, transport it?)`` on a worker (or in the
+    client for ``"sync"``) by :func:`potmap.transport.target.transport_batch`. One
+    :class:`ParameterTransport` per (run, thread), built on first use."""
+    from ..transport.pot import ParameterTransport
+    from ..transport.target import transport_batch
 
     key = (spec["token"], threading.get_ident())
     with _CACHE_LOCK:
@@ -30,14 +32,7 @@ def _run_batch(atoms, spec: dict, batch_id: int, items: list[tuple[int, Scan]]) 
         pt = ParameterTransport(atoms, random_state=spec["seed"], **spec["params"]).prepare()
         with _CACHE_LOCK:
             _CACHE[key] = pt
-    hq0, rank0 = pt._n_hq_unconverged, pt._n_rank_unconverged
-    out = []
-    for i, scan in items:
-        t0 = _time.perf_counter()
-        km = pt.transfer_scan(scan, i)
-        out.append((int(i), km, (_time.perf_counter() - t0) * 1e3))
-    return {"batch": batch_id, "scans": out, "hq_unconverged": pt._n_hq_unconverged - hq0,
-            "rank_unconverged": pt._n_rank_unconverged - rank0}
+    return {"batch": batch_id, **transport_batch(pt, items)}
 
 
 def _forget(token: str) -> int:
@@ -149,9 +144,10 @@ class _Dask:
             self.client = self.cluster = None
 
 
-def _run_dask(client, atoms, spec, target, batches, n_run, max_retries, window, commit
+def _run_dask(client, atoms, spec, items_of, batches, n_run, max_retries, window, commit
               ) -> tuple[int, float]:
-    """Submit batches (at most ``window`` in flight or waiting), reduce them in order."""
+    """Submit batches (``items_of(b)``: batch ``b``'s work; at most ``window`` in flight or
+    waiting), reduce them in order."""
     from distributed import as_completed
 
     atoms_f = client.scatter(atoms, broadcast=True, hash=False)
@@ -166,8 +162,7 @@ def _run_dask(client, atoms, spec, target, batches, n_run, max_retries, window, 
 
     def submit(b: int) -> None:
         attempts[b] = attempts.get(b, 0) + 1
-        items = [(i, target[i]) for i in batches[b]]
-        fut = client.submit(_run_batch, atoms_f, spec, b, items, pure=False,
+        fut = client.submit(_run_batch, atoms_f, spec, b, items_of(b), pure=False,
                             key=f"potmap-transfer-{spec['token']}-{b}-{attempts[b]}")
         flight[fut] = b
         ac.add(fut)

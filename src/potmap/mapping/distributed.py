@@ -72,6 +72,7 @@ import math
 import re
 import time as _time
 import uuid
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -80,8 +81,8 @@ from typing import Any
 import numpy as np
 
 from .._threads import torch_threads as scoped_torch_threads
-from .._validation import check_instance, check_int, check_positive
-from ..data.scan import Scan, ScanSequence
+from .._validation import check_int, check_positive
+from ..data.scan import Scan
 from ..errors import ValidationError
 from ..models.kernel_map import KernelMap
 from ._dask import _CACHE as _CACHE  # re-exported: tests check the worker cache here
@@ -200,42 +201,36 @@ def check_scheduler(scheduler) -> str | Any:
 _check_scheduler = check_scheduler
 
 
-def check_target(target) -> ScanSequence:
-    from ..transport.transfer import check_target as check
+def _refine_mode(refine, n_skipped: int) -> str:
+    """``"none"``, ``"online"`` or ``"batch"`` (see ``distributed_transfer``'s ``refine``):
+    a resumed run, whose earlier scans are not reduced again, refines in batch."""
+    from ..transport.target import check_refine
 
-    return check(target)
-
-
-def _refine_mode(refine, points, n_skipped: int) -> str | None:
-    """None, ``"online"`` or ``"batch"`` (see ``distributed_transfer``'s ``refine``)."""
-    if refine is False or refine is None:
-        return None
-    if refine is not True and refine not in ("online", "batch"):
-        raise ValidationError(f"refine must be True, False, 'online' or 'batch', got {refine!r}")
-    if refine == "batch" or points is not None:
-        return "batch"
-    if n_skipped:
+    mode = check_refine(refine)
+    if mode == "online" and n_skipped:
         log.warning("refine: %d scans were transferred by an earlier run and are not reduced "
                     "again, so online RePOT cannot see them; refining the whole map in batch",
                     n_skipped)
         return "batch"
-    return "online"
+    return mode
 
 
 def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2,
                          threads_per_worker: int = 1, tiles: TileStore | str | Path | None = None,
                          tile_size: float | None = None, batch_size: int = 8,
-                         refine: bool = False, points=None, repot_params: dict | None = None,
-                         random_state=0, aggregate: bool = True, max_batches: int | None = None,
+                         refine: str | bool = "none", points=None,
+                         repot_params: dict | None = None, random_state=0,
+                         aggregate: bool = True, max_batches: int | None = None,
                          max_retries: int = 3, connect_timeout: float = 10.0,
-                         torch_threads: int | None = 1,
+                         n_threads: int | None = 1,
                          progress: Callable[[int, int], None] | None = None,
                          on_scan: Callable[[int, Scan, KernelMap], None] | None = None,
                          **params) -> DistributedResult:
     """POT (or RePOT) of a target with per-scan transport on Dask workers.
 
-    The map equals that of :func:`potmap.transport.transfer` with the same arguments (see
-    the module docstring for the schedulers, faults and resume).
+    The map equals that of :func:`potmap.transport.transfer` with the same arguments: both
+    run :class:`potmap.transport.target.TargetTransfer` (see the module docstring for the
+    schedulers, faults and resume).
 
     Parameters
     ----------
@@ -252,19 +247,19 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         Tile edge of a new store (default :data:`~potmap.mapping.tiles.DEFAULT_TILE_SIZE`).
     batch_size : int, default 8
         Consecutive scans per task.
-    refine : bool or {"online", "batch"}
-        RePOT (only when the run completes). True or ``"online"``: online RePOT
-        (:class:`~potmap.transport.repot_online.OnlineRePOT`, ``repot_params`` its
-        parameters), fed every reduced scan's kernels and its points in scan order; a resumed
-        run (whose earlier scans are not reduced again) falls back to the batch refinement,
-        with a logged warning. ``"batch"``: the batch RePOT of the whole map
-        (:func:`potmap.transport.repot.refine_map`, ``repot_params`` of
-        :class:`~potmap.transport.RePOT`), also whenever ``points`` are given.
+    refine : {"none", "online", "batch"} (or True, ``"online"``; False, ``"none"``)
+        RePOT (only when the run completes), as :mod:`potmap.transport.target` describes:
+        ``"online"``, online RePOT (:class:`~potmap.transport.repot_online.OnlineRePOT`,
+        ``repot_params`` its parameters) transported with RePOT's own transport settings and
+        fed every reduced scan's kernels and points in scan order; a resumed run (whose
+        earlier scans are not reduced again) falls back to the batch refinement, with a
+        logged warning. ``"batch"``: the batch RePOT of the whole map (``repot_params`` of
+        :class:`~potmap.transport.RePOT`).
     points, repot_params
         See ``refine``.
     random_state : int, Generator or None, default 0
-        Resolved to one integer seed that every worker uses (scan ``i`` draws from
-        ``(seed, i)``).
+        Resolved to one integer seed that every worker uses (scan ``i`` draws from the seed
+        and the scan; RePOT's points of scan ``i`` from ``(seed, 31, i)``).
     aggregate : bool, default True
         With ``tiles``: also rebuild the aggregated map in memory at the end
         (:func:`aggregate_store`). False for maps too large for memory.
@@ -275,8 +270,8 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         Resubmissions of a batch that failed for other reasons than a potmap error.
     connect_timeout : float, default 10
         Seconds to wait for a ``tcp://`` scheduler to answer and for a first worker.
-    torch_threads : int or None, default 1
-        torch intra-op threads per worker, set with ``torch.set_num_threads`` on the workers
+    n_threads : int or None, default 1
+        torch intra-op threads per worker (``torch_threads=`` of earlier releases), set with ``torch.set_num_threads`` on the workers
         (for ``"sync"`` and ``"local"`` in this process, and restored afterwards). One thread
         per worker is the fastest at these problem sizes, and much faster on a loaded machine
         (OpenMP threads of one solve wait for each other). None leaves them as they are.
@@ -287,11 +282,11 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         ``on_scan(index, scan, kernels)`` for every scan reduced by this call, in scan order,
         with its transported kernels (e.g. :class:`potmap.rerun_log.RerunLog`).
     **params
-        Keyword parameters of :class:`~potmap.transport.ParameterTransport` (its configs,
-        ``ranking=RankingConfig(...)`` etc.; ``RankingConfig(warm_start=True)``, a
-        ``RankingConfig(rank_reuse=...)`` and a
-        ``KeyframeConfig(keyframe_novelty=...)`` are refused: they make a scan depend on the
-        scans before it).
+        Keyword parameters of :class:`~potmap.transport.ParameterTransport` (``config``, a
+        step's config by its name, ``ranking=RankingConfig(...)``; ``RankingConfig(
+        warm_start=True)``, a ``RankingConfig(rank_reuse=...)`` and keyframes by sector are
+        refused: they make a scan's kernels depend on the scans before it; keyframes by scan
+        are decided in the client, in scan order, before any batch runs).
 
     Returns
     -------
@@ -311,8 +306,10 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     >>> res = distributed_transfer(target, atoms, scheduler="processes", n_workers=2)  # doctest: +SKIP
     >>> res.kernel_map, res.scans_per_s                                                 # doctest: +SKIP
     """
-    from ..transport.config import CONFIGS, FLAT, changed_settings
-    from ..transport.transfer import ParameterTransport
+    from ..transport.config import CONFIGS, FLAT
+    from ..transport.pot import ParameterTransport
+    from ..transport.settings import changed_settings
+    from ..transport.target import TargetTransfer
 
     sched = _check_scheduler(scheduler)
     n_workers = check_int("n_workers", n_workers, minimum=1)
@@ -322,39 +319,24 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     if max_batches is not None:
         max_batches = check_int("max_batches", max_batches, minimum=1)
     connect_timeout = check_positive("connect_timeout", connect_timeout)
-    if torch_threads is not None:
-        torch_threads = check_int("torch_threads", torch_threads, minimum=1)
-    # the client's transport: validates every parameter before any cluster starts, and holds
-    # the aggregator (same delta, precision and window as a serial run)
-    ref = ParameterTransport(atoms, random_state=0, **params)
-    for group, cls in CONFIGS.items():
-        check_instance(group, getattr(ref, group), cls)
-    if ref.keyframes.keyframe_novelty is not None:
-        raise ValidationError(
-            "keyframes.keyframe_novelty makes whether a scan is transported depend on the scans "
-            "before it; allowed with distributed_transfer: keyframe_novelty=None")
-    if ref.ranking.warm_start:
-        raise ValidationError(
-            "ranking.warm_start=True makes each scan start from the previous scan's potentials, "
-            "so a scan's result depends on the order scans run in; allowed with "
-            "distributed_transfer: warm_start=False")
-    if ref.ranking.rank_reuse is not None:
-        raise ValidationError(
-            "ranking.rank_reuse re-scores the candidates of earlier scans' rankings, so a "
-            "scan's choice depends on the scans before it; allowed with distributed_transfer: "
-            "rank_reuse=None")
-    # the workers get the configs (flat keywords of earlier releases warn once, here)
-    params = {k: v for k, v in ref.get_params(deep=False).items()
-              if k not in ("atoms", "random_state")}
-    target = check_target(target)
-    for i, s in enumerate(target):
-        if not isinstance(s, Scan):
-            raise ValidationError(f"target scans must be Scan objects, got {type(s).__name__} "
-                                  f"at index {i}")
+    if "torch_threads" in params:
+        warnings.warn("distributed_transfer(torch_threads=) is deprecated and will be removed "
+                      "in the next release; use n_threads=", DeprecationWarning, stacklevel=2)
+        n_threads = params.pop("torch_threads")
+    if n_threads is not None:
+        n_threads = check_int("n_threads", n_threads, minimum=1)
     seed = _check_seed(random_state)
-    ref.set_params(random_state=seed)
-    ref._setup()
     store = None if tiles is None else _open_store(tiles, tile_size)
+    done0 = set() if store is None else {s for s in store.done_scans() if isinstance(s, int)}
+    # the run: validates every setting before any cluster starts; the client's transport
+    # aggregates in scan order (the same delta, precision and window as a serial run)
+    n_done0 = len(done0 & set(range(len(target)))) if hasattr(target, "__len__") else 0
+    run = TargetTransfer(atoms, refine=_refine_mode(refine, n_done0),
+                         repot_params=repot_params, points=points, random_state=seed,
+                         params=params)
+    mode = run.refine
+    target = run.check(target)
+    ref = run.transport
     if store is not None:
         # the record names the settings that differ from the defaults (flat names, as the
         # records of earlier releases did), so either spelling resumes the same run
@@ -362,45 +344,34 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         # a record of an earlier release may name settings at their defaults: the same run
         flat_defaults = {f: getattr(CONFIGS[g](), f) for f, g in FLAT.items()}
         default_reprs = {k: repr(v) for k, v in {**defaults, **flat_defaults}.items()
-                         if k not in CONFIGS}
+                         if k not in CONFIGS and k != "config"}
         _check_run_record(store, _run_record(target, atoms, seed,
-                                             changed_settings(params, defaults)), default_reprs)
-    done0 = set() if store is None else {s for s in store.done_scans() if isinstance(s, int)}
+                                             changed_settings(run.settings, defaults)),
+                          default_reprs)
+    go = run.plan(target)
     pending = [i for i in range(len(target)) if i not in done0]
     n_skipped = len(target) - len(pending)
     if n_skipped:
         log.info("resuming: %d of %d scans already in %s", n_skipped, len(target), store.path)
-    batches = [pending[a:a + batch_size] for a in range(0, len(pending), batch_size)]
+    batches = run.batches(pending, batch_size)
     n_run = len(batches) if max_batches is None else min(len(batches), max_batches)
-    spec = {"token": uuid.uuid4().hex, "seed": seed, "params": dict(params)}
+    spec = {"token": uuid.uuid4().hex, "seed": seed, "params": dict(run.settings)}
     ids: list[int] = []
     ms: list[float] = []
     stats = {"hq_unconverged": 0, "rank_unconverged": 0}
     state = {"done": n_skipped}
-    mode = _refine_mode(refine, points, n_skipped)
-    online = None
-    if mode == "online":
-        from ..data.sampling import scan_to_points
-        from ..transport.repot_online import OnlineRePOT
 
-        online = OnlineRePOT(None, random_state=seed, **(repot_params or {}))
-
-        def absorb(i: int, km: KernelMap) -> None:
-            pts = scan_to_points(target[i], free_density=ref._p["free_density"], scan_index=i,
-                                 random_state=np.random.default_rng([seed, 31, i]))
-            online.absorb(km, pts.X, pts.y)
+    def items_of(b: int) -> list:
+        return [(i, target[i], bool(go[i])) for i in batches[b]]
 
     def commit(res: dict) -> None:
         scans = res["scans"]
         if store is not None:
             store.add(_concat_scans([km for _, km, _ in scans]), scan_ids=[i for i, _, _ in scans])
         for i, km, t in scans:
-            if store is None:
-                ref._agg.add(km, scan=i, time=target[i].time)
+            run.reduce(target, i, km, aggregate=store is None)
             if on_scan is not None:
                 on_scan(i, target[i], km)
-            if online is not None:
-                absorb(i, km)
             ids.append(i)
             ms.append(t)
         stats["hq_unconverged"] += res["hq_unconverged"]
@@ -414,44 +385,35 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     t0 = _time.perf_counter()
     if sched == "sync":
         try:
-            with scoped_torch_threads(torch_threads):
+            with scoped_torch_threads(n_threads):
                 for b in range(n_run):
-                    commit(_run_batch(atoms, spec, b, [(i, target[i]) for i in batches[b]]))
+                    commit(_run_batch(atoms, spec, b, items_of(b)))
         finally:
             _forget(spec["token"])
         wall = _time.perf_counter() - t0
     else:
-        dask = _Dask(sched, n_workers, threads_per_worker, connect_timeout, torch_threads)
+        dask = _Dask(sched, n_workers, threads_per_worker, connect_timeout, n_threads)
         try:
             workers = dask.n_workers
-            retries, wall = _run_dask(dask.client, atoms, spec, target, batches, n_run,
+            retries, wall = _run_dask(dask.client, atoms, spec, items_of, batches, n_run,
                                       max_retries, max(2, 2 * workers), commit)
         finally:
             dask.close(spec["token"])
     # warnings like a serial run's (the worker transports counted the unconverged solves)
-    ref._n_hq_unconverged = stats["hq_unconverged"]
-    ref._n_rank_unconverged = stats["rank_unconverged"]
-    ref._warn()
+    ref.warn_unconverged(stats)
     complete = n_run == len(batches)
     if store is None:
         km = ref.kernel_map_
     elif aggregate:
-        km = aggregate_store(store, aggregation=ref._p["aggregation"], delta=ref._agg.delta,
-                             precision=ref._p["precision"], window=ref._p["window"])
+        km = aggregate_store(store, **ref.aggregator_.settings())
     else:
         km = None
     refined = False
-    if online is not None and complete:
-        km, refined = online.to_kernel_map(), True
-    elif mode is not None and km is not None:
-        if complete and mode == "batch":
-            from ..transport.repot import refine_map
-
-            km = refine_map(km, target, free_density=ref._p["free_density"], random_state=seed,
-                            points=points, repot_params=repot_params)
-            refined = True
+    if mode != "none" and km is not None:
+        if complete:
+            km, refined = run.finish(target, km), True
         else:
-            log.warning("refine=True: the run stopped after %d of %d batches, so the map is "
+            log.warning("refine: the run stopped after %d of %d batches, so the map is "
                         "not refined; resume it to refine", n_run, len(batches))
     order = np.argsort(ids, kind="stable")
     return DistributedResult(
@@ -460,5 +422,3 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         ms_per_scan=np.asarray(ms, dtype=np.float64)[order], retries=retries, wall_s=wall,
         scheduler=sched if isinstance(sched, str) else "client", n_workers=workers,
         complete=complete, refined=refined, stats=stats)
-
-

@@ -7,16 +7,22 @@ target's training beams (RePOT).
 
 * :mod:`~potmap.transport.sinkhorn`: log-domain Sinkhorn in torch (eps scaling, batched,
   online/chunked, convergence report).
-* :mod:`~potmap.transport.mapping`: barycentric and out-of-sample maps, ``SinkhornTransport``.
+* :mod:`~potmap.transport.displacement`: barycentric and out-of-sample maps,
+  ``SinkhornTransport``.
 * :mod:`~potmap.transport.atoms`: ``Atom``, ``AtomDictionary``, ``build_atoms``.
-* :mod:`~potmap.transport.transfer`: ``ParameterTransport``; its settings, one frozen
-  dataclass per step, in :mod:`~potmap.transport.config` (``RankingConfig``,
-  ``CouplingConfig``, ``HingeMapConfig``, ``AggregatorConfig``, ``KeyframeConfig``).
-* :mod:`~potmap.transport.aggregate`: ``KernelAggregator`` (fuse / concat, sliding window).
-* :mod:`~potmap.transport.calibrate`, :mod:`~potmap.transport.keyframes`: a sector's weights
-  shrunk by its match; which scans are transported.
+* :mod:`~potmap.transport.pot`: ``ParameterTransport``, which runs one class per step:
+  ``TargetSectors`` (:mod:`~potmap.transport.sectors`), ``Ranker``
+  (:mod:`~potmap.transport.ranking`), ``Coupler`` (:mod:`~potmap.transport.coupling`),
+  ``HingeMapper`` (:mod:`~potmap.transport.hinges`), ``KernelAggregator``
+  (:mod:`~potmap.transport.aggregate`) and ``Keyframes`` (:mod:`~potmap.transport.keyframes`);
+  its settings, ``TransportConfig`` with one frozen dataclass per step, in
+  :mod:`~potmap.transport.config` (``SectorConfig``, ``RankingConfig``, ``CouplingConfig``,
+  ``HingeMapConfig``, ``AggregatorConfig``, ``KeyframeConfig``).
+* :mod:`~potmap.transport.calibrate`: a sector's weights shrunk by its match.
 * :mod:`~potmap.transport.repot_online`: ``OnlineRePOT`` (RePOT: the transport as the prior of
-  the sequential BHM update) and ``transfer``.
+  the sequential BHM update).
+* :mod:`~potmap.transport.target`: ``transfer`` and ``TargetTransfer``, the transfer of a
+  whole target (POT or RePOT), serial or, through :mod:`potmap.mapping.distributed`, on Dask.
 * :mod:`~potmap.transport.repot`: ``RePOT`` (the batch refinement, ``repot-batch``).
 
 Scoring them on held-out beams lives in :mod:`potmap.evaluation.transfer`.
@@ -29,6 +35,11 @@ Examples
 >>> km = transfer(simulate("town2", n_scans=60), atoms, refine=True)         # doctest: +SKIP
 """
 
+import importlib as _importlib
+import sys as _sys
+import types as _types
+import warnings as _warnings
+
 from .aggregate import AGGREGATIONS, KernelAggregator
 from .atoms import Atom, AtomDictionary, build_atoms, scan_sectors, select_sectors
 from .config import (
@@ -38,18 +49,41 @@ from .config import (
     KeyframeConfig,
     RankingConfig,
     RankReuse,
+    SectorConfig,
+    TransportConfig,
 )
-from .mapping import (
+from .displacement import (
     SinkhornTransport,
     barycentric_map,
     knn_displacement,
     nearest_displacement,
     out_of_sample_map,
 )
+from .pot import ParameterTransport, SectorChoice
 from .repot import RePOT
-from .repot_online import OnlineRePOT, transfer
+from .repot_online import OnlineRePOT
 from .sinkhorn import SinkhornResult, sinkhorn_log, sinkhorn_points, sqeuclidean_cost
-from .transfer import ParameterTransport, SectorChoice
+from .target import TargetTransfer, transfer
+
+_moved_modules = {"transfer": "pot"}
+
+
+class _MovedModule(_types.ModuleType):
+    """An old module path kept for one release: its names, with a DeprecationWarning."""
+
+    def __getattr__(self, name: str):
+        new = _moved_modules[self.__name__.rsplit(".", 1)[1]]
+        if name.startswith("__"):
+            raise AttributeError(name)
+        _warnings.warn(f"{self.__name__} is deprecated and will be removed in the next "
+                       f"release; use potmap.transport.{new}", DeprecationWarning, stacklevel=2)
+        return getattr(_importlib.import_module(f"{__name__}.{new}"), name)
+
+
+# ``potmap.transport.transfer`` is the function; the module of that name moved to ``pot``
+# (a module object only in sys.modules, so the package attribute stays the function)
+for _old in _moved_modules:
+    _sys.modules.setdefault(f"{__name__}.{_old}", _MovedModule(f"{__name__}.{_old}"))
 
 __all__ = [
     "AGGREGATIONS",
@@ -65,9 +99,12 @@ __all__ = [
     "RankReuse",
     "RankingConfig",
     "RePOT",
+    "TransportConfig",
     "SectorChoice",
+    "SectorConfig",
     "SinkhornResult",
     "SinkhornTransport",
+    "TargetTransfer",
     "barycentric_map",
     "build_atoms",
     "knn_displacement",

@@ -8,7 +8,7 @@ Modes
     times that of one scan, so probabilities saturate and the variance is understated.
 ``"fuse"`` (default)
     Kernels are binned on a lattice of cell size ``delta`` (:class:`KernelAggregator`: 0.5 m;
-    :class:`~potmap.transport.transfer.ParameterTransport`: the source hinge spacing,
+    :class:`~potmap.transport.pot.ParameterTransport`: the source hinge spacing,
     :func:`default_delta`, so that the jittered copies of one source kernel share a cell).
     All kernels that land in one cell become one kernel with
 
@@ -115,6 +115,25 @@ class KernelAggregator:
         self._history: deque = deque()
         self._chunks: list[dict[str, np.ndarray]] = []   # concat mode
         self.n_scans = 0
+
+    @classmethod
+    def from_config(cls, config, atoms=None) -> KernelAggregator:
+        """Step 5 of a transfer, from its :class:`~potmap.transport.config.AggregatorConfig`;
+        without a ``delta`` there, one fusion cell per source hinge spacing of ``atoms``
+        (:func:`default_delta`): jittered copies of one source kernel share a cell instead of
+        adding up."""
+        c = config.check()
+        delta = c["delta"]
+        if delta is None:
+            delta = (DEFAULT_DELTA if atoms is None
+                     else default_delta([a.hinges * a.scale_m for a in atoms]))
+        return cls(c["aggregation"], delta=delta, precision=c["precision"], window=c["window"])
+
+    def settings(self) -> dict:
+        """The keywords that rebuild an aggregator like this one (e.g. from a tile store,
+        :func:`potmap.mapping.journal.aggregate_store`)."""
+        return {"aggregation": self.mode, "delta": self.delta, "precision": self.precision,
+                "window": self.window}
 
     # ------------------------------------------------------------------ storage (fuse)
     def _alloc(self, cap: int) -> None:

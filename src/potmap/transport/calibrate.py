@@ -9,7 +9,7 @@ target has walls keeps ``tau = 1``; a badly matched one (confident walls in free
 small ``tau`` and predicts near 0.5 instead of a confident wrong wall. The same factor of the
 atom on its own source points (what a perfect match achieves with these kernels: broad kernels
 blur walls into the free space in front of them even at the source) is the reference:
-:class:`~potmap.transport.transfer.ParameterTransport` multiplies the weight means by
+:class:`~potmap.transport.pot.ParameterTransport` multiplies the weight means by
 ``min(1, tau_target / tau_atom)``. Nothing is fitted beyond that one number per sector; the
 weights themselves still come from the source.
 

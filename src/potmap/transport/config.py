@@ -1,15 +1,18 @@
-"""The settings of :class:`~potmap.transport.transfer.ParameterTransport`, one object per step.
+"""The settings of :class:`~potmap.transport.pot.ParameterTransport`: one config per step.
 
-Each step of a transfer (module docstring of :mod:`potmap.transport.transfer`) has its own small
-frozen dataclass; ``ParameterTransport`` keeps only the settings of the whole run (sectors,
-threads, seed, calibration) as keywords of its own:
+Each step of a transfer (module docstring of :mod:`potmap.transport.pot`) has its own small
+frozen dataclass, and :class:`TransportConfig` holds one of each: the one config object of a
+:class:`~potmap.transport.pot.ParameterTransport` (``ParameterTransport(atoms, config)``; a
+step's config can also be given by its name, ``ParameterTransport(atoms, ranking=...)``):
 
 ============================  ==========================  =====================================
-keyword of ParameterTransport class                       step
+field of TransportConfig      class                       step
 ============================  ==========================  =====================================
+``sectors``                   :class:`SectorConfig`       1, the target scan cut into sectors
 ``ranking``                   :class:`RankingConfig`      2, which atom x rotation serves a sector
 ``coupling``                  :class:`CouplingConfig`     3, the high-quality transport
 ``hinge_map``                 :class:`HingeMapConfig`     4, how the transport moves the hinges
+                                                          and carries the weights
 ``aggregator``                :class:`AggregatorConfig`   5, the scans' kernels into one map
 ``keyframes``                 :class:`KeyframeConfig`     which scans are transported at all
 ============================  ==========================  =====================================
@@ -33,7 +36,6 @@ True
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, ClassVar
 
@@ -47,12 +49,14 @@ from .._validation import (
     check_optional,
     check_positive,
 )
+from ..data.sampling import DEFAULT_FREE_DENSITY
 from ..errors import ValidationError
 from .aggregate import AGGREGATIONS
-from .mapping import OOS_MAPS
+from .calibrate import CALIBRATIONS
+from .displacement import OOS_MAPS
 
 __all__ = ["AggregatorConfig", "CouplingConfig", "HingeMapConfig", "KeyframeConfig",
-           "RankReuse", "RankingConfig", "CONFIGS", "fold_flat", "settings_from_json", "settings_to_json",
+           "RankReuse", "RankingConfig", "SectorConfig", "TransportConfig", "CONFIGS", "FLAT",
            "AUTO_EPS_FACTOR", "EPS_UNITS", "LEGACY_HQ_EPS", "auto_eps", "legacy_coupling"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -108,6 +112,38 @@ class _Config:
     def check(self) -> dict[str, Any]:
         """The checked values (by field name); a bad one raises naming ``group.field``."""
         raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class SectorConfig(_Config):
+    """Step 1: the target scan cut into sectors, normalised like the atoms.
+
+    Parameters
+    ----------
+    n_sectors : int, default 5
+        Sectors per scan (72 deg each).
+    radius : float, optional
+        Sector radius and hinge-keeping radius in metres (default: the atoms' radius, 20 m).
+    free_density : float
+        Free points per metre sampled along the target beams.
+
+    Examples
+    --------
+    >>> SectorConfig(n_sectors=4).check()["n_sectors"]
+    4
+    """
+
+    group: ClassVar[str] = "sectors"
+
+    n_sectors: int = 5
+    radius: float | None = None
+    free_density: float = DEFAULT_FREE_DENSITY
+
+    def check(self) -> dict[str, Any]:
+        n = self._name
+        return dict(n_sectors=check_int(n("n_sectors"), self.n_sectors, minimum=1),
+                    radius=check_optional(check_positive, n("radius"), self.radius),
+                    free_density=check_positive(n("free_density"), self.free_density))
 
 
 @dataclass(frozen=True)
@@ -452,6 +488,11 @@ class HingeMapConfig(_Config):
     anchor_radius : float or None, default 1.0
         Keep only hinges within this many metres of a transported source sample (a hinge no
         sample constrains moves arbitrarily). None keeps all (the authors).
+    calibrate : {None, "walls", "self", "both"}, default None
+        Shrink the carried weight means by how well they matched (:mod:`~potmap.transport.
+        calibrate`): ``"walls"`` per wall kernel, by its distance to the nearest target hit;
+        ``"self"`` per sector, by the factor that best fits the sector's own points. Off by
+        default: on csail (dev) both raised POT's AUC or NLL, not both (``docs/transport.md``).
 
     Examples
     --------
@@ -464,13 +505,15 @@ class HingeMapConfig(_Config):
     oos_map: str = "ferradans"
     oos_points: str = "all"
     anchor_radius: float | None = 1.0
+    calibrate: str | None = None
 
     def check(self) -> dict[str, Any]:
         n = self._name
         return dict(oos_map=check_in(n("oos_map"), self.oos_map, OOS_MAPS),
                     oos_points=check_in(n("oos_points"), self.oos_points, ("hits", "all")),
                     anchor_radius=check_optional(check_positive, n("anchor_radius"),
-                                                 self.anchor_radius, strict=False))
+                                                 self.anchor_radius, strict=False),
+                    calibrate=check_in(n("calibrate"), self.calibrate, CALIBRATIONS))
 
 
 @dataclass(frozen=True)
@@ -556,100 +599,82 @@ class KeyframeConfig(_Config):
 #: what :class:`KeyframeConfig`'s novelty rule keeps or drops
 KEYFRAME_UNITS = ("scan", "sector")
 
-#: ParameterTransport's keyword -> its config class
-CONFIGS: dict[str, type] = {c.group: c for c in (RankingConfig, CouplingConfig, HingeMapConfig,
-                                                 AggregatorConfig, KeyframeConfig)}
-#: deprecated flat keyword -> the config keyword it belongs to
-#: the flat keywords of earlier releases -> their config (rank_reuse came with the configs,
-#: the others named here later)
+#: the steps' configs by their name (the field of TransportConfig, the keyword of
+#: ParameterTransport that gives one of them)
+CONFIGS: dict[str, type] = {c.group: c for c in (SectorConfig, RankingConfig, CouplingConfig,
+                                                 HingeMapConfig, AggregatorConfig,
+                                                 KeyframeConfig)}
+#: the flat keywords of earlier releases -> the step whose field each one is (rank_reuse,
+#: eps_units and keyframe_unit came with the configs, so they have no flat spelling)
 _NOT_FLAT = ("rank_reuse", "eps_units", "keyframe_unit")
 FLAT: dict[str, str] = {f.name: g for g, c in CONFIGS.items() for f in fields(c)
                         if f.name not in _NOT_FLAT}
 
 
-def fold_flat(func: str, configs: dict[str, Any], flat: dict[str, Any], *, warn: bool = True,
-              base: dict[str, Any] | None = None, stacklevel: int = 3) -> dict[str, Any]:
-    """``configs`` (keyword -> config) with the deprecated flat keywords ``flat`` put into them.
+@dataclass(frozen=True)
+class TransportConfig:
+    """Every setting of a transfer: one config per step (the one config object of
+    :class:`~potmap.transport.pot.ParameterTransport`).
 
-    Each flat keyword replaces its field (with a :class:`DeprecationWarning` that names the
-    new spelling, unless ``warn=False``) of the config given in ``configs``, or, where none is,
-    of ``base``'s (a caller's own defaults) or the class default. An unknown name raises
-    ``TypeError`` (as Python does for an unexpected keyword). A field given both ways raises
-    ``ValidationError`` when the config's value is not the class default and differs from the
-    flat one; where the config holds the default, the flat value wins.
+    Parameters
+    ----------
+    sectors : SectorConfig
+    ranking : RankingConfig
+    coupling : CouplingConfig
+    hinge_map : HingeMapConfig
+    aggregator : AggregatorConfig
+    keyframes : KeyframeConfig
+
+    Examples
+    --------
+    >>> c = TransportConfig(ranking=RankingConfig(rank_keep=4))
+    >>> c.ranking.rank_keep, c.sectors.n_sectors
+    (4, 5)
+    >>> TransportConfig.from_dict(c.to_dict()) == c
+    True
+    >>> c.flat()["rank_keep"]
+    4
     """
-    unknown = sorted(set(flat) - set(FLAT))
-    if unknown:
-        raise TypeError(f"{func}() got an unexpected keyword argument {unknown[0]!r}")
-    out = dict(configs)
-    moves: dict[str, dict[str, Any]] = {}
-    for k, v in flat.items():
-        moves.setdefault(FLAT[k], {})[k] = v
-    for group, kw in moves.items():
-        cfg = out.get(group)
-        given = cfg is not None
-        if not given:
-            cfg = (base or {}).get(group) or CONFIGS[group]()
-        default = CONFIGS[group]()
-        for k, v in kw.items():
-            have = getattr(cfg, k)
-            if given and have != getattr(default, k) and have != v:
-                raise ValidationError(f"{func}: {k}= is the deprecated spelling of "
-                                      f"{group}.{k}; give it once, got {k}={v!r} and "
-                                      f"{group}={cfg!r}")
-        out[group] = replace(cfg, **kw)
-    if warn and flat:
-        new = ", ".join(f"{FLAT[k]}={CONFIGS[FLAT[k]].__name__}({k}=...)" for k in flat)
-        warnings.warn(f"{func}({', '.join(f'{k}=' for k in flat)}) is deprecated and will be "
-                      f"removed in the next release; use {new}", DeprecationWarning,
-                      stacklevel=stacklevel)
-    return out
+
+    sectors: SectorConfig = SectorConfig()
+    ranking: RankingConfig = RankingConfig()
+    coupling: CouplingConfig = CouplingConfig()
+    hinge_map: HingeMapConfig = HingeMapConfig()
+    aggregator: AggregatorConfig = AggregatorConfig()
+    keyframes: KeyframeConfig = KeyframeConfig()
+
+    def check(self) -> dict[str, Any]:
+        """Every step's checked values by field name (a bad one raises naming
+        ``step.field``; a step that is not its config class raises too)."""
+        out: dict[str, Any] = {}
+        for group, cls in CONFIGS.items():
+            cfg = getattr(self, group)
+            if not isinstance(cfg, cls):
+                raise ValidationError(f"{group} must be a {cls.__name__}, got "
+                                      f"{type(cfg).__name__}")
+            out.update(cfg.check())
+        return out
+
+    def steps(self) -> dict[str, Any]:
+        """The steps' configs by name."""
+        return {g: getattr(self, g) for g in CONFIGS}
+
+    def flat(self) -> dict[str, Any]:
+        """Every field by its own name (the names are unique across the steps)."""
+        return {f.name: getattr(c, f.name) for c in self.steps().values()
+                for f in fields(c)}
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """JSON-able: ``{step: fields}``."""
+        return {g: c.to_dict() for g, c in self.steps().items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, dict[str, Any]]) -> TransportConfig:
+        """The config of :meth:`to_dict`'s dict (steps left out keep their defaults)."""
+        unknown = sorted(set(d) - set(CONFIGS))
+        if unknown:
+            raise ValidationError(f"unknown transport steps {unknown}; allowed: "
+                                  f"{sorted(CONFIGS)}")
+        return cls(**{g: CONFIGS[g].from_dict(v) for g, v in d.items()})
 
 
-def settings_to_json(params: dict[str, Any]) -> dict[str, Any]:
-    """Keyword parameters of ParameterTransport as JSON: configs as ``{group: dict}``; a torch
-    dtype or another value JSON cannot hold raises ``ValidationError``."""
-    out = {}
-    for k, v in params.items():
-        if isinstance(v, _Config):
-            out[k] = v.to_dict()
-        elif v is None or isinstance(v, (bool, int, float, str)):
-            out[k] = v
-        else:
-            raise ValidationError(f"transport setting {k}={v!r} cannot be saved as JSON")
-    return out
-
-
-def settings_from_json(d: dict[str, Any], *, base: dict[str, Any] | None = None,
-                       legacy_eps: bool = False) -> dict[str, Any]:
-    """The inverse of :func:`settings_to_json`; flat keywords of files written before the
-    configs existed are put into their configs (no warning: the caller did not write them),
-    over ``base``'s configs where given (the owner's own defaults, as :func:`fold_flat`).
-
-    Settings written before the coupling eps was in m^2 keep their meaning: a ``coupling``
-    dict without ``eps_units`` that names an eps (:meth:`CouplingConfig.from_dict`), a flat
-    ``hq_eps=`` / ``hq_free_eps=``, or every coupling with ``legacy_eps=True`` (a file whose
-    version predates the change, e.g. one that stored no coupling and ran the default) is
-    read with ``eps_units="max-cost"`` (:func:`legacy_coupling`)."""
-    configs = {k: CONFIGS[k].from_dict(v) for k, v in d.items() if k in CONFIGS}
-    flat = {k: v for k, v in d.items() if k in FLAT}
-    rest = {k: v for k, v in d.items() if k not in CONFIGS and k not in FLAT}
-    out = {**rest, **fold_flat("settings_from_json", configs, flat, warn=False, base=base)}
-    if legacy_eps or "hq_eps" in flat or "hq_free_eps" in flat:
-        out["coupling"] = legacy_coupling(out.get("coupling") or (base or {}).get("coupling"))
-    return out
-
-
-def changed_settings(params: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
-    """The settings of ``params`` (ParameterTransport keywords, configs included) that differ
-    from ``defaults``, by their flat names (``rank_keep``, not ``ranking``): what a record of a
-    run names, the same for both spellings of one transfer."""
-    out: dict[str, Any] = {}
-    for k, v in params.items():
-        if isinstance(v, _Config):
-            base = CONFIGS[k]()
-            out.update({f.name: getattr(v, f.name) for f in fields(v)  # type: ignore[arg-type]
-                        if getattr(v, f.name) != getattr(base, f.name)})
-        elif k not in defaults or v is not defaults[k] and v != defaults[k]:
-            out[k] = v
-    return out

@@ -1,12 +1,10 @@
-"""Steps 3 and 4 of parameter transport: the high-quality couplings and the hinge map.
+"""Step 3 of parameter transport: the high-quality couplings of an atom onto a sector.
 
-:class:`_CouplingSteps` is the part of :class:`potmap.transport.ParameterTransport` that solves
-the high-quality couplings of an atom onto a target sector (hits, and free points), debiases
-their barycentric maps by the atom's self-map, and moves the atom's hinges by the
-out-of-sample map (:meth:`_CouplingSteps.move_hinges` does both for one atom and target). The
-pipeline is described in :mod:`potmap.transport.transfer`; the settings in
-:class:`~potmap.transport.config.CouplingConfig` and
-:class:`~potmap.transport.config.HingeMapConfig`.
+:class:`Coupler`, built from a :class:`~potmap.transport.config.CouplingConfig`, solves the
+couplings of the chosen atoms' samples (hits, and free points) onto their target sectors in
+batches and debiases their barycentric maps by each atom's self-map. The hinges then move by
+:class:`~potmap.transport.hinges.HingeMapper` (step 4); the pipeline is described in
+:mod:`potmap.transport.pot`.
 
 Units: the couplings' cost is the squared distance in metres (the normalised points times
 ``scale_m``), and eps is in m^2 (``eps_units="m2"``); settings of earlier releases
@@ -15,121 +13,122 @@ Units: the couplings' cost is the squared distance in metres (the normalised poi
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
-from scipy.spatial import cKDTree
 
-from .._validation import check_int, check_points
-from ..errors import ConvergenceWarning, ValidationError
-from .mapping import knn_displacement, nearest_displacement
+from .atoms import AtomDictionary
+from .config import CouplingConfig
 from .ranking import _pad, _subsample
 from .sinkhorn import sinkhorn_points
 
 #: how a warning names the eps units
-_UNITS = {"m2": "m^2", "max-cost": "of each problem's largest cost"}
+UNITS = {"m2": "m^2", "max-cost": "of each problem's largest cost"}
 
 
-class _CouplingSteps:
-    """High-quality couplings and hinge maps of :class:`~potmap.transport.ParameterTransport`
-    (a mixin: it reads the transport's validated settings ``_p``, ``_cost_norm``, ``_bank``,
-    ``_rot`` and ``atoms``)."""
+class Coupler:
+    """Step 3: the high-quality couplings of atoms onto target sectors.
 
-    def _solve_hq(self, src: list[np.ndarray], tgt: list[np.ndarray], eps: float, tol: float,
-                  dtype=None) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, int]:
-        """High-quality solves (one batch): barycentric images of every source sample,
-        converged flags, marginal errors and iterations. ``eps`` is in the transport's eps
-        units: m^2 of the squared distance in metres (``cost_norm = 1 / scale_m^2`` on the
-        normalised points), or a fraction of each problem's largest cost (``"max-cost"``)."""
+    Parameters
+    ----------
+    config : CouplingConfig
+    atoms : AtomDictionary
+        The dictionary (its kernels' median width resolves ``hq_eps="auto"``).
+    rotations : (R, 2, 2) array
+        The rotation matrices the ranking tries (a coupling starts from the chosen one).
+    free_dtype : torch dtype
+        Precision of the free-point solves (the ranking's).
+
+    Attributes
+    ----------
+    eps : (float, float), the eps of the hit and of the free-point solves in
+        ``config.eps_units``
+    hq_hits, hq_free : list of arrays, every atom's fixed subsamples of each class
+    iterations : dict, Sinkhorn iterations of the hit (``hq``) and free (``hq_free``) solves
+    n_unconverged : int, solves that did not converge
+    """
+
+    def __init__(self, config: CouplingConfig, atoms: AtomDictionary, rotations: np.ndarray,
+                 free_dtype) -> None:
+        c = config.check()
+        self.config = config
+        self.eps = config.eps_for(atoms)
+        self._dtype = c["dtype"]
+        self._free_dtype = free_dtype
+        # eps in m^2: the cost is the squared distance in metres, the normalised coordinates
+        # times scale_m; "max-cost" (settings of earlier releases) divides each problem's
+        # cost by its largest entry instead
+        self._cost_norm = ("max" if c["eps_units"] == "max-cost" else 1.0 / atoms.scale_m ** 2)
+        self._R = rotations
+        self.hq_hits = [_subsample(a.hits, c["hq_samples"]) for a in atoms]
+        self.hq_free = [_subsample(a.free, c["hq_free_samples"]) for a in atoms]
+        self._self: dict[tuple[str, int], np.ndarray] = {}
+        self.iterations = {"hq": 0, "hq_free": 0}
+        self.n_unconverged = 0
+
+    def rotate(self, P: np.ndarray, r: int) -> np.ndarray:
+        """Points ``P`` rotated by rotation ``r``."""
+        return P @ self._R[r].T
+
+    def _settings(self, kind: str) -> tuple[float, float, object]:
+        c = self.config
+        if kind == "hits":
+            return self.eps[0], c.hq_tol, self._dtype
+        return self.eps[1], c.hq_free_tol, self._free_dtype
+
+    def solve(self, kind: str, src: list[np.ndarray], tgt: list[np.ndarray]
+              ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+        """One batch of couplings of one class (``"hits"`` or ``"free"``): the barycentric
+        images of every source sample, converged flags and marginal errors (counted in
+        :attr:`iterations` and :attr:`n_unconverged`)."""
+        T, conv, err, n_it = self._solve(kind, src, tgt)
+        self.n_unconverged += int((~conv).sum())
+        self.iterations["hq" if kind == "hits" else "hq_free"] += n_it
+        return T, conv, err
+
+    def _solve(self, kind: str, src: list[np.ndarray], tgt: list[np.ndarray]):
+        eps, tol, dtype = self._settings(kind)
         Xp, wx = _pad(src)
         Yp, wy = _pad(tgt)
         res = sinkhorn_points(Xp, Yp, wx, wy, eps=eps, cost_norm=self._cost_norm,
-                              max_iter=self._p["hq_max_iter"], tol=tol,
+                              max_iter=self.config.hq_max_iter, tol=tol,
                               eps_scaling=True, eps_decay=0.25, iters_per_level=100,
-                              level_tol=1e-3, dtype=self._p["dtype"] if dtype is None else dtype,
-                              warn=False)
+                              level_tol=1e-3, dtype=dtype, warn=False)
         T = res.barycentric_map().double().numpy()
         return ([T[j, : src[j].shape[0]] for j in range(len(src))], res.converged.numpy(),
                 res.marginal_error.double().numpy(), res.n_iter)
 
-    def _debiased(self, kind: str, X: np.ndarray, T: np.ndarray, atom: int, rot: int
-                  ) -> np.ndarray:
+    def self_map(self, kind: str, a: int) -> np.ndarray:
+        """Atom ``a``'s barycentric map onto itself (the entropic bias, for debiasing),
+        computed on first use and cached."""
+        key = (kind, a)
+        if key not in self._self:
+            P = (self.hq_hits if kind == "hits" else self.hq_free)[a]
+            self._self[key] = P if P.shape[0] == 0 else self._solve(kind, [P], [P])[0][0]
+        return self._self[key]
+
+    def prepare(self) -> None:
+        """Every atom's self-maps now (otherwise on first use, inside a scan's timing)."""
+        if self.config.debias:
+            for a in range(len(self.hq_hits)):
+                self.self_map("hits", a)
+                # free-point self-maps: used by oos_points="all" and by free-only sectors
+                self.self_map("free", a)
+
+    def debiased(self, kind: str, X: np.ndarray, T: np.ndarray, atom: int, rot: int
+                 ) -> np.ndarray:
         """The barycentric images ``T`` of the rotated atom samples ``X``, debiased (when
         ``debias``) to ``X + T_st(X) - T_ss(X)``: an identical target moves nothing."""
-        p = self._p
-        if not p["debias"]:
+        if not self.config.debias:
             return T
-        eps, tol, dt = ((p["hq_eps"], p["hq_tol"], None) if kind == "hits" else
-                        (p["hq_free_eps"], p["hq_free_tol"], p["rank_dtype"]))
-        own = self._bank.self_map(kind, atom, self._solve_hq, eps, tol, dt)
-        return X + T - self._bank.rotate(own, rot)
+        return X + T - self.rotate(self.self_map(kind, atom), rot)
 
-    def _hinge_map(self, H: np.ndarray, Xs: np.ndarray, Ts: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
-        """Step 4 for one sector: the (rotated, normalised) hinges ``H`` moved by the
-        out-of-sample map of the transported samples ``Xs -> Ts``, and which of them lie
-        within ``anchor_radius`` of a sample."""
-        p = self._p
-        tree = cKDTree(Xs)
-        move = nearest_displacement if p["oos_map"] == "ferradans" else knn_displacement
-        Hm = move(H, Xs, Ts, tree=tree)
-        keep = np.ones(H.shape[0], dtype=bool)
-        if p["anchor_radius"] is not None:
-            dist, _ = tree.query(H, k=1)
-            keep = dist * self.atoms.scale_m <= p["anchor_radius"]
-        return Hm, keep
-
-    def move_hinges(self, atom: int, hits, free=None) -> tuple[np.ndarray, np.ndarray]:
-        """Atom ``atom``'s hinges moved onto target points, as a sector's transport moves them
-        (steps 3 and 4: the hit and free-point couplings, debiased, and the out-of-sample map).
-
-        ``hits`` and ``free`` (``(n, 2)``, metres) are in the atom's own frame: its points are
-        ``atom.hits * atom.scale_m`` there (origin at their centroid, x along the middle of
-        the sector). Returns the moved hinges ``(k, 2)`` in that frame (metres) and which are
-        within ``anchor_radius`` of a transported sample (the ones a transfer keeps). A
-        coupling that does not converge emits :class:`~potmap.errors.ConvergenceWarning`.
-
-        Examples
-        --------
-        >>> pt = ParameterTransport(atoms).prepare()                   # doctest: +SKIP
-        >>> a = atoms[0]; shift = np.array([0.3, 0.0])                 # doctest: +SKIP
-        >>> H, keep = pt.move_hinges(0, a.hits * a.scale_m + shift,
-        ...                          a.free * a.scale_m + shift)        # doctest: +SKIP
-        """
-        if not hasattr(self, "_agg"):
-            self._setup()
-        p, bank, ls = self._p, self._bank, self.atoms.scale_m
-        a = check_int("atom", atom, minimum=0)
-        if a >= len(self.atoms):
-            raise ValidationError(f"atom must be in [0, {len(self.atoms)}), got {atom!r}")
-        Y = {k: check_points(k, np.zeros((0, 2)) if v is None else v) / ls
-             for k, v in (("hits", hits), ("free", free))}
-        r = (len(self._rot) - 1) // 2  # rotation 0 (default_rotations)
-        anchors, bad = [], 0
-        with self._torch_scope():
-            for kind, X, n, eps, tol, dt in (
-                    ("hits", bank.hq_hits[a], p["hq_samples"], p["hq_eps"], p["hq_tol"], None),
-                    ("free_small", bank.hq_free_small[a], p["hq_free_samples"],
-                     p["hq_free_eps"], p["hq_free_tol"], p["rank_dtype"])):
-                Yk = Y["hits" if kind == "hits" else "free"]
-                if (not X.shape[0] or not Yk.shape[0]
-                        or kind != "hits" and anchors and p["oos_points"] == "hits"):
-                    continue
-                T, conv, _, _ = self._solve_hq([X], [_subsample(Yk, n)], eps, tol, dt)
-                bad += int((~conv).sum())
-                anchors.append((X, self._debiased(kind, X, T[0], a, r)))
-        if not anchors:
-            raise ValidationError("move_hinges needs target points of a class the atom has "
-                                  f"(atom {a}: {bank.hq_hits[a].shape[0]} hits, "
-                                  f"{bank.hq_free_small[a].shape[0]} free points)")
-        if bad:
-            warnings.warn(f"move_hinges: {bad} coupling(s) did not converge at eps "
-                          f"{p['hq_eps']:.3g} (free points: {p['hq_free_eps']:.3g}) "
-                          f"{_UNITS[p['eps_units']]}; increase coupling.hq_max_iter or "
-                          "hq_eps, or raise hq_tol", ConvergenceWarning, stacklevel=2)
-        Xs, Ts = np.vstack([x for x, _ in anchors]), np.vstack([t for _, t in anchors])
-        H = self.atoms[a].hinges
-        if not H.shape[0]:
-            return np.zeros((0, 2)), np.zeros(0, dtype=bool)
-        Hm, keep = self._hinge_map(H, Xs, Ts)
-        return Hm * ls, keep
+    def warning(self) -> str | None:
+        """What to tell the user about unconverged couplings (None: nothing)."""
+        if not self.n_unconverged:
+            return None
+        c = self.config
+        return (f"{self.n_unconverged} high-quality Sinkhorn solves did not converge to "
+                f"coupling.hq_tol={c.hq_tol:g} (free-point solves: coupling.hq_free_tol="
+                f"{c.hq_free_tol:g}) in coupling.hq_max_iter={c.hq_max_iter} at "
+                f"eps {self.eps[0]:.3g} (free points: {self.eps[1]:.3g}) "
+                f"{UNITS[c.eps_units]}; increase hq_max_iter, or hq_eps (a larger "
+                "number, e.g. twice this), or raise hq_tol")

@@ -23,8 +23,9 @@ from __future__ import annotations
 import numpy as np
 
 from .._validation import check_positive
+from .config import KeyframeConfig
 
-__all__ = ["Coverage"]
+__all__ = ["Coverage", "Keyframes"]
 
 
 class Coverage:
@@ -49,3 +50,69 @@ class Coverage:
         """Mark the cells of the points ``P`` as covered."""
         if len(P):
             self._keys = np.union1d(self._keys, self._cells(P))
+
+
+class Keyframes:
+    """Which scans (or sectors) are transported, by :class:`KeyframeConfig`'s novelty rule.
+
+    Parameters
+    ----------
+    config : KeyframeConfig
+    radius : float
+        Only hits within this distance of the sensor count (the sector radius).
+
+    Attributes
+    ----------
+    stats : dict, ``keyframe_unit="sector"``: the non-empty sectors seen (``sectors``) and
+        transported (``transported``)
+
+    Examples
+    --------
+    >>> from potmap.sim import simulate
+    >>> scan = simulate("indoor", n_scans=1, seed=0)[0]
+    >>> kf = Keyframes(KeyframeConfig(keyframe_novelty=0.5), radius=20.0)
+    >>> kf.skip(scan, n_transported=0), kf.skip(scan, n_transported=1)
+    (False, True)
+    """
+
+    def __init__(self, config: KeyframeConfig, radius: float) -> None:
+        c = config.check()
+        self.config = config
+        self.novelty = c["keyframe_novelty"]
+        self.unit = c["keyframe_unit"]
+        self.radius = float(radius)
+        self.coverage = Coverage(c["keyframe_cell"])
+        self.stats = {"sectors": 0, "transported": 0}
+
+    @property
+    def per_sector(self) -> bool:
+        """Whether the rule keeps or drops sectors (rather than whole scans)."""
+        return self.novelty is not None and self.unit == "sector"
+
+    def skip(self, scan, n_transported: int) -> bool:
+        """Whether ``scan`` is not transported (``keyframe_unit="scan"``): once a scan was
+        transported, one whose hits within ``radius`` lie in covered cells, all but a
+        fraction ``keyframe_novelty`` of them; a kept scan's cells are marked covered."""
+        if self.novelty is None or self.unit != "scan":
+            return False
+        hits = scan.hits()
+        d = hits - scan.pose[:2]
+        hits = hits[(d * d).sum(1) <= self.radius ** 2]
+        if n_transported and self.coverage.novelty(hits) < self.novelty:
+            return True
+        self.coverage.add(hits)
+        return False
+
+    def novel_sectors(self, sectors: list[dict]) -> list[dict]:
+        """The sectors (``keyframe_unit="sector"``) with at least a fraction
+        ``keyframe_novelty`` of their hits (free points where they have no hits) in cells no
+        earlier transport covered; their cells are then marked covered."""
+        cov = self.coverage
+        pts = [s["world"][0] if s["world"][0].shape[0] else s["world"][1] for s in sectors]
+        keep = [cov.novelty(P) >= self.novelty for P in pts]
+        for P, k in zip(pts, keep, strict=True):
+            if k:
+                cov.add(P)
+        self.stats["sectors"] += len(sectors)
+        self.stats["transported"] += int(sum(keep))
+        return [s for s, k in zip(sectors, keep, strict=True) if k]

@@ -1,10 +1,9 @@
-"""Sector ranking of parameter transport: the atom bank and the batched ranking solves.
+"""Step 2 of parameter transport: which atom x rotation serves each target sector.
 
-:class:`_SectorRanking` is the part of :class:`potmap.transport.ParameterTransport` that cuts a
-target scan into normalised sectors, scores every atom x rotation against each sector with one
-batched Sinkhorn (successive halving); :class:`_Bank` holds the fixed, rotated subsamples of
-every atom. The high-quality couplings are in :mod:`potmap.transport.coupling`; the pipeline is
-described in :mod:`potmap.transport.transfer`.
+:class:`Ranker`, built from a :class:`~potmap.transport.config.RankingConfig`, scores every
+atom x rotation against each sector of a scan with one batched Sinkhorn (successive halving,
+optionally incremental re-scoring) and holds the fixed, rotated ranking subsamples of every
+atom. The pipeline is described in :mod:`potmap.transport.pot`.
 """
 
 from __future__ import annotations
@@ -15,8 +14,8 @@ import numpy as np
 import torch
 
 from .._validation import check_int
-from ..data.scan import Scan
-from .atoms import AtomDictionary, _normalise, rotation_matrix, scan_sectors
+from .atoms import AtomDictionary, rotation_matrix
+from .config import RankingConfig
 from .sinkhorn import sinkhorn_points
 
 #: L1 marginal error of the first (screening) round of successive halving
@@ -52,76 +51,92 @@ def _pad(arrs: list[np.ndarray], n: int | None = None) -> tuple[np.ndarray, np.n
     return X, w
 
 
-class _Bank:
-    """Fixed subsamples of every atom, rotated by every candidate rotation (as tensors)."""
+def rotations_of(angles: np.ndarray) -> np.ndarray:
+    """The rotation matrices ``(R, 2, 2)`` of ``angles``."""
+    return np.stack([rotation_matrix(t) for t in angles])
 
-    def __init__(self, atoms: AtomDictionary, rotations: np.ndarray, rank_hits: int,
-                 rank_free: int, hq_samples: int, hq_free_samples: int, rng, dtype,
-                 coarse_hits: int | None = None):
-        self.R = np.stack([rotation_matrix(t) for t in rotations])  # (R, 2, 2)
-        self.n_rot = len(rotations)
-        self.A = len(atoms)
+
+def _rotated(R: np.ndarray, arrs: list[np.ndarray], dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Padded point sets, each rotated by every rotation: ``(A * R, n, 2)`` and weights."""
+    X, w = _pad(arrs)
+    Xr = np.einsum("anc,rdc->arnd", X, R)  # (A, R, n, 2)
+    wr = np.repeat(w[:, None, :], R.shape[0], axis=1)
+    return (torch.as_tensor(Xr.reshape(-1, X.shape[1], 2), dtype=dtype),
+            torch.as_tensor(wr.reshape(-1, X.shape[1]), dtype=dtype))
+
+
+class Ranker:
+    """Step 2: score every atom x rotation against the sectors of a scan.
+
+    Parameters
+    ----------
+    config : RankingConfig
+    atoms : AtomDictionary
+    pair : callable
+        ``pair(first, second)`` runs two independent solves and returns both results (in
+        two threads with ``ParameterTransport(n_jobs=2)``).
+
+    Attributes
+    ----------
+    rotations : (R,) rotation angles tried per atom
+    stats : dict, rankings run in full and re-scored, and the fallbacks
+        (:class:`~potmap.transport.config.RankReuse`)
+    iterations : dict, Sinkhorn iterations per kind of ranking solve
+    n_unconverged : int, ranking batches that did not converge
+
+    Examples
+    --------
+    >>> from potmap.transport.config import RankingConfig
+    >>> Ranker(RankingConfig(n_rotations=4), atoms, lambda f, g: (f(), g())).rotations.shape
+    ... # doctest: +SKIP
+    (4,)
+    """
+
+    def __init__(self, config: RankingConfig, atoms: AtomDictionary, pair) -> None:
+        c = config.check()
+        self.config = config
+        self._dtype = c["rank_dtype"]
+        self._pair = pair
+        self.rotations = default_rotations(c["n_rotations"])
+        R = rotations_of(self.rotations)
+        n_cand = len(atoms) * len(self.rotations)
+        self._halving = (c["rank_keep"] is not None and c["rank_keep"] < n_cand
+                         and c["rank_coarse_hits"] < c["rank_hits"])
+        self.n_atoms, self.n_rot = len(atoms), len(self.rotations)
         self.has_hits = np.array([a.hits.shape[0] > 0 for a in atoms])
         self.has_free = np.array([a.free.shape[0] > 0 for a in atoms])
-        rh = [_subsample(a.hits, rank_hits, rng) for a in atoms]
-        rf = [_subsample(a.free, rank_free, rng) for a in atoms]
-        self.hq_hits = [_subsample(a.hits, hq_samples, rng) for a in atoms]
-        self.hq_free_small = [_subsample(a.free, hq_free_samples, rng) for a in atoms]
-        self.rank_hits, self.rank_hits_w = self._rotated(rh, dtype)
-        self.rank_free, self.rank_free_w = self._rotated(rf, dtype)
-        if coarse_hits is not None:
-            ch = [_subsample(h, coarse_hits) for h in rh]  # nested in the ranking subsample
-            self.coarse_hits, self.coarse_hits_w = self._rotated(ch, dtype)
-        self._self: dict[tuple[str, int], np.ndarray] = {}
+        rh = [_subsample(a.hits, c["rank_hits"]) for a in atoms]
+        rf = [_subsample(a.free, c["rank_free"]) for a in atoms]
+        self._bank = {"hits": _rotated(R, rh, self._dtype),
+                      "free": _rotated(R, rf, self._dtype)}
+        if self._halving:
+            ch = [_subsample(h, c["rank_coarse_hits"]) for h in rh]  # nested in the subsample
+            self._bank["coarse_hits"] = _rotated(R, ch, self._dtype)
+        self._warm: dict = {}
+        self._reuse_state: dict = {}
+        self._since_full = 0
+        self.stats = {"full": 0, "reused": 0, "degraded": 0, "new_sector": 0}
+        self.iterations = {"rank_hits": 0, "rank_free": 0, "rank_hits_coarse": 0}
+        self.n_unconverged = 0
 
-    def _rotated(self, arrs, dtype):
-        X, w = _pad(arrs)
-        Xr = np.einsum("anc,rdc->arnd", X, self.R)  # (A, R, n, 2)
-        wr = np.repeat(w[:, None, :], self.n_rot, axis=1)
-        return (torch.as_tensor(Xr.reshape(-1, X.shape[1], 2), dtype=dtype),
-                torch.as_tensor(wr.reshape(-1, X.shape[1]), dtype=dtype))
+    def subsample(self, sector: dict) -> dict:
+        """``sector`` (normalised ``hits`` and ``free``) with the ranking subsamples added."""
+        c = self.config
+        H = sector["hits"]
+        sector["rank_hits"] = _subsample(H, c.rank_hits)
+        sector["coarse_hits"] = _subsample(_subsample(H, c.rank_hits), c.rank_coarse_hits)
+        sector["rank_free"] = _subsample(sector["free"], c.rank_free)
+        return sector
 
-    def rotate(self, P: np.ndarray, r: int) -> np.ndarray:
-        return P @ self.R[r].T
-
-    def self_map(self, kind: str, a: int, solve_hq, eps: float, tol: float, dtype=None
-                 ) -> np.ndarray:
-        """Atom ``a``'s barycentric map onto itself (the entropic bias, for debiasing),
-        computed on first use and cached."""
-        key = (kind, a)
-        if key not in self._self:
-            P = {"hits": self.hq_hits, "free_small": self.hq_free_small}[kind][a]
-            if P.shape[0] == 0:
-                self._self[key] = P
-            else:
-                self._self[key] = solve_hq([P], [P], eps, tol, dtype)[0][0]
-        return self._self[key]
-
-
-class _SectorRanking:
-    """Ranking and solver hooks of :class:`~potmap.transport.ParameterTransport` (a mixin:
-    it reads the transport's validated settings ``_p``, its ``_bank`` and counters)."""
-
-    # ------------------------------------------------------------------ one scan
-    def _target_sectors(self, scan: Scan, rng: np.random.Generator):
-        p = self._p
-        secs = scan_sectors(scan, n_sectors=p["n_sectors"], radius=p["radius"],
-                            free_density=p["free_density"], random_state=rng)
-        ls = self.atoms.scale_m
-        out = []
-        for k in range(secs.n_sectors):
-            H, F = secs.sector(k)
-            if H.shape[0] + F.shape[0] == 0:
-                continue  # empty sector: skipped
-            c = H.mean(0) if H.shape[0] else F.mean(0)
-            psi = secs.heading(k)
-            Hn, Fn = _normalise(H, c, psi, ls), _normalise(F, c, psi, ls)
-            out.append(dict(k=k, c=c, psi=psi, hits=Hn, free=Fn, world=(H, F),
-                            rank_hits=_subsample(Hn, p["rank_hits"], rng),
-                            coarse_hits=_subsample(_subsample(Hn, p["rank_hits"]),
-                                                   p["rank_coarse_hits"]),
-                            rank_free=_subsample(Fn, p["rank_free"], rng)))
-        return secs, out
+    def warning(self) -> str | None:
+        """What to tell the user about unconverged ranking solves (None: nothing)."""
+        if not self.n_unconverged:
+            return None
+        c = self.config
+        return (f"{self.n_unconverged} ranking Sinkhorn batches did not converge to "
+                f"ranking.tol={c.tol:g} (screening round: {_COARSE_TOL:g}) in "
+                f"ranking.rank_max_iter={c.rank_max_iter}; increase rank_max_iter or "
+                "rank_eps, or raise tol")
 
     def _rank_costs(self, sectors, kind: str, cand: np.ndarray | None = None
                     ) -> tuple[np.ndarray, bool, int]:
@@ -131,13 +146,9 @@ class _SectorRanking:
         ``cand`` (``(S, K)`` flat candidate indices ``atom * R + rotation``) restricts the
         solves to those candidates per sector; the others get +inf.
         """
-        bank = self._bank
-        S, A, R = len(sectors), bank.A, bank.n_rot
-        has_atom = bank.has_free if kind == "free" else bank.has_hits
-        Xa, wa = {"hits": (bank.rank_hits, bank.rank_hits_w),
-                  "free": (bank.rank_free, bank.rank_free_w),
-                  "coarse_hits": (getattr(bank, "coarse_hits", None),
-                                  getattr(bank, "coarse_hits_w", None))}[kind]
+        S, A, R = len(sectors), self.n_atoms, self.n_rot
+        has_atom = self.has_free if kind == "free" else self.has_hits
+        Xa, wa = self._bank[kind]
         key = {"hits": "rank_hits", "free": "rank_free", "coarse_hits": "coarse_hits"}[kind]
         out = np.zeros((S, A * R))
         ok = np.repeat(has_atom, R)
@@ -158,19 +169,19 @@ class _SectorRanking:
         X, a = Xa[flat], wa[flat]
         Yt, wt = _pad([sectors[i][key] for i in with_pts])
         rep = torch.as_tensor(counts)
-        Y = torch.as_tensor(Yt, dtype=self._p["rank_dtype"]).repeat_interleave(rep, dim=0)
-        b = torch.as_tensor(wt, dtype=self._p["rank_dtype"]).repeat_interleave(rep, dim=0)
+        Y = torch.as_tensor(Yt, dtype=self._dtype).repeat_interleave(rep, dim=0)
+        b = torch.as_tensor(wt, dtype=self._dtype).repeat_interleave(rep, dim=0)
         init = None
-        warm = self._p["warm_start"] and cand is None
+        warm = self.config.warm_start and cand is None
         if warm:
             rows = [self._warm.get((kind, sectors[i]["k"])) for i in with_pts]
             if any(r is not None for r in rows):
-                init = torch.cat([torch.zeros(c, X.shape[1], dtype=self._p["rank_dtype"])
+                init = torch.cat([torch.zeros(c, X.shape[1], dtype=self._dtype)
                                   if r is None else r for r, c in zip(rows, counts, strict=True)])
         if kind == "coarse_hits":
             # a screen: its costs only decide which candidates the full solve sees
             cost, conv, n_iter, f = self._solve_rank(X, Y, a, b, init,
-                                                     tol=max(self._p["tol"], _COARSE_TOL))
+                                                     tol=max(self.config.tol, _COARSE_TOL))
         else:
             cost, conv, n_iter, f = self._solve_rank(X, Y, a, b, init)
         starts = np.r_[0, np.cumsum(counts)]
@@ -202,17 +213,17 @@ class _SectorRanking:
         hs, fs = divisors
         return d_hit / hs[:, None, None] + d_free / fs[:, None, None]
 
-    def _rank(self, sectors) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def rank(self, sectors) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Scores, hit costs and free costs ``(S, A, R)`` of every candidate (+inf for
         candidates that successive halving or incremental ranking did not score)."""
-        reuse = self._p["rank_reuse"]
+        reuse = self.config.rank_reuse
         if reuse is not None:
             out = self._rank_reused(sectors, reuse)
             if out is not None:
-                self.ranking_stats_["reused"] += 1
+                self.stats["reused"] += 1
                 return out
         scores, d_hit, d_free, div = self._rank_full(sectors)
-        self.ranking_stats_["full"] += 1
+        self.stats["full"] += 1
         if reuse is not None:
             self._since_full = 0
             S = len(sectors)
@@ -234,22 +245,22 @@ class _SectorRanking:
             return None
         states = [self._reuse_state.get(s["k"]) for s in sectors]
         if any(st is None for st in states):
-            self.ranking_stats_["new_sector"] += 1
+            self.stats["new_sector"] += 1
             return None
         cand = np.stack([st[0] for st in states])
-        (d_hit, c_h, it_h), (d_free, c_f, it_f) = self._both(
+        (d_hit, c_h, it_h), (d_free, c_f, it_f) = self._pair(
             lambda: self._rank_costs(sectors, "hits", cand),
             lambda: self._rank_costs(sectors, "free", cand))
-        self._n_rank_unconverged += int(not c_h) + int(not c_f)
-        self.stage_iters_["rank_hits"] += it_h
-        self.stage_iters_["rank_free"] += it_f
+        self.n_unconverged += int(not c_h) + int(not c_f)
+        self.iterations["rank_hits"] += it_h
+        self.iterations["rank_free"] += it_f
         div = (np.array([st[1] for st in states]), np.array([st[2] for st in states]))
         scores = self._scores(d_hit, d_free, div)
         S = len(sectors)
         best = np.where(np.isfinite(scores), scores, np.inf).reshape(S, -1).min(1)
         prev = np.array([st[3] for st in states])
         if not np.all(best <= reuse.degrade * np.maximum(prev, 1e-12)):
-            self.ranking_stats_["degraded"] += 1
+            self.stats["degraded"] += 1
             return None
         return scores, d_hit, d_free
 
@@ -257,20 +268,20 @@ class _SectorRanking:
         """Every candidate ranked (successive halving where set): scores, hit costs, free costs
         ``(S, A, R)`` and the two classes' divisors per sector."""
         if not self._halving:
-            (d_hit, c_h, it_h), (d_free, c_f, it_f) = self._both(
+            (d_hit, c_h, it_h), (d_free, c_f, it_f) = self._pair(
                 lambda: self._rank_costs(sectors, "hits"),
                 lambda: self._rank_costs(sectors, "free"))
-            self._n_rank_unconverged += int(not c_h) + int(not c_f)
-            self.stage_iters_["rank_hits"] += it_h
-            self.stage_iters_["rank_free"] += it_f
+            self.n_unconverged += int(not c_h) + int(not c_f)
+            self.iterations["rank_hits"] += it_h
+            self.iterations["rank_free"] += it_f
             div = self._divisors(d_hit, d_free)
             return self._scores(d_hit, d_free, div), d_hit, d_free, div
-        (d_c, c_c, it_c), (d_free, c_f, it_f) = self._both(
+        (d_c, c_c, it_c), (d_free, c_f, it_f) = self._pair(
             lambda: self._rank_costs(sectors, "coarse_hits"),
             lambda: self._rank_costs(sectors, "free"))
         S = len(sectors)
         coarse = self._scores(d_c, d_free, self._divisors(d_c, d_free)).reshape(S, -1)
-        keep = min(self._p["rank_keep"], coarse.shape[1])
+        keep = min(self.config.rank_keep, coarse.shape[1])
         # +inf (impossible) candidates sort last; they stay +inf in the second round. A
         # sector without any finite score (e.g. no atom with hits has free points) is
         # screened on the same fallback the final choice uses: free costs, else hit costs.
@@ -282,10 +293,10 @@ class _SectorRanking:
                     break
         cand = np.argsort(key, axis=1, kind="stable")[:, :keep]
         d_hit, c_h, it_h = self._rank_costs(sectors, "hits", cand)
-        self._n_rank_unconverged += int(not c_c) + int(not c_h) + int(not c_f)
-        self.stage_iters_["rank_hits_coarse"] += it_c
-        self.stage_iters_["rank_hits"] += it_h
-        self.stage_iters_["rank_free"] += it_f
+        self.n_unconverged += int(not c_c) + int(not c_h) + int(not c_f)
+        self.iterations["rank_hits_coarse"] += it_c
+        self.iterations["rank_hits"] += it_h
+        self.iterations["rank_free"] += it_f
         # the hits' divisor: the largest coarse cost over all candidates, times how much the
         # full subsample's cost differs from the coarse one on the survivors (so the hit and
         # free terms keep the weights they have in the full ranking)
@@ -296,14 +307,13 @@ class _SectorRanking:
         div = self._divisors(d_hit, d_free, hit_scale=fin_c * ratio)
         return self._scores(d_hit, d_free, div), d_hit, d_free, div
 
-    # ------------------------------------------------------------------ solver hook
     def _solve_rank(self, X: torch.Tensor, Y: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
                     init: torch.Tensor | None = None, tol: float | None = None
                     ) -> tuple[np.ndarray, bool, int, torch.Tensor | None]:
         """Ranking costs ``<C, P>`` of a padded batch:
         ``(costs (B,), all converged, n_iter, source potentials or None)``."""
-        res = sinkhorn_points(X, Y, a, b, eps=self._p["rank_eps"], cost_norm=None,
-                              max_iter=self._p["rank_max_iter"],
-                              tol=self._p["tol"] if tol is None else tol,
-                              eps_scaling=False, dtype=self._p["rank_dtype"], init=init, warn=False)
+        c = self.config
+        res = sinkhorn_points(X, Y, a, b, eps=c.rank_eps, cost_norm=None,
+                              max_iter=c.rank_max_iter, tol=c.tol if tol is None else tol,
+                              eps_scaling=False, dtype=self._dtype, init=init, warn=False)
         return res.cost.double().numpy(), res.all_converged, res.n_iter, res.f

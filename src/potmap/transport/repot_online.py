@@ -4,7 +4,7 @@ RePOT, as the paper defines it, uses the transported parameters as the prior of 
 Hilbert map whose weights are then updated with the sequential variational (Jaakkola-Jordan)
 update. :class:`OnlineRePOT` does exactly that, one scan at a time, with no batch refit:
 
-1. **Transport.** The scan is transported by :class:`~potmap.transport.transfer.
+1. **Transport.** The scan is transported by :class:`~potmap.transport.pot.
    ParameterTransport` (POT, calibrated by its sector's match, ``calibrate="self"``); scans
    that see only space earlier transports covered are not transported (keyframes,
    ``keyframe_novelty``, :mod:`potmap.transport.keyframes`).
@@ -40,6 +40,7 @@ Examples
 
 from __future__ import annotations
 
+import sys
 import tempfile
 import time as _time
 import warnings
@@ -66,17 +67,17 @@ from ..models.kernel_map import KernelMap
 from ..models.predictive import ProbitPredictions
 from .atoms import AtomDictionary
 from .config import (
-    FLAT,
     CouplingConfig,
+    HingeMapConfig,
     KeyframeConfig,
     RankingConfig,
-    fold_flat,
-    settings_from_json,
-    settings_to_json,
+    SectorConfig,
+    TransportConfig,
 )
-from .transfer import ParameterTransport, check_target
+from .pot import ParameterTransport, check_target
+from .settings import resolve_config, settings_from_json, settings_to_json
 
-__all__ = ["OnlineRePOT", "PROJECTIONS", "transfer"]
+__all__ = ["OnlineRePOT", "PROJECTIONS", "points_rng"]
 
 _KIND = "online-repot"
 #: 2: the coupling eps in m^2 (CouplingConfig.eps_units); version 1 files are read with the
@@ -111,7 +112,7 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         Transport only scans with at least this fraction of their hits (within the sector
         radius) in 1 m cells no earlier transport covered (None: every scan).
     transport_params : dict, optional
-        More keyword parameters of :class:`~potmap.transport.transfer.ParameterTransport`
+        More keyword parameters of :class:`~potmap.transport.pot.ParameterTransport`
         (e.g. ``{"coupling": CouplingConfig(hq_samples=1500)}``; a config given here replaces
         this model's default config whole; saved with the model, so its values must be what
         JSON holds, configs included). Defaults that differ from the transport's own:
@@ -163,23 +164,23 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
                     prior_var=self.prior_var, bias=self.bias, scan_n_iter=self.scan_n_iter,
                     area=self.area)
 
-    def _transport_params(self) -> dict:
-        """``transport_params`` over this model's defaults for the transport (a config given
-        there replaces the default config whole; flat keywords of earlier releases replace
-        one field of it, with their warning)."""
-        tp = dict(self.transport_params or {})
-        flat = {k: tp.pop(k) for k in list(tp) if k in FLAT}
-        tp.setdefault("free_density", self.free_density)
-        tp.setdefault("random_state", self.random_state)
-        tp.setdefault("calibrate", "self")
-        own = self._own_transport()
-        tp = fold_flat("OnlineRePOT(transport_params)", tp, flat, base=own, stacklevel=5)
-        return {**own, **tp}
+    def transport_settings(self) -> tuple[TransportConfig, dict]:
+        """The transport's config and run keywords: ``transport_params`` over this model's
+        own defaults (:meth:`own_transport`; a config given there replaces the default
+        config whole, a step's config that step; flat keywords of earlier releases replace
+        one field, with their warning)."""
+        cfg, run = resolve_config(self.transport_params or {},
+                                  TransportConfig(**self.own_transport()),
+                                  func="OnlineRePOT(transport_params)", stacklevel=6)
+        run.setdefault("random_state", self.random_state)
+        return cfg, run
 
-    def _own_transport(self) -> dict:
-        """This model's own defaults for the transport's configs."""
+    def own_transport(self) -> dict:
+        """This model's own defaults for the transport's steps."""
         return {"keyframes": KeyframeConfig(keyframe_novelty=self.keyframe_novelty),
-                "coupling": CouplingConfig(hq_samples=400), "ranking": RankingConfig(rank_keep=4)}
+                "coupling": CouplingConfig(hq_samples=400), "ranking": RankingConfig(rank_keep=4),
+                "sectors": SectorConfig(free_density=self.free_density),
+                "hinge_map": HingeMapConfig(calibrate="self")}
 
     def _setup(self) -> None:
         check_in("projection", self.projection, PROJECTIONS)
@@ -196,13 +197,19 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
             check_instance("atoms", self.atoms, AtomDictionary)
             if self.projection == "kernels":
                 _warn_single_width(self.atoms)
-            self.transport_ = ParameterTransport(self.atoms, **self._transport_params()
-                                                 ).prepare()
-        self._rng = np.random.default_rng([int(self.random_state or 0), 53])
+            cfg, run = self.transport_settings()
+            self.transport_ = ParameterTransport(self.atoms, cfg, **run).prepare()
+        self._seed = int(self.random_state or 0)
         self.n_scans_ = 0
         self.n_transported_ = 0
         self.n_primed_ = 0
         self.fit_ms_per_scan_: list[float] = []
+
+    def prepare(self) -> OnlineRePOT:
+        """Reset and check every parameter now, and build the transport (its atom bank and
+        self-maps), so that the first scan's time is the scan's alone."""
+        self._setup()
+        return self
 
     # ------------------------------------------------------------------ fitting
     def fit(self, scans, points=None, *, progress=None) -> OnlineRePOT:
@@ -238,7 +245,7 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         idx = self.n_scans_ if scan_index is None else int(scan_index)
         if X is None:
             pts = scan_to_points(scan, free_density=self.free_density, margin=self.margin,
-                                 scan_index=idx, random_state=self._rng)
+                                 scan_index=idx, random_state=points_rng(self._seed, idx))
             X, y = pts.X, pts.y
         self.transport_.partial_fit(scan, idx)
         self.n_transported_ = self.transport_.n_transported_
@@ -246,13 +253,19 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         self.fit_ms_per_scan_.append((_time.perf_counter() - t0) * 1e3)
         return self
 
-    def absorb(self, kernels: KernelMap, X, y) -> OnlineRePOT:
+    def absorb(self, kernels: KernelMap, X, y, *, fusion_cell: float | None = None
+               ) -> OnlineRePOT:
         """Absorb one scan whose transported kernels were computed elsewhere (e.g. on a Dask
-        worker, :mod:`potmap.mapping.distributed`): projection, then the sequential update."""
+        worker, :mod:`potmap.mapping.distributed`): projection, then the sequential update.
+        ``fusion_cell``: the cell of that transport's fusion (``ParameterTransport.
+        fusion_cell_``), in which the placed kernels are fused too (default: this model's
+        own transport's, else its hinge spacing)."""
         if not hasattr(self, "bhm_"):
             self._setup()
         if not isinstance(kernels, KernelMap):
             raise ValidationError(f"kernels must be a KernelMap, got {type(kernels).__name__}")
+        if fusion_cell is not None:
+            self._cell = check_positive("fusion_cell", fusion_cell)
         t0 = _time.perf_counter()
         self._absorb(kernels, X, y)
         self.fit_ms_per_scan_.append((_time.perf_counter() - t0) * 1e3)
@@ -273,7 +286,7 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         bhm = self.bhm_
         if self.projection == "kernels":
             cell = (self.transport_.fusion_cell_ if self.transport_ is not None
-                    else float(bhm.hinge_spacing))
+                    else getattr(self, "_cell", float(bhm.hinge_spacing)))
             var = np.maximum(self._vs * km.weight_var, self._mv)
             return bhm.add_kernels(km.hinges, km.gammas, km.weight_mean, var, cell=cell)
         if not hasattr(bhm, "grid_"):
@@ -361,7 +374,7 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
             model = cls(atoms, **params)
             # flat keywords of older files replace one field of this model's own defaults;
             # version 1 files ran the coupling at eps relative to each problem's largest cost
-            tp = settings_from_json(meta["transport_params"] or {}, base=model._own_transport(),
+            tp = settings_from_json(meta["transport_params"] or {}, base=model.own_transport(),
                                     legacy_eps=read_header(path).get("version") == 1)
             model.transport_params = tp or None
             with tempfile.TemporaryDirectory() as d:
@@ -390,44 +403,27 @@ def _warn_single_width(atoms: AtomDictionary) -> None:
             stacklevel=4)
 
 
-def transfer(target, atoms: AtomDictionary, refine: bool = False, *, points=None,
-             repot_params: dict | None = None, random_state=0, progress=None,
-             **params) -> KernelMap:
-    """Map a target without training: POT (``refine=False``) or online RePOT (``refine=True``).
+#: the second word of every online RePOT scan's seed: ``default_rng([seed, 31, scan])``
+_POINTS_STREAM = 31
 
-    Parameters
-    ----------
-    target : ScanSequence (or a list of Scan)
-    atoms : AtomDictionary
-    refine : bool
-        Online RePOT (:class:`OnlineRePOT`): every scan transported, then absorbed by the
-        sequential BHM update.
-    points : list of LabelledPoints, optional
-        RePOT's training points, one per scan (default: sampled from every target beam).
-    repot_params : dict, optional
-        Keyword parameters of :class:`OnlineRePOT`.
-    progress : callable, optional
-        ``progress(done, total)`` after each scan.
-    **params
-        Keyword parameters of :class:`~potmap.transport.transfer.ParameterTransport`.
 
-    Returns
-    -------
-    KernelMap
-        POT: ``extra["time"]`` and ``extra["scan"]`` per kernel; RePOT: the lattice weights.
+def points_rng(seed: int, scan_index: int) -> np.random.Generator:
+    """The generator of RePOT's training points of scan ``scan_index`` when none are given:
+    the same in every transfer of seed ``seed``, whatever ran before (serial or on Dask).
+
+    Examples
+    --------
+    >>> float(points_rng(0, 3).random()) == float(points_rng(0, 3).random())
+    True
     """
-    target = check_target(target)
-    if refine:
-        rp = dict(repot_params or {})
-        rp.setdefault("transport_params", params)
-        rep = OnlineRePOT(atoms, random_state=random_state, **rp).fit(target, points,
-                                                                       progress=progress)
-        rep.transport_._warn()
-        return rep.to_kernel_map()
-    pt = ParameterTransport(atoms, random_state=random_state, **params).prepare()
-    for i, s in enumerate(target):
-        pt.partial_fit(s, i)
-        if progress is not None:
-            progress(i + 1, len(target))
-    pt._warn()
-    return pt.kernel_map_
+    return np.random.default_rng([int(seed), _POINTS_STREAM, int(scan_index)])
+
+
+def __getattr__(name: str):
+    # transfer() moved to potmap.transport.target (re-exported as potmap.transport.transfer)
+    if name == "transfer":
+        warnings.warn("potmap.transport.repot_online.transfer is deprecated and will be removed "
+                      "in the next release; use potmap.transport.transfer", DeprecationWarning,
+                      stacklevel=2)
+        return sys.modules[__package__].transfer
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -50,7 +50,7 @@ from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN, no_return_cap
 from ..data.scan import Scan, ScanSequence
 from ..errors import ValidationError
 
-__all__ = ["ScanSectors", "scan_sectors", "sector_descriptor", "select_sectors",
+__all__ = ["ScanSectors", "TargetSectors", "scan_sectors", "sector_descriptor", "select_sectors",
            "rotation_matrix", "DEFAULT_RADIUS", "DEFAULT_N_SECTORS", "DEFAULT_SCALE_M"]
 
 #: sector radius in metres (authors: ``lidar_radius = 20``)
@@ -279,3 +279,52 @@ def select_sectors(sources: Sequence[ScanSequence], n_atoms: int = 6, *,
     else:
         idx = _kmedoids(D, k)
     return [cands[i] for i in sorted(idx.tolist())]
+
+
+class TargetSectors:
+    """Step 1 of parameter transport: a target scan cut into sectors, normalised like the
+    atoms (:class:`~potmap.transport.config.SectorConfig`).
+
+    Parameters
+    ----------
+    config : SectorConfig
+    scale_m : float
+        The atoms' normaliser (metres per normalised unit).
+    default_radius : float
+        The radius when the config leaves it to the atoms (their radius).
+
+    Examples
+    --------
+    >>> from potmap.sim import simulate
+    >>> from potmap.transport.config import SectorConfig
+    >>> cut = TargetSectors(SectorConfig(n_sectors=4), scale_m=50.0, default_radius=20.0)
+    >>> secs = cut.cut(simulate("indoor", n_scans=1, seed=0)[0], np.random.default_rng(0))
+    >>> 0 < len(secs) <= 4
+    True
+    """
+
+    def __init__(self, config, *, scale_m: float, default_radius: float) -> None:
+        c = config.check()
+        self.config = config
+        self.n_sectors = c["n_sectors"]
+        self.radius = check_positive("radius", default_radius if c["radius"] is None
+                                     else c["radius"])
+        self.free_density = c["free_density"]
+        self.scale_m = float(scale_m)
+
+    def cut(self, scan: Scan, rng: np.random.Generator) -> list[dict]:
+        """The non-empty sectors of ``scan``: per sector its index ``k``, centre ``c``,
+        heading ``psi``, normalised ``hits`` and ``free`` points and the same in metres
+        (``world``); ``rng`` draws the free points along the beams."""
+        secs = scan_sectors(scan, n_sectors=self.n_sectors, radius=self.radius,
+                            free_density=self.free_density, random_state=rng)
+        out = []
+        for k in range(secs.n_sectors):
+            H, F = secs.sector(k)
+            if H.shape[0] + F.shape[0] == 0:
+                continue  # empty sector: skipped
+            c = H.mean(0) if H.shape[0] else F.mean(0)
+            psi = secs.heading(k)
+            out.append(dict(k=k, c=c, psi=psi, hits=_normalise(H, c, psi, self.scale_m),
+                            free=_normalise(F, c, psi, self.scale_m), world=(H, F)))
+        return out
