@@ -9,9 +9,8 @@ import pytest
 
 from potmap.errors import ConvergenceWarning, ValidationError
 from potmap.features import lengthscale_to_gamma
-from potmap.models.bhm import BayesianHilbertMap
+from potmap.models.bhm import BayesianHilbertMap, PlacedKernels
 from potmap.models.kernel_map import KernelMap
-from potmap.models.placed_kernels import PlacedKernels
 from potmap.transport import OnlineRePOT
 
 

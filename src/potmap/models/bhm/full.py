@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .jj import jj_lambda
+from ..jj import jj_lambda
 
 __all__ = ["update_full"]
 

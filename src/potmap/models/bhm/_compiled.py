@@ -1,8 +1,8 @@
-"""numba kernels of the BHM update (private): the local design of a batch and its EM loop.
+"""The BHM update compiled with numba (private): the local design of a batch and its EM loop.
 
 A scan's update touches a few thousand weights and runs a few dozen sparse products; in numpy
 each product and each bookkeeping step of the design is a pass over memory plus a call's
-overhead, which together cost more than the arithmetic. These kernels do the same operations
+overhead, which together cost more than the arithmetic. These functions do the same operations
 in compiled loops:
 
 * :func:`local_design` builds the CSR design of points over one or more hinge lattices (and
@@ -14,7 +14,7 @@ in compiled loops:
   exact mean-field mean, the diagonal precisions, the M-step of ``xi``. The product
   ``F^T diag(2 lambda) F v`` is one pass over the rows of ``F``.
 
-All kernels are serial and cached on disk (``cache=True``), so the JIT cost is paid once per
+All functions are serial and cached on disk (``cache=True``), so the JIT cost is paid once per
 machine; :func:`warm_up` compiles (or loads) them, e.g. before timing.
 """
 
@@ -346,7 +346,7 @@ def em_update(indptr, indices, data, y, m0, p0, n_iter, tol, rtol,
 
 
 def warm_up() -> None:
-    """Compile the kernels (or load them from numba's cache) on a tiny input."""
+    """Compile these functions (or load them from numba's cache) on a tiny input."""
     X = np.array([[0.3, 0.4], [1.2, 0.7]])
     bounds(X)
     st = np.array([[0, 0], [0, 1], [1, 0], [1, 1]], dtype=np.int64)
@@ -372,6 +372,6 @@ def lattice_arrays(blocks, n_lattice: int, bias: bool) -> tuple:
         np.concatenate([[0], np.cumsum([st.shape[0] for st in sts])]).astype(np.int64),
         np.array([start for _, start in blocks], dtype=np.int64),
         int(n_lattice) if bias else -1,
-        # the kernel's scratch map of weights to columns (all -1 between calls)
+        # the compiled scratch map of weights to columns (all -1 between calls)
         np.full(n_lattice, -1, dtype=np.int32),
     )

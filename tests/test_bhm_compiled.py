@@ -1,4 +1,4 @@
-"""The compiled BHM kernels against their numpy references (the lattice features and the
+"""The compiled BHM update (design and EM) against their numpy references (the lattice features and the
 Jaakkola-Jordan EM with scipy products)."""
 
 import numpy as np
@@ -6,8 +6,8 @@ import pytest
 import scipy.sparse as sp
 
 from potmap.features import HingeGrid, lengthscale_to_gamma
-from potmap.models import _bhm_kernels as K
 from potmap.models.bhm import BayesianHilbertMap
+from potmap.models.bhm import _compiled as K
 from potmap.models.jj import jj_system, pcg, spmv
 
 

@@ -4,7 +4,7 @@ Version 2 adds the optional coarse lattice; version-1 files (a single lattice, f
 ``coarse_spacing`` and ``precision_discount`` existed) read back as that single-lattice model.
 Version 3 adds the data's extent, where the bias acts (``extent``); files before it read back
 with their bias acting everywhere, as they were fitted and predicted.
-Version 4 adds the placed kernels (:mod:`potmap.models.placed_kernels`: ``placed_*`` arrays and
+Version 4 adds the placed kernels (:mod:`potmap.models.bhm.placed`: ``placed_*`` arrays and
 their cell); files before it hold none.
 """
 
@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import FileFormatError
-from ..features import HingeGrid
-from ..io.atomic import load_npz, save_npz
-from .placed_kernels import PlacedKernels
+from ...errors import FileFormatError
+from ...features import HingeGrid
+from ...io.atomic import load_npz, save_npz
+from .placed import PlacedKernels
 
 KIND = "bhm"
 VERSION = 4

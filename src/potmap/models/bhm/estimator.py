@@ -43,10 +43,10 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from .._base import ParamsMixin
-from .._validation import check_in, check_int, check_labels, check_points, check_positive
-from ..errors import ConvergenceWarning, NotFittedError, ValidationError
-from ..features import (
+from ..._base import ParamsMixin
+from ..._validation import check_in, check_int, check_labels, check_points, check_positive
+from ...errors import ConvergenceWarning, NotFittedError, ValidationError
+from ...features import (
     BIAS_REACH,
     DEFAULT_CUTOFF,
     HingeGrid,
@@ -55,14 +55,14 @@ from ..features import (
     join_extents,
     lengthscale_to_gamma,
 )
-from . import _bhm_kernels as _kernels
-from .bhm_files import load_bhm, save_bhm
-from .bhm_full import update_full
-from .bhm_kernel_map import kernel_map_of
-from .jj import jj_lambda
-from .kernel_map import KernelMap
-from .placed_kernels import PlacedKernels
-from .predictive import ProbitPredictions
+from ..jj import jj_lambda
+from ..kernel_map import KernelMap
+from ..predictive import ProbitPredictions
+from . import _compiled
+from .files import load_bhm, save_bhm
+from .full import update_full
+from .placed import PlacedKernels
+from .to_kernel_map import kernel_map_of
 
 __all__ = ["BayesianHilbertMap", "jj_lambda", "FitInfo", "SINGLE_SCALE", "COARSE_FACTOR",
            "compile_kernels"]
@@ -87,7 +87,7 @@ def compile_kernels() -> None:
     --------
     >>> compile_kernels()
     """
-    _kernels.warm_up()
+    _compiled.warm_up()
 
 
 @dataclass(frozen=True)
@@ -360,7 +360,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         # the batch's bounds once, from a compiled loop (numpy's X.min(0) on two columns costs
         # more than a scan's design)
         bounds = tuple(float(v) for v in
-                       _kernels.bounds(np.ascontiguousarray(X, dtype=np.float64)))
+                       _compiled.bounds(np.ascontiguousarray(X, dtype=np.float64)))
         grown = [g.grown_to_cover(bounds=bounds) for g, _ in self._blocks()]
         if all(gr is None for gr in grown):
             return bounds
@@ -481,7 +481,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
 
     def add_kernels(self, hinges, gammas, mean, var, *, cell: float | None = None) -> int:
         """Add free-form RBF kernels as basis functions, each with its own prior
-        ``N(mean, var)`` (:mod:`potmap.models.placed_kernels`).
+        ``N(mean, var)`` (:mod:`potmap.models.bhm.placed`).
 
         From then on they are weights of the map like the lattice's: ``partial_fit`` updates
         them with the lattice weights, and predictions, :meth:`to_kernel_map` and files
@@ -527,7 +527,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         return info
 
     def _lattice_arrays(self) -> tuple:
-        """The lattices as the arrays :func:`~._bhm_kernels.local_design` takes (cached)."""
+        """The lattices as the arrays :func:`~._compiled.local_design` takes (cached)."""
         blocks = self._blocks()
         # keyed by the lattice objects themselves (held, so an id is never reused)
         key = tuple(g for g, _ in blocks) + (bool(self.bias),)
@@ -535,7 +535,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         if (cached is not None and len(cached[0]) == len(key)
                 and all(a is b for a, b in zip(cached[0], key, strict=True))):
             return cached[1]
-        arrays = _kernels.lattice_arrays(blocks, self._n_lattice, bool(self.bias))
+        arrays = _compiled.lattice_arrays(blocks, self._n_lattice, bool(self.bias))
         self._lattice_cache = (key, arrays)
         return arrays
 
@@ -555,12 +555,12 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
             raise ValidationError(
                 f"X has {X.shape[0]} points, allowed fewer than {2 ** 31 // per_point} per call "
                 "at this lattice; map them in chunks with partial_fit")
-        return _kernels.local_design(X, *arrays)
+        return _compiled.local_design(X, *arrays)
 
     def _update_diag(self, X: np.ndarray, y: np.ndarray, p: dict, sequential: bool
                      ) -> FitInfo:
         # restrict to the weights this batch touches, placed kernels included; the EM loop is
-        # compiled (:func:`~._bhm_kernels.em_update`)
+        # compiled (:func:`~._compiled.em_update`)
         active, indptr, indices, data = self._local_design(X)
         m0, p0 = self.mean_[active], self._prec[active]
         pk, cols = getattr(self, "placed_", None), None
@@ -575,7 +575,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
                                          C.indices.astype(indices.dtype), C.data)
                 m0 = np.concatenate([m0, pk.mean[cols]])
                 p0 = np.concatenate([p0, pk.prec[cols]])
-        m, diag, it, converged, change, _ = _kernels.em_update(
+        m, diag, it, converged, change, _ = _compiled.em_update(
             indptr, indices, data, np.ascontiguousarray(y, dtype=np.float64),
             m0, p0, int(p["n_iter"]), float(p["tol"]),
             _PCG_RTOL if sequential else 1e-10, 200 if sequential else 2000)
@@ -600,7 +600,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         ``free_density``, ``margin``, ``free_range``: the beam sampling; ``random_state`` seeds
         it (default the map's own); ``callback(i, scan)`` is called after each scan.
         """
-        from .pipeline import map_scans
+        from ..pipeline import map_scans
 
         seq = scans if hasattr(scans, "__getitem__") else list(scans)
         progress = None if callback is None else (

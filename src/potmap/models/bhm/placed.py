@@ -33,9 +33,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .._validation import check_points, check_positive
-from ..errors import ValidationError
-from ..features import DEFAULT_CUTOFF, RBFIndex
+from ..._validation import check_points, check_positive
+from ...errors import ValidationError
+from ...features import DEFAULT_CUTOFF, RBFIndex
 
 __all__ = ["PlacedKernels"]
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..data.lattice import LatticePrior
-from ..errors import ValidationError
-from .kernel_map import KernelMap
+from ...data.lattice import LatticePrior
+from ...errors import ValidationError
+from ..kernel_map import KernelMap
 
 __all__ = ["kernel_map_of"]
 
