@@ -4,8 +4,10 @@ DeprecationWarning that names the new name, and give the same results as the new
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -81,3 +83,47 @@ def test_abhm_tiles_module_is_regions():
         old = importlib.import_module("potmap.models.abhm.tiles")
     assert old.TiledABHM is TiledABHM is regions.TiledABHM
     assert old.fit_abhm_scans is regions.fit_abhm_scans
+
+
+@pytest.mark.parametrize(("old", "new", "names"), [
+    ("potmap.models.bhm_full", "potmap.models.bhm.full", ["update_full"]),
+    ("potmap.models.bhm_files", "potmap.models.bhm.files",
+     ["KIND", "VERSION", "load_bhm", "save_bhm"]),
+    ("potmap.models.placed_kernels", "potmap.models.bhm.placed", ["PlacedKernels"]),
+    ("potmap.models.bhm_kernel_map", "potmap.models.bhm.to_kernel_map", ["kernel_map_of"]),
+])
+def test_bhm_modules_are_one_package(old, new, names):
+    target = importlib.import_module(new)
+    sys.modules.pop(old, None)
+    with pytest.warns(DeprecationWarning, match=rf"{old}\ is deprecated.*use {new}"):
+        shim = importlib.import_module(old)
+    for name in names:
+        assert getattr(shim, name) is getattr(target, name)
+    assert shim.__all__ == names
+
+
+def test_bhm_package_reexports_the_estimator(no_warnings):
+    import potmap.models as models
+    from potmap.models.bhm import SINGLE_SCALE, BayesianHilbertMap, PlacedKernels, estimator, placed
+
+    assert BayesianHilbertMap is estimator.BayesianHilbertMap is models.BayesianHilbertMap
+    assert SINGLE_SCALE is estimator.SINGLE_SCALE
+    assert PlacedKernels is placed.PlacedKernels
+
+
+#: the deprecation aliases of renamed modules: potmap itself never imports one
+DEPRECATED_MODULES = {"potmap.models.abhm.tiles", "potmap.models.bhm_full",
+                      "potmap.models.bhm_files", "potmap.models.placed_kernels",
+                      "potmap.models.bhm_kernel_map"}
+
+
+def test_potmap_imports_no_deprecated_module():
+    spec = importlib.util.spec_from_file_location(
+        "_import_graph", Path(__file__).resolve().parents[1] / "tools" / "import_graph.py")
+    ig = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ig)
+    graph = ig.module_graph()
+    assert DEPRECATED_MODULES <= set(graph)  # each alias is still there, for one release
+    users = sorted((a, b) for a, deps in graph.items() for b in deps
+                   if b in DEPRECATED_MODULES and a not in DEPRECATED_MODULES)
+    assert not users, f"potmap imports its own deprecated modules: {users}"
