@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     import numba
 
-    from potmap.sim import Lidar, RayCaster, _kernels, brute_force_cast, make_route, make_world
+    from potmap.sim import Lidar, RayCaster, _compiled, brute_force_cast, make_route, make_world
 
     numba.set_num_threads(1)
     world = make_world(args.world, args.seed)
@@ -102,8 +102,8 @@ def main(argv: list[str] | None = None) -> dict:
     ox, oy = origins[sub, 0].copy(), origins[sub, 1].copy()
     dx, dy = np.cos(world_angles[sub]), np.sin(world_angles[sub])
     out = np.empty(sub.size)
-    _kernels.cast_brute(ox[:4], oy[:4], dx[:4], dy[:4], R, seg, out[:4])
-    dt = _best(lambda: _kernels.cast_brute(ox, oy, dx, dy, R, seg, out), max(1, args.repeats // 2))
+    _compiled.cast_brute(ox[:4], oy[:4], dx[:4], dy[:4], R, seg, out[:4])
+    dt = _best(lambda: _compiled.cast_brute(ox, oy, dx, dy, R, seg, out), max(1, args.repeats // 2))
     res["potmap-brute-numba"] = {"beams_per_second": sub.size / dt, "beams": int(sub.size),
                                  "seconds": dt, "max_abs_diff_vs_potmap":
                                  float(np.abs(out - ranges[sub]).max())}

@@ -143,7 +143,7 @@ class RayCaster:
     """
 
     def __init__(self, segments, cell_size: float | None = None) -> None:
-        from . import _kernels
+        from . import _compiled
 
         seg = _check_segments("segments", segments)
         self._segments = seg
@@ -164,7 +164,7 @@ class RayCaster:
         self._nx = int(np.ceil(ext[0] / cell)) + 2
         self._ny = int(np.ceil(ext[1] / cell)) + 2
         pad = 1e-6 * cell
-        self._cstart, citems = _kernels.build_grid(
+        self._cstart, citems = _compiled.build_grid(
             seg, self._x0, self._y0, cell, self._nx, self._ny, pad)
         self._cseg = np.ascontiguousarray(seg[citems])
         self._empty = np.zeros((0, 4))
@@ -201,14 +201,14 @@ class RayCaster:
         -------
         ndarray of shape (n,)
         """
-        from . import _kernels
+        from . import _compiled
 
         max_range = check_positive("max_range", max_range)
         ox, oy, dx, dy = _check_rays(origins, angles)
         extra = self._empty if extra_segments is None else _check_segments(
             "extra_segments", extra_segments, allow_empty=True)
         out = np.empty(ox.shape[0])
-        _kernels.cast_grid(ox, oy, dx, dy, max_range, self._cseg, self._x0, self._y0,
+        _compiled.cast_grid(ox, oy, dx, dy, max_range, self._cseg, self._x0, self._y0,
                            self.cell_size, self._nx, self._ny, self._cstart, extra, out)
         return out
 

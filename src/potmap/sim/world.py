@@ -131,7 +131,7 @@ class _PolygonIndex:
     """Grid over polygon bounding boxes for fast point-in-polygon queries."""
 
     def __init__(self, polygons: Sequence[np.ndarray]) -> None:
-        from . import _kernels
+        from . import _compiled
 
         self.verts = np.ascontiguousarray(np.vstack(polygons))
         self.vstart = np.concatenate([[0], np.cumsum([len(p) for p in polygons])]).astype(np.int64)
@@ -147,14 +147,14 @@ class _PolygonIndex:
         self.x0, self.y0 = float(lo[0]), float(lo[1])
         self.nx = int(np.ceil(ext[0] / cell)) + 1
         self.ny = int(np.ceil(ext[1] / cell)) + 1
-        self.cstart, self.citems = _kernels.bin_boxes(self.bbox, self.x0, self.y0, cell,
+        self.cstart, self.citems = _compiled.bin_boxes(self.bbox, self.x0, self.y0, cell,
                                                       self.nx, self.ny)
 
     def contains(self, points: np.ndarray, active: np.ndarray) -> np.ndarray:
-        from . import _kernels
+        from . import _compiled
 
         out = np.zeros(points.shape[0], dtype=np.bool_)
-        _kernels.points_in_polygons(
+        _compiled.points_in_polygons(
             np.ascontiguousarray(points[:, 0]), np.ascontiguousarray(points[:, 1]), self.verts,
             self.vstart, self.bbox, active, self.x0, self.y0, self.cell, self.nx, self.ny,
             self.cstart, self.citems, out)

@@ -1,6 +1,6 @@
-"""numba kernels of the simulator (private): uniform-grid build, DDA ray casting, point in polygon.
+"""The simulator compiled with numba (private): grid build, DDA ray casting, point in polygon.
 
-All kernels are serial (no ``parallel=True``) and cached on disk (``cache=True``), so the JIT
+All functions are serial (no ``parallel=True``) and cached on disk (``cache=True``), so the JIT
 cost is paid once per machine. The ray-segment test below is written in exactly the same
 floating-point operation order as :func:`potmap.sim.raycast.brute_force_cast`, so the grid
 caster and the numpy reference agree bit for bit whenever they test the same segment.
