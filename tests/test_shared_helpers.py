@@ -83,7 +83,8 @@ def test_figures_do_not_change_the_matplotlib_backend(tmp_path):
 
 def test_validation_helpers_read_name_must_be_got_value():
     from potmap._validation import check_at_most, check_fraction, check_instance, check_optional
-    from potmap.transport import OnlineRePOT, RePOT
+    from potmap.models.repot import RePOT
+    from potmap.transport import OnlineRePOT
 
     assert check_optional(check_fraction, "f", None) is None
     assert check_optional(check_fraction, "f", 0.25) == 0.25

@@ -10,9 +10,9 @@ from potmap.errors import NotFittedError, ValidationError
 from potmap.evaluation import evaluate_transfer
 from potmap.evaluation.runner import EvaluationResult
 from potmap.models.kernel_map import KernelMap
+from potmap.models.repot import RePOT, point_ids
 from potmap.sim import simulate
-from potmap.transport import RePOT, build_atoms
-from potmap.transport.repot import point_ids
+from potmap.transport import build_atoms
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +25,7 @@ def setup():
 
 def test_repot_never_reads_a_test_beam(setup, monkeypatch):
     atoms, tgt = setup
-    import potmap.transport.repot as rp
+    import potmap.models.repot as rp
 
     seen = []
     real = rp.rbf_features

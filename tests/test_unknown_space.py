@@ -88,7 +88,8 @@ def test_abhm_far_from_data_is_the_prior(building):
 
 
 def test_transport_maps_far_from_data_are_the_prior(town_transfer):
-    from potmap.transport import ParameterTransport, RePOT
+    from potmap.models.repot import RePOT
+    from potmap.transport import ParameterTransport
     from potmap.transport.repot_online import OnlineRePOT
 
     atoms, tgt = town_transfer

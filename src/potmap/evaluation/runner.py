@@ -352,7 +352,7 @@ def evaluate_transfer(target, atoms, model: str = "pot", protocol: str = "beams"
     params : dict, optional
         Keyword parameters of :class:`~potmap.transport.transfer.ParameterTransport`.
     repot_params : dict, optional
-        Keyword parameters of :class:`~potmap.transport.repot.RePOT`.
+        Keyword parameters of :class:`~potmap.models.repot.RePOT`.
     **protocol_options
         ``keep_every``, ``horizon``, ``checkpoints``, ``at`` (see
         :func:`potmap.data.splits.make_plan`).

@@ -28,7 +28,8 @@ TRANSFER_MODELS = ("pot", "repot", "repot-batch")
 def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: int,
                  progress=None):
     """Run POT or RePOT over ``plan``; returns a :class:`~potmap.evaluation.pipeline.Run`."""
-    from ..transport import AtomDictionary, ParameterTransport, RePOT
+    from ..models.repot import RePOT
+    from ..transport import AtomDictionary, ParameterTransport
 
     check_in("model", model, TRANSFER_MODELS)
     if atoms is None:

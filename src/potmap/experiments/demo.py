@@ -90,9 +90,10 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     from ..evaluation.metrics import compute_metrics
     from ..evaluation.runner import evaluate
     from ..models.pipeline import map_scans
+    from ..models.repot import RePOT
     from ..plotting import plot_map
     from ..sim import Lidar, plot_world, simulate
-    from ..transport import OnlineRePOT, ParameterTransport, RePOT, build_atoms
+    from ..transport import OnlineRePOT, ParameterTransport, build_atoms
     from .common import write_json
 
     cfg = config or (DemoConfig.quick() if quick else DemoConfig())

@@ -248,7 +248,8 @@ class _Scores:
 def _run_target(label: str, target, world, dicts: dict, cfg: InstantaneousConfig, seed: int,
                 counts: dict[str, int], keep_maps: dict | None = None) -> list[dict]:
     from ..models.bhm import BayesianHilbertMap
-    from ..transport import KernelAggregator, ParameterTransport, RePOT
+    from ..models.repot import RePOT
+    from ..transport import KernelAggregator, ParameterTransport
 
     W = cfg.window
     N = len(target)

@@ -258,8 +258,8 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         parameters), fed every reduced scan's kernels and its points in scan order; a resumed
         run (whose earlier scans are not reduced again) falls back to the batch refinement,
         with a logged warning. ``"batch"``: the batch RePOT of the whole map
-        (:func:`potmap.transport.repot.refine_map`, ``repot_params`` of
-        :class:`~potmap.transport.RePOT`), also whenever ``points`` are given.
+        (:func:`potmap.models.repot.refine_map`, ``repot_params`` of
+        :class:`~potmap.models.repot.RePOT`), also whenever ``points`` are given.
     points, repot_params
         See ``refine``.
     random_state : int, Generator or None, default 0
@@ -445,7 +445,7 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         km, refined = online.to_kernel_map(), True
     elif mode is not None and km is not None:
         if complete and mode == "batch":
-            from ..transport.repot import refine_map
+            from ..models.repot import refine_map
 
             km = refine_map(km, target, free_density=ref._p["free_density"], random_state=seed,
                             points=points, repot_params=repot_params)

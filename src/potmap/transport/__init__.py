@@ -17,7 +17,8 @@ target's training beams (RePOT).
   shrunk by its match; which scans are transported.
 * :mod:`~potmap.transport.repot_online`: ``OnlineRePOT`` (RePOT: the transport as the prior of
   the sequential BHM update) and ``transfer``.
-* :mod:`~potmap.transport.repot`: ``RePOT`` (the batch refinement, ``repot-batch``).
+* ``RePOT`` (the batch refinement, ``repot-batch``), from :mod:`potmap.models.repot`: it
+  refines any :class:`~potmap.models.kernel_map.KernelMap` and uses nothing of the transport.
 
 Scoring them on held-out beams lives in :mod:`potmap.evaluation.transfer`.
 
@@ -29,6 +30,7 @@ Examples
 >>> km = transfer(simulate("town2", n_scans=60), atoms, refine=True)         # doctest: +SKIP
 """
 
+from ..models.repot import RePOT
 from .aggregate import AGGREGATIONS, KernelAggregator
 from .atoms import Atom, AtomDictionary, build_atoms, scan_sectors, select_sectors
 from .config import (
@@ -46,7 +48,6 @@ from .mapping import (
     nearest_displacement,
     out_of_sample_map,
 )
-from .repot import RePOT
 from .repot_online import OnlineRePOT, transfer
 from .sinkhorn import SinkhornResult, sinkhorn_log, sinkhorn_points, sqeuclidean_cost
 from .transfer import ParameterTransport, SectorChoice

@@ -44,9 +44,9 @@ from .._validation import (
 from ..data.points import LabelledPoints
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
 from ..features import extent_of, gamma_to_lengthscale, lengthscale_to_gamma, rbf_features
-from ..models.jj import jj_system
-from ..models.jj import pcg as _pcg
-from ..models.kernel_map import KernelMap
+from .jj import jj_system
+from .jj import pcg as _pcg
+from .kernel_map import KernelMap
 
 __all__ = ["RePOT", "point_ids", "refine_map"]
 
