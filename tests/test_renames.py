@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -91,15 +92,25 @@ def test_abhm_tiles_module_is_regions():
      ["KIND", "VERSION", "load_bhm", "save_bhm"]),
     ("potmap.models.placed_kernels", "potmap.models.bhm.placed", ["PlacedKernels"]),
     ("potmap.models.bhm_kernel_map", "potmap.models.bhm.to_kernel_map", ["kernel_map_of"]),
+    ("potmap.transport.repot", "potmap.models.repot", ["RePOT", "point_ids", "refine_map"]),
 ])
-def test_bhm_modules_are_one_package(old, new, names):
+def test_moved_modules_are_aliases(old, new, names):
     target = importlib.import_module(new)
     sys.modules.pop(old, None)
-    with pytest.warns(DeprecationWarning, match=rf"{old}\ is deprecated.*use {new}"):
+    message = rf"{re.escape(old)} is deprecated.*use {re.escape(new)}"
+    with pytest.warns(DeprecationWarning, match=message):
         shim = importlib.import_module(old)
     for name in names:
         assert getattr(shim, name) is getattr(target, name)
     assert shim.__all__ == names
+
+
+def test_transport_reexports_batch_repot(no_warnings):
+    import potmap.transport as transport
+    from potmap.models import repot
+
+    assert transport.RePOT is repot.RePOT
+    assert "RePOT" in transport.__all__
 
 
 def test_bhm_package_reexports_the_estimator(no_warnings):
@@ -114,7 +125,7 @@ def test_bhm_package_reexports_the_estimator(no_warnings):
 #: the deprecation aliases of renamed modules: potmap itself never imports one
 DEPRECATED_MODULES = {"potmap.models.abhm.tiles", "potmap.models.bhm_full",
                       "potmap.models.bhm_files", "potmap.models.placed_kernels",
-                      "potmap.models.bhm_kernel_map"}
+                      "potmap.models.bhm_kernel_map", "potmap.transport.repot"}
 
 
 def test_potmap_imports_no_deprecated_module():
