@@ -1,8 +1,11 @@
 """pytest settings for ``pytest --doctest-modules src``.
 
-The deprecated alias module ``potmap.models.abhm.tiles`` warns when imported and holds no
-examples of its own (its names are those of ``potmap.models.abhm.regions``), so the doctest run
-does not import it.
+The deprecated alias modules (``potmap.models.abhm.tiles``, ``potmap.models.bhm_full``,
+``bhm_files``, ``placed_kernels``, ``bhm_kernel_map`` and ``potmap.transport.repot``) warn when
+imported and hold no examples of their own (their names are those of the modules they alias),
+so the doctest run does not import them.
 """
 
-collect_ignore = ["potmap/models/abhm/tiles.py"]
+collect_ignore = ["potmap/models/abhm/tiles.py", "potmap/models/bhm_full.py",
+                  "potmap/models/bhm_files.py", "potmap/models/placed_kernels.py",
+                  "potmap/models/bhm_kernel_map.py", "potmap/transport/repot.py"]

@@ -138,3 +138,14 @@ def test_potmap_imports_no_deprecated_module():
     users = sorted((a, b) for a, deps in graph.items() for b in deps
                    if b in DEPRECATED_MODULES and a not in DEPRECATED_MODULES)
     assert not users, f"potmap imports its own deprecated modules: {users}"
+
+
+def test_the_doctest_run_skips_every_deprecated_module():
+    # ``pytest --doctest-modules src`` would import the aliases and print their warnings
+    src = Path(__file__).resolve().parents[1] / "src"
+    spec = importlib.util.spec_from_file_location("_src_conftest", src / "conftest.py")
+    conf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(conf)
+    skipped = {p.removesuffix(".py").replace("/", ".") for p in conf.collect_ignore}
+    assert skipped == DEPRECATED_MODULES
+    assert all((src / p).is_file() for p in conf.collect_ignore)
