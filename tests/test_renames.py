@@ -4,8 +4,11 @@ DeprecationWarning that names the new name, and give the same results as the new
 from __future__ import annotations
 
 import importlib
+import importlib.util
+import re
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -81,3 +84,68 @@ def test_abhm_tiles_module_is_regions():
         old = importlib.import_module("potmap.models.abhm.tiles")
     assert old.TiledABHM is TiledABHM is regions.TiledABHM
     assert old.fit_abhm_scans is regions.fit_abhm_scans
+
+
+@pytest.mark.parametrize(("old", "new", "names"), [
+    ("potmap.models.bhm_full", "potmap.models.bhm.full", ["update_full"]),
+    ("potmap.models.bhm_files", "potmap.models.bhm.files",
+     ["KIND", "VERSION", "load_bhm", "save_bhm"]),
+    ("potmap.models.placed_kernels", "potmap.models.bhm.placed", ["PlacedKernels"]),
+    ("potmap.models.bhm_kernel_map", "potmap.models.bhm.to_kernel_map", ["kernel_map_of"]),
+    ("potmap.transport.repot", "potmap.models.repot", ["RePOT", "point_ids", "refine_map"]),
+])
+def test_moved_modules_are_aliases(old, new, names):
+    target = importlib.import_module(new)
+    sys.modules.pop(old, None)
+    message = rf"{re.escape(old)} is deprecated.*use {re.escape(new)}"
+    with pytest.warns(DeprecationWarning, match=message):
+        shim = importlib.import_module(old)
+    for name in names:
+        assert getattr(shim, name) is getattr(target, name)
+    assert shim.__all__ == names
+
+
+def test_transport_reexports_batch_repot(no_warnings):
+    import potmap.transport as transport
+    from potmap.models import repot
+
+    assert transport.RePOT is repot.RePOT
+    assert "RePOT" in transport.__all__
+
+
+def test_bhm_package_reexports_the_estimator(no_warnings):
+    import potmap.models as models
+    from potmap.models.bhm import SINGLE_SCALE, BayesianHilbertMap, PlacedKernels, estimator, placed
+
+    assert BayesianHilbertMap is estimator.BayesianHilbertMap is models.BayesianHilbertMap
+    assert SINGLE_SCALE is estimator.SINGLE_SCALE
+    assert PlacedKernels is placed.PlacedKernels
+
+
+#: the deprecation aliases of renamed modules: potmap itself never imports one
+DEPRECATED_MODULES = {"potmap.models.abhm.tiles", "potmap.models.bhm_full",
+                      "potmap.models.bhm_files", "potmap.models.placed_kernels",
+                      "potmap.models.bhm_kernel_map", "potmap.transport.repot"}
+
+
+def test_potmap_imports_no_deprecated_module():
+    spec = importlib.util.spec_from_file_location(
+        "_import_graph", Path(__file__).resolve().parents[1] / "tools" / "import_graph.py")
+    ig = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ig)
+    graph = ig.module_graph()
+    assert DEPRECATED_MODULES <= set(graph)  # each alias is still there, for one release
+    users = sorted((a, b) for a, deps in graph.items() for b in deps
+                   if b in DEPRECATED_MODULES and a not in DEPRECATED_MODULES)
+    assert not users, f"potmap imports its own deprecated modules: {users}"
+
+
+def test_the_doctest_run_skips_every_deprecated_module():
+    # ``pytest --doctest-modules src`` would import the aliases and print their warnings
+    src = Path(__file__).resolve().parents[1] / "src"
+    spec = importlib.util.spec_from_file_location("_src_conftest", src / "conftest.py")
+    conf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(conf)
+    skipped = {p.removesuffix(".py").replace("/", ".") for p in conf.collect_ignore}
+    assert skipped == DEPRECATED_MODULES
+    assert all((src / p).is_file() for p in conf.collect_ignore)

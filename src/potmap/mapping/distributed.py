@@ -254,7 +254,7 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         fed every reduced scan's kernels and points in scan order; a resumed run (whose
         earlier scans are not reduced again) falls back to the batch refinement, with a
         logged warning. ``"batch"``: the batch RePOT of the whole map (``repot_params`` of
-        :class:`~potmap.transport.RePOT`).
+        :class:`~potmap.models.repot.RePOT`).
     points, repot_params
         See ``refine``.
     random_state : int, Generator or None, default 0

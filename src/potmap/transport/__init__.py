@@ -23,7 +23,8 @@ target's training beams (RePOT).
   the sequential BHM update).
 * :mod:`~potmap.transport.target`: ``transfer`` and ``TargetTransfer``, the transfer of a
   whole target (POT or RePOT), serial or, through :mod:`potmap.mapping.distributed`, on Dask.
-* :mod:`~potmap.transport.repot`: ``RePOT`` (the batch refinement, ``repot-batch``).
+* ``RePOT`` (the batch refinement, ``repot-batch``), from :mod:`potmap.models.repot`: it
+  refines any :class:`~potmap.models.kernel_map.KernelMap` and uses nothing of the transport.
 
 Scoring them on held-out beams lives in :mod:`potmap.evaluation.transfer`.
 
@@ -40,6 +41,7 @@ import sys as _sys
 import types as _types
 import warnings as _warnings
 
+from ..models.repot import RePOT
 from .aggregate import AGGREGATIONS, KernelAggregator
 from .atoms import Atom, AtomDictionary, build_atoms, scan_sectors, select_sectors
 from .config import (
@@ -60,7 +62,6 @@ from .displacement import (
     out_of_sample_map,
 )
 from .pot import ParameterTransport, SectorChoice
-from .repot import RePOT
 from .repot_online import OnlineRePOT
 from .sinkhorn import SinkhornResult, sinkhorn_log, sinkhorn_points, sqeuclidean_cost
 from .target import TargetTransfer, transfer

@@ -251,7 +251,7 @@ class TargetTransfer:
         if km is None:
             km = self.transport.kernel_map_
         if self.refine == "batch":
-            from .repot import refine_map
+            from ..models.repot import refine_map
 
             km = refine_map(km, target, free_density=self.transport.config.sectors.free_density,
                             random_state=self.seed, points=self.points,
