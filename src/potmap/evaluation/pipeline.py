@@ -1,14 +1,16 @@
 """The evaluation pipeline: drive a model over an :class:`~potmap.data.splits.EvaluationPlan`.
 
 A plan is a training stream and the checkpoints at which the map built from it is scored.
-:func:`run_sequential` feeds a sequential model the stream once, in order, and asks it for
-predictions at every checkpoint; :func:`test_train_distances` measures how far the test points
-of each checkpoint lie from the training points seen by then.
+:func:`potmap.models.driver.drive` feeds a sequential model the stream once, in order, and
+scores it at every checkpoint (:func:`potmap.evaluation.runner.evaluate` calls it;
+:func:`run_sequential` is its old entry, a wrapper kept for the transport's callers);
+:class:`Run` is what a model's run over a plan produced, and :func:`test_train_distances`
+measures how far the test points of each checkpoint lie from the training points seen by
+then.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,6 +20,7 @@ from scipy.spatial import cKDTree
 
 from ..data.points import LabelledPoints
 from ..data.splits import EvaluationPlan
+from ..models.driver import ScanStream, drive
 
 __all__ = ["run_sequential", "test_train_distances", "Run"]
 
@@ -52,13 +55,6 @@ class Run:
     extra: dict = field(default_factory=dict)
 
 
-def _score_due(i: int, pending: list, predict, out: list) -> None:
-    """Score every pending checkpoint whose stream length is ``i`` (before element ``i``)."""
-    while pending and pending[0][0] == i:
-        _, test = pending.pop(0)
-        out.append(predict(test))
-
-
 def run_sequential(plan: EvaluationPlan, absorb: Callable[[int], int],
                    predict: Callable[[LabelledPoints], np.ndarray],
                    progress: Callable[[int, int], None] | None = None
@@ -66,20 +62,14 @@ def run_sequential(plan: EvaluationPlan, absorb: Callable[[int], int],
     """Drive a sequential model over ``plan``: ``absorb(i)`` takes stream element ``i`` (and
     returns how many training items it added), ``predict(test)`` is called at each checkpoint.
 
+    The old entry, kept for the transport's callers: a thin wrapper over
+    :func:`potmap.models.driver.drive` (``feed=`` the ``absorb``), which new code calls
+    directly.
+
     Returns ``(p per checkpoint, ms per element, wall seconds of the absorbs, n_train)``.
     """
-    pending = list(zip(plan.stream_lengths, plan.tests, strict=True))
-    out: list[np.ndarray] = []
-    times, n_train, fit_s = [], 0, 0.0
-    n = len(plan)
-    for i in range(n):
-        _score_due(i, pending, predict, out)
-        t0 = time.perf_counter()
-        n_train += absorb(i)
-        dt = time.perf_counter() - t0
-        fit_s += dt
-        times.append(dt * 1e3)
-        if progress is not None:
-            progress(i + 1, n)
-    _score_due(n, pending, predict, out)
-    return out, np.asarray(times), fit_s, n_train
+    r = drive(None, ScanStream(n=len(plan)),
+              checkpoints=list(zip(plan.stream_lengths, plan.tests, strict=True)),
+              score=lambda _model, test: predict(test), progress=progress,
+              feed=lambda _model, _step, i: absorb(i))
+    return r.scores, r.times_ms, r.fit_s, r.n_train

@@ -25,8 +25,9 @@ from ..data.sampling import DEFAULT_FREE_DENSITY, DEFAULT_MARGIN
 from ..data.scan import ScanSequence
 from ..data.splits import EvaluationPlan, make_plan
 from ..errors import ValidationError
+from ..models.driver import ScanStream, drive, feed_form
 from .metrics import Metrics, compute_metrics, reliability
-from .pipeline import Run, run_sequential, test_train_distances
+from .pipeline import Run, test_train_distances
 from .registry import ModelSpec, check_model_params, make_model, model_names, model_spec
 from .transfer import TRANSFER_MODELS
 
@@ -127,34 +128,17 @@ def time_query(model, bounds, *, max_points: int = 1_000_000, resolution: float 
     return (time.perf_counter() - t0) / max(pts.shape[0], 1) * 1e6
 
 
-def _run_points_model(est, plan: EvaluationPlan, progress) -> Run:
-    """knn and bhm: the stream's training points, one element at a time (sampling timed)."""
-    it = plan.iter_train_points()
-
-    def absorb(i: int) -> int:
-        pts = next(it)
-        if len(pts):  # a scan whose beams all lack a return gives no point
-            est.partial_fit(pts.X, pts.y)
-        return len(pts)
-
-    def predict(test):
-        return est.predict_proba(test.X)[:, 1]
-
-    p, times, fit_s, n_train = run_sequential(plan, absorb, predict, progress)
-    return Run(p, times, fit_s, n_train, est)
-
-
-def _run_scans_model(est, plan: EvaluationPlan, progress) -> Run:
-    """octomap: the training scans, one at a time."""
-    scans = plan.train_scans
-
-    def absorb(i: int) -> int:
-        est.partial_fit(scans[i])
-        return int(scans[i].n_beams)
-
-    p, times, fit_s, n_train = run_sequential(
-        plan, absorb, lambda t: est.predict_proba(t.X)[:, 1], progress)
-    return Run(p, times, fit_s, n_train, est)
+def _run_sequential(est, plan: EvaluationPlan, progress) -> Run:
+    """A sequential model over ``plan`` by the scan driver, fed as its ``partial_fit`` asks
+    (:func:`~potmap.models.driver.feed_form`): the stream's training points (their sampling
+    timed with each step), the training scans with their scan index, or both."""
+    form = feed_form(est)
+    stream = ScanStream(plan.train_scans if form != "points" else None,
+                        plan.iter_train_points() if form != "scan" else None,
+                        plan.train_index)
+    r = drive(est, stream, checkpoints=list(zip(plan.stream_lengths, plan.tests, strict=True)),
+              progress=progress)
+    return Run(r.scores, r.times_ms, r.fit_s, r.n_train, est)
 
 
 def _run_batch(spec: ModelSpec, plan: EvaluationPlan, params: dict, seed: int) -> Run:
@@ -191,8 +175,7 @@ def _run(spec: ModelSpec, plan: EvaluationPlan, data, params: dict, seed: int, p
     if spec.area and est.area is None:
         est.area = (tuple(np.r_[data.X.min(0), data.X.max(0)])
                     if isinstance(data, LabelledPoints) else plan.train_scans.bounds())
-    run = _run_scans_model if spec.input == "scans" else _run_points_model
-    return run(est, plan, progress)
+    return _run_sequential(est, plan, progress)
 
 
 def evaluate(data: ScanSequence | LabelledPoints, model: str = "bhm", *, protocol: str = "beams",

@@ -11,9 +11,10 @@
 * labelled points (:class:`~potmap.data.points.LabelledPoints`) are fed to a point estimator
   one scan id at a time, in increasing order of the id.
 
-It lives in the models layer, below the transport, so that every layer that fits a map can use
-it; it imports no estimator (it only calls ``partial_fit``). Plans with checkpoints (fit, score,
-fit on) are driven by :func:`potmap.evaluation.pipeline.run_sequential`.
+It is a front of :func:`potmap.models.driver.drive`, the one loop over a scan stream, for a
+fit to the end (no checkpoint); plans with checkpoints (fit, score, fit on) are driven by the
+same loop from :func:`potmap.evaluation.runner.evaluate`. It lives in the models layer, below
+the transport, so that every layer that fits a map can use it, and imports no estimator.
 """
 
 from __future__ import annotations
@@ -22,13 +23,12 @@ import inspect
 from collections.abc import Callable, Iterable
 from typing import Any
 
-import numpy as np
-
 from .._validation import check_random_state
 from ..data.points import LabelledPoints
-from ..data.sampling import check_has_returns, check_sampling, scan_to_points
+from ..data.sampling import check_has_returns, check_sampling
 from ..data.scan import Scan
 from ..errors import ValidationError
+from .driver import ScanStream, drive
 
 __all__ = ["map_scans", "takes_points"]
 
@@ -47,21 +47,6 @@ def takes_points(estimator: Any) -> bool:
         raise ValidationError(f"estimator must have a partial_fit method (a sequential "
                               f"model), got a {type(estimator).__name__}")
     return "y" in inspect.signature(fit).parameters
-
-
-def _takes_index(estimator: Any) -> bool:
-    return "scan_index" in inspect.signature(estimator.partial_fit).parameters
-
-
-def _map_points(estimator, points: LabelledPoints, progress) -> None:
-    order = np.argsort(points.scan, kind="stable")
-    _, starts = np.unique(points.scan[order], return_index=True)
-    ends = np.r_[starts[1:], order.size]
-    for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
-        sel = order[a:b]
-        estimator.partial_fit(points.X[sel], points.y[sel])
-        if progress is not None:
-            progress(k + 1, starts.size)
 
 
 def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
@@ -121,7 +106,7 @@ def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
         if sampling:
             raise ValidationError(f"{sorted(sampling)} must be None for labelled points "
                                   f"(they are sampled already), got {sampling}")
-        _map_points(estimator, scans, progress)
+        drive(estimator, ScanStream.of_points(scans), progress=progress)
         return estimator
     if not points and sampling:
         raise ValidationError(
@@ -129,27 +114,12 @@ def map_scans(estimator, scans: Iterable[Scan] | LabelledPoints, *,
             f"whole scans (set its own parameters instead), got {sampling}")
     if not hasattr(scans, "__len__"):
         scans = list(scans)
-    n = len(scans)
     if points:
-        rng = check_random_state(getattr(estimator, "random_state", None)
-                                 if random_state is None else random_state)
-        fd, mg, free_range = check_sampling(free_density, margin, free_range)
+        check_random_state(getattr(estimator, "random_state", None)
+                           if random_state is None else random_state)
+        _, _, fr = check_sampling(free_density, margin, free_range)
         if all(isinstance(s, Scan) for s in scans):
-            check_has_returns(scans, free_range)
-    with_index = not points and _takes_index(estimator)
-    for i, s in enumerate(scans):
-        if not isinstance(s, Scan):
-            raise ValidationError(f"scans must hold Scan objects, got a {type(s).__name__} at "
-                                  f"position {i}")
-        if points:
-            pts = scan_to_points(s, free_density=fd, margin=mg, free_range=free_range,
-                                 scan_index=i, random_state=rng)
-            if len(pts):  # a scan whose beams all lack a return gives no point
-                estimator.partial_fit(pts.X, pts.y)
-        elif with_index:
-            estimator.partial_fit(s, scan_index=i)
-        else:
-            estimator.partial_fit(s)
-        if progress is not None:
-            progress(i + 1, n)
+            check_has_returns(scans, fr)
+    drive(estimator, scans, progress=progress, free_density=free_density, margin=margin,
+          free_range=free_range, random_state=random_state)
     return estimator
