@@ -63,6 +63,7 @@ import numpy as np
 from ..data.splits import make_holdout
 from ..errors import ConvergenceWarning, ValidationError
 from ..evaluation.metrics import compute_metrics
+from ..models.driver import ScanStream, drive
 from .common import (
     ExperimentResult,
     finite_or_none,
@@ -254,7 +255,6 @@ def _run_target(label: str, target, world, dicts: dict, cfg: InstantaneousConfig
     N = len(target)
     hold = make_holdout(target, "beams", seed)
     train_scans, idx = hold.train_scans(target)
-    by_pos = {int(i): train_scans[j] for j, i in enumerate(idx)}
     test = hold.test_points(target)
     train = hold.train_points(target)
     tr_idx, te_idx = _index_by_scan(train.scan), _index_by_scan(test.scan)
@@ -279,32 +279,36 @@ def _run_target(label: str, target, world, dicts: dict, cfg: InstantaneousConfig
                               for j in range(max(0, t - W + 1), t + 1)])
         return train.select(sel)
 
-    # ---- POT / RePOT, one pass over the stream per dictionary
+    # ---- POT / RePOT, one pass over the stream per dictionary (the scan driver walks it)
+    stream = ScanStream(train_scans, index=idx)
     for dname, atoms in dicts.items():
         pt = ParameterTransport(atoms, random_state=seed).prepare()
         delta = _fusion_delta(atoms)
         agg_w = KernelAggregator("fuse", delta=delta, window=W)
         agg_a = KernelAggregator("fuse", delta=delta)
-        for i in range(N):
-            s = by_pos.get(i)
-            if s is None:
-                continue
-            t0 = time.perf_counter()
-            km_i = pt.transfer_scan(s, i)
-            agg_w.add(km_i, scan=i, time=s.time)
-            adapt = time.perf_counter() - t0
-            agg_a.add(km_i, scan=i, time=s.time)
+        last: dict[str, Any] = {}
+
+        def transfer(pt, step, _k, agg_w=agg_w, last=last):
+            # timed by the driver: one scan's adaptation and its fusion into the window
+            last["km"] = km_i = pt.transfer_scan(step.scan, step.index)
+            agg_w.add(km_i, scan=step.index, time=step.scan.time)
+            return 1
+
+        def score_pot(_k, step, _pt, adapt_ms, dname=dname, agg_w=agg_w, agg_a=agg_a,
+                      last=last):
+            i = step.index
+            agg_a.add(last["km"], scan=i, time=step.scan.time)
             if i not in eval_set:
-                continue
+                return
             Xt = test.X[te_idx[i]]
             t0 = time.perf_counter()
             kmw = agg_w.kernel_map()
-            pot_ms = (adapt + time.perf_counter() - t0) * 1e3
+            pot_ms = adapt_ms + (time.perf_counter() - t0) * 1e3
             p_pot = kmw.predict_proba(Xt)[:, 1] if len(kmw) else np.full(len(Xt), 0.5)
             scores.add(f"POT ({dname}, window {W})", p_pot, pot_ms, ys[i])
             kma = agg_a.kernel_map()
             p_all = kma.predict_proba(Xt)[:, 1] if len(kma) else np.full(len(Xt), 0.5)
-            scores.add(f"POT ({dname}, all scans)", p_all, adapt * 1e3, ys[i])
+            scores.add(f"POT ({dname}, all scans)", p_all, adapt_ms, ys[i])
             rep = None
             if len(kmw):
                 pts = window_points(i)
@@ -326,24 +330,23 @@ def _run_target(label: str, target, world, dicts: dict, cfg: InstantaneousConfig
                 keep_maps.update({"t": i, "POT (window)": kmw, "RePOT (window)": rep,
                                   "POT (all scans)": kma})
 
-    # ---- BHM on the window (refitted) and on everything so far (sequential)
-    bhm_all = BayesianHilbertMap()
-    for i in range(N):
-        sel = tr_idx.get(i)
-        if sel is None:
-            continue
-        t0 = time.perf_counter()
-        bhm_all.partial_fit(train.X[sel], train.y[sel])
-        step_ms = (time.perf_counter() - t0) * 1e3
+        drive(pt, stream, feed=transfer, on_step=score_pot)
+
+    # ---- BHM on the window (refitted) and on everything so far (sequential); the scan
+    # driver feeds each scan's training points, in order
+    def scan_points(ids):
+        ids = [j for j in ids if j in tr_idx]
+        return ScanStream(points=(train.select(tr_idx[j]) for j in ids), index=ids)
+
+    def score_bhm(_k, step, bhm_all, step_ms):
+        i = step.index
         if i not in eval_set:
-            continue
+            return
         Xt = test.X[te_idx[i]]
         scores.add("BHM (all scans)", bhm_all.predict_proba(Xt)[:, 1], step_ms, ys[i])
         t0 = time.perf_counter()
         bw = BayesianHilbertMap()
-        for j in range(max(0, i - W + 1), i + 1):
-            if j in tr_idx:
-                bw.partial_fit(train.X[tr_idx[j]], train.y[tr_idx[j]])
+        drive(bw, scan_points(range(max(0, i - W + 1), i + 1)))
         scores.add(f"BHM (window {W})", bw.predict_proba(Xt)[:, 1],
                    (time.perf_counter() - t0) * 1e3, ys[i])
         if keep_maps is not None and i == fig_t:
@@ -351,6 +354,8 @@ def _run_target(label: str, target, world, dicts: dict, cfg: InstantaneousConfig
         if cfg.abhm:
             p_ab, ab_ms = _abhm_window(window_points(i), Xt, cfg, seed, counts)
             scores.add(f"ABHM (window {W})", p_ab, ab_ms, ys[i])
+
+    drive(BayesianHilbertMap(), scan_points(range(N)), on_step=score_bhm)
 
     # ---- pool and score
     y_all = np.concatenate([ys[t] for t in eval_t])

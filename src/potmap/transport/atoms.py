@@ -33,6 +33,7 @@ from ..data.scan import Scan, ScanSequence
 from ..errors import FileFormatError, ValidationError
 from ..features import gamma_to_lengthscale
 from ..io.atomic import load_npz, save_npz
+from ..models.driver import ScanStream, drive
 from ..models.kernel_map import KernelMap
 from .sectors import (
     DEFAULT_N_SECTORS,
@@ -411,18 +412,17 @@ def _fit_region(seq: ScanSequence, t: int, factory, kind: str, radius: float, wi
     model = factory(area, seed)
     idx = [i for i in range(max(0, t - window), min(len(seq), t + window + 1))
            if np.linalg.norm(seq[i].pose[:2] - pose[:2]) <= 2 * radius]
-    Xs, ys = [], []
-    for i in idx:
+
+    def region_points(i: int):
+        """Scan ``i``'s labelled points inside the square (drawn from ``rng``, in order)."""
         pts = scan_to_points(seq[i], free_density=free_density, scan_index=i, random_state=rng)
-        m = ((pts.X >= lo) & (pts.X <= hi)).all(1)
-        Xs.append(pts.X[m])
-        ys.append(pts.y[m])
-    if kind == "bhm":
-        for X, y in zip(Xs, ys, strict=True):
-            if X.shape[0]:
-                model.partial_fit(X, y)
+        return pts.select(((pts.X >= lo) & (pts.X <= hi)).all(1))
+
+    if kind == "bhm":  # scan by scan, by the scan driver (a scan with no point is skipped)
+        drive(model, ScanStream([seq[i] for i in idx], (region_points(i) for i in idx), idx))
     else:
-        model.fit(np.concatenate(Xs), np.concatenate(ys))
+        parts = [region_points(i) for i in idx]
+        model.fit(np.concatenate([p.X for p in parts]), np.concatenate([p.y for p in parts]))
     return model.to_kernel_map()
 
 
