@@ -6,9 +6,13 @@
 4. transfer the atoms into every target training scan (POT); RePOT: the transport as the
    prior of a BHM updated online on the training beams, scan by scan; RePOT + fill: the
    batch refinement of the POT map with plain kernels in its gaps;
-5. fit BHM and ABHM on the same target training beams for comparison;
+5. fit BHM, the kNN floor and ABHM on the same target training beams for comparison;
 6. score all on the held-out beams; write ``report.md``, figures, ``metrics.json``, the kernel
    map and the dictionary.
+
+Steps 3 to 6 are :func:`potmap.evaluation.runner.evaluate`, once per model (protocol
+``beams``, the demo's seed): every model sees the same training points and is scored on the
+same test points, exactly as ``potmap evaluate`` would score it.
 """
 
 from __future__ import annotations
@@ -86,13 +90,10 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     stage : ``stage(name)`` at the start of each stage (the CLI logs it)
     progress : ``progress(stage, done, total)`` within long stages (the CLI draws bars)
     """
-    from ..data.splits import make_holdout
-    from ..evaluation.metrics import compute_metrics
     from ..evaluation.runner import evaluate
-    from ..models.pipeline import map_scans
     from ..plotting import plot_map
     from ..sim import Lidar, plot_world, simulate
-    from ..transport import OnlineRePOT, ParameterTransport, RePOT, build_atoms
+    from ..transport import build_atoms
     from .common import write_json
 
     cfg = config or (DemoConfig.quick() if quick else DemoConfig())
@@ -118,63 +119,47 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     timings["atoms_s"] = time.perf_counter() - t0
     atoms_path = atoms.save(out / "atoms.npz")
 
-    hold = make_holdout(target, "beams", seed)
-    test = hold.test_points(target)
-    train_scans, _ = hold.train_scans(target)
-    train_pts = hold.train_points(target)
+    # every model is scored by evaluate: the same split (protocol "beams", this seed), the
+    # same training points and test points for all of them
+    def scored(name: str, model: str, **kw):
+        r = evaluate(target, model, protocol="beams", seed=seed, measure_query=False, **kw)
+        secs = r.fit_s + (r.setup_s or 0.0)  # all of the work on town2 its map needed
+        results[name] = {**_scores(r.metrics), "train_s": secs,
+                         "ms_per_scan": secs * 1e3 / max(r.n_train_scans, 1)}
+        if r.n_kernels is not None:
+            results[name]["n_kernels"] = int(r.n_kernels)
+        return r
 
+    results: dict[str, dict] = {}
     say("POT: transfer the atoms into every target scan")
-    t0 = time.perf_counter()
-    pt = map_scans(ParameterTransport(atoms, random_state=seed), train_scans,
-                   progress=bar("POT"))
-    km_pot = pt.kernel_map_
-    timings["pot_s"] = time.perf_counter() - t0
-    adapt = float(np.median(pt.adapt_ms_per_scan_))
+    r_pot = scored("POT", "pot", atoms=atoms, progress=bar("POT"))
+    km_pot = r_pot.estimator
+    timings["pot_s"] = r_pot.fit_s
+    results["POT"]["adapt_ms_per_scan_median"] = float(r_pot.adapt_ms_per_scan)
 
     say("RePOT: the transport as the prior of a BHM updated scan by scan (online)")
-    t0 = time.perf_counter()
-    repot = OnlineRePOT(atoms, random_state=seed).fit(train_scans)
-    km_repot = repot.to_kernel_map()
-    timings["repot_s"] = time.perf_counter() - t0
+    r_repot = scored("RePOT", "repot", atoms=atoms, progress=bar("RePOT"))
+    km_repot = r_repot.estimator.to_kernel_map()
+    timings["repot_s"] = results["RePOT"]["train_s"]
     map_path = km_repot.save(out / "kernel_map.npz")
     say("RePOT + fill: plain BHM kernels where the transport left gaps (beyond 20 m)")
-    t0 = time.perf_counter()
-    # the batch EM needs 18 iterations here (its default cap of 10 warned)
-    km_fill = RePOT(km_pot, fill_spacing=FILL_SPACING, n_iter=20).fit(train_pts).kernel_map_
-    timings["repot_fill_s"] = time.perf_counter() - t0
+    # the batch refinement of the POT map (repot-batch transports the training scans again,
+    # as POT did, then refines); its EM needs 18 iterations here (the default cap of 10 warned)
+    r_fill = scored("RePOT + fill", "repot-batch", atoms=atoms, params={
+        "repot_params": {"fill_spacing": FILL_SPACING, "n_iter": 20}})
+    km_fill = r_fill.estimator
+    timings["repot_fill_s"] = float(r_fill.refine_s or 0.0)
     km_fill.save(out / "kernel_map_fill.npz")
 
-    results = {}
-    for name, km, secs in (("POT", km_pot, timings["pot_s"]),
-                           ("RePOT", km_repot, timings["repot_s"]),   # its own transport
-                           ("RePOT + fill", km_fill,
-                            timings["pot_s"] + timings["repot_fill_s"])):
-        m = compute_metrics(test.y, km.predict_proba(test.X)[:, 1])
-        results[name] = {**_scores(m), "n_kernels": len(km),
-                         "train_s": secs, "ms_per_scan": secs * 1e3 / len(train_scans)}
-    results["POT"]["adapt_ms_per_scan_median"] = adapt
-
     say("BHM on the target training beams")
-    r = evaluate(target, "bhm", protocol="beams", seed=seed, progress=bar("BHM"),
-                 measure_query=False)
-    results["BHM"] = {**_scores(r.metrics), "train_s": r.fit_s,
-                      "ms_per_scan": r.fit_ms_per_scan}
+    r = scored("BHM", "bhm", progress=bar("BHM"))
     bhm = r.estimator  # the figure shows the model that was scored
     # the floor every map must beat: a 5-nearest-neighbour vote of the training points
-    from ..models.knn import KNNVote
-
-    t0 = time.perf_counter()
-    m = compute_metrics(test.y, KNNVote().fit(train_pts.X, train_pts.y).predict_proba(test.X)[:, 1])
-    results["kNN floor"] = {**_scores(m), "train_s": time.perf_counter() - t0,
-                            "ms_per_scan": (time.perf_counter() - t0) * 1e3 / len(train_scans)}
+    scored("kNN floor", "knn")
     abhm = None
     if cfg.abhm_target:
         say("ABHM on the target training beams")
-        ra = evaluate(target, "abhm", protocol="beams", seed=seed, measure_query=False)
-        abhm, secs = ra.estimator, ra.fit_s
-        results["ABHM"] = {**_scores(ra.metrics), "train_s": secs,
-                           "ms_per_scan": secs * 1e3 / len(train_scans),
-                           "n_kernels": int(abhm.n_kernels_)}
+        abhm = scored("ABHM", "abhm").estimator
 
     say("figures")
     bounds = _bounds(target)
@@ -202,7 +187,7 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     if abhm is not None:
         todo["abhm"] = lambda: plot_map(abhm, out / "abhm_map.png", area=bounds,
                                         resolution=res, title="ABHM trained on town2")
-    todo["coupling"] = lambda: _coupling_figure(atoms, train_scans, pt, out / "coupling.png")
+    todo["coupling"] = lambda: _coupling_figure(atoms, target, seed, out / "coupling.png")
     figs = {}
     step = bar("figures")
     for i, (name, draw) in enumerate(todo.items()):
@@ -212,10 +197,10 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
     timings["total_s"] = time.perf_counter() - t_all
 
     metrics = {"config": asdict(cfg), "seed": seed, "protocol": "beams",
-               "n_test": len(test), "n_train": len(train_pts), "n_atoms": len(atoms),
+               "n_test": r.n_test, "n_train": r.n_train, "n_atoms": len(atoms),
                "models": results, "timings": timings}
     mpath = write_json(out / "metrics.json", metrics)
-    report = _report(out, cfg, results, timings, figs, len(test), len(atoms))
+    report = _report(out, cfg, results, timings, figs, r.n_test, len(atoms))
     return DemoResult(str(out), str(report), str(mpath), str(map_path), str(atoms_path), figs,
                       {k: {kk: v[kk] for kk in ("auc", "nll", "acc")} for k, v in results.items()})
 
@@ -236,12 +221,17 @@ def _bounds(scans):
     return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
 
-def _coupling_figure(atoms, scans, pt, path: Path) -> str:
-    """The entropic coupling between the chosen atom and one target sector (world frame)."""
+def _coupling_figure(atoms, target, seed: int, path: Path) -> str:
+    """The entropic coupling between the chosen atom and one target sector (world frame): the
+    first sector with hits that POT transported in the first training scan (protocol
+    ``beams``, ``seed``)."""
+    from ..data.splits import make_holdout
     from ..plotting import new_figure
-    from ..transport import SinkhornTransport, scan_sectors
+    from ..transport import ParameterTransport, SinkhornTransport, scan_sectors
 
-    choice = next((c for c in getattr(pt, "choices_", []) if c.used == "hits"), None)
+    scans, _ = make_holdout(target, "beams", seed).train_scans(target)
+    pt = ParameterTransport(atoms, random_state=seed).partial_fit(scans[0], scan_index=0)
+    choice = next((c for c in pt.choices_ if c.used == "hits"), None)
     fig = new_figure(figsize=(7, 6.5))
     ax = fig.subplots()
     if choice is None:
@@ -282,7 +272,8 @@ TIME_INCLUDES = {
                     "kernels",
     "BHM": "the sequential fit on the training beams",
     "ABHM": "the fit of every region on the training beams",
-    "kNN floor": "building the KD-tree of the training points",
+    "kNN floor": "adding the training points of every scan (its KD-tree is built at the "
+                 "first query)",
 }
 
 #: one line per figure, under it in the report
