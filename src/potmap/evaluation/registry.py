@@ -164,8 +164,11 @@ def register_model(name: str, factory: Callable[..., Any], *, input: str = "poin
         What evaluate feeds it. ``"points"``: each training scan's labelled points,
         ``partial_fit(X, y)`` (sequential) or, at every checkpoint, ``fit(X, y)`` on all of them
         (``fit(X, y, groups=scan_ids)`` where ``fit`` takes ``groups``); ``"scans"``: each
-        training scan, ``partial_fit(scan)``; ``"atoms"``: built from an atom dictionary
-        (needs ``run``). Every model predicts with ``predict_proba(X)[:, 1]``.
+        training scan, ``partial_fit(scan)`` (with ``scan_index=``, its index in the data,
+        where it takes one; ``partial_fit(scan, X, y)`` gets the scan's training points too);
+        ``"atoms"``: built from an atom dictionary (needs ``run``). A sequential model is fed
+        by :func:`potmap.models.driver.drive`, in the form its ``partial_fit`` asks for. Every
+        model predicts with ``predict_proba(X)[:, 1]``.
     sequential : bool
         True: it absorbs the training stream once, in order, and is scored at each checkpoint;
         False: it is built and fitted afresh at every checkpoint (a batch model).
