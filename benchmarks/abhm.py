@@ -55,6 +55,7 @@ from potmap.models.abhm import (
     ABHMPrior,
     AutomorphingHilbertMap,
     BernoulliLogitLikelihood,
+    FeatureConfig,
     NeighbourList,
     TiledABHM,
     VariationalELBO,
@@ -140,7 +141,8 @@ def run_region(name, scans, args):
         warnings.simplefilter("always", ConvergenceWarning)
         abhm = AutomorphingHilbertMap(random_state=args.seed,
                                       n_threads=args.threads).fit(train.X, train.y)
-    info = dict(base, steps=abhm.n_iter_, samples=abhm.n_samples, converged=abhm.converged_,
+    info = dict(base, steps=abhm.n_iter_, samples=abhm.objective.n_samples,
+                converged=abhm.converged_,
                 neighbour_builds=abhm.n_neighbour_builds_,
                 lengthscale_median=float(np.median(abhm.lengthscales_)),
                 hinge_drift_median=float(np.median(np.linalg.norm(
@@ -167,9 +169,9 @@ def run_region(name, scans, args):
 
 
 def _scaled(factor: float) -> AutomorphingHilbertMap:
-    d = AutomorphingHilbertMap()
-    return AutomorphingHilbertMap(hinge_spacing=d.hinge_spacing * factor,
-                                  hit_spacing=d.hit_spacing * factor)
+    d = FeatureConfig()
+    return AutomorphingHilbertMap(features=FeatureConfig(hinge_spacing=d.hinge_spacing * factor,
+                                                         hit_spacing=d.hit_spacing * factor))
 
 
 def step_times(X, y, est: AutomorphingHilbertMap, n_samples: int, repeats: int = 5,
@@ -221,11 +223,11 @@ def run_timing(name, scans, args):
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        st = step_times(X, y, est, est.n_samples)
+        st = step_times(X, y, est, est.objective.n_samples)
     finally:
         torch.set_num_threads(old)
     return {"dataset": name, "n_points": len(X), "kernels": est.n_kernels_,
-            "spacing_factor": best[0], "samples": est.n_samples, "steps": est.n_iter_,
+            "spacing_factor": best[0], "samples": est.objective.n_samples, "steps": est.n_iter_,
             "converged": est.converged_, "fit_s": est.fit_time_,
             "s_per_step_fit": est.fit_time_ / est.n_iter_, "step_sparse_s": st["sparse"],
             "step_dense_s": st["dense"], "dense_over_sparse": st["dense"] / st["sparse"],

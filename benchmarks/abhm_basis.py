@@ -30,12 +30,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torch  # noqa: E402
 
 from bhm_basis import ablate, ablation_parser, tiny  # noqa: E402
-from potmap.models.abhm import NO_BACKGROUND  # noqa: E402
+from potmap.models.abhm import NO_BACKGROUND, flat_params  # noqa: E402
 
-#: ABHM variants (model parameters); the floor and BHM come first in every run
+#: ABHM variants (model options, the configs' fields by their flat names, as evaluate records
+#: them); the floor and BHM come first in every run
 VARIANTS: dict[str, dict] = {
-    "abhm, no background": dict(NO_BACKGROUND),
-    "abhm, bhm background": {**NO_BACKGROUND, "background": "bhm"},
+    "abhm, no background": flat_params(NO_BACKGROUND),
+    "abhm, bhm background": {**flat_params(NO_BACKGROUND), "background": "bhm"},
     "abhm, bhm background, 100 steps": {"background": "bhm", "n_steps": 100, "tol": None},
     "abhm, coarse background, 100 steps": {"background": "coarse", "n_steps": 100,
                                            "tol": None},

@@ -9,6 +9,10 @@ Fitting wires the pieces of the subpackage together (the GPyTorch split):
 * :class:`~potmap.models.abhm.likelihood.BernoulliLogitLikelihood`;
 * :class:`~potmap.models.abhm.objective.VariationalELBO` -- the MC ELBO, maximised with Adam.
 
+Its settings follow the same split, one frozen config per part
+(:mod:`~potmap.models.abhm.config`: ``features=FeatureConfig(...)``,
+``posterior=PosteriorConfig(...)``, ``objective=ObjectiveConfig(...)``).
+
 Fitted parameters are kept as numpy arrays; prediction goes through the common
 :class:`~potmap.models.kernel_map.KernelMap` (plug-in) or a Monte Carlo average over
 ``q(h, gamma)`` with ``w`` integrated out.
@@ -16,6 +20,7 @@ Fitted parameters are kept as numpy arrays; prediction goes through the common
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -33,14 +38,22 @@ from ..._validation import (
     check_labels,
     check_optional,
     check_points,
-    check_positive,
     check_random_state,
 )
 from ...errors import ConvergenceWarning, NotFittedError, ValidationError
-from ...features import DEFAULT_CUTOFF, extent_of, gamma_to_lengthscale, lengthscale_to_gamma
+from ...features import extent_of, gamma_to_lengthscale, lengthscale_to_gamma
 from ..kernel_map import KernelMap
 from ..predictive import proba_columns, probability_mean_std, probit_probability
-from .background import BACKGROUNDS, fit_background
+from .background import fit_background
+from .config import (
+    CONFIGS,
+    FLAT,
+    FeatureConfig,
+    ObjectiveConfig,
+    PosteriorConfig,
+    fold_flat,
+    params_to_json,
+)
 from .features import NeighbourList
 from .files import load_abhm, save_abhm
 from .hinges import hit_hinges, initial_hinges
@@ -50,24 +63,19 @@ from .posterior import ABHMPrior, VariationalPosterior
 from .prediction import mc_predict
 from .warm_start import _jj_weights
 
-__all__ = ["AutomorphingHilbertMap", "initial_hinges", "hit_hinges", "mc_predict",
-           "NO_BACKGROUND"]
+__all__ = ["AutomorphingHilbertMap", "FeatureConfig", "PosteriorConfig", "ObjectiveConfig",
+           "initial_hinges", "hit_hinges", "mc_predict", "NO_BACKGROUND"]
 
 log = logging.getLogger(__name__)
 
 #: ABHM without a background, as in earlier releases (``AutomorphingHilbertMap(**NO_BACKGROUND)``):
 #: no BHM under the kernels, up to 500 steps with the early stop (the transport's source maps
-#: and the paper experiments keep it)
-NO_BACKGROUND = {"background": None, "n_steps": 500, "tol": 0.01}
+#: and the paper experiments keep it). Its configs merge with further settings as the flat
+#: dict of earlier releases did: ``grouped_params({"n_steps": 100}, base=NO_BACKGROUND)``.
+NO_BACKGROUND = {"posterior": PosteriorConfig(background=None),
+                 "objective": ObjectiveConfig(n_steps=500, tol=0.01)}
 _SCALE_GAIN = 5.0
-#: the default ``prior_weight_std`` without (False) and over (True) a background
-_WEIGHT_STD = {False: 10.0, True: 3.0}
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
-#: the constructor parameters (kept for callers; get_params reads the signature)
-_PARAMS = ("hinge_spacing", "hit_spacing", "n_hinges", "hinges", "init", "area", "prune_empty", "lengthscale",
-           "prior_hinge_std", "prior_gamma_shape", "prior_gamma_rate", "prior_weight_std",
-           "prior_bias_std", "bias", "background", "init_weights", "n_samples", "n_steps", "lr", "batch_size", "tol",
-           "refresh_margin", "cutoff", "device", "dtype", "n_threads", "random_state")
 
 
 def _progress(history: list[float], window: int) -> tuple[float, float]:
@@ -89,86 +97,20 @@ class AutomorphingHilbertMap(ParamsMixin):
 
     Parameters
     ----------
-    hinge_spacing : float, default 1.0
-        Mean distance between the space-filling initial hinges (m):
-        ``n_hinges = area / hinge_spacing^2`` before pruning.
-    hit_spacing : float, default 0.2
-        With ``init="hits"``: one extra initial hinge per ``hit_spacing`` square cell that holds
-        occupied points, at their centroid (thin structures need their own kernels;
-        ``docs/abhm.md``).
-    n_hinges : int, optional
-        Number of space-filling initial hinges (overrides ``hinge_spacing``).
-    hinges : (M, 2) array, optional
-        Given initial hinges (overrides all of the above).
-    init : {"hits", "halton", "grid"}, default "hits"
-        ``"halton"``: a scrambled Halton set over ``area``; ``"grid"``: a regular grid;
-        ``"hits"``: Halton hinges plus hinges on the occupied points (Halton hinges closer than
-        ``hinge_spacing / 2`` to one of those are dropped). ``"hits"`` reaches the BHM's accuracy
-        with fewer kernels (``docs/abhm.md``).
+    features : FeatureConfig, default FeatureConfig()
+        The kernels: initial hinges (``hinge_spacing``, ``hit_spacing``, ``n_hinges``,
+        ``hinges``, ``init``, ``prune_empty``), initial ``lengthscale`` and ``cutoff``
+        (:class:`~potmap.models.abhm.config.FeatureConfig`).
+    posterior : PosteriorConfig, default PosteriorConfig()
+        The priors (``prior_hinge_std``, ``prior_gamma_shape``, ``prior_gamma_rate``,
+        ``prior_weight_std``, ``prior_bias_std``), the ``bias``, the ``background`` map under
+        the kernels and the start of ``q(w)`` (``init_weights``)
+        (:class:`~potmap.models.abhm.config.PosteriorConfig`).
+    objective : ObjectiveConfig, default ObjectiveConfig()
+        The Monte Carlo ELBO and Adam: ``n_samples``, ``n_steps``, ``lr``, ``batch_size``,
+        ``tol``, ``refresh_margin`` (:class:`~potmap.models.abhm.config.ObjectiveConfig`).
     area : (xmin, ymin, xmax, ymax), optional
         Where initial hinges go; default the bounding box of ``X``.
-    prune_empty : bool, default True
-        Drop initial hinges with no data point within their initial truncation radius.
-    lengthscale : float, optional
-        Initial lengthscale (median of ``q(gamma)``) of every kernel; default half the spacing
-        of its kind (``0.5 * hit_spacing`` on hits, ``0.5 * hinge_spacing`` elsewhere).
-    prior_hinge_std : float, optional
-        ``s_h`` in metres; default the smallest initial spacing (``hit_spacing`` with
-        ``init="hits"``, else ``hinge_spacing``). The authors' 10 m is looser than a map needs
-        and measurably worse (``docs/abhm.md``).
-    prior_gamma_shape, prior_gamma_rate : float, default 1.05 and 0.03
-        Gamma prior on the precisions: the authors' shape; their rate 12 (prior mean
-        lengthscale 2.4 m) forces wide kernels. Rate 0.03 (prior mean lengthscale 0.12 m, as
-        narrow as the finest hit kernels) suits ``hit_spacing`` 0.2 m
-        (``docs/architecture.md``, ``docs/abhm.md``).
-    prior_weight_std : float, optional
-        ``s_w`` of the kernel weights; default 3.0 over a background, 10.0 without one. Without
-        a background the authors' 900 makes maps over-confident and 3 under-fits; over the
-        BHM background, which carries most of the map, the kernels only correct it, and 3 keeps
-        the correction from growing confident where held-out scans look (dev logs,
-        ``docs/defaults.md``).
-    prior_bias_std : float, default 0.3
-        ``s_b`` of the bias weight. A loose prior (10) lets the bias run to -10: the map then
-        calls every gap between hits "free" with confidence. 0.3 keeps it near -4.5, so
-        free space is carried by kernels and unseen space stays uncertain
-        (``docs/architecture.md``, ``docs/abhm.md``).
-    bias : bool or float, default True
-        True: a learned bias weight; a float: a fixed bias of that value (tiles share one);
-        False: no bias (unseen space predicts 0.5).
-    background : {None, "bhm", "coarse"}, default "bhm"
-        ``"bhm"``: fit a :class:`~potmap.models.bhm.BayesianHilbertMap` with its defaults first
-        (sequentially on the same points, a scan per update with ``fit(..., groups=)``; every
-        lattice hinge kept, so it is as uncertain as the BHM away from the data) and learn the
-        automorphing kernels as a correction of its
-        logit, which enters the ELBO as a fixed per-point mean and variance; the warm start of
-        ``q(w)`` then starts from the BHM's prediction, and the map predicts with both kernel
-        sets. ``"coarse"``: the same with a coarse BHM only (a 2 m lattice of 1 m kernels and
-        a bias). None: no background (then use ``NO_BACKGROUND``'s 500 steps with the early
-        stop). See ``potmap.models.abhm.background`` and ``docs/defaults.md``.
-    init_weights : {"jj", "zero"}, default "jj"
-        Start ``q(w)`` from the Jaakkola-Jordan mean-field solution for the initial geometry
-        (a few sparse CG solves), or from zero.
-    n_samples : int, default 4
-        Geometry samples ``S`` per ELBO step (the authors use 19; 4 beats 1 and 2 here).
-    n_steps : int, default 50
-        Maximum Adam steps. Over the BHM background 50 steps from the warm start do as well as
-        500 with the early stop on the dev logs, at a fraction of the time
-        (``docs/defaults.md``); without a background use 500 (``NO_BACKGROUND``).
-    lr : float, default 0.02
-        Adam learning rate (hinge means use ``lr * hinge_spacing`` metres).
-    batch_size : int, default 32768
-        Points per step; full batch when ``n <= batch_size``, else minibatches with the
-        ``N / B`` likelihood scaling.
-    tol : float or None, default None
-        None runs all ``n_steps``; a float (``NO_BACKGROUND``: 0.01) stops when the ELBO
-        (averaged over windows of 25 steps) rose over the last window by less than ``tol``
-        times its total rise since the first window (judged from 100 steps on). Otherwise a :class:`~potmap.errors.ConvergenceWarning` names the fix.
-    refresh_margin : float, optional
-        Drift (m) a hinge may make before the neighbour lists are rebuilt; default a quarter
-        of the smallest initial spacing (``hit_spacing`` with ``init="hits"``). Lists are also
-        rebuilt when a kernel widens by more than 10%; both are checked every 5 steps.
-    cutoff : float, default 3.5
-        Feature truncation radius in lengthscales.
     device : str, default "cpu"
         Torch device used during ``fit`` (nothing touches it before).
     dtype : {"float32", "float64"}, default "float32"
@@ -179,6 +121,11 @@ class AutomorphingHilbertMap(ParamsMixin):
         setting. The per-step tensors are small, so more threads mostly add contention
         (``docs/abhm.md``).
     random_state : None or int
+    **deprecated
+        The flat keywords of earlier releases (``hinge_spacing=``, ``n_steps=``, ...; each is
+        the field of that name of one config, :data:`~potmap.models.abhm.config.FLAT`): they
+        still work for this release, with a ``DeprecationWarning`` naming the new spelling,
+        and give the same model. A flat keyword given beside its config replaces that field.
 
     Attributes
     ----------
@@ -197,110 +144,91 @@ class AutomorphingHilbertMap(ParamsMixin):
     >>> import numpy as np
     >>> rng = np.random.default_rng(0)
     >>> X = rng.uniform(0, 4, (400, 2)); y = (X[:, 0] > 2).astype(int)
-    >>> m = AutomorphingHilbertMap(n_steps=50, tol=None, random_state=0).fit(X, y)
+    >>> m = AutomorphingHilbertMap(objective=ObjectiveConfig(n_steps=50),
+    ...                            random_state=0).fit(X, y)
     >>> bool(m.predict_proba([[3.5, 2.0]])[0, 1] > 0.8)
     True
+    >>> m.set_params(features__hinge_spacing=0.5).features.hinge_spacing
+    0.5
     """
 
-    def __init__(self, *, hinge_spacing: float = 1.0, hit_spacing: float = 0.2,
-                 n_hinges: int | None = None, hinges=None, init: str = "hits", area=None, prune_empty: bool = True,
-                 lengthscale: float | None = None, prior_hinge_std: float | None = None,
-                 prior_gamma_shape: float = 1.05, prior_gamma_rate: float = 0.03,
-                 prior_weight_std: float | None = None, prior_bias_std: float = 0.3,
-                 bias: bool | float = True, background: str | None = "bhm",
-                 init_weights: str = "jj", n_samples: int = 4, n_steps: int = 50,
-                 lr: float = 0.02, batch_size: int = 32768, tol: float | None = None,
-                 refresh_margin: float | None = None, cutoff: float = DEFAULT_CUTOFF,
+    def __init__(self, *, features: FeatureConfig = FeatureConfig(),
+                 posterior: PosteriorConfig = PosteriorConfig(),
+                 objective: ObjectiveConfig = ObjectiveConfig(), area=None,
                  device: str = "cpu", dtype: str = "float32", n_threads: int | None = 1,
-                 random_state=None) -> None:
-        self.hinge_spacing = hinge_spacing
-        self.hit_spacing = hit_spacing
-        self.n_hinges = n_hinges
-        self.hinges = hinges
-        self.init = init
+                 random_state=None, **deprecated) -> None:
+        configs = dict(features=features, posterior=posterior, objective=objective)
+        if deprecated:  # the flat keywords of earlier releases, put into their configs
+            configs = fold_flat("AutomorphingHilbertMap", configs, deprecated)
+        self.features = configs["features"]
+        self.posterior = configs["posterior"]
+        self.objective = configs["objective"]
         self.area = area
-        self.prune_empty = prune_empty
-        self.lengthscale = lengthscale
-        self.prior_hinge_std = prior_hinge_std
-        self.prior_gamma_shape = prior_gamma_shape
-        self.prior_gamma_rate = prior_gamma_rate
-        self.prior_weight_std = prior_weight_std
-        self.prior_bias_std = prior_bias_std
-        self.bias = bias
-        self.background = background
-        self.init_weights = init_weights
-        self.n_samples = n_samples
-        self.n_steps = n_steps
-        self.lr = lr
-        self.batch_size = batch_size
-        self.tol = tol
-        self.refresh_margin = refresh_margin
-        self.cutoff = cutoff
         self.device = device
         self.dtype = dtype
         self.n_threads = n_threads
         self.random_state = random_state
 
     # ------------------------------------------------------------------ params
+    def __getattr__(self, name: str):
+        # the flat attributes of earlier releases (m.n_steps is m.objective.n_steps)
+        group = FLAT.get(name)
+        if group is None or group not in self.__dict__:
+            return object.__getattribute__(self, name)
+        warnings.warn(f"AutomorphingHilbertMap.{name} is deprecated and will be removed in the "
+                      f"next release; use .{group}.{name}", DeprecationWarning, stacklevel=2)
+        return getattr(self.__dict__[group], name)
 
+    def __setattr__(self, name: str, value) -> None:
+        # writing a flat attribute of earlier releases sets that field of its config
+        group = FLAT.get(name)
+        if group is not None and group in self.__dict__:
+            warnings.warn(f"setting AutomorphingHilbertMap.{name} is deprecated and will be "
+                          f"removed in the next release; use set_params({group}__{name}=...)",
+                          DeprecationWarning, stacklevel=2)
+            value = dataclasses.replace(self.__dict__[group], **{name: value})
+            name = group
+        object.__setattr__(self, name, value)
+
+    def set_params(self, **params) -> AutomorphingHilbertMap:
+        """Set parameters (``features__hinge_spacing=`` replaces one field of a config); the
+        flat names of earlier releases (``hinge_spacing=``) still work, with a
+        ``DeprecationWarning``."""
+        flat = [k for k in params if k in FLAT]
+        if flat:
+            warnings.warn(f"set_params({', '.join(f'{k}=' for k in flat)}) is deprecated and "
+                          "will be removed in the next release; use "
+                          f"set_params({', '.join(f'{FLAT[k]}__{k}=' for k in flat)})",
+                          DeprecationWarning, stacklevel=2)
+            params = {(f"{FLAT[k]}__{k}" if k in FLAT else k): v for k, v in params.items()}
+        return super().set_params(**params)
 
     def _validated(self) -> dict:
-        spacing = check_positive("hinge_spacing", self.hinge_spacing)
-        if isinstance(self.bias, bool) or self.bias is None:
-            bias_mode, bias_value = ("learn" if self.bias else "none"), 0.0
-        else:
-            try:
-                bias_value = float(self.bias)
-            except (TypeError, ValueError):
-                raise ValidationError(
-                    f"bias must be True, False or a number (a fixed bias), got {self.bias!r}"
-                ) from None
-            if not math.isfinite(bias_value):
-                raise ValidationError(f"bias must be finite, got {self.bias!r}")
-            bias_mode = "fixed"
+        """Every setting checked (the configs' :meth:`check`, naming ``group.field``), in the
+        internal names the fit uses."""
+        for group, cls in CONFIGS.items():
+            if not isinstance(getattr(self, group), cls):
+                raise ValidationError(f"{group} must be a {cls.__name__}, got "
+                                      f"{getattr(self, group)!r}")
+        f, q, o = self.features.check(), self.posterior.check(), self.objective.check()
         dtype = self.dtype
         if isinstance(dtype, torch.dtype):
             dtype = {v: k for k, v in _DTYPES.items()}.get(dtype, str(dtype))
         check_in("dtype", dtype, tuple(_DTYPES))
-        ls = check_optional(check_positive, "lengthscale", self.lengthscale)
-        background = self._validated_background()
-        weight_std = check_optional(check_positive, "prior_weight_std", self.prior_weight_std)
-        if weight_std is None:
-            weight_std = _WEIGHT_STD[background is not None]
+        spacing = f["hinge_spacing"]
         return dict(
-            spacing=spacing,
-            n_hinges=check_optional(check_int, "n_hinges", self.n_hinges, minimum=1),
-            init=check_in("init", self.init, ("hits", "halton", "grid")),
-            hit_spacing=check_positive("hit_spacing", self.hit_spacing),
-            lengthscale=ls,
-            hinge_std=check_optional(check_positive, "prior_hinge_std", self.prior_hinge_std),
-            gamma_shape=check_positive("prior_gamma_shape", self.prior_gamma_shape),
-            gamma_rate=check_positive("prior_gamma_rate", self.prior_gamma_rate),
-            weight_std=weight_std,
-            bias_std=check_positive("prior_bias_std", self.prior_bias_std),
-            bias_mode=bias_mode, bias_value=bias_value,
-            background=background,
-            init_weights=check_in("init_weights", self.init_weights, ("jj", "zero")),
-            min_spacing=min(spacing, check_positive("hit_spacing", self.hit_spacing))
-            if self.init == "hits" and self.hinges is None else spacing,
-            n_samples=check_int("n_samples", self.n_samples, minimum=1),
-            n_steps=check_int("n_steps", self.n_steps, minimum=1),
-            lr=check_positive("lr", self.lr),
-            batch_size=check_int("batch_size", self.batch_size, minimum=1),
-            tol=check_optional(check_positive, "tol", self.tol),
-            margin=check_optional(check_positive, "refresh_margin", self.refresh_margin),
-            cutoff=check_positive("cutoff", self.cutoff),
+            spacing=spacing, n_hinges=f["n_hinges"], init=f["init"], hinges=f["hinges"],
+            hit_spacing=f["hit_spacing"], lengthscale=f["lengthscale"],
+            prune_empty=f["prune_empty"], cutoff=f["cutoff"],
+            min_spacing=min(spacing, f["hit_spacing"])
+            if f["init"] == "hits" and f["hinges"] is None else spacing,
+            **q,
+            n_samples=o["n_samples"], n_steps=o["n_steps"], lr=o["lr"],
+            batch_size=o["batch_size"], tol=o["tol"], margin=o["refresh_margin"],
             device=torch.device(self.device),
             dtype=_DTYPES[dtype],
             n_threads=check_optional(check_int, "n_threads", self.n_threads, minimum=1),
         )
-
-    def _validated_background(self) -> str | None:
-        if self.background is None or (isinstance(self.background, str)
-                                       and self.background in BACKGROUNDS):
-            return self.background
-        raise ValidationError(f"background must be None or one of {BACKGROUNDS}, got "
-                              f"{self.background!r}")
 
     # ------------------------------------------------------------------ fitting
     def fit(self, X, y, *, groups=None) -> AutomorphingHilbertMap:
@@ -328,8 +256,8 @@ class AutomorphingHilbertMap(ParamsMixin):
     def _initial_geometry(self, X: np.ndarray, y: np.ndarray, p: dict, rng
                           ) -> tuple[np.ndarray, np.ndarray]:
         """Initial hinges and per-kernel initial lengthscales."""
-        if self.hinges is not None:
-            H0 = check_points("hinges", self.hinges, allow_empty=False)
+        if p["hinges"] is not None:
+            H0 = p["hinges"]
             ls0 = np.full(H0.shape[0], p["lengthscale"] or 0.5 * p["spacing"])
         else:
             area = self.area
@@ -348,7 +276,7 @@ class AutomorphingHilbertMap(ParamsMixin):
                 H0 = np.vstack([Hh, H0[far]])
                 ls0 = np.concatenate([np.full(Hh.shape[0], p["lengthscale"]
                                               or 0.5 * p["hit_spacing"]), ls0[far]])
-        if self.prune_empty:
+        if p["prune_empty"]:
             from scipy.spatial import cKDTree
 
             counts = np.asarray(cKDTree(X).query_ball_point(H0, r=p["cutoff"] * ls0,
@@ -357,7 +285,8 @@ class AutomorphingHilbertMap(ParamsMixin):
             if not keep.any():
                 raise ValidationError(
                     "no initial hinge has a data point within its truncation radius; give "
-                    "hinges near the data, a larger lengthscale, or prune_empty=False")
+                    "hinges near the data, a larger lengthscale, or "
+                    "features=FeatureConfig(prune_empty=False)")
             H0, ls0 = H0[keep], ls0[keep]
         return H0, lengthscale_to_gamma(ls0)
 
@@ -616,22 +545,15 @@ class AutomorphingHilbertMap(ParamsMixin):
 
     # ------------------------------------------------------------------ files
     def _meta_params(self) -> dict:
-        out = {}
-        for k, v in self.get_params().items():
-            if k == "hinges":
-                continue
-            if k == "random_state":
-                v = int(v) if isinstance(v, (int, np.integer)) and not isinstance(v, bool) \
-                    else None
-            if k == "area" and v is not None:
-                v = [float(a) for a in v]
-            if k == "dtype" and isinstance(v, torch.dtype):
-                v = {t: s for s, t in _DTYPES.items()}[v]
-            if k == "device":
-                v = str(v)
-            if isinstance(v, np.generic):
-                v = v.item()
-            out[k] = v
+        """The parameters as a file records them (configs as dicts, without initial hinges)."""
+        out = params_to_json(self.get_params(deep=False))
+        rs, area, dtype = out["random_state"], out["area"], out["dtype"]
+        out["random_state"] = int(rs) if isinstance(rs, (int, np.integer)) \
+            and not isinstance(rs, bool) else None
+        out["area"] = None if area is None else [float(a) for a in area]
+        if isinstance(dtype, torch.dtype):
+            out["dtype"] = {t: s for s, t in _DTYPES.items()}[dtype]
+        out["device"] = str(out["device"])
         return out
 
     def save(self, path: str | Path) -> Path:

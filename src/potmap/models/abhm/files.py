@@ -11,6 +11,11 @@ Versions:
   lattices (``meta["background_lattices"]`` and ``background_lattice<k>__touched``,
   :func:`potmap.data.lattice.lattices_to_file`): the same predictions as version 2, a fraction
   of the size.
+
+Every version records the estimator's parameters in ``meta["params"]``: files written before
+the configs (:mod:`~potmap.models.abhm.config`) hold them flat (``"hinge_spacing": 1.0``), newer
+ones by config (``"features": {"hinge_spacing": 1.0, ...}``); both load
+(:func:`~potmap.models.abhm.config.params_from_json`), into the same model.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from ...errors import FileFormatError
 from ...io.atomic import load_npz, save_npz
 from ..kernel_map import KernelMap
 from .background import fixed_geometry
+from .config import params_from_json
 
 __all__ = ["KIND", "VERSION", "load_abhm", "save_abhm"]
 
@@ -62,7 +68,7 @@ def load_abhm(cls, path: str | Path):
     meta, arr = load_npz(path, kind=KIND, versions=(1, 2, VERSION))
     try:
         # version 1 files predate the background parameter: they were fitted without one
-        model = cls(**{"background": None, **meta["params"]})
+        model = cls(**params_from_json(meta["params"], background_default=None))
         model.hinges_ = np.asarray(arr["hinges"], dtype=np.float64)
         m = model.hinges_.shape[0]
         model.hinge_scales_ = np.asarray(arr["hinge_scales"], dtype=np.float64)

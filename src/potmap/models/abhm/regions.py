@@ -11,7 +11,7 @@ or kept both, and made visible seams). Because every kept kernel was fitted with
 tile, and the kernels of the border are replaced by the neighbouring tile's own, the joined map
 has no seams where ``border`` exceeds a few kernel radii. All tiles share one fixed bias (the
 log-odds of all the data by default), so the joined map has one bias too. With an estimator
-whose ``background`` is set, one background BHM is fitted on all the data first; every tile
+whose ``posterior.background`` is set, one background BHM is fitted on all the data first; every tile
 corrects it, and its kernels lead the joined map (``tile`` -1), its bias added to the shared one.
 
 The result is a :class:`~potmap.models.kernel_map.KernelMap` (the type that parameter transport
@@ -45,6 +45,7 @@ from ...io.atomic import load_npz, save_npz
 from ..kernel_map import KernelMap
 from ..predictive import proba_columns, probability_mean_std, probit_probability
 from .background import fit_background
+from .config import FLAT, fold_flat, params_from_json
 from .estimator import AutomorphingHilbertMap
 from .prediction import mc_predict
 
@@ -66,7 +67,7 @@ class TiledABHM(ParamsMixin):
     ----------
     estimator : AutomorphingHilbertMap, optional
         Template whose parameters every tile uses (default ``AutomorphingHilbertMap()``); it is
-        not modified. Its ``bias`` and ``random_state`` are replaced per tile.
+        not modified. Its ``posterior.bias`` and ``random_state`` are replaced per tile.
     region_size : float, default 40.0
         Side of a square tile in metres.
     border : float, default 5.0
@@ -75,7 +76,7 @@ class TiledABHM(ParamsMixin):
     bias : "shared", float or False, default "shared"
         ``"shared"``: the tile with the most points learns the bias, and every other tile is
         fitted with that bias fixed; a float: that fixed bias everywhere; False: no bias.
-        Over a background (the estimator's ``background`` set) ``"shared"`` is the
+        Over a background (the estimator's ``posterior.background`` set) ``"shared"`` is the
         background's bias alone: the tiles learn none of their own (a second bias, learned on
         one tile, shifted the logit of every unseen place and cost NLL on held-out scans of
         the dev logs, ``docs/defaults.md``).
@@ -98,8 +99,9 @@ class TiledABHM(ParamsMixin):
     >>> import numpy as np
     >>> rng = np.random.default_rng(0)
     >>> X = rng.uniform(0, 8, (1500, 2)); y = (X[:, 0] > 4).astype(int)
-    >>> t = TiledABHM(AutomorphingHilbertMap(n_steps=40, tol=None), region_size=4.0, border=1.5,
-    ...               random_state=0).fit(X, y)
+    >>> from potmap.models.abhm import ObjectiveConfig
+    >>> est = AutomorphingHilbertMap(objective=ObjectiveConfig(n_steps=40))
+    >>> t = TiledABHM(est, region_size=4.0, border=1.5, random_state=0).fit(X, y)
     >>> len(t.tiles_), bool(t.predict_proba([[6.0, 2.0]])[0, 1] > 0.8)
     (4, True)
     """
@@ -193,9 +195,10 @@ class TiledABHM(ParamsMixin):
             order.remove(pilot)
             order.insert(0, pilot)
         t0 = time.perf_counter()
-        bg_kind = template._validated_background()
+        checked = template._validated()  # every setting of the estimator, before any work
+        bg_kind, cutoff = checked["background"], checked["cutoff"]
         background = None if bg_kind is None else fit_background(
-            X, y.astype(np.float64), bg_kind, check_positive("cutoff", template.cutoff), groups)
+            X, y.astype(np.float64), bg_kind, cutoff, groups)
         if background is not None and bias == "shared":
             bias, order = False, list(range(boxes.shape[0]))  # the background's bias is shared
         parts, tiles, not_converged, done = [], [], 0, 0
@@ -203,8 +206,8 @@ class TiledABHM(ParamsMixin):
         for t in order:
             box, sel, n = boxes[t], selections[t], int(counts[t])
             if n >= min_points:
-                est = AutomorphingHilbertMap(**template.get_params())
-                est.set_params(bias=True if bias == "shared" else bias,
+                est = AutomorphingHilbertMap(**template.get_params(deep=False))
+                est.set_params(posterior__bias=True if bias == "shared" else bias,
                                random_state=int(seeds[t]))
                 with warnings.catch_warnings(record=True) as caught:
                     warnings.simplefilter("always", ConvergenceWarning)
@@ -214,7 +217,7 @@ class TiledABHM(ParamsMixin):
                         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
                 if bias == "shared":
                     bias, bias_var = est.bias_mean_, est.bias_var_
-                not_converged += int(template.tol is not None and not est.converged_)
+                not_converged += int(checked["tol"] is not None and not est.converged_)
                 # ownership by the hinge's prior centre (its initial position): hinges on the
                 # occupied points start at the same cell centroids in neighbouring tiles, so
                 # exactly one copy of each is kept even when the fitted copies drift across
@@ -232,8 +235,7 @@ class TiledABHM(ParamsMixin):
                           boxes.shape[0], n, int(keep.sum()), est.fit_time_)
                 if on_region is not None:
                     on_region(done + 1, boxes.shape[0],
-                              _join(parts, background, bias, bias_var, template.cutoff,
-                                    extent)[0])
+                              _join(parts, background, bias, bias_var, cutoff, extent)[0])
             elif bias == "shared":
                 raise ValidationError(f"no tile has at least min_points={min_points} points")
             done += 1
@@ -243,13 +245,14 @@ class TiledABHM(ParamsMixin):
             raise ValidationError(f"no tile has at least min_points={min_points} points")
         tiles.sort(key=lambda d: d["index"])
         self.kernel_map_, self.bias_, self.bias_var_ = _join(parts, background, bias, bias_var,
-                                                             template.cutoff, extent)
+                                                             cutoff, extent)
         self.tiles_ = tiles
         self.fit_time_ = time.perf_counter() - t0
         if not_converged:
             warnings.warn(
                 f"ABHM did not converge in {not_converged} of {len(tiles)} tiles within "
-                f"n_steps={template.n_steps}; increase n_steps or lr of the estimator",
+                f"objective.n_steps={checked['n_steps']}; increase objective.n_steps or "
+                "objective.lr of the estimator",
                 ConvergenceWarning, stacklevel=2)
         return self
 
@@ -358,7 +361,8 @@ class TiledABHM(ParamsMixin):
         meta, arr = load_npz(path, kind=_KIND, versions=(1, _VERSION))
         try:
             # files written before the background parameter were fitted without one
-            model = cls(AutomorphingHilbertMap(**{"background": None, **meta["estimator"]}),
+            model = cls(AutomorphingHilbertMap(**params_from_json(meta["estimator"],
+                                                                  background_default=None)),
                         **meta["params"])
             model.bias_ = float(meta["bias"])
             model.bias_var_ = float(meta["bias_var"])
@@ -403,7 +407,9 @@ def fit_abhm_scans(scans, *, region_size: float = 40.0, border: float = 5.0, bia
     """Map a scan sequence with ABHM by regions: labelled points, tiles, one joined map.
 
     The one-call entry for ``potmap fit --model abhm`` and the evaluation runner. ``params``
-    are :class:`AutomorphingHilbertMap` parameters; the result predicts like any model
+    are :class:`AutomorphingHilbertMap` parameters (``features=``, ``posterior=``,
+    ``objective=``, ``area=``, ...; the flat keywords of earlier releases, ``n_steps=``, still
+    work with a ``DeprecationWarning``); the result predicts like any model
     (``predict_proba``, ``predict_std``), saves as an ``abhm-tiled`` file and exports with
     ``to_kernel_map()``.
 
@@ -422,13 +428,20 @@ def fit_abhm_scans(scans, *, region_size: float = 40.0, border: float = 5.0, bia
     Examples
     --------
     >>> from potmap.sim import simulate                       # doctest: +SKIP
-    >>> model = fit_abhm_scans(simulate("indoor", n_scans=20), random_state=0)  # doctest: +SKIP
+    >>> model = fit_abhm_scans(simulate("indoor", n_scans=20), random_state=0,
+    ...                        objective=ObjectiveConfig(n_steps=20))  # doctest: +SKIP
     >>> model.save("map.npz")                                 # doctest: +SKIP
     """
-    unknown = set(params) - set(AutomorphingHilbertMap().get_params())
+    names = AutomorphingHilbertMap._param_names()
+    unknown = set(params) - set(names) - set(FLAT)
     if unknown:
         raise ValidationError(f"unknown ABHM parameter(s) {sorted(unknown)}; allowed: "
-                              f"{sorted(AutomorphingHilbertMap().get_params())}")
+                              f"{sorted(names)} (and, deprecated, their fields by name)")
+    flat = {k: params.pop(k) for k in list(params) if k in FLAT}
+    if flat:  # the flat keywords of earlier releases, put into their configs
+        params.update(fold_flat("fit_abhm_scans", {k: v for k, v in params.items()
+                                                   if k in ("features", "posterior",
+                                                            "objective")}, flat))
     params.setdefault("random_state", random_state)
     tiled = TiledABHM(AutomorphingHilbertMap(**params), region_size=region_size, border=border,
                       bias=bias, min_points=min_points, random_state=random_state)
