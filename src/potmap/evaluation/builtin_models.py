@@ -119,15 +119,29 @@ _TILE_OPTIONS = ("region_size", "border")
 
 
 def _abhm_options() -> tuple[str, ...]:
+    """The estimator's keywords (its configs among them), its configs' fields by their flat
+    names (``hinge_spacing``: routed into ``features``, as ``--hinge-spacing`` gives it) and
+    the tiling's options."""
     from ..models.abhm import AutomorphingHilbertMap
+    from ..models.abhm.config import FLAT
 
-    return (*signature_options(AutomorphingHilbertMap, skip=("random_state",)), *_TILE_OPTIONS)
+    return (*signature_options(AutomorphingHilbertMap, skip=("random_state",)), *FLAT,
+            *_TILE_OPTIONS)
+
+
+def _abhm_params(params: dict) -> dict:
+    """``params`` with the configs' fields named flat put into their configs (an option of
+    evaluate or the command line, not a deprecated keyword: no warning)."""
+    from ..models.abhm import grouped_params
+
+    return grouped_params(params)
 
 
 def _abhm(random_state=None, **params):
     """ABHM fitted by regions (what evaluate and fit give): a TiledABHM of the estimator."""
     from ..models.abhm import AutomorphingHilbertMap, TiledABHM
 
+    params = _abhm_params(params)
     tile_kw = {k: params.pop(k) for k in _TILE_OPTIONS if k in params}
     return TiledABHM(AutomorphingHilbertMap(random_state=random_state, **params),
                      random_state=random_state, **tile_kw)
@@ -142,7 +156,8 @@ def _fit_abhm(data, params: dict, *, free_density=None, free_range=None, random_
 
     if isinstance(data, ScanSequence):
         return fit_abhm_scans(data, free_density=free_density, free_range=free_range,
-                              random_state=random_state, **params, callback=progress,
+                              random_state=random_state, **_abhm_params(params),
+                              callback=progress,
                               on_region=None if live is None else live.region_hook(data))
     return _abhm(random_state=random_state, **params).fit(data.X, data.y)
 

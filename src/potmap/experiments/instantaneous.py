@@ -390,9 +390,10 @@ def _short(model: str) -> str:
 
 def _abhm_window(pts, Xt: np.ndarray, cfg: InstantaneousConfig, seed: int,
                  counts: dict[str, int]) -> tuple[np.ndarray, float]:
-    from ..models.abhm import NO_BACKGROUND, AutomorphingHilbertMap, TiledABHM
+    from ..models.abhm import NO_BACKGROUND, AutomorphingHilbertMap, TiledABHM, grouped_params
 
-    params = {**NO_BACKGROUND, **dict(cfg.abhm_params)}  # the paper's ABHM: no background
+    # the paper's ABHM: no background; abhm_params name the configs' fields flat
+    params = grouped_params(dict(cfg.abhm_params), base=NO_BACKGROUND)
     tile = {k: params.pop(k) for k in ("region_size", "border") if k in params}
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:

@@ -162,9 +162,10 @@ def _ms(r) -> float:
 
 def _evaluate(data, model: str, seed: int, counts: dict, **kw):
     if model == "abhm":  # the paper's ABHM: no BHM background under its kernels
-        from ..models.abhm import NO_BACKGROUND
+        from ..models.abhm import NO_BACKGROUND, flat_params
 
-        kw["params"] = {**NO_BACKGROUND, **kw.get("params", {})}
+        # evaluate's options name the configs' fields flat (and record them so)
+        kw["params"] = {**flat_params(NO_BACKGROUND), **kw.get("params", {})}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConvergenceWarning)
         r = evaluate(data, model, protocol="beams", seed=seed, measure_query=False, **kw)

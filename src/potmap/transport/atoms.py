@@ -370,20 +370,28 @@ def _source_model_factory(source_model: str, hinge_spacing: float, params: dict)
     check_in("source_model", source_model, SOURCE_MODELS)
     if source_model in ("auto", "abhm"):
         try:  # ABHM needs torch; "auto" falls back to BHM without it
-            from ..models.abhm import NO_BACKGROUND, AutomorphingHilbertMap
+            from ..models.abhm import (
+                NO_BACKGROUND,
+                AutomorphingHilbertMap,
+                FeatureConfig,
+                grouped_params,
+            )
         except ImportError:
             if source_model == "abhm":
                 raise ValidationError(
                     "source_model='abhm' needs potmap.models.abhm, which is not available; use "
                     "source_model='bhm'") from None
         else:
+            # Atoms keep ABHM without a background (a transported BHM would speak for space
+            # the sector never saw), as the BHM source keeps SINGLE_SCALE; params may name
+            # the configs' fields flat (hinge_spacing=, n_steps=) or give configs, and win
+            base = {**NO_BACKGROUND, "features": FeatureConfig(hinge_spacing=hinge_spacing)}
+            abhm_params = grouped_params(params, base=base)
+
             def make_abhm(area, seed):
                 # ABHM draws its initial hinges and its ELBO samples: seed it from
-                # build_atoms' random_state unless source_params names its own. Atoms keep
-                # ABHM without a background (a transported BHM would speak for space the
-                # sector never saw), as the BHM source keeps SINGLE_SCALE
-                return AutomorphingHilbertMap(**{**NO_BACKGROUND, "random_state": seed,
-                                                 "hinge_spacing": hinge_spacing, **params})
+                # build_atoms' random_state unless source_params names its own
+                return AutomorphingHilbertMap(**{"random_state": seed, **abhm_params})
 
             return "abhm", make_abhm
     from ..models.bhm import SINGLE_SCALE, BayesianHilbertMap
