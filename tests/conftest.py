@@ -24,6 +24,14 @@ def digests_under_hash_seeds(code: str, hash_seeds=("1", "2")) -> list[str]:
     return digests
 
 
+def abhm(**params):
+    """An ``AutomorphingHilbertMap`` from an option dict whose config fields may be named flat
+    (``n_steps=10``), routed into their configs as the model registry does (no warning)."""
+    from potmap.models.abhm import AutomorphingHilbertMap, grouped_params
+
+    return AutomorphingHilbertMap(**grouped_params(params))
+
+
 def no_return_scans(n: int = 4) -> list:
     """``n`` scans (max range 20 m) whose beams on the left return nothing and whose others hit
     a wall 3 m ahead: a scene for the free space of beams without a return."""

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import digests_under_hash_seeds
+from conftest import abhm, digests_under_hash_seeds
 from potmap.data import Scan, ScanSequence
 from potmap.errors import ConvergenceWarning, FileFormatError, NotFittedError, ValidationError
 from potmap.features import rbf_features
@@ -18,6 +18,7 @@ from potmap.models.abhm import (
     AutomorphingHilbertMap,
     BernoulliLogitLikelihood,
     NeighbourList,
+    ObjectiveConfig,
     TiledABHM,
     VariationalELBO,
     VariationalPosterior,
@@ -143,7 +144,7 @@ def test_positive_constraint_round_trip_and_kl_is_zero_at_the_prior():
 # ---------------------------------------------------------------------------- fitting
 def test_elbo_increases_on_a_tiny_problem():
     X, y = wall_scene(400)
-    m = AutomorphingHilbertMap(init="halton", init_weights="zero", n_steps=150, tol=None,
+    m = abhm(init="halton", init_weights="zero", n_steps=150, tol=None,
                                **FAST).fit(X, y)
     h = m.elbo_history_
     assert h.shape == (150,) and m.n_iter_ == 150
@@ -158,7 +159,7 @@ def test_recovers_known_location_and_width():
     X = rng.uniform([-1, 0], [3, 4], (4000, 2))
     a = b_true + w_true * np.exp(-((X - h_true) ** 2).sum(1) / (2 * ls_true ** 2))
     y = (rng.random(4000) < 1 / (1 + np.exp(-a))).astype(int)
-    m = AutomorphingHilbertMap(hinges=[[1.3, 1.75]], lengthscale=0.3, prune_empty=False,
+    m = abhm(hinges=[[1.3, 1.75]], lengthscale=0.3, prune_empty=False,
                                prior_hinge_std=1.0, prior_weight_std=10.0, n_steps=400,
                                lr=0.05, tol=None, **FAST).fit(X, y)
     assert np.linalg.norm(m.hinges_[0] - h_true) < 0.1
@@ -170,7 +171,7 @@ def test_recovers_known_location_and_width():
 def test_hinges_move_onto_a_wall():
     X, y = wall_scene(2000, thickness=0.1)
     H0 = np.column_stack([np.full(8, 2.25), np.linspace(0.25, 3.75, 8)])  # 0.25 m off the wall
-    m = AutomorphingHilbertMap(hinges=H0, lengthscale=0.25, prior_hinge_std=1.0, n_steps=250,
+    m = abhm(hinges=H0, lengthscale=0.25, prior_hinge_std=1.0, n_steps=250,
                                lr=0.05, tol=None, **FAST).fit(X, y)
     assert np.median(np.abs(m.hinges_[:, 0] - 2.0)) < 0.12
 
@@ -178,7 +179,7 @@ def test_hinges_move_onto_a_wall():
 def test_fit_predicts_the_scene_and_exports_a_kernel_map():
     X, y = wall_scene(1500)
     # 300 steps: with the tight bias prior, free space is carried by kernels and takes longer
-    m = AutomorphingHilbertMap(n_steps=300, tol=0.01, **FAST).fit(X, y)
+    m = abhm(n_steps=300, tol=0.01, **FAST).fit(X, y)
     assert m.n_kernels_ == len(m.hinges_) == len(m.gammas_) == len(m.weights_var_)
     Xq = np.array([[2.0, 2.0], [0.5, 2.0], [3.5, 1.0]])
     p = m.predict_proba(Xq)
@@ -199,7 +200,7 @@ def test_fit_predicts_the_scene_and_exports_a_kernel_map():
 
 def test_minibatches_and_float64_fit():
     X, y = wall_scene(1200)
-    m = AutomorphingHilbertMap(batch_size=300, n_steps=60, tol=None, dtype="float64",
+    m = abhm(batch_size=300, n_steps=60, tol=None, dtype="float64",
                                **FAST).fit(X, y)
     assert m.predict_proba([[2.0, 2.0]])[0, 1] > 0.6
     assert m.n_neighbour_builds_ >= 1
@@ -207,22 +208,23 @@ def test_minibatches_and_float64_fit():
 
 def test_same_seed_same_fit():
     X, y = wall_scene(500)
-    a = AutomorphingHilbertMap(n_steps=30, tol=None, **FAST).fit(X, y)
-    b = AutomorphingHilbertMap(n_steps=30, tol=None, **FAST).fit(X, y)
+    a = abhm(n_steps=30, tol=None, **FAST).fit(X, y)
+    b = abhm(n_steps=30, tol=None, **FAST).fit(X, y)
     np.testing.assert_array_equal(a.hinges_, b.hinges_)
     np.testing.assert_array_equal(a.elbo_history_, b.elbo_history_)
-    c = AutomorphingHilbertMap(n_steps=30, tol=None, random_state=1).fit(X, y)
+    c = abhm(n_steps=30, tol=None, random_state=1).fit(X, y)
     assert not np.array_equal(a.weights_mean_, c.weights_mean_)
 
 
 _FIT_DIGEST = """
 import hashlib, numpy as np, torch
 torch.set_num_threads(1)
-from potmap.models.abhm import AutomorphingHilbertMap, TiledABHM
+from potmap.models.abhm import AutomorphingHilbertMap, ObjectiveConfig, TiledABHM
 rng = np.random.default_rng(0)
 X = rng.uniform(0, 4, (400, 2)); y = (np.abs(X[:, 0] - 2) < 0.2).astype(int)
-m = AutomorphingHilbertMap(n_steps=15, tol=None, random_state=3).fit(X, y)
-t = TiledABHM(AutomorphingHilbertMap(n_steps=8, tol=None), region_size=2.0, border=0.5,
+m = AutomorphingHilbertMap(objective=ObjectiveConfig(n_steps=15), random_state=3).fit(X, y)
+t = TiledABHM(AutomorphingHilbertMap(objective=ObjectiveConfig(n_steps=8)), region_size=2.0,
+              border=0.5,
               random_state=3).fit(X, y).kernel_map_
 arrays = (m.hinges_, m.hinge_scales_, m.log_gamma_loc_, m.weights_mean_, m.weights_var_,
           m.elbo_history_, t.hinges, t.gammas, t.weight_mean, t.weight_var)
@@ -238,8 +240,8 @@ def test_same_seed_same_fit_in_separate_processes():
 
 def test_warns_with_the_fix_when_not_converged():
     X, y = wall_scene(400)
-    with pytest.warns(ConvergenceWarning, match="increase n_steps or lr"):
-        AutomorphingHilbertMap(n_steps=5, tol=0.01, **FAST).fit(X, y)
+    with pytest.warns(ConvergenceWarning, match="increase objective.n_steps or objective.lr"):
+        abhm(n_steps=5, tol=0.01, **FAST).fit(X, y)
 
 
 def test_nothing_touches_a_gpu():
@@ -262,10 +264,11 @@ def test_tiles_join_without_seams():
     X = rng.uniform(0, 1, (5000, 2)) * [8.0, 4.0]
     a = -4 + 8 * np.exp(-(X[:, 1] - 2.0) ** 2 / (2 * 0.3 ** 2))
     y = (rng.random(5000) < 1 / (1 + np.exp(-a))).astype(int)
-    est = AutomorphingHilbertMap(n_steps=150, tol=None, **FAST)
+    est = abhm(n_steps=150, tol=None, **FAST)
     tiled = TiledABHM(est, region_size=4.0, border=3.0, random_state=0).fit(X, y)
     assert len(tiled.tiles_) == 2
-    single = AutomorphingHilbertMap(**dict(est.get_params(), bias=tiled.bias_)).fit(X, y)
+    single = AutomorphingHilbertMap(**est.get_params(deep=False)).set_params(
+        posterior__bias=tiled.bias_).fit(X, y)
     yy = np.linspace(0.5, 3.5, 61)
 
     def diff(x0):
@@ -291,7 +294,7 @@ def test_on_region_gets_the_map_joined_so_far():
     X = rng.uniform(0, 1, (3000, 2)) * [12.0, 4.0]
     y = (np.abs(X[:, 1] - 2.0) < 0.4).astype(int)
     seen = []
-    tiled = TiledABHM(AutomorphingHilbertMap(n_steps=20, tol=None, **FAST), region_size=4.0,
+    tiled = TiledABHM(abhm(n_steps=20, tol=None, **FAST), region_size=4.0,
                       border=1.0, random_state=0).fit(
         X, y, on_region=lambda done, total, km: seen.append((done, total, km)))
     assert len(tiled.tiles_) == 3
@@ -319,8 +322,8 @@ def test_fit_abhm_scans_on_a_scan_sequence():
             tx = np.where(c > 0, (6 - pose[0]) / c, np.where(c < 0, -pose[0] / c, np.inf))
             ty = np.where(s > 0, (4 - pose[1]) / s, np.where(s < 0, -pose[1] / s, np.inf))
         scans.append(Scan(pose, angles, np.minimum(tx, ty), max_range=10.0))
-    model = fit_abhm_scans(ScanSequence(scans), region_size=4.0, border=1.5, n_steps=40,
-                           random_state=0)
+    model = fit_abhm_scans(ScanSequence(scans), region_size=4.0, border=1.5,
+                           objective=ObjectiveConfig(n_steps=40), random_state=0)
     assert isinstance(model, TiledABHM) and len(model) > 0
     p = model.predict_proba([[3.0, 2.0], [6.0, 2.0]])[:, 1]
     assert p[0] < 0.3 and p[1] > 0.5
@@ -331,7 +334,7 @@ def test_fit_abhm_scans_on_a_scan_sequence():
 # ---------------------------------------------------------------------------- files
 def test_save_load_round_trip(tmp_path):
     X, y = wall_scene(600)
-    m = AutomorphingHilbertMap(n_steps=40, tol=None, **FAST).fit(X, y)
+    m = abhm(n_steps=40, tol=None, **FAST).fit(X, y)
     path = m.save(tmp_path / "abhm.npz")
     m2 = AutomorphingHilbertMap.load(path)
     Xq = np.random.default_rng(1).uniform(0, 4, (50, 2))
@@ -339,12 +342,13 @@ def test_save_load_round_trip(tmp_path):
     for k in ("hinges_", "hinge_scales_", "gammas_", "log_gamma_scales_", "weights_mean_",
               "weights_var_", "initial_hinges_", "elbo_history_"):
         np.testing.assert_array_equal(getattr(m2, k), getattr(m, k))
-    assert m2.get_params()["n_steps"] == 40 and m2.n_iter_ == m.n_iter_
+    assert m2.get_params()["objective__n_steps"] == 40 and m2.n_iter_ == m.n_iter_
+    assert m2.get_params(deep=False) == m.get_params(deep=False)
     assert load(path).n_kernels_ == m.n_kernels_
     with np.load(path, allow_pickle=False) as z:
         assert "__format__" in z.files
 
-    t = TiledABHM(AutomorphingHilbertMap(n_steps=30, tol=None, **FAST), region_size=2.0,
+    t = TiledABHM(abhm(n_steps=30, tol=None, **FAST), region_size=2.0,
                   border=1.0, random_state=0).fit(X, y)
     tp = t.save(tmp_path / "tiled.npz")
     t2 = load(tp)
@@ -372,7 +376,7 @@ def test_save_load_round_trip(tmp_path):
 ])
 def test_bad_data_is_rejected(X, y, match):
     with pytest.raises(ValidationError, match=match):
-        AutomorphingHilbertMap(**FAST).fit(X, y)
+        abhm(**FAST).fit(X, y)
 
 
 @pytest.mark.parametrize("param, value", [
@@ -384,7 +388,7 @@ def test_bad_data_is_rejected(X, y, match):
 def test_bad_parameters_are_rejected(param, value):
     X, y = wall_scene(100)
     with pytest.raises(ValidationError, match=param):
-        AutomorphingHilbertMap(**{param: value}, **FAST).fit(X, y)
+        abhm(**{param: value}, **FAST).fit(X, y)
 
 
 def test_unfitted_and_bad_tile_parameters():

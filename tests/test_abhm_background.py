@@ -7,6 +7,7 @@ import warnings
 import numpy as np
 import pytest
 
+from conftest import abhm
 from potmap.errors import ValidationError
 from potmap.io.atomic import save_npz
 from potmap.models.abhm import AutomorphingHilbertMap, TiledABHM, load
@@ -27,16 +28,25 @@ def test_bad_background_names_the_parameter_value_and_choices(value):
     X, y = wall_scene(100)
     with pytest.raises(ValidationError, match=r"background must be None or one of \('bhm', "
                                               r"'coarse'\), got " + repr(value).replace("'", ".")):
-        AutomorphingHilbertMap(background=value, n_steps=2, random_state=0).fit(X, y)
+        abhm(background=value, n_steps=2, random_state=0).fit(X, y)
     with pytest.raises(ValidationError, match="background"):
-        TiledABHM(AutomorphingHilbertMap(background=value)).fit(X, y)
+        TiledABHM(abhm(background=value)).fit(X, y)
+
+
+def _flat_v1(params: dict) -> dict:
+    """Recorded parameters as version-1 files hold them: flat, without ``background``."""
+    flat = {k: v for k, v in params.items() if not isinstance(v, dict)}
+    for group in ("features", "posterior", "objective"):
+        flat.update(params[group])
+    del flat["background"]
+    return flat
 
 
 @pytest.mark.parametrize("kind", ["bhm", "coarse"])
 def test_the_map_is_the_background_plus_the_kernels(kind):
     X, y = wall_scene()
-    m = AutomorphingHilbertMap(background=kind, n_steps=10, tol=None, random_state=0).fit(X, y)
-    bg = fit_background(X, y.astype(float), kind, m.cutoff)
+    m = abhm(background=kind, n_steps=10, tol=None, random_state=0).fit(X, y)
+    bg = fit_background(X, y.astype(float), kind, m.features.cutoff)
     km = m.to_kernel_map()
     nb = m.n_background_kernels_
     assert nb == len(bg) > 0 and m.n_kernels_ == len(km) == nb + m.hinges_.shape[0]
@@ -57,43 +67,43 @@ def test_the_map_is_the_background_plus_the_kernels(kind):
 def test_files_with_a_background_round_trip_and_version_1_files_still_load(tmp_path):
     X, y = wall_scene()
     Xq = np.random.default_rng(2).uniform(0, 4, (50, 2))
-    m = AutomorphingHilbertMap(background="bhm", n_steps=10, tol=None, random_state=0).fit(X, y)
+    m = abhm(background="bhm", n_steps=10, tol=None, random_state=0).fit(X, y)
     m2 = load(m.save(tmp_path / "abhm.npz"))
-    assert m2.background == "bhm" and m2.n_background_kernels_ == m.n_background_kernels_
+    assert m2.posterior.background == "bhm" and m2.n_background_kernels_ == m.n_background_kernels_
     np.testing.assert_array_equal(m2.predict_proba(Xq), m.predict_proba(Xq))
     np.testing.assert_array_equal(m2.predict_std(Xq, method="mc", n_samples=3)[1],
                                   m.predict_std(Xq, method="mc", n_samples=3)[1])
 
-    t = TiledABHM(AutomorphingHilbertMap(background="bhm", n_steps=10, tol=None),
+    t = TiledABHM(abhm(background="bhm", n_steps=10, tol=None),
                   region_size=2.0, border=1.0, random_state=0).fit(X, y)
     assert (t.kernel_map_.extra["tile"] == -1).sum() > 0
     t2 = load(t.save(tmp_path / "tiled.npz"))
-    assert t2.estimator.background == "bhm"
+    assert t2.estimator.posterior.background == "bhm"
     np.testing.assert_array_equal(t2.predict_proba(Xq), t.predict_proba(Xq))
 
     # a version-1 file (written before the background existed: no such parameter or arrays)
-    old = AutomorphingHilbertMap(background=None, n_steps=10, tol=None, random_state=0).fit(X, y)
+    old = abhm(background=None, n_steps=10, tol=None, random_state=0).fit(X, y)
     path = old.save(tmp_path / "new.npz")
     with np.load(path, allow_pickle=False) as z:
         header = json.loads(str(z["__format__"]))
         arrays = {k: z[k] for k in z.files if k != "__format__"}
-    del header["meta"]["params"]["background"]
+    header["meta"]["params"] = _flat_v1(header["meta"]["params"])
     v1 = save_npz(tmp_path / "v1.npz", kind="abhm", version=1, meta=header["meta"],
                   arrays=arrays)
     m1 = load(v1)
-    assert m1.background is None and m1.n_background_kernels_ == 0
+    assert m1.posterior.background is None and m1.n_background_kernels_ == 0
     np.testing.assert_array_equal(m1.predict_proba(Xq), old.predict_proba(Xq))
     # and a version-1 tiled file, whose estimator parameters lack it
-    t_old = TiledABHM(AutomorphingHilbertMap(background=None, n_steps=10, tol=None),
+    t_old = TiledABHM(abhm(background=None, n_steps=10, tol=None),
                       region_size=2.0, border=1.0, random_state=0).fit(X, y)
     tp = t_old.save(tmp_path / "tiled_old.npz")
     with np.load(tp, allow_pickle=False) as z:
         header = json.loads(str(z["__format__"]))
         arrays = {k: z[k] for k in z.files if k != "__format__"}
-    del header["meta"]["estimator"]["background"]
+    header["meta"]["estimator"] = _flat_v1(header["meta"]["estimator"])
     tp1 = save_npz(tmp_path / "tiled_v1.npz", kind="abhm-tiled", version=1,
                    meta=header["meta"], arrays=arrays)
-    assert load(tp1).estimator.background is None
+    assert load(tp1).estimator.posterior.background is None
     np.testing.assert_array_equal(load(tp1).predict_proba(Xq), t_old.predict_proba(Xq))
 
 
@@ -172,25 +182,25 @@ def test_groups_give_one_background_update_per_scan():
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
     assert not np.allclose(bg.predict_logit(Xq)[0],
                            fit_background(X, y.astype(float), "bhm", 3.5).predict_logit(Xq)[0])
-    t = TiledABHM(AutomorphingHilbertMap(n_steps=3), region_size=8.0, random_state=0)
+    t = TiledABHM(abhm(n_steps=3), region_size=8.0, random_state=0)
     np.testing.assert_array_equal(t.fit(X, y, groups=scan).kernel_map_.weight_mean[:len(bg)],
                                   bg.weight_mean)
     with pytest.raises(ValidationError, match=rf"groups must have shape \({X.shape[0]},\)"):
-        AutomorphingHilbertMap(n_steps=2).fit(X, y, groups=scan[:-1])
+        abhm(n_steps=2).fit(X, y, groups=scan[:-1])
 
 
 def test_over_a_background_the_weight_prior_is_tighter_and_tiles_learn_no_bias():
     from potmap.models.abhm import NO_BACKGROUND
 
     assert AutomorphingHilbertMap()._validated()["weight_std"] == 3.0
-    assert AutomorphingHilbertMap(**NO_BACKGROUND)._validated()["weight_std"] == 10.0
-    assert AutomorphingHilbertMap(prior_weight_std=7.0)._validated()["weight_std"] == 7.0
+    assert abhm(**NO_BACKGROUND)._validated()["weight_std"] == 10.0
+    assert abhm(prior_weight_std=7.0)._validated()["weight_std"] == 7.0
     X, y = two_rooms()
     bg = fit_background(X, y.astype(float), "bhm", 3.5)
-    t = TiledABHM(AutomorphingHilbertMap(n_steps=5), region_size=2.0, border=1.0,
+    t = TiledABHM(abhm(n_steps=5), region_size=2.0, border=1.0,
                   random_state=0).fit(X, y)
     assert t.bias_ == bg.bias_mean and t.bias_var_ == bg.bias_var
     assert t.kernel_map_.bias_mean == bg.bias_mean
-    old = TiledABHM(AutomorphingHilbertMap(background=None, n_steps=5), region_size=2.0,
+    old = TiledABHM(abhm(background=None, n_steps=5), region_size=2.0,
                     border=1.0, random_state=0).fit(X, y)
     assert old.bias_ != 0.0 and old.bias_var_ > 0.0  # without one, the shared bias is learned

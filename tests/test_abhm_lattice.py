@@ -8,10 +8,11 @@ import warnings
 import numpy as np
 import pytest
 
+from conftest import abhm
 from potmap.data.lattice import LatticePrior
 from potmap.errors import FileFormatError, ValidationError
 from potmap.io.atomic import save_npz
-from potmap.models.abhm import AutomorphingHilbertMap, TiledABHM, load
+from potmap.models.abhm import TiledABHM, load
 from potmap.models.abhm.background import (
     background_params,
     chunks,
@@ -46,8 +47,8 @@ def fitted():
     X, y = two_rooms()
     b, old_bg = all_kernel_background(X, y)
     new_bg = fit_background(X, y, "bhm", 3.5)
-    old = AutomorphingHilbertMap(n_steps=10, tol=None, random_state=0)._fit(X, y, old_bg)
-    new = AutomorphingHilbertMap(n_steps=10, tol=None, random_state=0).fit(X, y)
+    old = abhm(n_steps=10, tol=None, random_state=0)._fit(X, y, old_bg)
+    new = abhm(n_steps=10, tol=None, random_state=0).fit(X, y)
     Xq = np.random.default_rng(1).uniform(-1, 5, (2000, 2))
     return X, y, b, old_bg, new_bg, old, new, Xq
 
@@ -78,7 +79,7 @@ def test_mc_prediction_adds_the_lattice_variance():
     from potmap.models.abhm import mc_predict
 
     X, y = two_rooms()
-    m = AutomorphingHilbertMap(n_steps=5, tol=None, random_state=0).fit(X, y)
+    m = abhm(n_steps=5, tol=None, random_state=0).fit(X, y)
     Xq = np.column_stack([np.full(5, 2.0), np.linspace(0.5, 3.5, 5)])  # in the gap
     p, sd = m.predict_std(Xq, method="mc", n_samples=4)
     np.testing.assert_allclose(p, m.predict_std(Xq)[0], atol=0.05)
@@ -115,7 +116,7 @@ def test_with_lattice_kernels_select_and_concatenate(fitted):
 
 def test_tiled_abhm_carries_the_lattices_and_its_files_round_trip(tmp_path, fitted):
     X, y, *_ , Xq = fitted
-    t = TiledABHM(AutomorphingHilbertMap(n_steps=5, tol=None), region_size=2.0, border=1.0,
+    t = TiledABHM(abhm(n_steps=5, tol=None), region_size=2.0, border=1.0,
                   random_state=0).fit(X, y)
     km = t.kernel_map_
     assert km.lattices and km.n_untouched > 0

@@ -393,7 +393,7 @@ class AutomorphingHilbertMap(ParamsMixin):
             val = float(terms.elbo.detach())
             if not math.isfinite(val):
                 raise ValidationError(
-                    f"the ELBO became non-finite at step {step}; lower lr (now {p['lr']})")
+                    f"the ELBO became non-finite at step {step}; lower objective.lr (now {p['lr']})")
             history.append(val)
             if step % 50 == 0 and log.isEnabledFor(logging.DEBUG):
                 with torch.no_grad():
@@ -419,8 +419,9 @@ class AutomorphingHilbertMap(ParamsMixin):
                 gain, total = _progress(history, window)
                 why = (f"the ELBO still rose by {gain / max(total, 1e-12):.2g} of its total rise "
                        f"over the last {window} steps (tol={p['tol']})")
-            warnings.warn(f"ABHM did not converge in n_steps={p['n_steps']}: {why}; increase "
-                          "n_steps or lr", ConvergenceWarning, stacklevel=3)
+            warnings.warn(f"ABHM did not converge in objective.n_steps={p['n_steps']}: {why}; "
+                          "increase objective.n_steps or objective.lr", ConvergenceWarning,
+                          stacklevel=3)
         log.debug("ABHM fit: %d points, %d kernels, %d steps, %.2f s", n, m, step,
                   self.fit_time_)
         return self

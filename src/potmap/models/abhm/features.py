@@ -84,7 +84,7 @@ class NeighbourList:
         ls = np.asarray(lengthscales, dtype=np.float64)
         if not (np.isfinite(hinges).all() and np.isfinite(ls).all()):
             raise ValidationError(
-                "hinges or lengthscales became non-finite during fitting; lower lr")
+                "hinges or lengthscales became non-finite during fitting; lower objective.lr")
         radius = self.cutoff * ls * (1.0 + self.slack) + self.margin
         lists = self._tree.query_ball_point(hinges, r=radius, return_sorted=False)
         counts = np.fromiter((len(a) for a in lists), dtype=np.int64, count=len(lists))
