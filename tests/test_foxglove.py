@@ -619,11 +619,11 @@ def test_live_abhm_sends_each_regions_map_as_it_completes(scans, tmp_path):
     grids = [decode(s.name, s.data, g.data) for s, c, g in msgs if c.topic == "/map_grid"]
     # one map per fitted region (the regions so far, joined), then the final map
     assert len(grids) == len(m.tiles_) + 1
-    from potmap.models.abhm import fit_abhm_scans
+    from potmap.models.abhm import ObjectiveConfig, fit_abhm_scans
 
-    partial = []
+    partial = []  # the same fit called directly (its options as the estimator's config)
     fit_abhm_scans(scans, random_state=0, on_region=lambda d, t, km: partial.append(km),
-                   **params)
+                   objective=ObjectiveConfig(n_steps=30), region_size=6.0, border=2.0)
     assert len(partial) == len(m.tiles_)
     for grid, km in zip(grids[:-1], partial, strict=True):
         assert_grid_is_the_models(grid, km)
