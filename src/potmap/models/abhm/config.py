@@ -38,7 +38,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..._validation import check_in, check_int, check_optional, check_positive
+from ..._validation import check_in, check_int, check_optional, check_points, check_positive
 from ...errors import ValidationError
 from ...features import DEFAULT_CUTOFF
 from .background import BACKGROUNDS
@@ -159,8 +159,6 @@ class FeatureConfig(_Config):
         object.__setattr__(self, "hinges", _as_points(self.hinges))
 
     def check(self) -> dict[str, Any]:
-        from ..._validation import check_points
-
         n = self._name
         return dict(
             hinge_spacing=check_positive(n("hinge_spacing"), self.hinge_spacing),
