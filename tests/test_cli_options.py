@@ -41,7 +41,7 @@ CASES = [
     (["transfer", D, "--atoms", D, "--out", "t.npz", "--workers", "0"], "workers must be >= 1"),
     (["transfer", D, "--atoms", D, "--out", "t.npz", "--batch-size", "0"], "batch_size"),
     (["transfer", D, "--atoms", D, "--out", "t.npz", "--scheduler", "foo"], "scheduler must"),
-    (["transfer", D, "--atoms", D, "--out", "t.npz", "--refine", "--fill-spacing", "-1"],
+    (["transfer", D, "--atoms", D, "--out", "t.npz", "--refine", "batch", "--fill-spacing", "-1"],
      "fill_spacing must be > 0"),
     (["transfer", D, "--atoms", D, "--out", "t.npz", "--tile-size", "-1"], "tile_size"),
     (["export", D, "--out", "e", "--format", "foo"], "format must be one of ('pgm'"),

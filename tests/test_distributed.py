@@ -392,10 +392,10 @@ def test_cli_transfer_refine_with_fill(atoms, target, tmp_path):
     apath = atoms.save(tmp_path / "atoms.npz")
     runner = CliRunner()
     maps = {}
-    for name, extra in (("plain", ["--batch"]), ("fill", ["--fill-spacing", "2.0"])):
+    for name, extra in (("plain", []), ("fill", ["--fill-spacing", "2.0"])):
         out = tmp_path / f"{name}.npz"
         r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
-                                "--refine", *extra])
+                                "--refine", "batch", *extra])
         assert r.exit_code == 0, r.output
         maps[name] = KernelMap.load(out)
     fill = maps["fill"]
@@ -404,23 +404,28 @@ def test_cli_transfer_refine_with_fill(atoms, target, tmp_path):
     # the same through the Dask path
     out = tmp_path / "sync.npz"
     r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
-                            "--refine", "--fill-spacing", "2.0", "--scheduler", "sync"])
+                            "--refine", "batch", "--fill-spacing", "2.0", "--scheduler", "sync"])
     assert r.exit_code == 0, r.output
     assert len(KernelMap.load(out)) == len(fill)
+    for refine in ("none", "online"):   # fill_spacing belongs to the batch refinement
+        r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
+                                "--refine", refine, "--fill-spacing", "2.0"])
+        assert r.exit_code == 2 and "refine='batch'" in r.output, r.output
     r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
-                            "--fill-spacing", "2.0"])
-    assert r.exit_code == 2 and "--refine" in r.output
-    # --refine alone is online RePOT: a lattice map, the same serial and through Dask sync
+                            "--refine", "always"])
+    assert r.exit_code == 2 and "refine must be one of" in r.output
+    # --refine online: a lattice map, the same serial, through Dask sync and as the function
     online = {}
     for name, extra in (("serial", []), ("sync", ["--scheduler", "sync"])):
         out = tmp_path / f"online-{name}.npz"
         r = runner.invoke(app, ["transfer", str(data), "--atoms", str(apath), "--out", str(out),
-                                "--refine", *extra])
+                                "--refine", "online", *extra])
         assert r.exit_code == 0, r.output
         online[name] = KernelMap.load(out)
     assert len(online["serial"]) > 0 and np.isfinite(online["serial"].weight_mean).all()
     assert "fill" not in online["serial"].extra
-    assert_same_map(online["sync"], online["serial"])
+    _same_map(online["serial"], online["sync"])
+    _same_map(online["serial"], transfer(target[:3], atoms, refine="online"))
 
 
 def _same_map(a: KernelMap, b: KernelMap) -> None:
@@ -436,7 +441,7 @@ def test_serial_transfer_equals_dask_sync_and_local(atoms, target, refine):
     draws scan i's points from (seed, 31, i) whatever ran before)."""
     scans = target[:6]
     kw = dict(CHEAP, random_state=5, refine=refine)
-    serial = transfer(scans, atoms, batch_size=4, **kw)
+    serial = transfer(scans, atoms, **kw)
     sync = distributed_transfer(scans, atoms, scheduler="sync", batch_size=2, **kw)
     local = distributed_transfer(scans, atoms, scheduler="local", n_workers=2, batch_size=1,
                                  **kw)

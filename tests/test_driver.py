@@ -65,8 +65,15 @@ class Both:
         self.calls = []
 
     def partial_fit(self, scan, X=None, y=None, *, scan_index=None):
-        self.calls.append((scan, len(X), scan_index))
+        self.calls.append((scan, None if X is None else len(X), scan_index))
         return self
+
+
+class BothRequired(Both):
+    """partial_fit(scan, X, y): the points are not optional."""
+
+    def partial_fit(self, scan, X, y, *, scan_index=None):
+        return super().partial_fit(scan, X, y, scan_index=scan_index)
 
 
 class Counter:
@@ -131,11 +138,15 @@ def test_both_form_gets_scan_points_and_index(scans):
     assert [(s is scans[k], n, i) for k, (s, n, i) in enumerate(m.calls)] == [
         (True, len(p), 5 + k) for k, p in enumerate(pts)]
     assert r.n_train == sum(len(p) for p in pts)
-    sampled = Both()  # no points given: the driver samples them from the scans
+    sampled = BothRequired()  # no points given: the driver samples them from the scans
     drive(sampled, scans, random_state=0)
     rng = np.random.default_rng(0)
     assert [n for _, n, _ in sampled.calls] == [
         len(scan_to_points(s, scan_index=i, random_state=rng)) for i, s in enumerate(scans)]
+    own = Both()  # optional points: the model gets the scan alone and draws them itself
+    drive(own, scans, random_state=0)
+    assert [(s is scans[i], n, j) for i, (s, n, j) in enumerate(own.calls)] == [
+        (True, None, i) for i in range(len(scans))]
 
 
 def test_checkpoints_are_scored_before_their_step_and_after_the_last(scans):
@@ -201,7 +212,8 @@ def _old_evaluate_loop(plan, est, scans_input: bool):
             est.partial_fit(pts.X, pts.y)
         return len(pts)
 
-    p, _, _, n = run_sequential(plan, absorb, lambda t: est.predict_proba(t.X)[:, 1])
+    with pytest.warns(DeprecationWarning, match="run_sequential is deprecated"):
+        p, _, _, n = run_sequential(plan, absorb, lambda t: est.predict_proba(t.X)[:, 1])
     return p, n
 
 

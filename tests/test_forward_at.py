@@ -73,7 +73,8 @@ def test_each_checkpoint_has_seen_exactly_at_scans(seq):
         seen_at_scoring.append(list(absorbed))
         return np.full(len(test), 0.5)
 
-    run_sequential(plan, absorb, predict)
+    with pytest.warns(DeprecationWarning, match="run_sequential is deprecated"):
+        run_sequential(plan, absorb, predict)
     assert seen_at_scoring == [[0], [0, 1], [0, 1, 2, 3, 4]]
     # the stream prefix of each checkpoint: the training points of exactly those scans
     for k in plan.stream_lengths:

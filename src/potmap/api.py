@@ -201,10 +201,11 @@ def run_demo(out: str | Path = "potmap-demo", *, quick: bool = False, seed: int 
 
 
 
-def transfer_dataset(target, atoms, *, refine: bool | str = False, scheduler="sync",
+def transfer_dataset(target, atoms, *, refine: bool | str = "none", scheduler="sync",
                      n_workers: int = 2, tiles=None, resume: bool = False,
                      rerun: str | Path | None = None, batch_size: int = 8,
                      tile_size: float | None = None, repot_params: dict | None = None,
+                     fill_spacing: float | None = None,
                      random_state: int = 0, connect_timeout: float = 10.0,
                      progress: Callable[[int, int], None] | None = None,
                      live: dict | None = None, **params):
@@ -215,11 +216,13 @@ def transfer_dataset(target, atoms, *, refine: bool | str = False, scheduler="sy
     ----------
     target : ScanSequence or path of a scan dataset (any format :func:`potmap.io.load` reads)
     atoms : AtomDictionary or path of a saved one
-    refine : bool or {"online", "batch"}
-        RePOT: True or ``"online"``, the transported weights as the prior of a BHM updated
-        scan by scan (:class:`~potmap.transport.OnlineRePOT`); ``"batch"``, the batch
-        refinement of the whole transported map (``repot-batch``; the one ``fill_spacing``
-        belongs to).
+    refine : {"none", "online", "batch"} (or True, ``"online"``; False, ``"none"``)
+        RePOT: ``"online"``, the transported weights as the prior of a BHM updated scan by
+        scan (:class:`~potmap.transport.OnlineRePOT`); ``"batch"``, the batch refinement of
+        the whole transported map (``repot-batch``; the one ``fill_spacing`` belongs to).
+    fill_spacing : float, optional
+        ``refine="batch"``: add plain BHM kernels on a lattice of this spacing [m] where the
+        transport left gaps (RePOT's ``fill_spacing``).
     scheduler : {"sync", "local", "processes"}, "tcp://HOST:PORT" or distributed.Client
         See :mod:`potmap.mapping.distributed`; ``"sync"`` (default) needs no Dask and equals
         :func:`potmap.transport.transfer`.
@@ -260,6 +263,11 @@ def transfer_dataset(target, atoms, *, refine: bool | str = False, scheduler="sy
     from .mapping.tiles import MANIFEST, TileStore
     from .transport import AtomDictionary
 
+    opts = {"refine": refine} if fill_spacing is None else {"refine": refine,
+                                                             "fill_spacing": fill_spacing}
+    check_command_options("transfer", **opts)
+    if fill_spacing is not None:
+        repot_params = {**(repot_params or {}), "fill_spacing": fill_spacing}
     if isinstance(target, (str, Path)):
         from .io import load
 
@@ -299,7 +307,8 @@ def transfer_dataset(target, atoms, *, refine: bool | str = False, scheduler="sy
         res = distributed_transfer(target, atoms, scheduler=scheduler, n_workers=n_workers,
                                    tiles=tiles, tile_size=tile_size,
                                    batch_size=batch_size, refine=refine,
-                                   repot_params=repot_params, random_state=random_state, connect_timeout=connect_timeout,
+                                   repot_params=repot_params, random_state=random_state,
+                                   connect_timeout=connect_timeout,
                                    progress=progress, on_scan=on_scan, **params)
         if rec is not None:
             model = res.kernel_map if res.kernel_map is not None else res.tiles
@@ -588,6 +597,13 @@ def check_command_options(command: str, **options: Any) -> dict:
         for name in ("tile_size", "fill_spacing", "connect_timeout"):
             if name in o:
                 check_positive(name, o[name])
+        from .transport.target import check_refine
+
+        refine = check_refine(o.get("refine", "none"))
+        if "fill_spacing" in o and refine != "batch":
+            raise ValidationError(
+                f"fill_spacing applies to the batch refinement: allowed with refine='batch' "
+                f"(--refine batch), got refine={o.get('refine', 'none')!r}")
     elif command == "export":
         from .export import check_export_options
 

@@ -561,12 +561,12 @@ def atoms_build(sources: list[Path] = typer.Argument(..., help="source scan data
 def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
              atoms: Path = typer.Option(..., "--atoms", help="atom dictionary file"),
              out: Path = typer.Option(..., "--out", help="kernel map file to write (.npz)"),
-             refine: bool = typer.Option(False, help="RePOT: the transported weights as the "
-                                         "prior of a BHM updated online, scan by scan"),
-             batch: bool = typer.Option(False, "--batch", help="with --refine: the batch "
-                                        "RePOT of the whole transported map (repot-batch)"),
+             refine: str = typer.Option(
+                 "none", help="RePOT: none (POT), online (the transported weights as the prior "
+                 "of a BHM updated scan by scan) or batch (the batch RePOT of the whole "
+                 "transported map)"),
              fill_spacing: float = typer.Option(
-                 None, help="with --refine (batch): add plain BHM kernels on a lattice of this "
+                 None, help="with --refine batch: add plain BHM kernels on a lattice of this "
                  "spacing [m] where the transport left gaps, e.g. beyond the 20 m sector radius"),
              fmt: str = typer.Option(None, "--format", help=FORMAT_HELP),
              seed: int = typer.Option(0, help="random seed"),
@@ -591,13 +591,10 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
     """Map a target without training: move the atoms' kernels into every scan (POT/RePOT)."""
     from .api import load_atoms, transfer_dataset
 
-    if (fill_spacing is not None or batch) and not refine:
-        _fail(PotmapError("--fill-spacing and --batch apply to the refinement: add --refine"))
-    _check("transfer", format=fmt, scheduler=scheduler, workers=workers, batch_size=batch_size,
-           tile_size=tile_size, fill_spacing=fill_spacing, connect_timeout=connect_timeout)
-    repot_params = None if fill_spacing is None else {"fill_spacing": fill_spacing}
-    mode = ("batch" if batch or fill_spacing is not None else "online") if refine else False
-    # one transfer path: serial is the synchronous scheduler (the same map, tested)
+    given = {k: v for k, v in (("fill_spacing", fill_spacing), ("scheduler", scheduler),
+                               ("tile_size", tile_size)) if v is not None}
+    _check("transfer", format=fmt, workers=workers, batch_size=batch_size, refine=refine,
+           connect_timeout=connect_timeout, **given)
     plain = scheduler is None and tiles is None and rerun is None and not resume
 
     bar = None
@@ -620,13 +617,13 @@ def transfer(target: Path = typer.Argument(..., help="target scan dataset"),
                 if hasattr(model, "hinges"):  # the kernel map (not a tile store)
                     saved.append(model.save(out))
                 live_opts["on_final"] = on_final
-        res = transfer_dataset(ds, load_atoms(atoms), refine=mode, live=live_opts,
+        res = transfer_dataset(ds, load_atoms(atoms), refine=refine, live=live_opts,
                                scheduler="sync" if scheduler is None else scheduler,
                                n_workers=workers, batch_size=batch_size, tiles=tiles,
                                tile_size=tile_size,
                                resume=resume, rerun=rerun, random_state=seed,
                                connect_timeout=connect_timeout, progress=progress,
-                               repot_params=repot_params)
+                               fill_spacing=fill_spacing)
         path = saved[0] if saved else res.kernel_map.save(out)
     except _ERRORS as exc:
         if bar is not None:

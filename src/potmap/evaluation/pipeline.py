@@ -11,6 +11,7 @@ then.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -62,12 +63,15 @@ def run_sequential(plan: EvaluationPlan, absorb: Callable[[int], int],
     """Drive a sequential model over ``plan``: ``absorb(i)`` takes stream element ``i`` (and
     returns how many training items it added), ``predict(test)`` is called at each checkpoint.
 
-    The old entry, kept for the transport's callers: a thin wrapper over
-    :func:`potmap.models.driver.drive` (``feed=`` the ``absorb``), which new code calls
-    directly.
+    Deprecated (removed in the next release): a thin wrapper over
+    :func:`potmap.models.driver.drive` (``feed=`` the ``absorb``), which potmap itself and new
+    code call directly.
 
     Returns ``(p per checkpoint, ms per element, wall seconds of the absorbs, n_train)``.
     """
+    warnings.warn("potmap.evaluation.pipeline.run_sequential is deprecated and will be removed "
+                  "in the next release; use potmap.models.driver.drive(model, ScanStream(...), "
+                  "checkpoints=..., score=...)", DeprecationWarning, stacklevel=2)
     r = drive(None, ScanStream(n=len(plan)),
               checkpoints=list(zip(plan.stream_lengths, plan.tests, strict=True)),
               score=lambda _model, test: predict(test), progress=progress,

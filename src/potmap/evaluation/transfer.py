@@ -18,7 +18,8 @@ import numpy as np
 from .._validation import check_in
 from ..data.splits import EvaluationPlan
 from ..errors import ValidationError
-from .pipeline import Run, run_sequential
+from ..models.driver import ScanStream, drive
+from .pipeline import Run
 
 __all__ = ["run_transfer", "TRANSFER_MODELS"]
 
@@ -51,11 +52,7 @@ def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: in
     pt = ParameterTransport(atoms, cfg, **run).prepare()
     state = {"refine_s": 0.0, "n_train": 0, "km": None}
 
-    def absorb(i: int) -> int:
-        pt.partial_fit(scans[i], scan_index=int(idx[i]))
-        return int(scans[i].n_beams)
-
-    def predict(test):
+    def predict(_, test):
         km = pt.kernel_map_
         if model == "repot-batch":
             k = len(pt.adapt_ms_per_scan_)
@@ -69,7 +66,9 @@ def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: in
         state["km"] = km
         return km.predict_proba(test.X)[:, 1] if len(km) else np.full(len(test), 0.5)
 
-    p, _, _, n_beams = run_sequential(plan, absorb, predict, progress)
+    r = drive(pt, ScanStream(scans, index=idx), checkpoints=_checkpoints(plan), score=predict,
+              progress=progress)
+    p, n_beams = r.scores, r.n_train
     pt.warn_unconverged()
     fit_s = time.perf_counter() - t_all
     n_scans = max(1, len(plan))
@@ -91,6 +90,10 @@ def run_transfer(plan: EvaluationPlan, model: str, atoms, params: dict, seed: in
     return Run(p, np.asarray(pt.adapt_ms_per_scan_), fit_s, n_train, km, extra)
 
 
+def _checkpoints(plan: EvaluationPlan) -> list:
+    return list(zip(plan.stream_lengths, plan.tests, strict=True))
+
+
 def _run_online(plan: EvaluationPlan, atoms, params: dict, repot_params: dict, seed: int,
                 progress) -> Run:
     """Online RePOT over ``plan``: the same training points as BHM, scan by scan."""
@@ -104,18 +107,10 @@ def _run_online(plan: EvaluationPlan, atoms, params: dict, repot_params: dict, s
     t0 = time.perf_counter()
     est = OnlineRePOT(atoms, transport_params=tp, **rp).prepare()
     setup_s = time.perf_counter() - t0
-    scans, idx = plan.train_scans, plan.train_index
-    it = plan.iter_train_points()
-
-    def absorb(i: int) -> int:
-        pts = next(it)
-        est.partial_fit(scans[i], pts.X, pts.y, scan_index=int(idx[i]))
-        return len(pts)
-
-    def predict(test):
-        return est.predict_proba(test.X)[:, 1]
-
-    p, times, fit_s, n_train = run_sequential(plan, absorb, predict, progress)
+    # the same training points as BHM, drawn scan by scan (timed with each step)
+    stream = ScanStream(plan.train_scans, plan.iter_train_points(), plan.train_index)
+    r = drive(est, stream, checkpoints=_checkpoints(plan), progress=progress)
+    p, times, fit_s, n_train = r.scores, r.times_ms, r.fit_s, r.n_train
     pt = est.transport_
     pt.warn_unconverged()
     ch = pt.choices_

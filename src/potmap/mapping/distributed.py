@@ -368,12 +368,9 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         scans = res["scans"]
         if store is not None:
             store.add(_concat_scans([km for _, km, _ in scans]), scan_ids=[i for i, _, _ in scans])
-        for i, km, t in scans:
-            run.reduce(target, i, km, aggregate=store is None)
-            if on_scan is not None:
-                on_scan(i, target[i], km)
-            ids.append(i)
-            ms.append(t)
+        run.reduce_batch(target, res, aggregate=store is None, on_scan=on_scan)
+        ids.extend(i for i, _, _ in scans)
+        ms.extend(t for _, _, t in scans)
         stats["hq_unconverged"] += res["hq_unconverged"]
         stats["rank_unconverged"] += res["rank_unconverged"]
         state["done"] += len(scans)

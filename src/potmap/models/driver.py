@@ -17,7 +17,9 @@ scan, optionally its labelled training points and its scan index), and for every
      its points, like :class:`~potmap.transport.OnlineRePOT`;
 
    a step without the points its model needs has them sampled from its scan
-   (:func:`potmap.data.scan_to_points`, one generator for the whole stream);
+   (:func:`potmap.data.scan_to_points`, one generator for the whole stream), except for a
+   ``"both"`` model whose ``X`` and ``y`` are optional: it gets the scan alone and draws
+   them itself;
 3. times the step (milliseconds, from asking the stream for it to the end of the fit, so the
    sampling of its points is included, whether the stream or the driver samples them), then
    calls ``on_step(i, step, model, ms)`` and ``progress(i + 1, n)``.
@@ -173,6 +175,12 @@ def _takes_index(model: Any) -> bool:
     return "scan_index" in inspect.signature(model.partial_fit).parameters
 
 
+def _points_optional(model: Any) -> bool:
+    """Whether ``model.partial_fit(scan, X, y)`` may be called without ``X`` and ``y``."""
+    ps = inspect.signature(model.partial_fit).parameters
+    return all(ps[k].default is not inspect.Parameter.empty for k in ("X", "y") if k in ps)
+
+
 def _predict(model, target) -> np.ndarray:
     """The default score of a checkpoint: P(occupied) at the target's points."""
     return model.predict_proba(target.X)[:, 1]
@@ -202,6 +210,7 @@ class _Feeder:
     def __init__(self, model, form: str, sampling: dict, random_state):
         self.model, self.form, self.sampling = model, form, sampling
         self.with_index = form != "points" and _takes_index(model)
+        self.samples_itself = form == "both" and _points_optional(model)
         self._random_state, self._rng = random_state, None
 
     def points(self, step: Step, i: int) -> LabelledPoints:
@@ -238,6 +247,11 @@ class _Feeder:
         if self.form == "scan":
             m.partial_fit(step.scan, **kw)
             return int(step.scan.n_beams)
+        if step.points is None and self.samples_itself:
+            # a model that draws a scan's points itself when given none (OnlineRePOT, seeded
+            # per scan) is left to do so
+            m.partial_fit(step.scan, **kw)
+            return 0
         pts = self.points(step, i)
         m.partial_fit(step.scan, pts.X, pts.y, **kw)
         return len(pts)

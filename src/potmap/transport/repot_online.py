@@ -63,6 +63,7 @@ from ..errors import FileFormatError, NotFittedError, ValidationError
 from ..features import gamma_to_lengthscale, rbf_features
 from ..io.atomic import load_npz, read_header, save_npz
 from ..models.bhm import BayesianHilbertMap
+from ..models.driver import ScanStream, drive
 from ..models.kernel_map import KernelMap
 from ..models.predictive import ProbitPredictions
 from .atoms import AtomDictionary
@@ -221,13 +222,7 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
             raise ValidationError(f"points must have one entry per scan ({len(scans)}), got "
                                   f"{len(points)}")
         self._setup()
-        for i, s in enumerate(scans):
-            if points is None:
-                self.partial_fit(s, scan_index=i)
-            else:
-                self.partial_fit(s, points[i].X, points[i].y, scan_index=i)
-            if progress is not None:
-                progress(i + 1, len(scans))
+        drive(self, ScanStream(scans, points), progress=progress)
         return self
 
     def partial_fit(self, scan: Scan, X=None, y=None, *, scan_index: int | None = None

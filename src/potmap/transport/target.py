@@ -8,7 +8,8 @@ and the scan itself; the client then reduces every scan **in scan order**
 (:meth:`TargetTransfer.reduce`): the kernels are aggregated (POT), or absorbed with the scan's
 training points by online RePOT, whose points for scan ``i`` are drawn from
 ``default_rng([seed, 31, i])`` (whatever ran before). The serial transfer is this loop with
-the batches run one after another, so it equals a Dask run for the same seed, bit for bit.
+each scan a batch of one, driven by :func:`potmap.models.driver.drive`, so it equals a Dask
+run for the same seed, bit for bit.
 
 Which scans are transported (keyframes, ``KeyframeConfig(keyframe_novelty=...)``, by scan) is
 decided in the client, in scan order, before any batch runs (:meth:`TargetTransfer.plan`):
@@ -47,6 +48,7 @@ from .._validation import check_int
 from ..data.sampling import scan_to_points
 from ..data.scan import Scan, ScanSequence
 from ..errors import ValidationError
+from ..models.driver import drive
 from ..models.kernel_map import KernelMap
 from .atoms import AtomDictionary
 from .keyframes import Keyframes
@@ -178,6 +180,7 @@ class TargetTransfer:
                                             **self.settings).prepare()   # checks every setting
         self._refuse_order_dependent(cfg)
         self._keyframes = Keyframes(cfg.keyframes, self.transport.radius_)
+        self._n_keyframes = 0
 
     @staticmethod
     def _refuse_order_dependent(cfg) -> None:
@@ -211,14 +214,19 @@ class TargetTransfer:
                                   f"{len(self.points)}")
         return target
 
-    def plan(self, target: ScanSequence) -> np.ndarray:
-        """Which scans are transported (keyframes decided in scan order; all without them)."""
-        go = np.ones(len(target), dtype=bool)
-        n = 0
-        for i, s in enumerate(target):
-            go[i] = not self._keyframes.skip(s, n)
-            n += int(go[i])
+    def is_keyframe(self, scan: Scan) -> bool:
+        """Whether ``scan``, the next scan in order, is transported (keyframes decided in scan
+        order from the scans' hits; every scan without keyframes)."""
+        go = not self._keyframes.skip(scan, self._n_keyframes)
+        self._n_keyframes += int(go)
         return go
+
+    def plan(self, target: ScanSequence) -> np.ndarray:
+        """Which scans of ``target`` are transported, decided in scan order before any batch
+        runs (:meth:`is_keyframe`)."""
+        planner = _Planner(self, len(target))
+        drive(planner, target)
+        return planner.go
 
     @staticmethod
     def batches(indices, batch_size: int) -> list[list[int]]:
@@ -258,28 +266,50 @@ class TargetTransfer:
                             repot_params=self.repot_params)
         return km
 
-    def run_serial(self, target, *, batch_size: int = 8,
-                   progress: Callable[[int, int], None] | None = None,
+    def reduce_batch(self, target: ScanSequence, result: dict, *, aggregate: bool = True,
+                     on_scan: Callable[[int, Scan, KernelMap], None] | None = None) -> None:
+        """A batch's :func:`transport_batch` result reduced scan by scan, in scan order
+        (:meth:`reduce`), with ``on_scan(index, scan, kernels)`` after each."""
+        for i, km, _ in result["scans"]:
+            self.reduce(target, i, km, aggregate=aggregate)
+            if on_scan is not None:
+                on_scan(i, target[i], km)
+
+    def run_serial(self, target, *, progress: Callable[[int, int], None] | None = None,
                    on_scan: Callable[[int, Scan, KernelMap], None] | None = None) -> KernelMap:
-        """The whole transfer in this process: every batch transported, then reduced."""
+        """The whole transfer in this process, scan by scan (the scan driver): each scan
+        transported as a batch of one, then reduced."""
         target = self.check(target)
-        go = self.plan(target)
-        done = 0
-        for batch in self.batches(range(len(target)), batch_size):
-            res = transport_batch(self.transport, [(i, target[i], bool(go[i])) for i in batch])
-            for i, km, _ in res["scans"]:
-                self.reduce(target, i, km)
-                if on_scan is not None:
-                    on_scan(i, target[i], km)
-            done += len(batch)
-            if progress is not None:
-                progress(done, len(target))
+        drive(_Serial(self, target, on_scan), target, progress=progress)
         self.transport.warn_unconverged()
         return self.finish(target)
 
 
+class _Planner:
+    """Keyframe decisions of a target, fed scan by scan by the scan driver."""
+
+    def __init__(self, run: TargetTransfer, n: int) -> None:
+        self.run, self.go = run, np.ones(n, dtype=bool)
+
+    def partial_fit(self, scan: Scan, scan_index: int) -> None:
+        self.go[scan_index] = self.run.is_keyframe(scan)
+
+
+class _Serial:
+    """The serial transfer as a model the scan driver feeds: each scan transported by
+    :func:`transport_batch` (a batch of one), then reduced in order."""
+
+    def __init__(self, run: TargetTransfer, target: ScanSequence, on_scan) -> None:
+        self.run, self.target, self.on_scan = run, target, on_scan
+
+    def partial_fit(self, scan: Scan, scan_index: int) -> None:
+        run = self.run
+        res = transport_batch(run.transport, [(scan_index, scan, run.is_keyframe(scan))])
+        run.reduce_batch(self.target, res, on_scan=self.on_scan)
+
+
 def transfer(target, atoms: AtomDictionary, refine="none", *, points=None,
-             repot_params: dict | None = None, random_state=0, batch_size: int = 8,
+             repot_params: dict | None = None, random_state=0,
              progress: Callable[[int, int], None] | None = None, **params) -> KernelMap:
     """Map a target without training: POT, or RePOT (online or batch), in this process.
 
@@ -301,10 +331,8 @@ def transfer(target, atoms: AtomDictionary, refine="none", *, points=None,
         Keyword parameters of :class:`OnlineRePOT` (online) or :class:`RePOT` (batch).
     random_state : int, Generator or None
         Resolved to one integer seed (scan ``i`` draws from it and the scan).
-    batch_size : int, default 8
-        Scans transported before they are reduced (the results do not depend on it).
     progress : callable, optional
-        ``progress(done, total)`` after each batch.
+        ``progress(done, total)`` after each scan.
     **params
         Keyword parameters of :class:`~potmap.transport.pot.ParameterTransport` (``config``,
         a step's config by its name, ``n_jobs``, ``n_threads``).
@@ -326,4 +354,4 @@ def transfer(target, atoms: AtomDictionary, refine="none", *, points=None,
     """
     run = TargetTransfer(atoms, refine=refine, repot_params=repot_params, points=points,
                          random_state=random_state, params=params)
-    return run.run_serial(target, batch_size=batch_size, progress=progress)
+    return run.run_serial(target, progress=progress)
