@@ -12,8 +12,8 @@ from conftest import no_return_scans
 from potmap.data import LabelledPoints, scan_to_points, scans_to_points
 from potmap.data.splits import make_plan
 from potmap.errors import ValidationError
-from potmap.evaluation.pipeline import run_sequential
 from potmap.evaluation.runner import evaluate
+from potmap.evaluation.runs import run_sequential
 from potmap.models import BayesianHilbertMap
 from potmap.models.driver import ScanStream, Step, drive, feed_form
 from potmap.models.knn import KNNVote

@@ -22,8 +22,8 @@ from potmap.data.splits import (
 )
 from potmap.errors import ValidationError
 from potmap.evaluation import compute_metrics
-from potmap.evaluation.pipeline import run_sequential
 from potmap.evaluation.runner import evaluate
+from potmap.evaluation.runs import run_sequential
 from potmap.io import save_scans
 from potmap.models.knn import KNNVote
 from potmap.sim import simulate

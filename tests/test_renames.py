@@ -93,6 +93,13 @@ def test_abhm_tiles_module_is_regions():
     ("potmap.models.placed_kernels", "potmap.models.bhm.placed", ["PlacedKernels"]),
     ("potmap.models.bhm_kernel_map", "potmap.models.bhm.to_kernel_map", ["kernel_map_of"]),
     ("potmap.transport.repot", "potmap.models.repot", ["RePOT", "point_ids", "refine_map"]),
+    ("potmap.transport.mapping", "potmap.transport.displacement",
+     ["barycentric_map", "nearest_displacement", "knn_displacement", "out_of_sample_map",
+      "OOS_MAPS", "SinkhornTransport"]),
+    ("potmap.evaluation.pipeline", "potmap.evaluation.runs",
+     ["Run", "run_sequential", "test_train_distances"]),
+    ("potmap.evaluation.transfer", "potmap.evaluation.transport_runs",
+     ["TRANSFER_MODELS", "run_transfer"]),
 ])
 def test_moved_modules_are_aliases(old, new, names):
     target = importlib.import_module(new)
@@ -125,7 +132,9 @@ def test_bhm_package_reexports_the_estimator(no_warnings):
 #: the deprecation aliases of renamed modules: potmap itself never imports one
 DEPRECATED_MODULES = {"potmap.models.abhm.tiles", "potmap.models.bhm_full",
                       "potmap.models.bhm_files", "potmap.models.placed_kernels",
-                      "potmap.models.bhm_kernel_map", "potmap.transport.repot"}
+                      "potmap.models.bhm_kernel_map", "potmap.transport.repot",
+                      "potmap.transport.mapping", "potmap.evaluation.pipeline",
+                      "potmap.evaluation.transfer"}
 
 
 def test_potmap_imports_no_deprecated_module():
@@ -149,3 +158,27 @@ def test_the_doctest_run_skips_every_deprecated_module():
     skipped = {p.removesuffix(".py").replace("/", ".") for p in conf.collect_ignore}
     assert skipped == DEPRECATED_MODULES
     assert all((src / p).is_file() for p in conf.collect_ignore)
+
+
+def test_the_transfer_module_moved_and_the_function_stays():
+    """``potmap.transport.transfer`` is the function; the module of that name is ``pot``, its
+    old path an alias that warns (and leaves the function in place)."""
+    import potmap.transport as transport
+    from potmap.transport import pot, target
+
+    with pytest.warns(DeprecationWarning, match=r"potmap\.transport\.transfer is deprecated.*"
+                                                r"potmap\.transport\.pot"):
+        from potmap.transport.transfer import ParameterTransport
+    assert ParameterTransport is pot.ParameterTransport
+    assert transport.transfer is target.transfer and callable(transport.transfer)
+    with pytest.warns(DeprecationWarning, match=r"repot_online\.transfer is deprecated"):
+        from potmap.transport.repot_online import transfer
+    assert transfer is target.transfer
+
+
+def test_distributed_torch_threads_is_n_threads(no_warnings):
+    from potmap.mapping.distributed import distributed_transfer
+
+    with pytest.warns(DeprecationWarning, match=r"torch_threads=\) is deprecated.*n_threads="):
+        with pytest.raises(ValidationError, match="n_threads must be >= 1"):
+            distributed_transfer([], None, scheduler="sync", torch_threads=0)

@@ -13,9 +13,9 @@ import sys
 import numpy as np
 
 from ..models.model_files import LOADERS
-from .pipeline import Run
 from .registry import register_model, signature_options
-from .transfer import run_transfer
+from .runs import Run
+from .transport_runs import run_transfer
 
 __all__ = ["describe_kernels"]
 

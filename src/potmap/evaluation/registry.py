@@ -195,7 +195,7 @@ def register_model(name: str, factory: Callable[..., Any], *, input: str = "poin
         returning the fitted model.
     run : callable, optional
         How evaluate runs it, instead of by ``input``: ``run(plan, params, *, seed, progress,
-        atoms)`` returning a :class:`~potmap.evaluation.pipeline.Run`.
+        atoms)`` returning a :class:`~potmap.evaluation.runs.Run`.
     describe : callable, optional
         ``describe(model) -> dict``: what ``potmap info`` prints for its fitted models.
     types : callable, optional

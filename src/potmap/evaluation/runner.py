@@ -27,9 +27,9 @@ from ..data.splits import EvaluationPlan, make_plan
 from ..errors import ValidationError
 from ..models.driver import ScanStream, drive, feed_form
 from .metrics import Metrics, compute_metrics, reliability
-from .pipeline import Run, test_train_distances
 from .registry import ModelSpec, check_model_params, make_model, model_names, model_spec
-from .transfer import TRANSFER_MODELS
+from .runs import Run, test_train_distances
+from .transport_runs import TRANSFER_MODELS
 
 __all__ = ["EvaluationResult", "evaluate", "evaluate_transfer", "make_model", "MODELS",
            "SEQUENTIAL", "raster", "time_query", "test_train_distances"]

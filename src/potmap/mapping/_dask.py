@@ -60,7 +60,7 @@ class _Dask:
     """The client side of one run: connect or start a cluster, submit, clean up."""
 
     def __init__(self, scheduler, n_workers: int, threads_per_worker: int,
-                 connect_timeout: float, torch_threads: int | None) -> None:
+                 connect_timeout: float, n_threads: int | None) -> None:
         self.scheduler = scheduler
         self.cluster = None
         self.client = None
@@ -69,13 +69,13 @@ class _Dask:
         distributed = _import_distributed()
         try:
             self._connect(distributed, scheduler, n_workers, threads_per_worker,
-                          connect_timeout, torch_threads)
+                          connect_timeout, n_threads)
         except BaseException:
             self.close()
             raise
 
     def _connect(self, distributed, scheduler, n_workers, threads_per_worker, connect_timeout,
-                 torch_threads) -> None:
+                 n_threads) -> None:
         if not isinstance(scheduler, str):
             self.client = scheduler
             self.own_client = False
@@ -104,11 +104,11 @@ class _Dask:
                 f"the Dask scheduler {self.address} has no workers after connect_timeout="
                 f"{connect_timeout:g} s ({exc}); start workers with 'dask worker "
                 f"{self.address}'") from None
-        if torch_threads is not None:
+        if n_threads is not None:
             if scheduler == "local":
-                self._torch_restore = set_torch_threads(torch_threads)  # shared process
+                self._torch_restore = set_torch_threads(n_threads)  # shared process
             else:
-                self.client.run(set_torch_threads, torch_threads)
+                self.client.run(set_torch_threads, n_threads)
 
     @property
     def address(self) -> str:

@@ -271,7 +271,8 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     connect_timeout : float, default 10
         Seconds to wait for a ``tcp://`` scheduler to answer and for a first worker.
     n_threads : int or None, default 1
-        torch intra-op threads per worker (``torch_threads=`` of earlier releases), set with ``torch.set_num_threads`` on the workers
+        torch intra-op threads per worker (``torch_threads=`` of earlier releases), set with
+        ``torch.set_num_threads`` on the workers
         (for ``"sync"`` and ``"local"`` in this process, and restored afterwards). One thread
         per worker is the fastest at these problem sizes, and much faster on a loaded machine
         (OpenMP threads of one solve wait for each other). None leaves them as they are.

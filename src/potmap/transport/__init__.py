@@ -26,7 +26,7 @@ target's training beams (RePOT).
 * ``RePOT`` (the batch refinement, ``repot-batch``), from :mod:`potmap.models.repot`: it
   refines any :class:`~potmap.models.kernel_map.KernelMap` and uses nothing of the transport.
 
-Scoring them on held-out beams lives in :mod:`potmap.evaluation.transfer`.
+Scoring them on held-out beams lives in :mod:`potmap.evaluation.transport_runs`.
 
 Examples
 --------
