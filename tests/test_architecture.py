@@ -161,3 +161,65 @@ def test_no_private_name_crosses_a_package(tmp_path):
     (pkg / "a" / "x.py").write_text("def _secret():\n    return 1\n")
     (pkg / "b" / "y.py").write_text("from ..a.x import _secret\nfrom . import _z\n")
     assert _private_imports_across_packages(pkg) == ["b/y.py: _secret from a.x"]
+
+
+def test_every_estimator_shares_the_parameter_protocol():
+    """``ParamsMixin`` (get_params / set_params from the constructor) is shared by every
+    estimator: each potmap model and the transport's classes that are fitted."""
+    from potmap._base import ParamsMixin
+    from potmap.models import BayesianHilbertMap
+    from potmap.models.abhm import AutomorphingHilbertMap, TiledABHM
+    from potmap.models.knn import KNNVote
+    from potmap.models.octomap import OctoMapBaseline
+    from potmap.models.repot import RePOT
+    from potmap.transport import OnlineRePOT, ParameterTransport, SinkhornTransport
+
+    for cls in (BayesianHilbertMap, AutomorphingHilbertMap, TiledABHM, KNNVote, OctoMapBaseline,
+                RePOT, OnlineRePOT, ParameterTransport, SinkhornTransport):
+        assert issubclass(cls, ParamsMixin), cls.__name__
+        names = cls._param_names()
+        assert names and "self" not in names, cls.__name__
+
+
+def _walk_here(node):
+    """The nodes of ``node``'s own body, not those of functions defined in it (a hook that a
+    loop hands to the driver is not a loop of its own)."""
+    import ast
+
+    todo = [node]
+    while todo:
+        n = todo.pop()
+        yield n
+        todo.extend(c for c in ast.iter_child_nodes(n)
+                    if not isinstance(c, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
+
+
+def test_scan_stream_loops_are_the_three_named(graph):
+    """At most three places in src/ drive models over a scan stream: the scan driver, a Dask
+    batch and its in-order reduction (``docs/architecture.md``, "One pipeline"). A loop that
+    calls ``partial_fit`` or transports scan by scan anywhere else fails this test."""
+    import ast
+
+    allowed = {("models/driver.py", "_Feeder.__call__"),
+               ("transport/target.py", "transport_batch"),
+               ("transport/target.py", "TargetTransfer.reduce_batch")}
+    src = Path(__file__).resolve().parents[1] / "src" / "potmap"
+    found = set()
+    for path in src.rglob("*.py"):
+        tree = ast.parse(path.read_text())
+        rel = path.relative_to(src).as_posix()
+
+        def visit(node, where, rel=rel):
+            for child in ast.iter_child_nodes(node):
+                name = where
+                if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                    name = f"{where}.{child.name}" if where else child.name
+                if isinstance(child, ast.For):
+                    calls = {n.func.attr for n in _walk_here(child) if isinstance(n, ast.Call)
+                             and isinstance(n.func, ast.Attribute)}
+                    if calls & {"partial_fit", "transfer_scan", "reduce", "absorb"}:
+                        found.add((rel, name))
+                visit(child, name, rel)
+
+        visit(tree, "")
+    assert found <= allowed, sorted(found - allowed)

@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from .._base import ParamsMixin
 from .._validation import check_points, check_positive
 from ..data.sampling import free_length
 from ..data.scan import Scan
@@ -128,7 +129,7 @@ class _SparseCells:
         return out
 
 
-class OctoMapBaseline:
+class OctoMapBaseline(ParamsMixin):
     """Occupancy map of 2-D scans in an OctoMap octree (log-odds updates, clamping).
 
     ``__init__`` only stores its arguments; they are checked by :meth:`fit` and

@@ -33,6 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from .._base import ParamsMixin
 from .._validation import (
     check_instance,
     check_int,
@@ -71,7 +72,7 @@ def _pad_extra(v: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([v, pad])
 
 
-class RePOT:
+class RePOT(ParamsMixin):
     """Refined parameter optimal transport (weights only, transported prior).
 
     Parameters

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from .._base import ParamsMixin
 from .._validation import check_in, check_int, check_points, check_positive
 from ..errors import NotFittedError, ValidationError
 from .sinkhorn import DEFAULT_MEMORY_BUDGET, SinkhornResult, sinkhorn_points
@@ -140,7 +141,7 @@ def _check_oos(H, Xs, Ts):
     return H, Xs, Ts
 
 
-class SinkhornTransport:
+class SinkhornTransport(ParamsMixin):
     """Entropic OT domain adaptation in the style of POT's ``ot.da.SinkhornTransport``.
 
     Parameters
@@ -198,10 +199,10 @@ class SinkhornTransport:
         self.memory_budget = memory_budget
         self.warn = warn
 
-    def get_params(self, deep: bool = True) -> dict:
-        return {k: getattr(self, k) for k in (
-            "reg_e", "max_iter", "tol", "norm", "out_of_sample_map", "k", "eps_scaling",
-            "dtype", "memory_budget", "warn")}
+    @classmethod
+    def _param_names(cls) -> tuple[str, ...]:
+        # ``reg`` is only another spelling of ``reg_e`` (POT's name), not a parameter of its own
+        return tuple(n for n in super()._param_names() if n != "reg")
 
     def fit(self, Xs, Xt, a=None, b=None) -> SinkhornTransport:
         """Solve the entropic OT problem between ``Xs`` (weights ``a``) and ``Xt`` (``b``)."""

@@ -279,7 +279,7 @@ class ParameterTransport(ParamsMixin):
         if not hasattr(self, "_agg"):
             self._setup()
 
-    # ------------------------------------------------------------------ session
+    # ------------------------------------------------------------------ the run
     @property
     def coupling_eps_(self) -> tuple[float, float]:
         self._check_set_up()

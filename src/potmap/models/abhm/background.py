@@ -30,6 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...errors import ValidationError
+from ..driver import ScanStream, drive
 from ..kernel_map import KernelMap
 
 __all__ = ["BACKGROUNDS", "background_params", "chunks", "fit_background", "fixed_geometry"]
@@ -105,6 +106,12 @@ def fit_background(X: np.ndarray, y: np.ndarray, kind: str, cutoff: float,
     from ..bhm import BayesianHilbertMap
 
     bhm = BayesianHilbertMap(**background_params(kind, cutoff))
-    for sl in chunks(X.shape[0], groups):
-        bhm.partial_fit(X[sl], y[sl])
+    # one step per slice (a scan's points with scan ids), walked by the scan driver
+    slices = list(chunks(X.shape[0], groups))
+
+    def feed(model, step, i: int) -> int:
+        model.partial_fit(X[slices[i]], y[slices[i]])
+        return int(y[slices[i]].shape[0])
+
+    drive(bhm, ScanStream(n=len(slices)), feed=feed)
     return fixed_geometry(bhm.to_kernel_map(untouched="lattice"))
