@@ -140,8 +140,8 @@ def test_bhm_scan_update_matches_a_dense_reference():
     bhm = BayesianHilbertMap(scan_n_iter=4, precision_discount=1.0).partial_fit(X, y)
     blocks = bhm._blocks()
     Phi = np.hstack([g.features(X).toarray() for g, _ in blocks] + [np.ones((250, 1))])
-    p0 = np.concatenate([np.full(g.n_hinges, bhm._validated()["prior_var"] ** -1.0)
-                         if i == 0 else np.full(g.n_hinges, 1.0 / bhm._validated()["coarse"][2])
+    p0 = np.concatenate([np.full(g.n_hinges, bhm.checked_params()["prior_var"] ** -1.0)
+                         if i == 0 else np.full(g.n_hinges, 1.0 / bhm.checked_params()["coarse"][2])
                          for i, (g, _) in enumerate(blocks)] + [[1.0 / bhm.prior_var]])
     m, xi = np.zeros(Phi.shape[1]), np.sqrt(Phi ** 2 @ (1.0 / p0))
     for _ in range(4):

@@ -67,7 +67,7 @@ def _lengthscale(gamma: float) -> float:
 
 
 def _bhm_used(params: dict) -> dict:
-    p = _bhm(**params)._validated()
+    p = _bhm(**params).checked_params()
     return {"hinge_spacing": p["spacing"], "lengthscale": _lengthscale(p["gamma"]),
             "prior_var": p["prior_var"]}
 

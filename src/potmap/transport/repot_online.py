@@ -191,7 +191,7 @@ class OnlineRePOT(ProbitPredictions, ParamsMixin):
         self._mv = check_at_most("min_var", check_positive("min_var", self.min_var),
                                  "prior_var", pv)
         bhm = BayesianHilbertMap(**self._bhm_params())
-        bhm._validated()  # every BHM parameter checked now, not at the first scan
+        bhm.checked_params()  # every BHM parameter checked now, not at the first scan
         self.bhm_ = bhm
         self.transport_ = None
         if self.atoms is not None:

@@ -212,7 +212,8 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
     # ------------------------------------------------------------------ params
 
 
-    def _validated(self) -> dict:
+    def checked_params(self) -> dict:
+        """Every parameter checked (a ValidationError names a bad one), resolved for a fit."""
         spacing = check_positive("hinge_spacing", self.hinge_spacing)
         if self.lengthscale is not None and self.gamma is not None:
             raise ValidationError("give either lengthscale or gamma, not both")
@@ -409,7 +410,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         X : (n, 2) array of points; y : (n,) array of 0/1 labels.
         """
         X, y = self._check_Xy(X, y)
-        p = self._validated()
+        p = self.checked_params()
         self._init_state(X, p)
         if getattr(self, "placed_", None) is not None:
             self.placed_.reset_to_prior()
@@ -425,7 +426,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
     def partial_fit(self, X, y) -> BayesianHilbertMap:
         """Update the posterior with one more batch (a scan): the current posterior is the prior."""
         X, y = self._check_Xy(X, y, allow_empty=True)
-        p = self._validated()
+        p = self.checked_params()
         if not hasattr(self, "mean_"):
             if X.shape[0] == 0:
                 raise ValidationError("the first partial_fit needs at least one point (X is empty)")
@@ -458,7 +459,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
                                   f"({X.shape[0]}), got {mean.shape[0]} and {var.shape[0]}")
         if not (np.isfinite(mean).all() and np.isfinite(var).all() and (var > 0).all()):
             raise ValidationError("set_prior: mean must be finite and var finite and > 0")
-        p = self._validated()
+        p = self.checked_params()
         if p["covariance"] != "diag":
             raise ValidationError(f"set_prior needs covariance='diag', got {self.covariance!r}")
         if X.shape[0] == 0:
@@ -498,7 +499,7 @@ class BayesianHilbertMap(ProbitPredictions, ParamsMixin):
         >>> m.fit([[0.0, 0.0], [3.0, 3.0]], [0, 0]).placed_.mean.round(1).tolist()
         [4.0]
         """
-        p = self._validated()
+        p = self.checked_params()
         if p["covariance"] != "diag":
             raise ValidationError(f"add_kernels needs covariance='diag', got "
                                   f"{self.covariance!r}")
