@@ -68,6 +68,7 @@ from potmap.transport import (  # noqa: E402
     AggregatorConfig,
     AtomDictionary,
     CouplingConfig,
+    HingeMapConfig,
     KeyframeConfig,
     ParameterTransport,
     RankingConfig,
@@ -244,10 +245,12 @@ def speed(atoms, target, n_scans, n_pot_scans, log):
     log(f"  authors' settings: potmap {auth['ms_per_scan']:.1f}, POT library "
         f"{auth_lib['ms_per_scan']:.1f} (sinkhorn) / {auth_log['ms_per_scan']:.1f} "
         "(sinkhorn_log) ms/scan")
-    p = pt._p
-    out["settings"] = {k: p[k] for k in ("rank_eps", "hq_eps", "hq_free_eps", "eps_units", "tol", "hq_tol",
-                                         "hq_free_tol", "rank_max_iter", "hq_max_iter",
-                                         "rank_hits", "rank_free", "hq_samples",
+    # every field by its name; the eps and the radius as the run resolved them
+    p = {**pt.config.flat(), "radius": pt.radius_}
+    p["hq_eps"], p["hq_free_eps"] = pt.coupling_eps_
+    out["settings"] = {k: p[k] for k in ("rank_eps", "hq_eps", "hq_free_eps", "eps_units", "tol",
+                                         "hq_tol", "hq_free_tol", "rank_max_iter",
+                                         "hq_max_iter", "rank_hits", "rank_free", "hq_samples",
                                          "hq_free_samples", "n_sectors", "radius")}
     out["settings"].update(n_atoms=len(atoms), n_rotations=pt.ranking.n_rotations,
                            n_beams=int(scans[0].n_beams), torch_threads=torch.get_num_threads(),
@@ -334,8 +337,8 @@ def _online_models(log_name: str, protocol: str) -> list[tuple[str, str, dict]]:
         rows += [("abhm", "abhm", {}), ("repot_batch", "repot-batch", {})]
     if log_name == "csail" and protocol in ("beams", "sparse"):
         rows += [("pot_half_cell", "pot", {"aggregator": AggregatorConfig(delta=0.125)}),
-                 ("pot_cal_walls", "pot", {"calibrate": "walls"}),
-                 ("pot_cal_self", "pot", {"calibrate": "self"}),
+                 ("pot_cal_walls", "pot", {"hinge_map": HingeMapConfig(calibrate="walls")}),
+                 ("pot_cal_self", "pot", {"hinge_map": HingeMapConfig(calibrate="self")}),
                  ("pot_keyframes", "pot",
                   {"keyframes": KeyframeConfig(keyframe_novelty=0.5)}),
                  ("repot_every_scan", "repot", {"repot_params": {
