@@ -37,7 +37,8 @@ ALLOWED_CLI_IMPORTS: set[str] = {"potmap._steps"}
 #: the layers of docs/architecture.md, bottom first: a package may import its own layer and
 #: the layers below it, never a layer above (every top-level package must be listed)
 LAYERS = [
-    {"potmap.errors", "potmap._validation", "potmap._threads", "potmap._memory", "potmap._base"},
+    {"potmap.errors", "potmap._validation", "potmap._threads", "potmap._memory", "potmap._base",
+     "potmap._config"},
     {"potmap.data"},
     {"potmap.io", "potmap.sim"},
     {"potmap.features"},

@@ -22,6 +22,7 @@ from ..features import DEFAULT_CUTOFF
 from ..io.atomic import atomic_write
 from ..models.kernel_map import KernelMap
 from ..transport.config import LEGACY_HQ_EPS
+from ..transport.target import check_seed
 from .tiles import TileStore
 
 __all__ = ["aggregate_store", "RUN_FILE"]
@@ -38,15 +39,7 @@ _REDUCE_PARAMS = ("aggregation", "delta", "precision", "window")
 
 def _check_seed(random_state) -> int:
     """Workers must all draw the same per-scan streams: resolve the seed to one integer."""
-    if isinstance(random_state, (bool, np.bool_)):
-        raise ValidationError(f"random_state must be an int, a Generator or None, got {random_state!r}")
-    if isinstance(random_state, (int, np.integer)):
-        if random_state < 0:
-            raise ValidationError(f"random_state must be >= 0, got {random_state!r}")
-        return int(random_state)
-    if random_state is None or isinstance(random_state, np.random.Generator):
-        return int(np.random.default_rng(random_state).integers(2**63))
-    raise ValidationError(f"random_state must be an int, a Generator or None, got {random_state!r}")
+    return check_seed(random_state)
 
 
 def _fingerprint_target(target: ScanSequence) -> str:

@@ -42,6 +42,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from .._config import ConfigBase
 from .._validation import (
     check_fraction,
     check_in,
@@ -62,44 +63,25 @@ __all__ = ["AggregatorConfig", "CouplingConfig", "HingeMapConfig", "KeyframeConf
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
-class _Config:
-    """What every config has: a name (the keyword of ParameterTransport), JSON, checks."""
-
-    group: ClassVar[str] = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        """The fields as a JSON-able dict (torch dtypes as ``"float32"`` / ``"float64"``)."""
-        out = {}
-        for f in fields(self):  # type: ignore[arg-type]
-            v = getattr(self, f.name)
-            if isinstance(v, torch.dtype):
-                v = str(v).removeprefix("torch.")
-            elif isinstance(v, RankReuse):
-                v = asdict(v)
-            elif isinstance(v, np.generic):  # numpy scalars (np.int64(4)) as plain numbers
-                v = v.item()
-            out[f.name] = v
-        return out
+class _Config(ConfigBase):
+    """What every config of the transport has (:class:`potmap._config.ConfigBase`), with torch
+    dtypes as ``"float32"`` / ``"float64"`` and :class:`RankReuse` as a dict in JSON."""
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]):
-        """The config of :meth:`to_dict`'s dict (unknown names raise ``ValidationError``)."""
-        names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValidationError(f"unknown {cls.group} settings {unknown}; allowed: "
-                                  f"{sorted(names)}")
-        def value(k, v):
-            if k.endswith("dtype") and isinstance(v, str):
-                return _DTYPES.get(v, v)
-            if k == "rank_reuse" and isinstance(v, dict):
-                return RankReuse(**v)
-            return v
+    def _encode(cls, name: str, value: Any) -> Any:
+        if isinstance(value, torch.dtype):
+            return str(value).removeprefix("torch.")
+        if isinstance(value, RankReuse):
+            return asdict(value)
+        return super()._encode(name, value)
 
-        return cls(**{k: value(k, v) for k, v in d.items()})
-
-    def _name(self, field: str) -> str:
-        return f"{self.group}.{field}"
+    @classmethod
+    def _decode(cls, name: str, value: Any) -> Any:
+        if name.endswith("dtype") and isinstance(value, str):
+            return _DTYPES.get(value, value)
+        if name == "rank_reuse" and isinstance(value, dict):
+            return RankReuse(**value)
+        return value
 
     def _dtype(self, field: str) -> torch.dtype:
         v = getattr(self, field)

@@ -7,10 +7,10 @@ their spellings (``rank_eps=`` is ``ranking=RankingConfig(rank_eps=...)``).
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import fields, replace
 from typing import Any
 
+from .._config import fold_flat_keywords
 from ..errors import ValidationError
 from .config import CONFIGS, FLAT, TransportConfig, legacy_coupling
 
@@ -29,32 +29,8 @@ def fold_flat(func: str, configs: dict[str, Any], flat: dict[str, Any], *, warn:
     ``ValidationError`` when the config's value is not the class default and differs from the
     flat one; where the config holds the default, the flat value wins.
     """
-    unknown = sorted(set(flat) - set(FLAT))
-    if unknown:
-        raise TypeError(f"{func}() got an unexpected keyword argument {unknown[0]!r}")
-    out = dict(configs)
-    moves: dict[str, dict[str, Any]] = {}
-    for k, v in flat.items():
-        moves.setdefault(FLAT[k], {})[k] = v
-    for group, kw in moves.items():
-        cfg = out.get(group)
-        given = cfg is not None
-        if not given:
-            cfg = (base or {}).get(group) or CONFIGS[group]()
-        default = CONFIGS[group]()
-        for k, v in kw.items():
-            have = getattr(cfg, k)
-            if given and have != getattr(default, k) and have != v:
-                raise ValidationError(f"{func}: {k}= is the deprecated spelling of "
-                                      f"{group}.{k}; give it once, got {k}={v!r} and "
-                                      f"{group}={cfg!r}")
-        out[group] = replace(cfg, **kw)
-    if warn and flat:
-        new = ", ".join(f"{FLAT[k]}={CONFIGS[FLAT[k]].__name__}({k}=...)" for k in flat)
-        warnings.warn(f"{func}({', '.join(f'{k}=' for k in flat)}) is deprecated and will be "
-                      f"removed in the next release; use {new}", DeprecationWarning,
-                      stacklevel=stacklevel)
-    return out
+    return fold_flat_keywords(func, configs, flat, classes=CONFIGS, flat_map=FLAT, base=base,
+                              strict=True, warn=warn, stacklevel=stacklevel)
 
 
 def settings_to_json(params: dict[str, Any]) -> dict[str, Any]:

@@ -32,12 +32,12 @@ True
 from __future__ import annotations
 
 import math
-import warnings
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
 import numpy as np
 
+from ..._config import ConfigBase, fold_flat_keywords
 from ..._validation import check_in, check_int, check_optional, check_points, check_positive
 from ...errors import ValidationError
 from ...features import DEFAULT_CUTOFF
@@ -54,39 +54,15 @@ INIT_WEIGHTS = ("jj", "zero")
 WEIGHT_STD = {False: 10.0, True: 3.0}
 
 
-class _Config:
-    """What every config has: a group name (the estimator's keyword), JSON, checks."""
-
-    group: ClassVar[str] = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        """The fields as a JSON-able dict (numpy scalars as plain numbers, hinges as lists)."""
-        out = {}
-        for f in fields(self):  # type: ignore[arg-type]
-            v = getattr(self, f.name)
-            if isinstance(v, np.generic):
-                v = v.item()
-            elif isinstance(v, tuple):
-                v = [list(r) if isinstance(r, tuple) else r for r in v]
-            out[f.name] = v
-        return out
+class _Config(ConfigBase):
+    """What every config of ABHM has (:class:`potmap._config.ConfigBase`), with given hinges
+    (a tuple of pairs) as lists in JSON."""
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]):
-        """The config of :meth:`to_dict`'s dict (unknown names raise ``ValidationError``)."""
-        names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValidationError(f"unknown {cls.group} settings {unknown}; allowed: "
-                                  f"{sorted(names)}")
-        return cls(**d)
-
-    def _name(self, field: str) -> str:
-        return f"{self.group}.{field}"
-
-    def check(self) -> dict[str, Any]:
-        """The checked values (by field name); a bad one raises naming ``group.field``."""
-        raise NotImplementedError
+    def _encode(cls, name: str, value: Any) -> Any:
+        if isinstance(value, tuple):
+            return [list(r) if isinstance(r, tuple) else r for r in value]
+        return super()._encode(name, value)
 
 
 def _as_points(value):
@@ -344,22 +320,8 @@ def fold_flat(func: str, configs: dict[str, Any], flat: dict[str, Any], *, warn:
     >>> out["objective"].n_steps, out["objective"].tol
     (9, 0.01)
     """
-    unknown = sorted(set(flat) - set(FLAT))
-    if unknown:
-        raise TypeError(f"{func}() got an unexpected keyword argument {unknown[0]!r}")
-    out = dict(configs)
-    moves: dict[str, dict[str, Any]] = {}
-    for k, v in flat.items():
-        moves.setdefault(FLAT[k], {})[k] = v
-    for group, kw in moves.items():
-        cfg = out.get(group)
-        out[group] = replace(CONFIGS[group]() if cfg is None else cfg, **kw)
-    if warn and flat:
-        new = ", ".join(f"{FLAT[k]}={CONFIGS[FLAT[k]].__name__}({k}=...)" for k in flat)
-        warnings.warn(f"{func}({', '.join(f'{k}=' for k in flat)}) is deprecated and will be "
-                      f"removed in the next release; use {new}", DeprecationWarning,
-                      stacklevel=stacklevel)
-    return out
+    return fold_flat_keywords(func, configs, flat, classes=CONFIGS, flat_map=FLAT,
+                              strict=False, warn=warn, stacklevel=stacklevel)
 
 
 def grouped_params(params: dict[str, Any], *, base: dict[str, Any] | None = None
