@@ -19,7 +19,7 @@ import numpy as np
 from .._validation import check_positive
 from ..errors import ValidationError
 
-__all__ = ["Scan", "ScanSequence", "NO_RETURN_QUANTILE"]
+__all__ = ["Scan", "ScanSequence", "NO_RETURN_QUANTILE", "as_scan_sequence"]
 
 #: a beam without a return is credited free up to this quantile of its scan's hit ranges
 #: (:meth:`Scan.reach`; chosen on the dev logs: docs/defaults.md, "Beams without a return")
@@ -226,3 +226,28 @@ class ScanSequence(Sequence):
 
     def __repr__(self) -> str:
         return f"ScanSequence(n_scans={len(self)}, source={self.source!r})"
+
+
+def as_scan_sequence(target, name: str = "target") -> ScanSequence:
+    """``target`` as a non-empty ScanSequence: a Scan or a list of Scan is wrapped; anything
+    else, or no scan at all, raises ``ValidationError`` naming ``name``.
+
+    Examples
+    --------
+    >>> as_scan_sequence([])
+    Traceback (most recent call last):
+    ...
+    potmap.errors.ValidationError: the target has no scans
+    """
+    if isinstance(target, Scan):
+        return ScanSequence([target])
+    if not isinstance(target, ScanSequence):
+        try:
+            target = ScanSequence(list(target))
+        except TypeError:
+            raise ValidationError(
+                f"{name} must be a ScanSequence or a list of Scan, got {type(target).__name__}"
+            ) from None
+    if len(target) == 0:
+        raise ValidationError(f"the {name} has no scans")
+    return target

@@ -13,8 +13,11 @@ Units: the couplings' cost is the squared distance in metres (the normalised poi
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
+from ..errors import ConvergenceWarning, ValidationError
 from .atoms import AtomDictionary
 from .config import CouplingConfig
 from .ranking import _pad, _subsample
@@ -120,6 +123,32 @@ class Coupler:
         if not self.config.debias:
             return T
         return X + T - self.rotate(self.self_map(kind, atom), rot)
+
+    def anchors(self, a: int, rot: int, hits: np.ndarray, free: np.ndarray, *,
+                hits_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Atom ``a``'s samples (rotation ``rot``) and their debiased images on the target
+        points ``hits`` and ``free`` (normalised): the anchors of the hinge map of one atom
+        (free points too unless ``hits_only`` and there are hits). Unconverged couplings warn
+        here (they are not counted in :attr:`n_unconverged`)."""
+        c = self.config
+        anchors, bad = [], 0
+        for kind, X, Y, n in (("hits", self.hq_hits[a], hits, c.hq_samples),
+                              ("free", self.hq_free[a], free, c.hq_free_samples)):
+            if not X.shape[0] or not Y.shape[0] or kind != "hits" and anchors and hits_only:
+                continue
+            T, conv, _, _ = self._solve(kind, [X], [_subsample(Y, n)])
+            bad += int((~conv).sum())
+            anchors.append((X, self.debiased(kind, X, T[0], a, rot)))
+        if not anchors:
+            raise ValidationError("move_hinges needs target points of a class the atom has "
+                                  f"(atom {a}: {self.hq_hits[a].shape[0]} hits, "
+                                  f"{self.hq_free[a].shape[0]} free points)")
+        if bad:
+            warnings.warn(f"move_hinges: {bad} coupling(s) did not converge at eps "
+                          f"{self.eps[0]:.3g} (free points: {self.eps[1]:.3g}) "
+                          f"{UNITS[c.eps_units]}; increase coupling.hq_max_iter or "
+                          "hq_eps, or raise hq_tol", ConvergenceWarning, stacklevel=3)
+        return np.vstack([x for x, _ in anchors]), np.vstack([t for _, t in anchors])
 
     def warning(self) -> str | None:
         """What to tell the user about unconverged couplings (None: nothing)."""

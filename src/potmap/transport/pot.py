@@ -61,7 +61,6 @@ import hashlib
 import time as _time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -76,6 +75,7 @@ from .._validation import (
     check_random_state,
 )
 from ..data.scan import Scan, ScanSequence
+from ..data.scan import as_scan_sequence as check_target
 from ..errors import ConvergenceWarning, NotFittedError, ValidationError
 from ..features import DEFAULT_CUTOFF
 from ..models.kernel_map import KernelMap
@@ -83,31 +83,15 @@ from ..models.pipeline import map_scans
 from .aggregate import KernelAggregator
 from .atoms import AtomDictionary, _denormalise
 from .config import CONFIGS, FLAT, TransportConfig
-from .coupling import UNITS, Coupler
+from .coupling import Coupler
 from .hinges import HingeMapper
 from .keyframes import Keyframes
-from .ranking import Ranker, _subsample, default_rotations, rotations_of
+from .ranking import Ranker, SectorChoice, _subsample, default_rotations, rotations_of
 from .sectors import TargetSectors
 from .settings import fold_flat
 
-__all__ = ["ParameterTransport", "SectorChoice", "default_rotations", "check_target"]
-
-
-@dataclass(frozen=True)
-class SectorChoice:
-    """What the ranking chose for one target sector."""
-
-    scan: int
-    sector: int
-    atom: int
-    rotation: float
-    score: float
-    hit_cost: float
-    free_cost: float
-    n_kernels: int
-    hq_converged: bool
-    hq_marginal_error: float
-    used: str  # "hits" or "free": which points the HQ solve transported
+__all__ = ["ParameterTransport", "SectorChoice", "default_rotations", "check_target",
+           "empty_scan_kernels"]
 
 
 class ParameterTransport(ParamsMixin):
@@ -262,7 +246,7 @@ class ParameterTransport(ParamsMixin):
         self.adapt_ms_per_scan_: list[float] = []
         self.n_scans_ = 0
         self.n_transported_ = 0
-        self.last_scan_map_ = _empty_scan_map()
+        self.last_scan_map_ = empty_scan_kernels()
         self.stage_ms_: dict[str, float] = {"sectors": 0.0, "rank": 0.0, "hq": 0.0,
                                             "map": 0.0, "aggregate": 0.0}
 
@@ -375,7 +359,7 @@ class ParameterTransport(ParamsMixin):
         t1 = _time.perf_counter()
         self.n_scans_ += 1
         if km is None:   # not a keyframe, or (keyframe_unit="sector") no sector saw new space
-            self.last_scan_map_ = _empty_scan_map()
+            self.last_scan_map_ = empty_scan_kernels()
             self.adapt_ms_per_scan_.append((t1 - t0) * 1e3)
             return self
         self._agg.add(km, scan=idx, time=scan.time)
@@ -445,7 +429,7 @@ class ParameterTransport(ParamsMixin):
         # identical kernels (and the same map as one of them, aggregate.py)
         rng = np.random.default_rng([self._seed, _digest(scan)])
         if scan.n_beams == 0:
-            return _empty_scan_map(), []   # a scan without beams adds nothing
+            return empty_scan_kernels(), []   # a scan without beams adds nothing
         sectors = self._sectors.cut(scan, rng)                       # step 1
         if keyframes and sectors and self._keyframes.per_sector:
             sectors = self._keyframes.novel_sectors(sectors)
@@ -454,14 +438,14 @@ class ParameterTransport(ParamsMixin):
                 return None, []
         tick = self._tick("sectors", tick)
         if not sectors:
-            return _empty_scan_map(), []
+            return empty_scan_kernels(), []
         for s in sectors:
             self._ranker.subsample(s)
         scores, d_hit, d_free = self._ranker.rank(sectors)           # step 2
         tick = self._tick("rank", tick)
-        plan = _plan(sectors, scores, d_hit, d_free, self._ranker)
+        plan = self._ranker.choose(sectors, scores, d_hit, d_free)
         if not plan:
-            return _empty_scan_map(), []
+            return empty_scan_kernels(), []
         conv, merr, anchors = self._couple(sectors, plan)            # step 3
         tick = self._tick("hq", tick)
         km, choices = self._carry(scan, scan_index, sectors, plan, conv, merr, anchors)  # step 4
@@ -567,36 +551,16 @@ class ParameterTransport(ParamsMixin):
         ...                          a.free * a.scale_m + shift)        # doctest: +SKIP
         """
         self._ready()
-        cp, c, ls = self._coupler, self.config.coupling, self.atoms.scale_m
+        cp, ls = self._coupler, self.atoms.scale_m
         a = check_int("atom", atom, minimum=0)
         if a >= len(self.atoms):
             raise ValidationError(f"atom must be in [0, {len(self.atoms)}), got {atom!r}")
         Y = {k: check_points(k, np.zeros((0, 2)) if v is None else v) / ls
              for k, v in (("hits", hits), ("free", free))}
         r = (len(self._ranker.rotations) - 1) // 2  # rotation 0 (default_rotations)
-        anchors, bad = [], 0
-        n_before = cp.n_unconverged
         with self._torch_scope():
-            for kind, X, n in (("hits", cp.hq_hits[a], c.hq_samples),
-                               ("free", cp.hq_free[a], c.hq_free_samples)):
-                Yk = Y[kind]
-                if (not X.shape[0] or not Yk.shape[0] or kind != "hits" and anchors
-                        and self.config.hinge_map.oos_points == "hits"):
-                    continue
-                T, conv, _ = cp.solve(kind, [X], [_subsample(Yk, n)])
-                bad += int((~conv).sum())
-                anchors.append((X, cp.debiased(kind, X, T[0], a, r)))
-        cp.n_unconverged = n_before  # warned here, not again by warn_unconverged
-        if not anchors:
-            raise ValidationError("move_hinges needs target points of a class the atom has "
-                                  f"(atom {a}: {cp.hq_hits[a].shape[0]} hits, "
-                                  f"{cp.hq_free[a].shape[0]} free points)")
-        if bad:
-            warnings.warn(f"move_hinges: {bad} coupling(s) did not converge at eps "
-                          f"{cp.eps[0]:.3g} (free points: {cp.eps[1]:.3g}) "
-                          f"{UNITS[c.eps_units]}; increase coupling.hq_max_iter or "
-                          "hq_eps, or raise hq_tol", ConvergenceWarning, stacklevel=2)
-        Xs, Ts = np.vstack([x for x, _ in anchors]), np.vstack([t for _, t in anchors])
+            Xs, Ts = cp.anchors(a, r, Y["hits"], Y["free"],
+                                hits_only=self.config.hinge_map.oos_points == "hits")
         H = self.atoms[a].hinges
         if not H.shape[0]:
             return np.zeros((0, 2)), np.zeros(0, dtype=bool)
@@ -627,28 +591,6 @@ class ParameterTransport(ParamsMixin):
         return now
 
 
-def _plan(sectors, scores, d_hit, d_free, ranker: Ranker) -> list[tuple]:
-    """Per sector the chosen ``(sector, atom, rotation, score, hit cost, free cost, used)``;
-    a sector no atom can serve is left out."""
-    plan = []
-    for i, s in enumerate(sectors):
-        sc = scores[i]
-        if not np.isfinite(sc).any():
-            # no atom has the class the sector has: rank on whatever is finite
-            sc = np.where(np.isfinite(d_free[i]), d_free[i], np.inf)
-            if not np.isfinite(sc).any():
-                sc = np.where(np.isfinite(d_hit[i]), d_hit[i], np.inf)
-            if not np.isfinite(sc).any():
-                continue
-        a, r = np.unravel_index(int(np.argmin(sc)), sc.shape)
-        use_hits = s["hits"].shape[0] > 0 and ranker.has_hits[a]
-        if not use_hits and (s["free"].shape[0] == 0 or not ranker.has_free[a]):
-            continue
-        plan.append((i, int(a), int(r), float(sc[a, r]), float(d_hit[i, a, r]),
-                     float(d_free[i, a, r]), "hits" if use_hits else "free"))
-    return plan
-
-
 def _digest(scan: Scan) -> int:
     """A 63-bit digest of a scan's pose, beams and ranges (seeds its draws)."""
     h = hashlib.blake2b(digest_size=8)
@@ -657,24 +599,8 @@ def _digest(scan: Scan) -> int:
     return int.from_bytes(h.digest(), "little") >> 1
 
 
-def _empty_scan_map() -> KernelMap:
+def empty_scan_kernels() -> KernelMap:
+    """The kernels of a scan that adds none (with the per-kernel ``extra`` of a scan's)."""
     z = np.zeros(0)
     return KernelMap(np.zeros((0, 2)), z, z, z, extra={
         "time": z, "scan": z, "sector": z, "atom": z, "rotation": z})
-
-
-def check_target(target) -> ScanSequence:
-    """``target`` as a non-empty ScanSequence (a Scan or a list of Scan is wrapped); anything
-    else raises ``ValidationError``."""
-    if isinstance(target, Scan):
-        return ScanSequence([target])
-    if not isinstance(target, ScanSequence):
-        try:
-            target = ScanSequence(list(target))
-        except TypeError:
-            raise ValidationError(
-                f"target must be a ScanSequence or a list of Scan, got {type(target).__name__}"
-            ) from None
-    if len(target) == 0:
-        raise ValidationError("the target has no scans")
-    return target

@@ -9,6 +9,7 @@ atom. The pipeline is described in :mod:`potmap.transport.pot`.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -63,6 +64,23 @@ def _rotated(R: np.ndarray, arrs: list[np.ndarray], dtype) -> tuple[torch.Tensor
     wr = np.repeat(w[:, None, :], R.shape[0], axis=1)
     return (torch.as_tensor(Xr.reshape(-1, X.shape[1], 2), dtype=dtype),
             torch.as_tensor(wr.reshape(-1, X.shape[1]), dtype=dtype))
+
+
+@dataclass(frozen=True)
+class SectorChoice:
+    """What the ranking chose for one target sector."""
+
+    scan: int
+    sector: int
+    atom: int
+    rotation: float
+    score: float
+    hit_cost: float
+    free_cost: float
+    n_kernels: int
+    hq_converged: bool
+    hq_marginal_error: float
+    used: str  # "hits" or "free": which points the HQ solve transported
 
 
 class Ranker:
@@ -127,6 +145,28 @@ class Ranker:
         sector["coarse_hits"] = _subsample(_subsample(H, c.rank_hits), c.rank_coarse_hits)
         sector["rank_free"] = _subsample(sector["free"], c.rank_free)
         return sector
+
+    def choose(self, sectors, scores, d_hit, d_free) -> list[tuple]:
+        """Per sector the chosen ``(sector, atom, rotation, score, hit cost, free cost,
+        used)``, ``used`` being the class the coupling transports (``"hits"``, or ``"free"``
+        where the sector or the atom has no hits); a sector no atom can serve is left out."""
+        plan = []
+        for i, s in enumerate(sectors):
+            sc = scores[i]
+            if not np.isfinite(sc).any():
+                # no atom has the class the sector has: rank on whatever is finite
+                sc = np.where(np.isfinite(d_free[i]), d_free[i], np.inf)
+                if not np.isfinite(sc).any():
+                    sc = np.where(np.isfinite(d_hit[i]), d_hit[i], np.inf)
+                if not np.isfinite(sc).any():
+                    continue
+            a, r = np.unravel_index(int(np.argmin(sc)), sc.shape)
+            use_hits = s["hits"].shape[0] > 0 and self.has_hits[a]
+            if not use_hits and (s["free"].shape[0] == 0 or not self.has_free[a]):
+                continue
+            plan.append((i, int(a), int(r), float(sc[a, r]), float(d_hit[i, a, r]),
+                         float(d_free[i, a, r]), "hits" if use_hits else "free"))
+        return plan
 
     def warning(self) -> str | None:
         """What to tell the user about unconverged ranking solves (None: nothing)."""

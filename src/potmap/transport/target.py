@@ -52,7 +52,7 @@ from ..models.driver import drive
 from ..models.kernel_map import KernelMap
 from .atoms import AtomDictionary
 from .keyframes import Keyframes
-from .pot import ParameterTransport, check_target
+from .pot import ParameterTransport, check_target, empty_scan_kernels
 from .repot_online import points_rng
 from .settings import resolve_config
 
@@ -112,17 +112,11 @@ def transport_batch(transport: ParameterTransport, items: list[tuple[int, Scan, 
     out = []
     for i, scan, go in items:
         t0 = _time.perf_counter()
-        km = transport.transfer_scan(scan, i) if go else _empty_like(transport)
+        km = transport.transfer_scan(scan, i) if go else empty_scan_kernels()
         out.append((int(i), km, (_time.perf_counter() - t0) * 1e3))
     after = transport.stats()
     return {"scans": out, **{k: after[k] - before[k]
                              for k in ("hq_unconverged", "rank_unconverged")}}
-
-
-def _empty_like(transport: ParameterTransport) -> KernelMap:
-    z = np.zeros(0)
-    return KernelMap(np.zeros((0, 2)), z, z, z, extra={
-        "time": z, "scan": z, "sector": z, "atom": z, "rotation": z})
 
 
 class TargetTransfer:
