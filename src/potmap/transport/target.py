@@ -170,9 +170,10 @@ class TargetTransfer:
             cfg, run = resolve_config(params, func="transfer", stacklevel=5)
         run.pop("random_state", None)
         self.settings = {"config": cfg, **run}
-        self.transport = ParameterTransport(atoms, random_state=self.seed,
-                                            **self.settings).prepare()   # checks every setting
+        cfg.check()   # every setting, then what this run refuses, before the atoms' set-up
         self._refuse_order_dependent(cfg)
+        self.transport = ParameterTransport(atoms, random_state=self.seed,
+                                            **self.settings).prepare()
         self._keyframes = Keyframes(cfg.keyframes, self.transport.radius_)
         self._n_keyframes = 0
 
