@@ -210,12 +210,14 @@ class RankingConfig(_Config):
         Start each ranking solve from the previous scan's atom-side potentials of the same
         (sector, atom, rotation): about 20 % fewer iterations, but the extra half-step costs
         about as much on 360-beam scans, hence off. It makes a scan depend on the previous one
-        (refused by :func:`~potmap.mapping.distributed.distributed_transfer`).
+        (refused by :func:`~potmap.transport.transfer` and ``distributed_transfer``;
+        ``ParameterTransport.fit`` runs it).
     rank_reuse : RankReuse or None, default None
         Incremental ranking (:class:`RankReuse`): re-score each sector's previous best
         candidates instead of every atom x rotation, with a full ranking every ``refresh``
         scans or when the score degrades. Like ``warm_start`` it makes a scan depend on the
-        ones before it (refused by ``distributed_transfer``). None ranks every scan in full;
+        ones before it (refused by ``transfer()`` and ``distributed_transfer``). None ranks
+        every scan in full;
         ``docs/transport.md`` reports its agreement with the full ranking, AUC and time.
 
     Examples
@@ -507,8 +509,9 @@ class KeyframeConfig(_Config):
     keyframe_novelty : float in [0, 1] or None, default None
         Transport only scans with at least this fraction of their hits (within the sector
         radius) in ``keyframe_cell`` cells no transported scan covered; the others cost a
-        lookup and add nothing. None: every scan. It makes a scan depend on the ones before it
-        (refused by :func:`~potmap.mapping.distributed.distributed_transfer`).
+        lookup and add nothing. None: every scan. Whether a scan is transported depends on the
+        scans before it, through their hits only: ``transfer()`` and ``distributed_transfer``
+        decide it in the client, in scan order (keyframes by sector are refused there).
     keyframe_cell : float, default 1.0
         Cell size (m) of the coverage grid.
     keyframe_unit : {"scan", "sector"}, default "scan"
