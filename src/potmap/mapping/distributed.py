@@ -94,12 +94,11 @@ from ._dask import (
 )
 from .journal import (
     RUN_FILE,
-    _check_run_record,
     _check_seed,
     _concat_scans,
     _open_store,
-    _run_record,
     aggregate_store,
+    check_resume,
 )
 from .tiles import TileStore
 
@@ -307,9 +306,6 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     >>> res = distributed_transfer(target, atoms, scheduler="processes", n_workers=2)  # doctest: +SKIP
     >>> res.kernel_map, res.scans_per_s                                                 # doctest: +SKIP
     """
-    from ..transport.config import CONFIGS, FLAT
-    from ..transport.pot import ParameterTransport
-    from ..transport.settings import changed_settings
     from ..transport.target import TargetTransfer
 
     sched = _check_scheduler(scheduler)
@@ -339,16 +335,7 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     target = run.check(target)
     ref = run.transport
     if store is not None:
-        # the record names the settings that differ from the defaults (flat names, as the
-        # records of earlier releases did), so either spelling resumes the same run
-        defaults = ParameterTransport(None).get_params(deep=False)
-        # a record of an earlier release may name settings at their defaults: the same run
-        flat_defaults = {f: getattr(CONFIGS[g](), f) for f, g in FLAT.items()}
-        default_reprs = {k: repr(v) for k, v in {**defaults, **flat_defaults}.items()
-                         if k not in CONFIGS and k != "config"}
-        _check_run_record(store, _run_record(target, atoms, seed,
-                                             changed_settings(run.settings, defaults)),
-                          default_reprs)
+        check_resume(store, target, atoms, seed, run.settings)
     go = run.plan(target)
     pending = [i for i in range(len(target)) if i not in done0]
     n_skipped = len(target) - len(pending)

@@ -21,7 +21,9 @@ from ..errors import PotmapError, ValidationError
 from ..features import DEFAULT_CUTOFF
 from ..io.atomic import atomic_write
 from ..models.kernel_map import KernelMap
-from ..transport.config import LEGACY_HQ_EPS
+from ..transport.config import CONFIGS, FLAT, LEGACY_HQ_EPS
+from ..transport.pot import ParameterTransport
+from ..transport.settings import changed_settings
 from ..transport.target import check_seed
 from .tiles import TileStore
 
@@ -76,6 +78,21 @@ def _legacy_params(params: dict) -> dict:
     out = {"eps_units": repr("max-cost"), **params}
     out.setdefault("hq_eps", repr(LEGACY_HQ_EPS))
     return dict(sorted(out.items()))
+
+
+def check_resume(store: TileStore, target, atoms, seed: int, settings: dict) -> None:
+    """Record this transfer in a new store, or refuse to resume one of another transfer.
+
+    The record names the settings (``ParameterTransport`` keywords, its config included) that
+    differ from the defaults, by their flat names as the records of earlier releases did, so
+    either spelling resumes the same run; a record of an earlier release may name settings at
+    their defaults, which is the same run too."""
+    defaults = ParameterTransport(None).get_params(deep=False)
+    flat_defaults = {f: getattr(CONFIGS[g](), f) for f, g in FLAT.items()}
+    default_reprs = {k: repr(v) for k, v in {**defaults, **flat_defaults}.items()
+                     if k not in CONFIGS and k != "config"}
+    _check_run_record(store, _run_record(target, atoms, seed,
+                                         changed_settings(settings, defaults)), default_reprs)
 
 
 def _check_run_record(store: TileStore, record: dict,
