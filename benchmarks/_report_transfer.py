@@ -11,8 +11,12 @@ LABELS = {"knn": "kNN floor", "bhm": "BHM (= RePOT without transport)", "repot":
 ORDER = ["knn", "bhm", "repot", "repot-lattice", "pot", "abhm"]
 
 
+def _load(figures: Path, name: str) -> dict:
+    return json.loads((figures / name).read_text())
+
+
 def _doc(figures: Path, split: str) -> dict:
-    return json.loads((figures / f"transfer_curve_{split}.json").read_text())
+    return _load(figures, f"transfer_curve_{split}.json")
 
 
 def _f(x, nd: int = 3) -> str:
@@ -158,7 +162,7 @@ SPEED_LABELS = {"bhm": "BHM", "repot": "RePOT (online, keyframes at 0.5)",
 
 def render_transfer_speed(figures: Path, name: str = "transfer_speed.json") -> list[str]:
     """Time per scan of BHM, RePOT, POT (and its levers) and ABHM, side by side."""
-    doc = json.loads((figures / name).read_text())
+    doc = _load(figures, name)
     out = ["| log | model | AUC / NLL (`beams`) | whole fit ms per scan | adaptation ms per scan "
            "(amortised) | slowest scan ms | scans transported |", "|---|---|---|---|---|---|---|"]
     for row in doc["rows"]:
@@ -176,7 +180,7 @@ def render_transfer_speed(figures: Path, name: str = "transfer_speed.json") -> l
 
 def render_transfer_speed_targets(figures: Path, name: str = "transfer_speed.json") -> list[str]:
     """The speed targets judged on ``transfer_speed.json``."""
-    doc = json.loads((figures / name).read_text())
+    doc = _load(figures, name)
     out = ["| log | figure | value | target | |", "|---|---|---|---|---|"]
     for row in doc["rows"]:
         for what, v, target, ok in row["checks"]:
@@ -189,7 +193,7 @@ def render_transfer_var_scale(figures: Path, name: str = "transfer_var_scale.jso
                               ) -> list[str]:
     """RePOT at each ``var_scale`` against BHM: ΔAUC / ΔNLL after 1, 2 and 4 scans seen and
     with 1 of 32 and 64 beams, per dev log (``--variant repot-vsK=...`` rows)."""
-    doc = json.loads((figures / name).read_text())
+    doc = _load(figures, name)
     rows = doc["rows"]
     variants = sorted({r["model"] for r in rows if r["model"].startswith("repot-vs")},
                       key=lambda m: float(m.removeprefix("repot-vs")))

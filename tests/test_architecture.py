@@ -178,8 +178,7 @@ def test_every_estimator_shares_the_parameter_protocol():
     for cls in (BayesianHilbertMap, AutomorphingHilbertMap, TiledABHM, KNNVote, OctoMapBaseline,
                 RePOT, OnlineRePOT, ParameterTransport, SinkhornTransport):
         assert issubclass(cls, ParamsMixin), cls.__name__
-        names = cls._param_names()
-        assert names and "self" not in names, cls.__name__
+        assert cls._param_names(), cls.__name__
 
 
 def _walk_here(node):

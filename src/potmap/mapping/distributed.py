@@ -94,7 +94,6 @@ from ._dask import (
 )
 from .journal import (
     RUN_FILE,
-    _check_seed,
     _concat_scans,
     _open_store,
     aggregate_store,
@@ -306,7 +305,7 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
     >>> res = distributed_transfer(target, atoms, scheduler="processes", n_workers=2)  # doctest: +SKIP
     >>> res.kernel_map, res.scans_per_s                                                 # doctest: +SKIP
     """
-    from ..transport.target import TargetTransfer
+    from ..transport.target import TargetTransfer, check_seed
 
     sched = _check_scheduler(scheduler)
     n_workers = check_int("n_workers", n_workers, minimum=1)
@@ -322,7 +321,7 @@ def distributed_transfer(target, atoms, *, scheduler="local", n_workers: int = 2
         n_threads = params.pop("torch_threads")
     if n_threads is not None:
         n_threads = check_int("n_threads", n_threads, minimum=1)
-    seed = _check_seed(random_state)
+    seed = check_seed(random_state)
     store = None if tiles is None else _open_store(tiles, tile_size)
     done0 = set() if store is None else {s for s in store.done_scans() if isinstance(s, int)}
     # the run: validates every setting before any cluster starts; the client's transport

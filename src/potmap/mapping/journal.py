@@ -24,7 +24,6 @@ from ..models.kernel_map import KernelMap
 from ..transport.config import CONFIGS, FLAT, LEGACY_HQ_EPS
 from ..transport.pot import ParameterTransport
 from ..transport.settings import changed_settings
-from ..transport.target import check_seed
 from .tiles import TileStore
 
 __all__ = ["aggregate_store", "RUN_FILE"]
@@ -37,11 +36,6 @@ _RUN_KIND = "potmap-transfer-run"
 _RUN_VERSION = 2
 # parameters that only change how kernels are reduced, not the transported kernels themselves
 _REDUCE_PARAMS = ("aggregation", "delta", "precision", "window")
-
-
-def _check_seed(random_state) -> int:
-    """Workers must all draw the same per-scan streams: resolve the seed to one integer."""
-    return check_seed(random_state)
 
 
 def _fingerprint_target(target: ScanSequence) -> str:

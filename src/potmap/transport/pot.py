@@ -306,13 +306,18 @@ class ParameterTransport(ParamsMixin):
         if not hasattr(self, "_agg"):
             raise NotFittedError("this ParameterTransport is not set up yet; call prepare()")
 
+    @property
+    def unconverged_(self) -> dict[str, int]:
+        """Solves of this run that did not converge: ``hq_unconverged``, ``rank_unconverged``."""
+        self._check_set_up()
+        return {"hq_unconverged": self._coupler.n_unconverged,
+                "rank_unconverged": self._ranker.n_unconverged}
+
     def stats(self) -> dict:
         """The counters of this run: unconverged solves (``hq_unconverged``,
         ``rank_unconverged``), time per step (``stage_ms``), Sinkhorn iterations
         (``stage_iters``), the ranking's and the keyframes' statistics."""
-        self._check_set_up()
-        return {"hq_unconverged": self._coupler.n_unconverged,
-                "rank_unconverged": self._ranker.n_unconverged,
+        return {**self.unconverged_,
                 "stage_ms": dict(self.stage_ms_), "stage_iters": self.stage_iters_,
                 "ranking": dict(self._ranker.stats), "keyframes": dict(self._keyframes.stats)}
 

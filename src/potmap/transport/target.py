@@ -108,15 +108,14 @@ def transport_batch(transport: ParameterTransport, items: list[tuple[int, Scan, 
     """Transport one batch of ``(scan index, scan, transport it?)`` with ``transport`` (set
     up); scans not to transport (keyframes) give an empty map. Returns the scans'
     ``(index, kernels, ms)`` and the batch's unconverged solves."""
-    before = transport.stats()
+    before = transport.unconverged_
     out = []
     for i, scan, go in items:
         t0 = _time.perf_counter()
         km = transport.transfer_scan(scan, i) if go else empty_scan_kernels()
         out.append((int(i), km, (_time.perf_counter() - t0) * 1e3))
-    after = transport.stats()
-    return {"scans": out, **{k: after[k] - before[k]
-                             for k in ("hq_unconverged", "rank_unconverged")}}
+    after = transport.unconverged_
+    return {"scans": out, **{k: after[k] - before[k] for k in after}}
 
 
 class TargetTransfer:
@@ -198,12 +197,9 @@ class TargetTransfer:
                 "it)")
 
     def check(self, target) -> ScanSequence:
-        """``target`` checked (a ScanSequence of Scan objects), and the points if given."""
+        """``target`` checked (a ScanSequence, whose scans it checks itself), and the points
+        if given."""
         target = check_target(target)
-        for i, s in enumerate(target):
-            if not isinstance(s, Scan):
-                raise ValidationError(f"target scans must be Scan objects, got "
-                                      f"{type(s).__name__} at index {i}")
         if self.points is not None and len(self.points) != len(target):
             raise ValidationError(f"points must have one entry per scan ({len(target)}), got "
                                   f"{len(self.points)}")
